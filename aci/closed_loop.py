@@ -1,0 +1,153 @@
+"""The closed-loop right-hand side over all states (SPEC sections 2-4).
+
+``ClosedLoop.forward(t, y)`` stacks the time derivatives of every component: the agents (x), the
+identifiers, the critics (Wc, gamma), the actors (Wa) and the accumulated cost. One evaluation,
+for all scenarios and agents at once, is:
+
+1. ``e = Upsilon(x)``; ``E_i`` gathered over ``sorted({i} | N_i)``.
+2. ``sigma_i(E_i)`` and ``d sigma_i / d e_k`` by autograd (:class:`~aci.basis.NetworkBasis`).
+3. ``L_sigma_i`` and the policy ``u_i``; the applied input ``u_i + probe_i(t)``.
+4. The identifier's ``Fhat_i`` (under ``u_i``, no probe) and its own state derivatives.
+5. ``omega_i = sum_k sigma_{i,e_k} Upsilon_k(Fhat)``: ``Upsilon_k`` needs ``Fhat`` of ``k``'s
+   in-neighbours, so agent ``i`` uses data of its two-hop neighbourhood and nothing else.
+6. ``r_i``, ``delta_i = r_i + Wc_i' omega_i`` and the critic and actor updates.
+
+Nothing here logs or mutates: it is called at Runge-Kutta stage times.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import torch
+from torch import nn
+
+from .actor import Actor
+from .critic import Critic
+from .dynamics import ControlAffine
+from .graph import Graph
+from .probe import Probe
+from .state import StateLayout
+
+
+class Evaluation(NamedTuple):
+    """Every intermediate quantity of one right-hand-side evaluation (batch-first shapes)."""
+
+    parts: dict          # the state components, unpacked
+    error: torch.Tensor  # e (B, N, n)
+    features: torch.Tensor  # sigma (B, N, M)
+    policy: torch.Tensor  # u (B, N, m), without the probe
+    applied_input: torch.Tensor  # u + probe (B, N, m)
+    derivative_estimate: torch.Tensor  # Fhat (B, N, n)
+    regressor: torch.Tensor  # omega (B, N, M)
+    instantaneous_cost: torch.Tensor  # r (B, N)
+    bellman_error: torch.Tensor  # delta (B, N)
+    derivatives: dict  # d/dt of every state component
+    policy_jacobian: torch.Tensor  # L_sigma (B, N, n, M)
+    input_gain: torch.Tensor  # g(x) (B, N, n, m)
+
+
+class ClosedLoop(nn.Module):
+    """The decentralized ACI network as one ODE ``y' = F(t, y)`` with ``y`` of shape (B, D).
+
+    Parameters
+    ----------
+    graph : Graph
+    dynamics : ControlAffine
+        The true agents (the plant).
+    identifier : DynamicNeuralIdentifier or ExactIdentifier
+    critic : Critic
+    actor : Actor
+    state_weights : tensor (N, K, n, n)
+        Per neighbourhood slot: ``Q_ii`` at the slot of ``i``, ``a_ij Q_ij`` at the slot of ``j``.
+    input_weights : tensor (N, m, m)
+        ``R_i``.
+    probe : Probe
+    """
+
+    def __init__(self, graph: Graph, dynamics: ControlAffine, identifier: nn.Module,
+                 critic: Critic, actor: Actor, state_weights: torch.Tensor,
+                 input_weights: torch.Tensor, probe: Probe):
+        super().__init__()
+        self.graph = graph
+        self.ops = graph.operators(state_weights.dtype)
+        self.dynamics, self.identifier = dynamics, identifier
+        self.critic, self.actor, self.probe = critic, actor, probe
+        self.register_buffer("state_weights", state_weights)
+        self.register_buffer("input_weights", input_weights)
+        self.register_buffer("input_weights_inv", torch.linalg.inv(input_weights))
+        N, n, M = graph.n_agents, dynamics.n_states, critic.n_basis
+        shapes = {"x": (n,), **identifier.state_shapes, "critic_weights": (M,),
+                  "critic_gain": (M, M), "actor_weights": (M,), "cost": ()}
+        self.layout = StateLayout(N, shapes)
+        self.n_agents, self.n_states, self.n_inputs, self.n_basis = N, n, dynamics.n_inputs, M
+
+    # ------------------------------------------------------------------ initial state
+    def initial_state(self, x0: torch.Tensor, *, critic_weights: torch.Tensor,
+                      actor_weights: torch.Tensor, generator: torch.Generator | None = None):
+        """The flat initial state (B, D).
+
+        ``x0`` (B, N, n); ``critic_weights``/``actor_weights`` (N, M) padded with zeros (or
+        (B, N, M)); the identifier's weights are drawn from ``generator``.
+        """
+        B = x0.shape[0]
+        parts = {"x": x0, **self.identifier.initial_state(x0, generator)}
+        expand = lambda w: w.expand(B, *w.shape[-2:]).clone()  # noqa: E731
+        parts["critic_weights"] = expand(critic_weights * self.critic.mask)
+        parts["actor_weights"] = expand(actor_weights * self.critic.mask)
+        parts["critic_gain"] = self.critic.initial_gain_matrix(B)
+        parts["cost"] = torch.zeros(B, self.n_agents, dtype=x0.dtype, device=x0.device)
+        return self.layout.pack(parts)
+
+    # ------------------------------------------------------------------ evaluation
+    def evaluate(self, t: torch.Tensor, y: torch.Tensor, *, with_critic: bool = True) -> Evaluation:
+        """All intermediate quantities at ``(t, y)``; see the module docstring for the steps."""
+        p = self.layout.unpack(y)
+        x = p["x"]
+        e = self.ops.upsilon(x)
+        E = self.ops.gather_neighbourhood(e)  # (B, N, K, n)
+        sigma, jac = self.critic.basis(E)
+        L_sigma = self.actor.policy_jacobian(jac, self.ops.policy_coefficients)
+        g = self.dynamics.input_gain(x)
+        u = self.actor.policy(L_sigma, g, self.input_weights_inv, p["actor_weights"])
+        u_applied = u + self.probe(t)
+        F_hat, ident_dot = self.identifier.derivatives(x, u, u_applied, p, g=g)
+        omega = self.critic.regressor(jac, self.ops.gather_neighbourhood(self.ops.upsilon(F_hat)))
+        r = torch.einsum("bnkd,nkde,bnke->bn", E, self.state_weights, E) \
+            + torch.einsum("bni,nij,bnj->bn", u, self.input_weights, u)
+        delta = self.critic.bellman_error(r, omega, p["critic_weights"])
+        d = {"x": self.dynamics.drift(x) + (g @ u_applied[..., None])[..., 0], **ident_dot}
+        if with_critic:
+            d["critic_weights"], d["critic_gain"] = self.critic.derivatives(
+                p["critic_weights"], p["critic_gain"], omega, delta)
+        else:
+            d["critic_weights"] = torch.zeros_like(p["critic_weights"])
+            d["critic_gain"] = torch.zeros_like(p["critic_gain"])
+        d["actor_weights"] = self.actor.derivative(
+            p["actor_weights"], p["critic_weights"], L_sigma=L_sigma, g=g,
+            R_inv=self.input_weights_inv, omega=omega, delta=delta)
+        d["cost"] = r
+        return Evaluation(p, e, sigma, u, u_applied, F_hat, omega, r, delta, d, L_sigma, g)
+
+    def forward(self, t: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        """``y' = F(t, y)``, (B, D) -> (B, D)."""
+        return self.layout.pack(self.evaluate(t, y).derivatives)
+
+    def actor_rate(self, evaluation: Evaluation, critic_weights: torch.Tensor) -> torch.Tensor:
+        """``Wa'`` of ``evaluation`` recomputed for other critic weights (nothing else changes)."""
+        delta = self.critic.bellman_error(evaluation.instantaneous_cost, evaluation.regressor,
+                                          critic_weights)
+        return self.actor.derivative(
+            evaluation.parts["actor_weights"], critic_weights, L_sigma=evaluation.policy_jacobian,
+            g=evaluation.input_gain, R_inv=self.input_weights_inv, omega=evaluation.regressor,
+            delta=delta)
+
+    # ------------------------------------------------------------------ discrete events
+    def reset_gains(self, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Apply the critic's gain reset (between chunks). Returns the new state and the mask."""
+        p = self.layout.unpack(y)
+        gain, reset = self.critic.reset_gain(p["critic_gain"])
+        if not bool(reset.any()):
+            return y, reset
+        p = dict(p, critic_gain=gain)
+        return self.layout.pack(p), reset

@@ -1,0 +1,533 @@
+"""Experiment configuration: frozen dataclasses loaded from YAML, validated once, here.
+
+A YAML file mirrors :class:`ExperimentConfig`. Per-agent settings live under ``agents``, a
+mapping from the agent's number (1..N, as in the paper) to an :class:`AgentConfig`; keys under
+``agent_defaults`` apply to every agent unless the agent sets them. Matrices are nested lists, or
+a scalar meaning that multiple of the identity.
+
+Every check happens in :func:`load_config` / :func:`from_dict`; an error is a :class:`ConfigError`
+that names the field, the bad value and what would be valid. Code after the boundary assumes a
+valid config.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+
+class ConfigError(ValueError):
+    """An invalid configuration. The message names the field and what is wrong."""
+
+
+# ---------------------------------------------------------------------------- the dataclasses
+@dataclass(frozen=True)
+class GraphConfig:
+    """The pinned digraph (SPEC section 1)."""
+
+    adjacency: list = field(default_factory=lambda: [[0.0]])
+    """``a_ij`` (N x N): row ``i`` hears column ``j``; zero diagonal."""
+    pinning: list = field(default_factory=lambda: [1.0])
+    """Pinning gains ``a_i0`` (N)."""
+
+
+@dataclass(frozen=True)
+class DynamicsConfig:
+    """The agents' true dynamics (the plant)."""
+
+    kind: str = "paper"
+    """``paper`` (SPEC section 5) or ``linear``."""
+    A: Any = None
+    """``linear`` only: ``A`` (n x n), shared by all agents."""
+    B: Any = None
+    """``linear`` only: ``B`` (n x m), shared by all agents."""
+
+
+@dataclass(frozen=True)
+class IdentifierConfig:
+    """The DNN state-derivative estimator with RISE feedback (SPEC section 3)."""
+
+    kind: str = "dnn"
+    """``dnn`` (the paper's identifier) or ``exact`` (true drift; for ablations and tests)."""
+    n_hidden: int = 5
+    """``M_f``, hidden units."""
+    k_f: float = 600.0
+    alpha_f: float = 300.0
+    gamma_f: float = 5.0
+    beta_1f: float = 0.2
+    gamma_wf: float = 0.1
+    """``Gamma_wf = gamma_wf I``."""
+    gamma_vf: float = 0.1
+    """``Gamma_vf = gamma_vf I`` (not given by the paper)."""
+    weight_bound: float = math.inf
+    """Projection bound on the Frobenius norm of each identifier weight matrix."""
+    init_range: float = 1.0
+    """Initial identifier weights uniform in ``[-init_range, init_range]``."""
+
+
+@dataclass(frozen=True)
+class BasisConfig:
+    """The critic's basis for one agent."""
+
+    kind: str = "quadratic"
+    """A name in :data:`aci.basis.BASES`."""
+    cross_terms: bool = True
+    """``quadratic``: include products between different agents' errors."""
+
+
+@dataclass(frozen=True)
+class CriticConfig:
+    """Least-squares critic with forgetting (SPEC section 4)."""
+
+    eta_c: float = 20.0
+    """``eta_c`` (the paper's ``phi_c``)."""
+    nu: float = 0.005
+    """Normalisation gain ``nu``."""
+    forgetting: float = 0.0
+    """Forgetting factor ``lambda`` in ``[0, 1)``."""
+    initial_gain: float = 5000.0
+    """``gamma(0) = initial_gain * I``."""
+    reset_floor: float = 0.0
+    """Gain reset: ``gamma <- gamma(0)`` when ``lambda_min(gamma) < reset_floor`` (0: off)."""
+    initial_weights: Any = 1.0
+    """``Wc(0)``: a scalar for every entry, or a list of length ``M_i``."""
+
+
+@dataclass(frozen=True)
+class ActorConfig:
+    """Actor update (SPEC section 4)."""
+
+    eta_a: float = 10.0
+    """``eta_a`` (the paper's ``phi_a2``)."""
+    eta_a1: float = 0.0
+    """Bhasin et al.'s optional extra term (0: off, as in the paper)."""
+    bound: float = math.inf
+    """Projection bound on ``||Wa||``."""
+    initial_weights: Any = 1.0
+    """``Wa(0)``: a scalar for every entry, or a list of length ``M_i``."""
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """One agent: initial state, cost, basis, critic and actor."""
+
+    x0: Any = None
+    """Initial state (n)."""
+    Q: Any = 1.0
+    """``Q_ii`` (n x n), symmetric positive definite."""
+    Q_neighbours: dict = field(default_factory=dict)
+    """``{j: Q_ij}`` for in-neighbours ``j`` (agent numbers); missing ones are zero."""
+    R: Any = 1.0
+    """``R_i`` (m x m), symmetric positive definite."""
+    basis: BasisConfig = field(default_factory=BasisConfig)
+    critic: CriticConfig = field(default_factory=CriticConfig)
+    actor: ActorConfig = field(default_factory=ActorConfig)
+
+
+@dataclass(frozen=True)
+class ProbeConfig:
+    """Probing signal for persistence of excitation (:mod:`aci.probe`)."""
+
+    amplitude: float = 1.0
+    decay: float = 0.0
+    """Exponential decay rate of the amplitude, 1/s."""
+    off_after: float = 16.0
+    """Switched off from this time on, s."""
+    shift: float = 0.0
+    """Agent ``i`` receives the signal at ``t + shift * i``."""
+
+
+@dataclass(frozen=True)
+class SolverConfig:
+    """Time integration (:mod:`aci.solver`)."""
+
+    method: str = "rk4"
+    """``split_rk4`` (:mod:`aci.split`) or a fixed-grid torchdiffeq method (``rk4``, ...)."""
+    step_size: float = 5e-4
+    duration: float = 40.0
+    """Simulated time, s."""
+    record_every: float = 0.01
+    """Interval of the saved trajectory; a multiple of ``step_size``. Gain resets happen here."""
+    chunk: float = 1.0
+    """Interval between progress updates, logs and checkpoints; a multiple of ``record_every``."""
+    compile: bool = False
+    """``torch.compile`` the right-hand side (about 40 s to compile; then ~15x faster on CPU)."""
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """A whole experiment."""
+
+    name: str = "experiment"
+    seed: int = 0
+    """Seeds the identifier's initial weights."""
+    dtype: str = "float64"
+    device: str = "cpu"
+    graph: GraphConfig = field(default_factory=GraphConfig)
+    dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
+    identifier: IdentifierConfig = field(default_factory=IdentifierConfig)
+    probe: ProbeConfig = field(default_factory=ProbeConfig)
+    solver: SolverConfig = field(default_factory=SolverConfig)
+    agents: tuple = ()
+    """One :class:`AgentConfig` per agent, in agent order."""
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.agents)
+
+    def to_dict(self) -> dict:
+        """Plain data (for YAML); ``agents`` as a mapping from agent number."""
+        d = _to_plain(self)
+        d["agents"] = {i + 1: a for i, a in enumerate(d["agents"])}
+        return d
+
+    def to_yaml(self) -> str:
+        return yaml.safe_dump(self.to_dict(), sort_keys=False)
+
+
+# ---------------------------------------------------------------------------- loading
+def _to_plain(obj):
+    if dataclasses.is_dataclass(obj):
+        return {f.name: _to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (list, tuple)):
+        return [_to_plain(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: _to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, float) and math.isinf(obj):
+        return ".inf" if obj > 0 else "-.inf"
+    return obj
+
+
+def _is_dataclass_type(tp) -> bool:
+    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
+
+
+def _coerce(value, tp, where):
+    """Convert a YAML scalar to the declared type, or raise ConfigError."""
+    if tp is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where}: expected true or false, got {value!r}")
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, str) and value.strip().lower() in (".inf", "inf", "infinity"):
+            return math.inf
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        value = float(value)
+        if math.isnan(value):
+            raise ConfigError(f"{where}: NaN is not a valid value")
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    return value
+
+
+def _build(cls, data, where):
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where or 'config'}: expected a mapping, got {data!r}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = [k for k in data if k not in fields]
+    if unknown:
+        raise ConfigError(
+            f"unknown key {unknown[0]!r} in {where or 'the config'}; valid keys: "
+            f"{', '.join(fields)}"
+        )
+    hints = typing.get_type_hints(cls)
+    kwargs = {}
+    for name, value in data.items():
+        tp = hints[name]
+        sub = f"{where}.{name}" if where else name
+        if _is_dataclass_type(tp):
+            kwargs[name] = _build(tp, value, sub)
+        elif tp in (bool, int, float, str):
+            kwargs[name] = _coerce(value, tp, sub)
+        else:
+            kwargs[name] = copy.deepcopy(value)
+    return cls(**kwargs)
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict) and k != "Q_neighbours":
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def from_dict(data: dict) -> ExperimentConfig:
+    """Build and validate an :class:`ExperimentConfig` from plain data."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"the config must be a mapping, got {type(data).__name__}")
+    data = copy.deepcopy(data)
+    defaults = data.pop("agent_defaults", None) or {}
+    if not isinstance(defaults, dict):
+        raise ConfigError(f"agent_defaults: expected a mapping, got {defaults!r}")
+    agents_raw = data.pop("agents", None)
+    cfg = _build(ExperimentConfig, data, "")
+    n = len(np.asarray(cfg.graph.pinning, dtype=object).reshape(-1))
+    agents = _agent_entries(agents_raw, n)
+    built = []
+    for i, raw in enumerate(agents):
+        built.append(_build(AgentConfig, _merge(defaults, raw), f"agents.{i + 1}"))
+    cfg = dataclasses.replace(cfg, agents=tuple(built))
+    validate(cfg)
+    return cfg
+
+
+def _agent_entries(raw, n):
+    if raw is None:
+        raise ConfigError("agents: missing; give one entry per agent (at least x0)")
+    if isinstance(raw, list):
+        raw = {i + 1: a for i, a in enumerate(raw)}
+    if not isinstance(raw, dict):
+        raise ConfigError(f"agents: expected a mapping from agent number to settings, got {raw!r}")
+    keys = []
+    for k in raw:
+        try:
+            keys.append(int(k))
+        except (TypeError, ValueError):
+            raise ConfigError(f"agents: keys are agent numbers 1..{n}, got {k!r}") from None
+    if sorted(keys) != list(range(1, n + 1)):
+        raise ConfigError(
+            f"agents: the graph has {n} agents, so agents must list exactly 1..{n}; got "
+            f"{sorted(keys)}"
+        )
+    by_number = {int(k): v if v is not None else {} for k, v in raw.items()}
+    return [by_number[i] for i in range(1, n + 1)]
+
+
+def apply_overrides(data: dict, overrides: list[str]) -> dict:
+    """Apply ``a.b.c=value`` overrides (value parsed as YAML) to raw config data."""
+    data = copy.deepcopy(data)
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. solver.step_size=1e-3")
+        key, text = item.split("=", 1)
+        value = yaml.safe_load(text)
+        node = data
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            k = _key(node, part)
+            if node.get(k) is None:
+                node[k] = {}
+            node = node[k]
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {key}: {part!r} is not a section")
+        node[_key(node, parts[-1])] = value
+    return data
+
+
+def _key(node, part):
+    if part not in node and part.isdigit() and int(part) in node:
+        return int(part)
+    return part
+
+
+def load_raw(path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file {str(path)!r} does not exist")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML: {err}") from None
+    return data or {}
+
+
+def load_config(path, overrides: list[str] | None = None) -> ExperimentConfig:
+    """Load, override and validate a YAML config."""
+    return from_dict(apply_overrides(load_raw(path), overrides or []))
+
+
+# ---------------------------------------------------------------------------- validation
+def dynamics_dimensions(d: DynamicsConfig) -> tuple[int, int]:
+    """``(n, m)`` of the configured dynamics."""
+    from .dynamics import DYNAMICS
+
+    if d.kind not in DYNAMICS:
+        raise ConfigError(f"dynamics.kind: unknown {d.kind!r}; valid: {', '.join(DYNAMICS)}")
+    if d.kind == "paper":
+        if d.A is not None or d.B is not None:
+            raise ConfigError("dynamics: A and B are only for kind: linear")
+        return 2, 1
+    A = _array(d.A, "dynamics.A", ndim=2)
+    B = _array(d.B, "dynamics.B", ndim=2)
+    if A.shape[0] != A.shape[1]:
+        raise ConfigError(f"dynamics.A: must be square, got shape {A.shape}")
+    if B.shape[0] != A.shape[0]:
+        raise ConfigError(f"dynamics.B: must have {A.shape[0]} rows (n, as A), got {B.shape}")
+    return A.shape[0], B.shape[1]
+
+
+def _array(value, where, ndim):
+    if value is None:
+        raise ConfigError(f"{where}: missing")
+    try:
+        a = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{where}: expected a matrix of numbers, got {value!r}") from None
+    if a.ndim != ndim:
+        raise ConfigError(f"{where}: expected a {ndim}-d array, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ConfigError(f"{where}: entries must be finite, got {value!r}")
+    return a
+
+
+def matrix(value, size: int, where: str) -> np.ndarray:
+    """A scalar (times the identity) or a nested list, as a (size, size) array."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        a = float(value) * np.eye(size)
+    else:
+        a = _array(value, where, 2)
+    if a.shape != (size, size):
+        raise ConfigError(f"{where}: expected a {size} x {size} matrix, got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ConfigError(f"{where}: entries must be finite")
+    return a
+
+
+def spd_matrix(value, size: int, where: str) -> np.ndarray:
+    a = matrix(value, size, where)
+    if not np.allclose(a, a.T, rtol=0, atol=1e-12 * max(1.0, np.abs(a).max())):
+        raise ConfigError(f"{where}: must be symmetric, got {a.tolist()}")
+    eig = np.linalg.eigvalsh(a)
+    if eig.min() <= 0:
+        raise ConfigError(
+            f"{where}: must be positive definite; its smallest eigenvalue is {eig.min():.4g}"
+        )
+    return a
+
+
+def _positive(value, where, allow_zero=False):
+    if not (value > 0 or (allow_zero and value == 0)) or math.isnan(value):
+        need = "non-negative" if allow_zero else "positive"
+        raise ConfigError(f"{where}: must be {need}, got {value!r}")
+
+
+def validate(cfg: ExperimentConfig) -> None:
+    """Every check of a config; raises :class:`ConfigError`."""
+    from .basis import BASES
+    from .graph import Graph, GraphError
+
+    n, m = dynamics_dimensions(cfg.dynamics)
+    adjacency = _array(cfg.graph.adjacency, "graph.adjacency", 2)
+    pinning = _array(cfg.graph.pinning, "graph.pinning", 1)
+    try:
+        graph = Graph(adjacency, pinning)
+    except GraphError as err:
+        raise ConfigError(f"graph: {err}") from None
+    if cfg.dtype not in ("float64", "float32"):
+        raise ConfigError(f"dtype: must be float64 or float32, got {cfg.dtype!r}")
+
+    s = cfg.solver
+    _positive(s.step_size, "solver.step_size")
+    _positive(s.duration, "solver.duration")
+    _positive(s.record_every, "solver.record_every")
+    _positive(s.chunk, "solver.chunk")
+    for name, value, unit in (("record_every", s.record_every, s.step_size),
+                              ("chunk", s.chunk, s.record_every),
+                              ("duration", s.duration, s.record_every)):
+        ratio = value / unit
+        if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+            raise ConfigError(
+                f"solver.{name}: must be a whole multiple of "
+                f"{'step_size' if name == 'record_every' else 'record_every'} ({unit:g}), "
+                f"got {value:g}"
+            )
+    from .solver import METHODS
+
+    if s.method not in METHODS:
+        raise ConfigError(f"solver.method: unknown {s.method!r}; valid: {', '.join(METHODS)}")
+
+    ident = cfg.identifier
+    if ident.kind not in ("dnn", "exact"):
+        raise ConfigError(f"identifier.kind: must be dnn or exact, got {ident.kind!r}")
+    if ident.n_hidden < 1:
+        raise ConfigError(f"identifier.n_hidden: must be at least 1, got {ident.n_hidden}")
+    for name in ("k_f", "alpha_f", "gamma_f", "beta_1f", "gamma_wf", "gamma_vf", "weight_bound"):
+        _positive(getattr(ident, name), f"identifier.{name}")
+    _positive(ident.init_range, "identifier.init_range", allow_zero=True)
+
+    p = cfg.probe
+    _positive(p.amplitude, "probe.amplitude", allow_zero=True)
+    _positive(p.decay, "probe.decay", allow_zero=True)
+
+    for i, agent in enumerate(cfg.agents):
+        where = f"agents.{i + 1}"
+        x0 = _array(agent.x0, f"{where}.x0", 1)
+        if x0.shape != (n,):
+            raise ConfigError(f"{where}.x0: expected {n} entries (the state size), got {x0.size}")
+        spd_matrix(agent.Q, n, f"{where}.Q")
+        spd_matrix(agent.R, m, f"{where}.R")
+        if not isinstance(agent.Q_neighbours, dict):
+            raise ConfigError(f"{where}.Q_neighbours: expected a mapping agent -> matrix")
+        hood = [j + 1 for j in graph.in_neighbours(i)]
+        for j, q in agent.Q_neighbours.items():
+            if not isinstance(j, int) or j not in hood:
+                raise ConfigError(
+                    f"{where}.Q_neighbours: key {j!r} is not an in-neighbour of agent {i + 1}; "
+                    f"its in-neighbours are {hood}"
+                )
+            spd_matrix(q, n, f"{where}.Q_neighbours.{j}")
+        c, a = agent.critic, agent.actor
+        _positive(c.eta_c, f"{where}.critic.eta_c")
+        _positive(c.nu, f"{where}.critic.nu")
+        _positive(c.initial_gain, f"{where}.critic.initial_gain")
+        _positive(c.reset_floor, f"{where}.critic.reset_floor", allow_zero=True)
+        if not 0 <= c.forgetting < 1:
+            raise ConfigError(f"{where}.critic.forgetting: must lie in [0, 1), got {c.forgetting}")
+        if c.reset_floor >= c.initial_gain:
+            raise ConfigError(
+                f"{where}.critic.reset_floor: must be below initial_gain ({c.initial_gain:g}), "
+                f"got {c.reset_floor:g}"
+            )
+        _positive(a.eta_a, f"{where}.actor.eta_a")
+        _positive(a.eta_a1, f"{where}.actor.eta_a1", allow_zero=True)
+        _positive(a.bound, f"{where}.actor.bound")
+        if agent.basis.kind not in BASES:
+            raise ConfigError(
+                f"{where}.basis.kind: unknown {agent.basis.kind!r}; valid: {', '.join(BASES)}"
+            )
+        n_basis = _basis_size(agent.basis, len(graph.neighbourhood(i)), n)
+        for part, w in (("critic", c.initial_weights), ("actor", a.initial_weights)):
+            weights_vector(w, n_basis, f"{where}.{part}.initial_weights")
+
+
+def _basis_size(basis: BasisConfig, n_blocks: int, n: int) -> int:
+    from .basis import QuadraticBasis
+
+    return len(QuadraticBasis.monomials(n_blocks, n, basis.cross_terms))
+
+
+def weights_vector(value, size: int, where: str) -> np.ndarray:
+    """A scalar (every entry) or a list of exactly ``size`` numbers."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return np.full(size, float(value))
+    a = _array(value, where, 1)
+    if a.shape != (size,):
+        raise ConfigError(
+            f"{where}: the basis has {size} functions, so give {size} weights or one scalar; "
+            f"got {a.size}"
+        )
+    return a
+

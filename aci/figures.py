@@ -1,0 +1,123 @@
+"""Figures of a run (matplotlib, Agg): states, controls, value-function weights, topology."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def _agent_colors(n):
+    return plt.get_cmap("tab10")(np.arange(n) % 10)
+
+
+def plot_states(traj, scenario=0):
+    T, B, N, n = traj.x.shape
+    fig, axes = plt.subplots(n, 1, figsize=(7, 2.4 * n), sharex=True, squeeze=False)
+    colors = _agent_colors(N)
+    for k in range(n):
+        ax = axes[k, 0]
+        for i in range(N):
+            ax.plot(traj.times, traj.x[:, scenario, i, k], color=colors[i], label=f"agent {i + 1}")
+        ax.set_ylabel(f"$x_{{i{k + 1}}}$ (state units)")
+        ax.grid(alpha=0.3)
+    axes[0, 0].legend(ncol=min(N, 5), fontsize=8, loc="upper right")
+    axes[-1, 0].set_xlabel("time t (s)")
+    axes[0, 0].set_title("State trajectories")
+    fig.tight_layout()
+    return fig
+
+
+def plot_controls(traj, scenario=0):
+    T, B, N, m = traj.policy.shape
+    fig, ax = plt.subplots(figsize=(7, 3))
+    colors = _agent_colors(N)
+    for i in range(N):
+        for j in range(m):
+            ax.plot(traj.times, traj.policy[:, scenario, i, j], color=colors[i],
+                    label=f"agent {i + 1}" if j == 0 else None)
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("policy $u_i$ (input units, no probe)")
+    ax.set_title("Control trajectories")
+    ax.legend(ncol=min(N, 5), fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def plot_weights(traj, scenario=0):
+    N = len(traj.n_basis)
+    cols = min(N, 2) if N > 1 else 1
+    rows = int(np.ceil(N / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(6 * cols, 2.8 * rows), squeeze=False)
+    for i in range(N):
+        ax = axes[i // cols, i % cols]
+        w = traj.critic_weights_of(i, scenario)
+        for k in range(w.shape[1]):
+            ax.plot(traj.times, w[:, k], label=f"$W_{{c,{k + 1}}}$")
+        ax.set_title(f"agent {i + 1}: value-function weights")
+        ax.set_xlabel("time t (s)")
+        ax.set_ylabel("$\\hat W_c$ (dimensionless)")
+        ax.legend(fontsize=7, ncol=2)
+        ax.grid(alpha=0.3)
+    for j in range(N, rows * cols):
+        axes[j // cols, j % cols].axis("off")
+    fig.tight_layout()
+    return fig
+
+
+def plot_topology(graph, x0):
+    """Communication topology with each agent's initial condition (the paper's Figure 1)."""
+    N = graph.n_agents
+    angles = np.pi / 2 - 2 * np.pi * np.arange(N) / max(N, 1)
+    pos = np.c_[np.cos(angles), np.sin(angles)]
+    leader = np.array([0.0, 0.0])
+    fig, ax = plt.subplots(figsize=(5.5, 5.5))
+    colors = _agent_colors(N)
+
+    def arrow(a, b, w, color="0.3"):
+        ax.annotate("", xy=b + 0.14 * (a - b) / np.linalg.norm(a - b), xytext=a,
+                    arrowprops=dict(arrowstyle="-|>", color=color, lw=1.2,
+                                    shrinkA=12, connectionstyle="arc3,rad=0.12"))
+        mid = (a + b) / 2
+        ax.text(*mid, f"{w:g}", fontsize=7, color=color)
+
+    for i in range(N):
+        for j in graph.in_neighbours(i):
+            arrow(pos[j], pos[i], graph.adjacency[i, j])
+        if graph.pinning[i] > 0:
+            arrow(leader, pos[i], graph.pinning[i], color="tab:red")
+    ax.scatter(*leader, s=500, color="tab:red", zorder=3)
+    ax.text(*leader, "0", ha="center", va="center", color="w", fontweight="bold")
+    for i in range(N):
+        ax.scatter(*pos[i], s=500, color=colors[i], zorder=3)
+        ax.text(*pos[i], f"{i + 1}", ha="center", va="center", color="w", fontweight="bold")
+        ax.text(pos[i, 0] * 1.28, pos[i, 1] * 1.28,
+                "$x_{%d}(0)$=[%s]" % (i + 1, ", ".join(f"{v:g}" for v in x0[i])),
+                ha="center", va="center", fontsize=8)
+    ax.set_xlim(-1.6, 1.6)
+    ax.set_ylim(-1.6, 1.6)
+    ax.set_aspect("equal")
+    ax.axis("off")
+    ax.set_title("Communication topology (edge j→i: i hears j; red: leader 0)")
+    fig.tight_layout()
+    return fig
+
+
+def save_figures(traj, graph, out_dir: Path, scenario: int = 0) -> list[Path]:
+    """Write the run's PNG figures; returns their paths."""
+    out_dir = Path(out_dir)
+    figs = {"topology.png": plot_topology(graph, traj.x[0, scenario]),
+            "states.png": plot_states(traj, scenario),
+            "controls.png": plot_controls(traj, scenario),
+            "value_weights.png": plot_weights(traj, scenario)}
+    paths = []
+    for name, fig in figs.items():
+        fig.savefig(out_dir / name, dpi=120)
+        plt.close(fig)
+        paths.append(out_dir / name)
+    return paths

@@ -1,0 +1,197 @@
+"""Communication graph of the network (paper Sec. II, SPEC section 1).
+
+Agents are numbered ``0..N-1`` in code (``1..N`` in the paper); the leader is the origin and is not
+an agent of the graph. ``adjacency[i, j] = a_ij > 0`` iff agent ``i`` hears agent ``j`` (edge j -> i).
+
+Besides the textbook matrices the graph precomputes padded index tables, so that every per-agent
+operation of the closed loop is a gather over at most ``K`` neighbourhood slots instead of a Python
+loop or a dense ``N x N`` product:
+
+- ``in_index``/``in_weight`` (N, K_in): the in-neighbours ``j`` of ``i`` and ``a_ij`` (padding has
+  weight 0), for ``Upsilon``.
+- ``neighbourhood_index`` (N, K): ``sorted({i} | N_i)``, padded with ``N`` (a zero row appended to
+  the gathered tensor), the slot order of ``E_i``.
+- ``policy_coefficients`` (N, K): the coefficients of ``L_sigma_i`` per slot: ``a_i0 + d_i`` at the
+  slot of ``i`` and ``-a_ji`` at the slot of ``j`` in ``N_i``.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+import torch
+
+
+class GraphError(ValueError):
+    """A graph that violates SPEC section 1 (self-loops, negative weights, unreachable agents)."""
+
+
+class Graph:
+    """A pinned digraph with its Laplacian, neighbourhoods and the ``Upsilon`` operator.
+
+    Parameters
+    ----------
+    adjacency : array (N, N)
+        ``a_ij >= 0``, zero diagonal.
+    pinning : array (N,)
+        Pinning gains ``a_i0 >= 0``.
+    """
+
+    def __init__(self, adjacency, pinning):
+        A = np.asarray(adjacency, dtype=float)
+        a0 = np.asarray(pinning, dtype=float).reshape(-1)
+        if A.ndim != 2 or A.shape[0] != A.shape[1]:
+            raise GraphError(f"adjacency must be a square N x N matrix, got shape {A.shape}")
+        n = A.shape[0]
+        if n == 0:
+            raise GraphError("the graph needs at least one agent")
+        if a0.shape != (n,):
+            raise GraphError(f"pinning must have one gain per agent ({n}), got {a0.shape[0]}")
+        if not (np.all(np.isfinite(A)) and np.all(np.isfinite(a0))):
+            raise GraphError("adjacency and pinning must be finite")
+        loops = [i + 1 for i in range(n) if A[i, i] != 0]
+        if loops:
+            raise GraphError(f"self-loops are not allowed (a_ii != 0 for agents {loops})")
+        if (A < 0).any() or (a0 < 0).any():
+            raise GraphError("edge weights and pinning gains must be non-negative")
+        self.adjacency = A
+        self.pinning = a0
+        unreachable = self.unreachable_agents()
+        if unreachable:
+            raise GraphError(
+                "every agent must be reachable from the leader along directed edges; agents "
+                f"{unreachable} (numbered from 1) are not. Pin one of them (pinning > 0) or add an "
+                "edge into them from a reachable agent."
+            )
+        self._build_tables()
+
+    # ----------------------------------------------------------------- textbook quantities
+    @property
+    def n_agents(self) -> int:
+        return self.adjacency.shape[0]
+
+    @property
+    def in_degree(self) -> np.ndarray:
+        """``d_i = sum_j a_ij``."""
+        return self.adjacency.sum(axis=1)
+
+    @property
+    def laplacian(self) -> np.ndarray:
+        """``L = D - A``."""
+        return np.diag(self.in_degree) - self.adjacency
+
+    @property
+    def pinned_laplacian(self) -> np.ndarray:
+        """``L + A0``; nonsingular iff every agent is reachable from the leader."""
+        return self.laplacian + np.diag(self.pinning)
+
+    def in_neighbours(self, i: int) -> list[int]:
+        """``N_i = {j : a_ij > 0}``, sorted (0-based)."""
+        return [int(j) for j in np.flatnonzero(self.adjacency[i] > 0)]
+
+    def neighbourhood(self, i: int) -> list[int]:
+        """``sorted({i} | N_i)``: the agents whose errors make up ``E_i``."""
+        return sorted({i, *self.in_neighbours(i)})
+
+    def two_hop(self, i: int) -> list[int]:
+        """Agents whose information agent ``i`` may use: ``{i} | N_i | N_j for j in N_i``."""
+        out = set(self.neighbourhood(i))
+        for j in self.in_neighbours(i):
+            out.update(self.in_neighbours(j))
+        return sorted(out)
+
+    def unreachable_agents(self) -> list[int]:
+        """Agents (numbered from 1) with no directed path from the leader."""
+        n = self.n_agents
+        seen = np.zeros(n, dtype=bool)
+        queue = deque(int(i) for i in np.flatnonzero(self.pinning > 0))
+        for i in queue:
+            seen[i] = True
+        while queue:
+            j = queue.popleft()
+            for i in np.flatnonzero(self.adjacency[:, j] > 0):
+                if not seen[i]:
+                    seen[i] = True
+                    queue.append(int(i))
+        return [int(i) + 1 for i in np.flatnonzero(~seen)]
+
+    # ----------------------------------------------------------------- padded tables
+    def _build_tables(self) -> None:
+        n = self.n_agents
+        nbrs = [self.in_neighbours(i) for i in range(n)]
+        k_in = max(1, max(len(x) for x in nbrs))
+        in_index = np.zeros((n, k_in), dtype=np.int64)
+        in_weight = np.zeros((n, k_in))
+        for i, js in enumerate(nbrs):
+            in_index[i, : len(js)] = js
+            in_weight[i, : len(js)] = self.adjacency[i, js]
+        hoods = [self.neighbourhood(i) for i in range(n)]
+        k = max(len(h) for h in hoods)
+        hood_index = np.full((n, k), n, dtype=np.int64)
+        coeff = np.zeros((n, k))
+        self_slot = np.zeros(n, dtype=np.int64)
+        for i, h in enumerate(hoods):
+            hood_index[i, : len(h)] = h
+            for slot, j in enumerate(h):
+                if j == i:
+                    coeff[i, slot] = self.pinning[i] + self.in_degree[i]
+                    self_slot[i] = slot
+                else:
+                    coeff[i, slot] = -self.adjacency[j, i]
+        self.in_index = in_index
+        self.in_weight = in_weight
+        self.neighbourhood_index = hood_index
+        self.neighbourhood_sizes = np.array([len(h) for h in hoods], dtype=np.int64)
+        self.self_slot = self_slot
+        self.policy_coefficients = coeff
+
+    @property
+    def max_neighbourhood(self) -> int:
+        """``K = max_i |{i} | N_i|``, the number of slots of the padded ``E_i``."""
+        return self.neighbourhood_index.shape[1]
+
+    def operators(self, dtype=torch.float64) -> GraphOperators:
+        """The graph's tables as tensors in an ``nn.Module`` (moves with ``.to(device)``)."""
+        return GraphOperators(self, dtype=dtype)
+
+    def upsilon(self, y: torch.Tensor) -> torch.Tensor:
+        """``Upsilon(y)``; see :meth:`GraphOperators.upsilon`."""
+        return self.operators(y.dtype).to(y.device).upsilon(y)
+
+    def __repr__(self) -> str:
+        return f"Graph(n_agents={self.n_agents}, edges={int((self.adjacency > 0).sum())})"
+
+
+class GraphOperators(torch.nn.Module):
+    """The gathers of a :class:`Graph` on tensors; the hot path of the closed loop uses these.
+
+    Buffers: ``in_index``, ``in_weight`` (N, K_in); ``diagonal`` (N,) = ``a_i0 + d_i``;
+    ``neighbourhood_index`` (N, K); ``policy_coefficients`` (N, K).
+    """
+
+    def __init__(self, graph: Graph, dtype=torch.float64):
+        super().__init__()
+        self.n_agents = graph.n_agents
+        self.register_buffer("in_index", torch.as_tensor(graph.in_index))
+        self.register_buffer("in_weight", torch.as_tensor(graph.in_weight, dtype=dtype))
+        self.register_buffer(
+            "diagonal", torch.as_tensor(graph.pinning + graph.in_degree, dtype=dtype)
+        )
+        self.register_buffer("neighbourhood_index", torch.as_tensor(graph.neighbourhood_index))
+        self.register_buffer(
+            "policy_coefficients", torch.as_tensor(graph.policy_coefficients, dtype=dtype)
+        )
+
+    def upsilon(self, y: torch.Tensor) -> torch.Tensor:
+        """``Upsilon_i(y) = sum_{j in N_i} a_ij (y_i - y_j) + a_i0 y_i`` (paper eq. (1)).
+
+        ``y`` (..., N, n) -> (..., N, n); equals ``((L + A0) kron I_n) y``.
+        """
+        neighbours = y[..., self.in_index, :]  # (..., N, K_in, n)
+        return self.diagonal[:, None] * y - (self.in_weight[..., None] * neighbours).sum(-2)
+
+    def gather_neighbourhood(self, y: torch.Tensor) -> torch.Tensor:
+        """``y_k`` for ``k`` in ``sorted({i} | N_i)``: (..., N, n) -> (..., N, K, n), zero-padded."""
+        y_ext = torch.cat([y, torch.zeros_like(y[..., :1, :])], dim=-2)
+        return y_ext[..., self.neighbourhood_index, :]

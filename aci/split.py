@@ -1,0 +1,133 @@
+r"""A stiffness-aware integrator: Strang splitting of the exact critic flow and RK4.
+
+The stiff part
+--------------
+Hold everything but the critic fixed. Then the regressor ``omega`` and the cost ``r`` are
+constants (they depend on ``x``, the identifier and ``Wa``, not on ``Wc`` or ``gamma``), and per
+agent, with ``c = eta_c`` (SPEC section 4)::
+
+    Wc'    = -c gamma omega (r + Wc' omega) / (1 + nu omega' gamma omega)
+    gamma' =  c lambda gamma - c gamma omega omega' gamma / (1 + nu omega' gamma omega)
+
+Its rate along ``omega`` reaches ``c / nu`` (40,000 /s for the paper's agent 1), which is what
+makes explicit RK4 need ``dt ~ 5e-5``. For ``lambda = 0`` the flow has a closed form. With
+``P = gamma^{-1}``, ``P' = c omega omega' / (1 + nu s)`` with ``s = omega' gamma omega``, so
+``P(t) = P0 + alpha(t) omega omega'`` and, by Sherman-Morrison, with ``g0 = gamma0 omega`` and
+``s0 = omega' g0``::
+
+    gamma(t) = gamma0 - alpha / (1 + alpha s0) g0 g0'          s(t) = s0 / (1 + alpha s0)
+
+``gamma omega = g0 / (1 + alpha s0)`` keeps its direction, so ``Wc = Wc0 + kappa g0``; the Bellman
+error ``delta = r + Wc' omega`` obeys ``d delta / d alpha = -s0 delta / (1 + alpha s0)``, hence::
+
+    delta(t) = delta0 / (1 + alpha s0)        Wc(t) = Wc0 - delta0 alpha / (1 + alpha s0) g0
+
+and ``alpha' = c (1 + alpha s0) / (1 + alpha s0 + nu s0)`` integrates to the scalar equation
+``alpha + nu log(1 + alpha s0) = c t``. In ``q = log(1 + alpha s0)`` it reads
+``H(q) = expm1(q) + nu s0 q - c t s0 = 0``, convex and increasing; Newton's method started at the
+upper bound ``q0 = min(log1p(c t s0), c t / nu)`` converges monotonically, and then
+``alpha = c t - nu q``. No matrix is inverted, ``gamma`` stays positive definite for any ``t``
+(``s(t) > 0``) and ``|delta|`` only shrinks: the update is stable for any step.
+
+The forgetting term ``c lambda gamma`` is non-stiff (rate ``c lambda``); it is split off inside
+the critic flow as ``gamma <- exp(c lambda t / 2) gamma`` before and after the least-squares flow
+(Strang), which is exact when ``lambda = 0``.
+
+The scheme
+----------
+With ``A`` the critic flow and ``B`` the rest of the closed loop (RK4, critic frozen), one step is
+Strang's ``y <- A(h/2) B(h) A(h/2) y``. It is second order in ``h`` (the splitting error is
+``O(h^3)`` per step; the exact ``A`` and fourth-order ``B`` add nothing lower). The identifier's
+RISE loop (eigenvalues near ``-300 +/- 300i``) stays inside RK4's region at ``h = 1e-3``
+(``|h lambda| ~ 0.42``). ``A`` changes neither ``omega`` nor ``r``, so the evaluation that gives
+them is also RK4's first stage once the actor's rate is refreshed for the new ``Wc``: a step
+costs five right-hand-side evaluations (RK4 alone: four).
+
+Everything is written in torch with a fixed number of Newton iterations, so gradients flow
+through the scheme.
+"""
+
+from __future__ import annotations
+
+import torch
+
+NEWTON_ITERATIONS = 12
+
+
+def _least_squares_flow(weights, gain, omega, r, h, eta_c, nu):
+    """Exact ``lambda = 0`` critic flow over ``h``; shapes (B, N, M), (B, N, M, M), (B, N, M), (B, N)."""
+    g0 = (gain @ omega[..., None])[..., 0]
+    s0 = (omega * g0).sum(-1).clamp_min(0.0)
+    delta0 = r + (weights * omega).sum(-1)
+    ct = eta_c * h
+    q = torch.minimum(torch.log1p(ct * s0), ct / nu)
+    for _ in range(NEWTON_ITERATIONS):
+        H = torch.expm1(q) + nu * s0 * q - ct * s0
+        q = q - H / (torch.exp(q) + nu * s0)
+    alpha = ct - nu * q
+    shrink = alpha * torch.exp(-q)  # alpha / (1 + alpha s0)
+    new_weights = weights - (delta0 * shrink)[..., None] * g0
+    new_gain = gain - shrink[..., None, None] * (g0[..., :, None] * g0[..., None, :])
+    return new_weights, new_gain
+
+
+def critic_flow(weights, gain, omega, r, h, *, eta_c, nu, forgetting, n_substeps=None):
+    """The critic's flow over time ``h`` with ``omega`` and ``r`` held (module docstring).
+
+    ``eta_c``, ``nu``, ``forgetting`` are per agent (N,). Exact for ``forgetting = 0``; otherwise
+    the forgetting factor is split off symmetrically (second order).
+    """
+    if bool((forgetting > 0).any()):
+        half = torch.exp(0.5 * eta_c * forgetting * h)[:, None, None]
+        gain = gain * half
+        weights, gain = _least_squares_flow(weights, gain, omega, r, h, eta_c, nu)
+        return weights, gain * half
+    return _least_squares_flow(weights, gain, omega, r, h, eta_c, nu)
+
+
+class SplitRK4:
+    """Strang splitting of the exact critic flow ``A`` and classic RK4 for the rest ``B``.
+
+    ``loop`` is a :class:`~aci.closed_loop.ClosedLoop`. A step is ``A(h/2) B(h) A(h/2)`` and
+    uses five evaluations of the right-hand side.
+    """
+
+    order = 2
+
+    def __init__(self, loop, *, compile: bool = False):
+        self.loop = loop
+        self._step = torch.compile(self.step, dynamic=False) if compile else self.step
+
+    def _critic(self, y, omega, r, h):
+        layout = self.loop.layout
+        parts = layout.unpack(y)
+        w, gam = self.loop.critic.exact_flow(parts["critic_weights"], parts["critic_gain"],
+                                             omega, r, h)
+        return layout.pack(dict(parts, critic_weights=w, critic_gain=gam))
+
+    def _rest(self, t, y):
+        ev = self.loop.evaluate(t, y, with_critic=False)
+        return self.loop.layout.pack(ev.derivatives), ev
+
+    def step(self, t, y, h: float):
+        """One step of size ``h`` from a synchronised state ``y`` at time ``t``."""
+        layout = self.loop.layout
+        k1, ev = self._rest(t, y)
+        y = self._critic(y, ev.regressor, ev.instantaneous_cost, 0.5 * h)
+        # The critic half step changed Wc: refresh the only rate of B that depends on it.
+        k1 = k1.clone()
+        k1[:, layout.slices["actor_weights"]] = self.loop.actor_rate(
+            ev, layout.unpack(y)["critic_weights"]).reshape(y.shape[0], -1)
+        k2, _ = self._rest(t + 0.5 * h, y + 0.5 * h * k1)
+        k3, _ = self._rest(t + 0.5 * h, y + 0.5 * h * k2)
+        k4, _ = self._rest(t + h, y + h * k3)
+        y = y + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        ev = self.loop.evaluate(t + h, y, with_critic=False)
+        return self._critic(y, ev.regressor, ev.instantaneous_cost, 0.5 * h)
+
+    def integrate(self, t0, y, h, n_steps):
+        """Advance ``y`` from ``t0`` by ``n_steps`` steps of size ``h``."""
+        t0 = torch.as_tensor(t0, dtype=y.dtype, device=y.device)
+        for k in range(n_steps):
+            y = self._step(t0 + k * h, y, h)
+        return y
