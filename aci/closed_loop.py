@@ -100,33 +100,53 @@ class ClosedLoop(nn.Module):
         return self.layout.pack(parts)
 
     # ------------------------------------------------------------------ evaluation
+    def policy_terms(self, e: torch.Tensor, x: torch.Tensor, actor_weights: torch.Tensor):
+        """Agent ``i``'s policy from its own state and the errors ``e_k``, ``k in {i} | N_i``.
+
+        Returns ``E`` (B, N, K, n), ``sigma`` (B, N, M), ``d sigma / d e_k`` (B, N, M, K, n),
+        ``L_sigma`` (B, N, n, M), ``g(x)`` (B, N, n, m) and ``u`` (B, N, m).
+        """
+        E = self.ops.gather_neighbourhood(e)
+        sigma, jac = self.critic.basis(E)
+        L_sigma = self.actor.policy_jacobian(jac, self.ops.policy_coefficients)
+        g = self.dynamics.input_gain(x)
+        u = self.actor.policy(L_sigma, g, self.input_weights_inv, actor_weights)
+        return E, sigma, jac, L_sigma, g, u
+
+    def learning_rates(self, E, jac, L_sigma, g, u, F_hat, parts, *, with_critic: bool = True):
+        """``omega``, ``r``, ``delta`` and the rates of ``Wc``, ``gamma``, ``Wa`` (SPEC section 4).
+
+        Agent ``i`` reads ``E_i``, its own ``u_i``, ``g_i`` and weights, and ``Upsilon_k(Fhat)``
+        for ``k in {i} | N_i``, which needs ``Fhat`` of the in-neighbours of ``k``: two hops.
+        """
+        omega = self.critic.regressor(jac, self.ops.gather_neighbourhood(self.ops.upsilon(F_hat)))
+        r = torch.einsum("bnkd,nkde,bnke->bn", E, self.state_weights, E) \
+            + torch.einsum("bni,nij,bnj->bn", u, self.input_weights, u)
+        delta = self.critic.bellman_error(r, omega, parts["critic_weights"])
+        if with_critic:
+            w_dot, gain_dot = self.critic.derivatives(parts["critic_weights"],
+                                                      parts["critic_gain"], omega, delta)
+        else:
+            w_dot = torch.zeros_like(parts["critic_weights"])
+            gain_dot = torch.zeros_like(parts["critic_gain"])
+        actor_dot = self.actor.derivative(
+            parts["actor_weights"], parts["critic_weights"], L_sigma=L_sigma, g=g,
+            R_inv=self.input_weights_inv, omega=omega, delta=delta)
+        return omega, r, delta, w_dot, gain_dot, actor_dot
+
     def evaluate(self, t: torch.Tensor, y: torch.Tensor, *, with_critic: bool = True) -> Evaluation:
         """All intermediate quantities at ``(t, y)``; see the module docstring for the steps."""
         p = self.layout.unpack(y)
         x = p["x"]
         e = self.ops.upsilon(x)
-        E = self.ops.gather_neighbourhood(e)  # (B, N, K, n)
-        sigma, jac = self.critic.basis(E)
-        L_sigma = self.actor.policy_jacobian(jac, self.ops.policy_coefficients)
-        g = self.dynamics.input_gain(x)
-        u = self.actor.policy(L_sigma, g, self.input_weights_inv, p["actor_weights"])
+        E, sigma, jac, L_sigma, g, u = self.policy_terms(e, x, p["actor_weights"])
         u_applied = u + self.probe(t)
         F_hat, ident_dot = self.identifier.derivatives(x, u, u_applied, p, g=g)
-        omega = self.critic.regressor(jac, self.ops.gather_neighbourhood(self.ops.upsilon(F_hat)))
-        r = torch.einsum("bnkd,nkde,bnke->bn", E, self.state_weights, E) \
-            + torch.einsum("bni,nij,bnj->bn", u, self.input_weights, u)
-        delta = self.critic.bellman_error(r, omega, p["critic_weights"])
-        d = {"x": self.dynamics.drift(x) + (g @ u_applied[..., None])[..., 0], **ident_dot}
-        if with_critic:
-            d["critic_weights"], d["critic_gain"] = self.critic.derivatives(
-                p["critic_weights"], p["critic_gain"], omega, delta)
-        else:
-            d["critic_weights"] = torch.zeros_like(p["critic_weights"])
-            d["critic_gain"] = torch.zeros_like(p["critic_gain"])
-        d["actor_weights"] = self.actor.derivative(
-            p["actor_weights"], p["critic_weights"], L_sigma=L_sigma, g=g,
-            R_inv=self.input_weights_inv, omega=omega, delta=delta)
-        d["cost"] = r
+        omega, r, delta, w_dot, gain_dot, actor_dot = self.learning_rates(
+            E, jac, L_sigma, g, u, F_hat, p, with_critic=with_critic)
+        d = {"x": self.dynamics.drift(x) + (g @ u_applied[..., None])[..., 0], **ident_dot,
+             "critic_weights": w_dot, "critic_gain": gain_dot, "actor_weights": actor_dot,
+             "cost": r}
         return Evaluation(p, e, sigma, u, u_applied, F_hat, omega, r, delta, d, L_sigma, g)
 
     def forward(self, t: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -141,6 +161,27 @@ class ClosedLoop(nn.Module):
             evaluation.parts["actor_weights"], critic_weights, L_sigma=evaluation.policy_jacobian,
             g=evaluation.input_gain, R_inv=self.input_weights_inv, omega=evaluation.regressor,
             delta=delta)
+
+    # ------------------------------------------------------------------ split integration
+    # The SplitProblem protocol of aci.split: the critic (Wc, gamma) is the stiff part.
+    def nonstiff(self, t, y):
+        """The rate of everything but the critic, and the evaluation (it holds omega and r)."""
+        ev = self.evaluate(t, y, with_critic=False)
+        return self.layout.pack(ev.derivatives), ev
+
+    def stiff(self, y, evaluation: Evaluation, h: float):
+        """The exact critic flow over ``h`` with ``omega`` and ``r`` of ``evaluation`` held."""
+        parts = self.layout.unpack(y)
+        w, gain = self.critic.exact_flow(parts["critic_weights"], parts["critic_gain"],
+                                         evaluation.regressor, evaluation.instantaneous_cost, h)
+        return self.layout.pack(dict(parts, critic_weights=w, critic_gain=gain))
+
+    def refresh(self, rate, evaluation: Evaluation, y):
+        """``rate`` with the actor's part recomputed for the critic weights now in ``y``."""
+        sl = self.layout.slices["actor_weights"]
+        actor = self.actor_rate(evaluation, self.layout.unpack(y)["critic_weights"])
+        return torch.cat([rate[:, : sl.start], actor.reshape(y.shape[0], -1), rate[:, sl.stop:]],
+                         dim=1)
 
     # ------------------------------------------------------------------ discrete events
     def reset_gains(self, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

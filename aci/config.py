@@ -160,6 +160,8 @@ class SolverConfig:
     """Interval between progress updates, logs and checkpoints; a multiple of ``record_every``."""
     compile: bool = False
     """``torch.compile`` the right-hand side (about 40 s to compile; then ~15x faster on CPU)."""
+    divergence_bound: float = 1e6
+    """A scenario whose ``|x|`` exceeds this, or whose state is non-finite, has diverged."""
 
 
 @dataclass(frozen=True)
@@ -225,6 +227,12 @@ def _coerce(value, tp, where):
     if tp is float:
         if isinstance(value, str) and value.strip().lower() in (".inf", "inf", "infinity"):
             return math.inf
+        if isinstance(value, str):
+            # PyYAML follows YAML 1.1, which reads 1e-3 (no dot) as a string.
+            try:
+                value = float(value)
+            except ValueError:
+                raise ConfigError(f"{where}: expected a number, got {value!r}") from None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
         value = float(value)
@@ -444,6 +452,7 @@ def validate(cfg: ExperimentConfig) -> None:
     _positive(s.duration, "solver.duration")
     _positive(s.record_every, "solver.record_every")
     _positive(s.chunk, "solver.chunk")
+    _positive(s.divergence_bound, "solver.divergence_bound")
     for name, value, unit in (("record_every", s.record_every, s.step_size),
                               ("chunk", s.chunk, s.record_every),
                               ("duration", s.duration, s.record_every)):

@@ -23,6 +23,7 @@ from torch import nn
 
 from .basis import NetworkBasis
 from .identifier import _per_agent
+from .split import critic_flow
 
 
 class Critic(nn.Module):
@@ -47,6 +48,7 @@ class Critic(nn.Module):
             self.register_buffer(name, _per_agent(value, n, dtype))
         self.register_buffer("mask", basis.mask.to(dtype))
         self.has_reset = bool((self.reset_floor > 0).any())
+        self.has_forgetting = bool((self.forgetting > 0).any())
 
     def initial_gain_matrix(self, batch: int) -> torch.Tensor:
         """``gamma(0) = initial_gain * I`` on the real entries, (B, N, M, M)."""
@@ -75,15 +77,14 @@ class Critic(nn.Module):
             - (eta / normaliser)[..., None, None] * (g_omega[..., :, None] * g_omega[..., None, :])
         return w_dot, gain_dot
 
-    def exact_flow(self, weights, gain, omega, r, h, *, n_substeps: int = 4):
-        """The exact flow of ``(Wc, gamma)`` over time ``h`` with ``omega`` and ``r`` held.
+    def exact_flow(self, weights, gain, omega, r, h):
+        """The flow of ``(Wc, gamma)`` over time ``h`` with ``omega`` and ``r`` held.
 
-        With everything else frozen the critic subsystem has a closed form (derived in
-        ``aci/split.py``); see there. Returns ``(weights, gain)`` after time ``h``.
+        With everything else frozen the critic subsystem has a closed form, derived in
+        :mod:`aci.split`. Returns ``(weights, gain)`` after time ``h``.
         """
-        from .split import critic_flow
         return critic_flow(weights, gain, omega, r, h, eta_c=self.eta_c, nu=self.nu,
-                           forgetting=self.forgetting, n_substeps=n_substeps)
+                           forgetting=self.forgetting if self.has_forgetting else None)
 
     def reset_gain(self, gain: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Gain reset: ``gamma_i <- gamma_i(0)`` where ``lambda_min(gamma_i) < reset_floor``.

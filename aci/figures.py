@@ -97,7 +97,7 @@ def plot_topology(graph, x0):
         ax.scatter(*pos[i], s=500, color=colors[i], zorder=3)
         ax.text(*pos[i], f"{i + 1}", ha="center", va="center", color="w", fontweight="bold")
         ax.text(pos[i, 0] * 1.28, pos[i, 1] * 1.28,
-                "$x_{%d}(0)$=[%s]" % (i + 1, ", ".join(f"{v:g}" for v in x0[i])),
+                f"$x_{{{i + 1}}}(0)$=[{', '.join(f'{v:g}' for v in x0[i])}]",
                 ha="center", va="center", fontsize=8)
     ax.set_xlim(-1.6, 1.6)
     ax.set_ylim(-1.6, 1.6)

@@ -71,13 +71,14 @@ def _least_squares_flow(weights, gain, omega, r, h, eta_c, nu):
     return new_weights, new_gain
 
 
-def critic_flow(weights, gain, omega, r, h, *, eta_c, nu, forgetting, n_substeps=None):
+def critic_flow(weights, gain, omega, r, h, *, eta_c, nu, forgetting):
     """The critic's flow over time ``h`` with ``omega`` and ``r`` held (module docstring).
 
-    ``eta_c``, ``nu``, ``forgetting`` are per agent (N,). Exact for ``forgetting = 0``; otherwise
-    the forgetting factor is split off symmetrically (second order).
+    ``eta_c``, ``nu``, ``forgetting`` are per agent (N,). Exact for ``forgetting = 0`` (pass
+    ``None`` when every agent's is 0, which keeps the step free of data-dependent branches);
+    otherwise the forgetting factor is split off symmetrically (second order).
     """
-    if bool((forgetting > 0).any()):
+    if forgetting is not None:
         half = torch.exp(0.5 * eta_c * forgetting * h)[:, None, None]
         gain = gain * half
         weights, gain = _least_squares_flow(weights, gain, omega, r, h, eta_c, nu)
@@ -85,45 +86,52 @@ def critic_flow(weights, gain, omega, r, h, *, eta_c, nu, forgetting, n_substeps
     return _least_squares_flow(weights, gain, omega, r, h, eta_c, nu)
 
 
-class SplitRK4:
-    """Strang splitting of the exact critic flow ``A`` and classic RK4 for the rest ``B``.
+class SplitProblem:
+    """What :class:`SplitRK4` needs of a problem ``y' = A(y; aux) + B(t, y)``.
 
-    ``loop`` is a :class:`~aci.closed_loop.ClosedLoop`. A step is ``A(h/2) B(h) A(h/2)`` and
-    uses five evaluations of the right-hand side.
+    - ``nonstiff(t, y) -> (rate, aux)``: ``B(t, y)`` and whatever the stiff flow needs (for the
+      closed loop: ``omega`` and ``r``), which must not depend on the stiff components;
+    - ``stiff(y, aux, h) -> y``: the flow of ``A`` over ``h`` with ``aux`` held;
+    - ``refresh(rate, aux, y) -> rate``: ``B`` at ``y`` from a rate computed before the stiff
+      components changed to their values in ``y`` (identity when ``B`` ignores them).
+    """
+
+    def nonstiff(self, t, y):  # pragma: no cover - protocol
+        raise NotImplementedError
+
+    def stiff(self, y, aux, h):  # pragma: no cover - protocol
+        raise NotImplementedError
+
+    def refresh(self, rate, aux, y):
+        return rate
+
+
+class SplitRK4:
+    """Strang splitting: the exact stiff flow ``A`` and classic RK4 for the rest ``B``.
+
+    A step is ``A(h/2) B(h) A(h/2)``: second order. ``problem`` follows :class:`SplitProblem`
+    (:class:`~aci.closed_loop.ClosedLoop` does). With ``compile`` the step goes through
+    ``torch.compile``.
     """
 
     order = 2
 
-    def __init__(self, loop, *, compile: bool = False):
-        self.loop = loop
+    def __init__(self, problem, *, compile: bool = False):
+        self.problem = problem
         self._step = torch.compile(self.step, dynamic=False) if compile else self.step
 
-    def _critic(self, y, omega, r, h):
-        layout = self.loop.layout
-        parts = layout.unpack(y)
-        w, gam = self.loop.critic.exact_flow(parts["critic_weights"], parts["critic_gain"],
-                                             omega, r, h)
-        return layout.pack(dict(parts, critic_weights=w, critic_gain=gam))
-
-    def _rest(self, t, y):
-        ev = self.loop.evaluate(t, y, with_critic=False)
-        return self.loop.layout.pack(ev.derivatives), ev
-
     def step(self, t, y, h: float):
-        """One step of size ``h`` from a synchronised state ``y`` at time ``t``."""
-        layout = self.loop.layout
-        k1, ev = self._rest(t, y)
-        y = self._critic(y, ev.regressor, ev.instantaneous_cost, 0.5 * h)
-        # The critic half step changed Wc: refresh the only rate of B that depends on it.
-        k1 = k1.clone()
-        k1[:, layout.slices["actor_weights"]] = self.loop.actor_rate(
-            ev, layout.unpack(y)["critic_weights"]).reshape(y.shape[0], -1)
-        k2, _ = self._rest(t + 0.5 * h, y + 0.5 * h * k1)
-        k3, _ = self._rest(t + 0.5 * h, y + 0.5 * h * k2)
-        k4, _ = self._rest(t + h, y + h * k3)
+        """One step of size ``h`` from ``y`` at time ``t``."""
+        p = self.problem
+        k1, aux = p.nonstiff(t, y)
+        y = p.stiff(y, aux, 0.5 * h)
+        k1 = p.refresh(k1, aux, y)
+        k2, _ = p.nonstiff(t + 0.5 * h, y + 0.5 * h * k1)
+        k3, _ = p.nonstiff(t + 0.5 * h, y + 0.5 * h * k2)
+        k4, _ = p.nonstiff(t + h, y + h * k3)
         y = y + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
-        ev = self.loop.evaluate(t + h, y, with_critic=False)
-        return self._critic(y, ev.regressor, ev.instantaneous_cost, 0.5 * h)
+        _, aux = p.nonstiff(t + h, y)
+        return p.stiff(y, aux, 0.5 * h)
 
     def integrate(self, t0, y, h, n_steps):
         """Advance ``y`` from ``t0`` by ``n_steps`` steps of size ``h``."""

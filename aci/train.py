@@ -17,7 +17,7 @@ import torch
 
 from .config import ConfigError, load_config
 from .experiment import build
-from .solver import simulate
+from .solver import run_simulation
 from .trajectory import Trajectory, atomic_write, summarize, write_json
 
 
@@ -66,18 +66,20 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True) -> dic
     progress = Progress(s.duration, quiet)
     start = time.perf_counter()
     try:
-        times, states = simulate(
+        result = run_simulation(
             experiment.loop, experiment.initial_state, duration=s.duration, method=s.method,
             step_size=s.step_size, record_every=s.record_every, chunk=s.chunk,
-            compile=s.compile, on_chunk=lambda k, t, y, ts, ys: progress.update(t))
+            compile=s.compile, divergence_bound=s.divergence_bound,
+            on_chunk=lambda k, t, y, ts, ys: progress.update(t))
     finally:
         progress.close()
     wall = time.perf_counter() - start
-    traj = Trajectory.from_states(experiment.loop, times, states)
+    traj = Trajectory.from_states(experiment.loop, result.times, result.states)
     traj.save(out_dir / "trajectory.npz")
-    n_steps = round(s.duration / s.step_size)
+    n_steps = round(float(result.times[-1]) / s.step_size)
     summary = summarize(traj, wall_time_s=wall, n_steps=n_steps, step_size=s.step_size,
-                        method=s.method, name=cfg.name)
+                        method=s.method, name=cfg.name, diverged=result.any_diverged,
+                        divergence=[result.divergence[b] for b in sorted(result.divergence)])
     write_json(out_dir / "summary.json", summary)
     if figures:
         from .figures import save_figures
@@ -101,6 +103,10 @@ def main(argv=None) -> int:
         stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
         out = Path("runs") / f"{cfg.name}__{cfg.seed}__{stamp}"
     summary = run(cfg, out, quiet=args.quiet, figures=not args.no_figures)
+    if summary["diverged"]:
+        print(f"aci.train: the run diverged: {'; '.join(summary['divergence'])}. The trajectory up "
+              f"to that point and the summary (marked diverged) are in {out}", file=sys.stderr)
+        return 3
     if not args.quiet:
         print(f"run directory: {out}")
         for a in summary["agents"]:

@@ -1,0 +1,88 @@
+# The paper's five-agent decentralized experiment (Sec. VI; SPEC section 6), the project's main job.
+# Values the paper gives are marked (paper); every other value is chosen here, with its reason.
+name: five_agents
+seed: 0
+graph:
+  # a_ij = 1 iff agent i hears agent j (SPEC section 6): N_1={3}, N_2={}, N_3={1}, N_4={1}, N_5={2}.
+  adjacency:
+    - [0, 0, 1, 0, 0]
+    - [0, 0, 0, 0, 0]
+    - [1, 0, 0, 0, 0]
+    - [1, 0, 0, 0, 0]
+    - [0, 1, 0, 0, 0]
+  pinning: [1, 1, 0, 0, 0]      # (paper) agents 3, 4, 5 have no link to the leader
+dynamics:
+  kind: paper                   # (paper) SPEC section 5
+identifier:
+  kind: dnn
+  n_hidden: 5                   # (paper)
+  k_f: 600                      # (paper)
+  alpha_f: 300                  # (paper)
+  gamma_f: 5                    # (paper)
+  beta_1f: 0.2                  # (paper)
+  gamma_wf: 0.1                 # (paper) 0.1 I, of size M_f + 1 = 6 (SPEC section 3)
+  gamma_vf: 0.1                 # not given; public single-agent ACI code uses 0.1 I
+  init_range: 1.0               # (paper) identifier weights uniform in [-1, 1]
+probe:
+  # "Exponentially decreasing" (paper) without a formula. The SPEC section 6 signal, shifted by
+  # i seconds for agent i so that neighbours are not excited in phase. Amplitude 0.3 and off at
+  # 10 s: the setting SPEC section 8 saw approach consensus; amplitude 1 left agent 4 at 0.69.
+  amplitude: 0.3
+  decay: 0.0
+  off_after: 10.0
+  shift: 1.0
+solver:
+  # The split scheme integrates the stiff critic exactly (aci/split.py), so dt = 1e-3 matches
+  # RK4 at its accurate step 2.5e-5 (see README, "Stiffness").
+  method: split_rk4
+  step_size: 1.0e-3
+  duration: 30.0                # SPEC section 8 saw max |x_i| still falling at 14 s
+  record_every: 0.01
+  chunk: 1.0
+  compile: true
+agent_defaults:
+  Q: 1.0                        # (paper) Q_ii = I_2
+  R: 1.0                        # (paper) R_i = 1
+  basis: {kind: quadratic, cross_terms: true}
+  critic:
+    eta_c: 20.0                 # (paper)
+    nu: 0.005                   # (paper, agents 2-4)
+    forgetting: 0.0             # lambda: not given; 0 with no reset is the setting that converged
+    initial_gain: 100.0         # gamma(0): not given; 100 I (SPEC section 8); 5000 I diverged
+    reset_floor: 0.0            # no gain reset (SPEC section 8)
+  actor:
+    eta_a: 0.1                  # (paper, agents 1, 3-5)
+    bound: 100.0                # projection bound on ||Wa||: never reached in the converged run
+agents:
+  # Initial weights: the paper's "all ones" is not an admissible policy for the pair 1 <-> 3
+  # under the SPEC's conventions (linearised loop eigenvalue +3.1; SPEC section 8). Deviation
+  # from the paper: the own-error block starts at the single-agent W* = [0.5, 1, 0] and every
+  # other weight at 0 (linearised loop max real part -0.47). Block order: agents in increasing
+  # index, so agent 3's own block is the second one.
+  1:
+    x0: [1.0, 1.0]
+    Q_neighbours: {3: 0.5}      # (paper) Q_13 = 0.5 I
+    basis: {kind: quadratic, cross_terms: false}   # (paper) no e_1-e_3 cross terms
+    critic: {nu: 0.0005, initial_weights: [0.5, 1, 0, 0, 0, 0]}   # (paper) nu_1
+    actor: {initial_weights: [0.5, 1, 0, 0, 0, 0]}
+  2:
+    x0: [3.0, -1.0]
+    # Deviation: the paper's eta_c = 20, eta_a = 10 converge for this (single-agent) problem only
+    # as an RK4 step-size artefact (SPEC section 8); eta_c = 2, eta_a = 5 converge at every step.
+    critic: {eta_c: 2.0, initial_weights: [0.5, 1, 0]}
+    actor: {eta_a: 5.0, initial_weights: [0.5, 1, 0]}
+  3:
+    x0: [-1.0, 2.0]
+    Q_neighbours: {1: 0.5}      # (paper) Q_31 = 0.5 I
+    critic: {initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}
+    actor: {initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}
+  4:
+    x0: [2.0, -2.0]
+    Q_neighbours: {1: 0.1}      # (paper) Q_41 = 0.1 I
+    critic: {initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}
+    actor: {initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}
+  5:
+    x0: [-2.0, -1.0]
+    Q_neighbours: {2: 0.1}      # (paper) Q_52 = 0.1 I (the table's "Q_54" read as Q_55, SPEC 6)
+    critic: {eta_c: 10.0, nu: 0.0005, initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}
+    actor: {initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}

@@ -1,0 +1,59 @@
+"""Shared set-up: float64 everywhere, fixed seeds, one thread, and the paper's five-agent graph."""
+
+from __future__ import annotations
+
+import os
+import random
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+torch.set_default_dtype(torch.float64)
+torch.set_num_threads(1)
+
+SEED = 20130413
+ROOT = Path(__file__).resolve().parents[1]
+"""The repository root (configs/ lives there)."""
+
+# The paper's five-agent network (SPEC section 6), 0-based: N_1={3}, N_2={}, N_3={1}, N_4={1},
+# N_5={2} in the paper's numbering; all edge weights 1; a_10 = a_20 = 1.
+FIVE_AGENT_ADJACENCY = np.array([
+    [0, 0, 1, 0, 0],
+    [0, 0, 0, 0, 0],
+    [1, 0, 0, 0, 0],
+    [1, 0, 0, 0, 0],
+    [0, 1, 0, 0, 0],
+], dtype=float)
+FIVE_AGENT_PINNING = np.array([1, 1, 0, 0, 0], dtype=float)
+
+
+@pytest.fixture(autouse=True)
+def _seed_and_dtype():
+    """Every test starts from the same seeds and in float64."""
+    torch.set_default_dtype(torch.float64)
+    torch.manual_seed(SEED)
+    np.random.seed(SEED)
+    random.seed(SEED)
+    yield
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(SEED)
+
+
+@pytest.fixture
+def five_agent_graph():
+    from aci.graph import Graph
+
+    return Graph(FIVE_AGENT_ADJACENCY, FIVE_AGENT_PINNING)
+
+
+def pytest_configure(config):
+    # torch's forward-mode AD loads its jvp decompositions through torch.jit.script once, which
+    # warns about its own deprecation; that is torch-internal noise, not a finding of this suite.
+    config.addinivalue_line(
+        "filterwarnings", "ignore:`torch.jit.script` is deprecated:DeprecationWarning")

@@ -1,0 +1,110 @@
+"""Smoke test of the command line (python -m aci.train) and its run directory."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from conftest import ROOT
+
+from aci.config import load_config
+from aci.train import main
+
+SINGLE = str(ROOT / "configs" / "single_agent.yaml")
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+FIGURES = ("topology.png", "states.png", "controls.png", "value_weights.png")
+
+
+def run_cli(*args, timeout=120):
+    env = dict(os.environ, OMP_NUM_THREADS="1", MPLBACKEND="Agg")
+    return subprocess.run([sys.executable, "-m", "aci.train", *args], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    out = tmp_path_factory.mktemp("cli") / "run"
+    proc = run_cli("--config", SINGLE, "--set", "solver.duration=0.05", "--out", str(out),
+                   "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout == ""  # --quiet
+    return out
+
+
+def test_run_directory_files(run_dir):
+    for name in ("config.yaml", "trajectory.npz", "summary.json", *FIGURES):
+        assert (run_dir / name).is_file(), name
+    for name in FIGURES:
+        assert (run_dir / name).read_bytes()[:8] == PNG_MAGIC, name
+    assert not list(run_dir.glob(".*.tmp"))  # atomic writes left nothing behind
+
+
+def test_resolved_config_round_trips(run_dir):
+    cfg = load_config(run_dir / "config.yaml")
+    assert cfg == load_config(SINGLE, ["solver.duration=0.05"])
+
+
+def test_summary_keys(run_dir):
+    summary = json.loads((run_dir / "summary.json").read_text())
+    for key in ("agents", "wall_time_s", "n_steps", "step_size"):
+        assert key in summary, key
+    assert summary["n_steps"] == 100  # 0.05 s at dt = 5e-4
+    assert summary["step_size"] == 5e-4
+    assert summary["wall_time_s"] > 0
+    # Five records of 0.01 s each; accumulated in float, so compare to rounding.
+    assert abs(summary["duration"] - 0.05) < 1e-12
+    (agent,) = summary["agents"]
+    for key in ("critic_weights", "actor_weights", "final_state", "cost"):
+        assert key in agent, key
+    assert len(agent["critic_weights"]) == 3 and len(agent["actor_weights"]) == 3
+    assert len(agent["final_state"]) == 2
+    assert np.all(np.isfinite(agent["final_state"]))
+    # The cost is the integral of r_i >= 0; near x0 = [3, -1], r ~ 10 + u^2, over 0.05 s.
+    assert 0.1 < agent["cost"] < 10
+    # Learning moved the weights away from their initial value 1 (eta_c = 2, a large gain).
+    assert not np.allclose(agent["critic_weights"], 1.0)
+
+
+def test_trajectory_contents(run_dir):
+    with np.load(run_dir / "trajectory.npz") as data:
+        times, x, wc = data["times"], data["x"], data["critic_weights"]
+        assert list(data["n_basis"]) == [3]
+        summary = json.loads((run_dir / "summary.json").read_text())
+        # Recorded every 0.01 s from 0 to 0.05 s: six records.
+        np.testing.assert_allclose(times, np.linspace(0, 0.05, 6), rtol=0, atol=1e-12)
+        assert x.shape == (6, 1, 1, 2) and wc.shape == (6, 1, 1, 3)
+        np.testing.assert_array_equal(x[0, 0, 0], [3.0, -1.0])
+        # summary.json is the last record of the trajectory, exactly.
+        np.testing.assert_array_equal(x[-1, 0, 0], summary["agents"][0]["final_state"])
+        np.testing.assert_array_equal(wc[-1, 0, 0], summary["agents"][0]["critic_weights"])
+        assert data["cost"][-1, 0, 0] == summary["agents"][0]["cost"]
+
+
+def test_bad_config_exits_2_with_one_line(tmp_path):
+    proc = run_cli("--config", SINGLE, "--set", "solver.step_size=-1", "--out",
+                   str(tmp_path / "bad"), "--quiet")
+    assert proc.returncode == 2
+    assert "Traceback" not in proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1, proc.stderr
+    assert "solver.step_size" in lines[0] and "positive" in lines[0]
+    assert not (tmp_path / "bad").exists()  # nothing written for an invalid config
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["--config", "does/not/exist.yaml"], "does not exist"),
+    (["--config", SINGLE, "--set", "solver.bogus=1"], "'bogus'"),
+    (["--config", SINGLE, "--set", "agents.1.Q=[[1, 2], [2, 1]]"], "agents.1.Q"),
+    (["--config", SINGLE, "--set", "graph.pinning=[0]"], "reachable"),
+    (["--config", SINGLE, "--set", "solver.step_size"], "KEY=VALUE"),
+])
+def test_bad_config_in_process(capsys, tmp_path, args, fragment):
+    assert main([*args, "--out", str(tmp_path / "x"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1, err
+    assert fragment in err
+    assert "Traceback" not in err

@@ -1,0 +1,295 @@
+"""Config validation (aci.config): bad input gives a ConfigError that names the field."""
+
+from __future__ import annotations
+
+import copy
+import math
+import re
+
+import pytest
+from conftest import FIVE_AGENT_ADJACENCY, FIVE_AGENT_PINNING, ROOT
+
+from aci.config import (
+    ConfigError,
+    ExperimentConfig,
+    apply_overrides,
+    from_dict,
+    load_config,
+    load_raw,
+)
+
+SINGLE = ROOT / "configs" / "single_agent.yaml"
+
+
+@pytest.fixture
+def raw():
+    return load_raw(SINGLE)
+
+
+def linear(raw, A=((0.0, 1.0), (-1.0, 0.0)), B=((0.0,), (1.0,))):
+    raw = copy.deepcopy(raw)
+    raw["dynamics"] = {"kind": "linear", "A": [list(r) for r in A], "B": [list(r) for r in B]}
+    return raw
+
+
+def error_of(data) -> str:
+    with pytest.raises(ConfigError) as info:
+        from_dict(data)
+    return str(info.value)
+
+
+def test_the_shipped_config_is_valid(raw):
+    cfg = from_dict(raw)
+    assert isinstance(cfg, ExperimentConfig)
+    assert cfg.n_agents == 1
+    assert cfg.agents[0].critic.eta_c == 2.0 and cfg.agents[0].basis.cross_terms is False
+
+
+@pytest.mark.parametrize("path, key, valid", [
+    ((), "solvr", "solver"),
+    (("solver",), "stepsize", "step_size"),
+    (("agents", 1, "critic"), "etac", "eta_c"),
+    (("agents", 1), "q", "Q_neighbours"),
+    (("identifier",), "kf", "k_f"),
+])
+def test_unknown_keys_are_named_with_the_valid_ones(raw, path, key, valid):
+    node = raw
+    for p in path:
+        node = node[p]
+    node[key] = 1
+    msg = error_of(raw)
+    assert repr(key) in msg
+    assert "valid keys" in msg and valid in msg
+    where = ".".join(str(p) for p in path)
+    if where:
+        assert where in msg
+
+
+def test_unknown_agent_default_key(raw):
+    raw["agent_defaults"] = {"critic": {"eta": 1.0}}
+    msg = error_of(raw)
+    assert "'eta'" in msg and "agents.1.critic" in msg and "eta_c" in msg
+
+
+@pytest.mark.parametrize("field, value, fragment", [
+    ("Q", [[1, 0, 0], [0, 1, 0], [0, 0, 1]], "expected a 2 x 2 matrix"),
+    ("Q", [1.0, 2.0], "2-d"),
+    ("R", [[1, 0], [0, 1]], "expected a 1 x 1 matrix"),
+    ("Q", [[1.0, 0.5], [0.0, 1.0]], "symmetric"),
+    ("Q", [[1.0, 0.0], [0.0, -1.0]], "positive definite"),
+    ("Q", [[1.0, 2.0], [2.0, 1.0]], "positive definite"),  # symmetric, eigenvalues 3 and -1
+    ("Q", 0.0, "positive definite"),
+    ("R", -1.0, "positive definite"),
+    ("R", [[0.0]], "positive definite"),
+    ("Q", "identity", "matrix of numbers"),
+    ("x0", [1.0, 2.0, 3.0], "expected 2 entries"),
+])
+def test_bad_cost_matrices_and_states(raw, field, value, fragment):
+    raw["agents"][1][field] = value
+    msg = error_of(raw)
+    assert f"agents.1.{field}" in msg and fragment in msg
+
+
+def test_linear_dynamics_shapes(raw):
+    from_dict(linear(raw))  # the base case is valid
+    msg = error_of(linear(raw, B=((0.0,), (1.0,), (2.0,))))
+    assert "dynamics.B" in msg and "2 rows" in msg
+    msg = error_of(linear(raw, A=((0.0, 1.0, 0.0), (1.0, 0.0, 0.0))))
+    assert "dynamics.A" in msg and "square" in msg
+    bad = linear(raw)
+    del bad["dynamics"]["B"]
+    assert "dynamics.B: missing" in error_of(bad)
+    # A 3-state linear agent: x0 and Q must follow n = 3.
+    three = linear(raw, A=((0, 1, 0), (0, 0, 1), (-1, -1, -1)), B=((0,), (0,), (1,)))
+    msg = error_of(three)
+    assert "agents.1.x0" in msg and "3 entries" in msg
+    three["agents"][1]["x0"] = [1.0, 0.0, 0.0]
+    three["agents"][1]["critic"]["initial_weights"] = 1.0
+    three["agents"][1]["actor"]["initial_weights"] = 1.0
+    cfg = from_dict(three)
+    assert cfg.agents[0].x0 == [1.0, 0.0, 0.0]
+    # A and B of the paper's agent are refused.
+    bad = copy.deepcopy(raw)
+    bad["dynamics"]["A"] = [[0.0]]
+    assert "only for kind: linear" in error_of(bad)
+
+
+def test_neighbour_cost_must_be_spd_and_a_neighbour():
+    base = five_agent_raw()
+    from_dict(base)
+    bad = copy.deepcopy(base)
+    bad["agents"][3]["Q_neighbours"] = {1: [[1.0, 0.0], [0.0, -2.0]]}
+    msg = error_of(bad)
+    assert "agents.3.Q_neighbours.1" in msg and "positive definite" in msg
+    bad = copy.deepcopy(base)
+    bad["agents"][5]["Q_neighbours"] = {4: 1.0}  # the table's "Q_54": 4 is no neighbour of 5
+    msg = error_of(bad)
+    assert "agents.5.Q_neighbours" in msg and "[2]" in msg
+
+
+def five_agent_raw():
+    agents = {i: {"x0": [0.0, 0.0]} for i in range(1, 6)}
+    agents[1]["Q_neighbours"] = {3: 0.5}
+    agents[3]["Q_neighbours"] = {1: 0.5}
+    return {"graph": {"adjacency": FIVE_AGENT_ADJACENCY.tolist(),
+                      "pinning": FIVE_AGENT_PINNING.tolist()},
+            "agents": agents}
+
+
+@pytest.mark.parametrize("adjacency, pinning, unreachable", [
+    ([[0, 0], [0, 0]], [1, 0], "[2]"),
+    ([[0, 1], [1, 0]], [0, 0], "[1, 2]"),
+    (FIVE_AGENT_ADJACENCY.tolist(), [1, 0, 0, 0, 0], "[2, 5]"),
+])
+def test_unreachable_agent(raw, adjacency, pinning, unreachable):
+    n = len(pinning)
+    raw["graph"] = {"adjacency": adjacency, "pinning": pinning}
+    raw["agents"] = {i: {"x0": [0.0, 0.0]} for i in range(1, n + 1)}
+    msg = error_of(raw)
+    assert msg.startswith("graph:") and "reachable" in msg
+    assert re.search(r"agents (\[[\d, ]*\])", msg).group(1) == unreachable
+
+
+def test_agents_must_match_the_graph(raw):
+    raw["agents"][2] = {"x0": [0.0, 0.0]}
+    msg = error_of(raw)
+    assert "agents" in msg and "1 agents" in msg
+
+
+@pytest.mark.parametrize("part", ["critic", "actor"])
+@pytest.mark.parametrize("weights, size", [([1.0, 2.0], 2), ([1.0] * 4, 4), ([[1.0, 2.0, 3.0]], None)])
+def test_initial_weights_must_fit_the_basis(raw, part, weights, size):
+    raw["agents"][1][part]["initial_weights"] = weights
+    msg = error_of(raw)
+    assert f"agents.1.{part}.initial_weights" in msg
+    if size is not None:
+        # The single agent's basis [e1^2, e2^2, e1 e2] has 3 functions.
+        assert "3 functions" in msg and f"got {size}" in msg
+
+
+def test_initial_weights_follow_the_basis_size():
+    raw = five_agent_raw()
+    raw["agents"][3]["critic"] = {"initial_weights": [1.0] * 10}  # 10 monomials with cross terms
+    from_dict(raw)
+    raw["agents"][3]["basis"] = {"cross_terms": False}  # now 6
+    msg = error_of(raw)
+    assert "agents.3.critic.initial_weights" in msg and "6 functions" in msg
+
+
+@pytest.mark.parametrize("value", [0.0, -1e-3])
+def test_non_positive_step_size(raw, value):
+    raw["solver"]["step_size"] = value
+    msg = error_of(raw)
+    assert "solver.step_size" in msg and "positive" in msg
+
+
+@pytest.mark.parametrize("field, value", [("duration", 0.0), ("record_every", -1.0),
+                                          ("chunk", 0.0)])
+def test_non_positive_solver_times(raw, field, value):
+    raw["solver"][field] = value
+    assert f"solver.{field}" in error_of(raw)
+
+
+def test_record_every_must_be_a_multiple_of_the_step(raw):
+    raw["solver"]["record_every"] = 0.0103
+    msg = error_of(raw)
+    assert "solver.record_every" in msg and "multiple" in msg
+
+
+@pytest.mark.parametrize("value", [1.0, 1.5, -0.1, float("nan")])
+def test_forgetting_outside_unit_interval(raw, value):
+    raw["agents"][1]["critic"]["forgetting"] = value
+    msg = error_of(raw)
+    assert "agents.1.critic.forgetting" in msg
+
+
+def test_forgetting_edge_values_are_valid(raw):
+    for value in (0.0, 0.999):
+        raw["agents"][1]["critic"]["forgetting"] = value
+        assert from_dict(raw).agents[0].critic.forgetting == value
+
+
+@pytest.mark.parametrize("section, field, value, fragment", [
+    ("solver", "method", "rk45", "solver.method"),
+    ("identifier", "kind", "magic", "identifier.kind"),
+    ("identifier", "k_f", -1.0, "identifier.k_f"),
+    ("identifier", "n_hidden", 2.5, "identifier.n_hidden"),
+    ("probe", "amplitude", -1.0, "probe.amplitude"),
+    ("solver", "step_size", "fast", "solver.step_size"),
+    ("solver", "compile", "yes", "solver.compile"),
+])
+def test_other_bad_values_name_the_field(raw, section, field, value, fragment):
+    raw[section][field] = value
+    assert fragment in error_of(raw)
+
+
+def test_missing_file_and_bad_yaml(tmp_path):
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(tmp_path / "nope.yaml")
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("solver: [unclosed\n")
+    with pytest.raises(ConfigError, match="not valid YAML"):
+        load_config(bad)
+
+
+# ----------------------------------------------------------------------------- --set overrides
+def test_overrides(raw):
+    out = apply_overrides(raw, ["agents.1.critic.eta_c=3", "solver.step_size=1e-3",
+                                "agents.1.x0=[0.5, -0.25]", "probe.off_after=.inf",
+                                "agents.1.basis.cross_terms=true", "name=renamed"])
+    assert raw["agents"][1]["critic"]["eta_c"] == 2.0  # the input is not modified
+    cfg = from_dict(out)
+    assert cfg.agents[0].critic.eta_c == 3.0 and isinstance(cfg.agents[0].critic.eta_c, float)
+    assert cfg.solver.step_size == 1e-3
+    assert cfg.agents[0].x0 == [0.5, -0.25]
+    assert math.isinf(cfg.probe.off_after)
+    assert cfg.agents[0].basis.cross_terms is True
+    assert cfg.name == "renamed"
+
+
+def test_override_through_load_config_and_new_sections():
+    cfg = load_config(SINGLE, ["agents.1.critic.eta_c=3", "agent_defaults.actor.eta_a=7",
+                               "agents.1.actor.eta_a=0.5"])
+    assert cfg.agents[0].critic.eta_c == 3.0
+    assert cfg.agents[0].actor.eta_a == 0.5  # the agent's own value beats agent_defaults
+    cfg = load_config(SINGLE, ["agent_defaults.critic.forgetting=0.25"])
+    assert cfg.agents[0].critic.forgetting == 0.0  # the YAML file sets it for agent 1
+    with pytest.raises(ConfigError, match="'lambda_min'"):
+        load_config(SINGLE, ["agent_defaults.critic.lambda_min=1"])
+
+
+def test_agent_defaults_fill_in_missing_agent_keys():
+    raw = five_agent_raw()
+    raw["agent_defaults"] = {"critic": {"eta_c": 7.0}, "R": 2.0}
+    raw["agents"][2]["critic"] = {"eta_c": 3.0}
+    cfg = from_dict(raw)
+    assert [a.critic.eta_c for a in cfg.agents] == [7.0, 3.0, 7.0, 7.0, 7.0]
+    assert all(a.R == 2.0 for a in cfg.agents)
+    cfg = from_dict(apply_overrides(raw, ["agents.4.critic.eta_c=1"]))
+    assert [a.critic.eta_c for a in cfg.agents] == [7.0, 3.0, 7.0, 1.0, 7.0]
+
+
+def test_explicit_null_is_an_error_not_a_default():
+    with pytest.raises(ConfigError, match="agents.1.critic.nu: expected a number, got None"):
+        load_config(SINGLE, ["agent_defaults.critic.nu=0.01", "agents.1.critic.nu=null"])
+
+
+def test_numbers_without_a_dot_are_numbers(tmp_path):
+    # YAML 1.1 (PyYAML) reads 1e-3 as a string; the CLI's own --help example uses it.
+    cfg = load_config(SINGLE, ["solver.step_size=1e-3", "agents.1.critic.nu=5E-3"])
+    assert cfg.solver.step_size == 1e-3 and cfg.agents[0].critic.nu == 5e-3
+    path = tmp_path / "c.yaml"
+    path.write_text(SINGLE.read_text().replace("step_size: 5.0e-4", "step_size: 5e-4"))
+    assert load_config(path).solver.step_size == 5e-4
+
+
+@pytest.mark.parametrize("override, fragment", [
+    ("solver.step_size", "KEY=VALUE"),
+    ("solver.stepsize=1e-3", "'stepsize'"),
+    ("name.sub=1", "not a section"),
+    ("agents.1.critic.eta_c=-3", "agents.1.critic.eta_c"),
+])
+def test_bad_overrides(override, fragment):
+    with pytest.raises(ConfigError) as info:
+        load_config(SINGLE, [override])
+    assert fragment in str(info.value)
