@@ -94,9 +94,12 @@ class Critic(nn.Module):
         floor = self.reset_floor
         if not self.has_reset:
             return gain, torch.zeros(gain.shape[:2], dtype=torch.bool, device=gain.device)
-        # Padded entries sit on the diagonal at initial_gain; shift them out of the minimum.
-        big = torch.diag_embed((1 - self.mask) * torch.finfo(gain.dtype).max ** 0.25)
-        smallest = torch.linalg.eigvalsh(gain + big)[..., 0]
+        # Padded entries sit on the diagonal at initial_gain; lift them above every floor so that
+        # only the real block decides. Non-finite gains are left to the divergence check.
+        lift = torch.diag_embed((1 - self.mask) * (self.initial_gain + floor)[:, None])
+        finite = torch.isfinite(gain).all(dim=(-1, -2))
+        safe = torch.where(finite[..., None, None], gain, self.initial_gain_matrix(gain.shape[0]))
+        smallest = torch.linalg.eigvalsh(safe + lift)[..., 0]
         reset = (smallest < floor) & (floor > 0)
         fresh = self.initial_gain_matrix(gain.shape[0])
         return torch.where(reset[..., None, None], fresh, gain), reset

@@ -99,3 +99,58 @@ def test_split_scheme_agrees_with_rk4():
     # that and 1000x below the distance the weights travel in these 5 s (~3).
     for a, b in zip(rk4, split, strict=True):
         np.testing.assert_allclose(a, b, rtol=0, atol=1e-3)
+
+
+def test_follower_learns_the_stacked_riccati_solution():
+    """SPEC section 7: an agent that hears only a pinned agent solves an LQR problem on (e1, e2).
+
+    Agent 1 is pinned alone; agent 2 hears agent 1 (a_21 = 1, not pinned, and agent 1 does not
+    hear agent 2, so L_sigma_2 has no neighbour term). Once agent 1 plays its LQR policy
+    u1 = -K1 e1, the stacked errors z = (e1, e2) obey z' = [[A - B K1, 0], [B K1, A]] z + [0; B] u2
+    (e2' = Upsilon_2(F) = F2 - F1), and agent 2's cost is e2'Q22 e2 + u2'R u2 + a21 e1'Q21 e1.
+    """
+    A = np.array(SYSTEMS["stable"][0])
+    Bm = np.array(B_MATRIX)
+    P1 = scipy.linalg.solve_continuous_are(A, Bm, np.eye(2), np.eye(1))
+    K1 = Bm.T @ P1
+    q21 = 0.5
+    Az = np.block([[A - Bm @ K1, np.zeros((2, 2))], [Bm @ K1, A]])
+    Bz = np.vstack([np.zeros((2, 1)), Bm])
+    Pz = scipy.linalg.solve_continuous_are(Az, Bz, np.diag([q21, q21, 1.0, 1.0]), np.eye(1))
+    from aci.basis import QuadraticBasis
+
+    pairs = QuadraticBasis.monomials(2, 2, cross_terms=True)
+    w2_star = np.array([Pz[p, q] if p == q else 2 * Pz[p, q] for p, q in pairs])
+    w1_star = riccati_weights(A.tolist())
+    cfg = from_dict({
+        "graph": {"adjacency": [[0, 0], [1, 0]], "pinning": [1, 0]},
+        "dynamics": {"kind": "linear", "A": A.tolist(), "B": B_MATRIX},
+        "identifier": {"kind": "exact"},
+        "probe": {"amplitude": 1.0, "off_after": 1e9, "shift": 1.0},
+        "solver": {"method": "rk4", "step_size": 5e-2, "duration": 20.0, "record_every": 1.0,
+                   "chunk": 20.0},
+        "agent_defaults": {"critic": {"eta_c": 10.0, "nu": 1.0, "forgetting": 0.2,
+                                      "initial_gain": 20.0},
+                           "actor": {"eta_a": 2.0}},
+        "agents": {
+            # Agent 1 starts at its answer so that agent 2 learns against a fixed neighbour.
+            1: {"x0": [1.0, -1.0], "critic": {"initial_weights": w1_star.tolist()},
+                "actor": {"initial_weights": w1_star.tolist()}},
+            2: {"x0": [-1.0, 0.5], "Q_neighbours": {1: q21},
+                "critic": {"initial_weights": 0.0}, "actor": {"initial_weights": 0.0}},
+        },
+    })
+    ex = build(cfg)
+    s = cfg.solver
+    _, ys = simulate(ex.loop, ex.initial_state, duration=s.duration, method=s.method,
+                     step_size=s.step_size, record_every=s.record_every, chunk=s.chunk)
+    p = ex.loop.layout.unpack(ys[-1])
+    w1 = p["critic_weights"][0, 0, :3].numpy()
+    w2 = p["critic_weights"][0, 1].numpy()
+    assert np.abs(w2_star).max() > 0.1  # there is something to learn
+    # Agent 1 stays at its fixed point (its Bellman error is zero there): only rounding moves it.
+    np.testing.assert_allclose(w1, w1_star, rtol=0, atol=1e-6)
+    # Seen 1.4e-3 at 20 s and still decaying (the stacked problem has 10 weights and a weaker
+    # regressor than the single agent's 3). 5e-3 is a third of a percent of the largest weight
+    # (1.54) and far below the distance travelled from the initial zeros.
+    np.testing.assert_allclose(w2, w2_star, rtol=0, atol=5e-3), (w2 - w2_star)

@@ -1,0 +1,66 @@
+"""The split integrator against RK4 at its accurate step, in one run (issue: stiffness).
+
+Runs one config with ``split_rk4`` at the given steps and with torchdiffeq's ``rk4`` at its
+accurate step, then reports per agent the final critic weights' largest difference from the RK4
+run, the final ||x_i||, and the wall-time ratio (both compiled, same machine, same process).
+
+    python experiments/split_vs_rk4.py --config configs/five_agents.yaml --duration 30 \
+        --split-steps 1e-3 5e-4 --rk4-step 2.5e-5
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from _common import W_STAR, load, run_config, write  # noqa: E402
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--config", default="configs/five_agents.yaml")
+    p.add_argument("--duration", type=float, default=30.0)
+    p.add_argument("--split-steps", type=float, nargs="+", default=[1e-3])
+    p.add_argument("--rk4-step", type=float, default=2.5e-5)
+    p.add_argument("--set", dest="overrides", action="append", default=[])
+    p.add_argument("--no-compile", action="store_true")
+    p.add_argument("--out", default="runs/split_vs_rk4")
+    args = p.parse_args(argv)
+    common = [f"solver.duration={args.duration}",
+              f"solver.compile={'false' if args.no_compile else 'true'}", *args.overrides]
+    runs = {}
+    for method, step in [("rk4", args.rk4_step)] + [("split_rk4", h) for h in args.split_steps]:
+        cfg = load(args.config, common + [f"solver.method={method}", f"solver.step_size={step}"])
+        traj, result, wall = run_config(cfg)
+        runs[(method, step)] = (traj, result, wall)
+        print(f"{method} dt={step:g}: wall {wall:.1f} s, diverged={result.any_diverged}", flush=True)
+    ref_traj, ref_result, ref_wall = runs[("rk4", args.rk4_step)]
+    n_agents = len(ref_traj.n_basis)
+    lines = [f"config {args.config}, {args.duration:g} s simulated, overrides {args.overrides}", "",
+             "| method | dt | wall s | speed-up vs RK4 | max_i max\\|Wc_i - Wc_i(RK4)\\| | "
+             "final ‖x_i‖ | agent 2 max\\|Wc - W*\\| |",
+             "| --- | --- | --- | --- | --- | --- | --- |"]
+    data = {}
+    for (method, step), (traj, result, wall) in runs.items():
+        diffs = [float(np.abs(traj.critic_weights_of(i)[-1] - ref_traj.critic_weights_of(i)[-1]).max())
+                 for i in range(n_agents)] if len(traj.times) == len(ref_traj.times) else [np.nan]
+        norms = [float(np.linalg.norm(traj.x[-1, 0, i])) for i in range(n_agents)]
+        w2 = (float(np.abs(traj.critic_weights_of(1)[-1] - W_STAR).max()) if n_agents > 1
+              else float(np.abs(traj.critic_weights_of(0)[-1] - W_STAR).max()))
+        lines.append(f"| {method} | {step:g} | {wall:.1f} | {ref_wall / wall:.1f}x | {max(diffs):.3g} | "
+                     f"{', '.join(f'{v:.2g}' for v in norms)} | {w2:.3g} |")
+        data[f"{method}@{step:g}"] = {"wall_s": wall, "weight_diff_per_agent": diffs,
+                                      "final_norms": norms, "agent2_error": w2,
+                                      "diverged": result.any_diverged, "end_time": float(traj.times[-1])}
+    text = "\n".join(lines) + "\n"
+    write(Path(args.out) / "split_vs_rk4.md", text, data)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
