@@ -161,7 +161,21 @@ class SolverConfig:
     compile: bool = False
     """``torch.compile`` the right-hand side (about 40 s to compile; then ~15x faster on CPU)."""
     divergence_bound: float = 1e6
-    """A scenario whose ``|x|`` exceeds this, or whose state is non-finite, has diverged."""
+    """A scenario whose ``|x|`` exceeds this, whose state is non-finite or whose critic gain
+    ``gamma_i`` is no longer positive definite, has diverged."""
+    checkpoint_every: int = 5
+    """Write ``checkpoint.pt`` every this many chunks (0: only at the end, on divergence and on
+    Ctrl-C or SIGTERM); ``python -m aci.train --resume RUN_DIR`` continues from it."""
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    """TensorBoard logging of a run (:mod:`aci.logger`); written between chunks."""
+
+    tensorboard: bool = True
+    """Write an event file into the run directory."""
+    every: int = 1
+    """Log every this many records (global step = record index, ``t = step * record_every``)."""
 
 
 @dataclass(frozen=True)
@@ -178,6 +192,7 @@ class ExperimentConfig:
     identifier: IdentifierConfig = field(default_factory=IdentifierConfig)
     probe: ProbeConfig = field(default_factory=ProbeConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
+    log: LogConfig = field(default_factory=LogConfig)
     agents: tuple = ()
     """One :class:`AgentConfig` per agent, in agent order."""
 
@@ -235,7 +250,10 @@ def _coerce(value, tp, where):
                 raise ConfigError(f"{where}: expected a number, got {value!r}") from None
         if isinstance(value, bool) or not isinstance(value, (int, float)):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:  # an integer beyond the float range
+            raise ConfigError(f"{where}: {value} is too large for a float") from None
         if math.isnan(value):
             raise ConfigError(f"{where}: NaN is not a valid value")
         return value
@@ -292,10 +310,14 @@ def from_dict(data: dict) -> ExperimentConfig:
         raise ConfigError(f"agent_defaults: expected a mapping, got {defaults!r}")
     agents_raw = data.pop("agents", None)
     cfg = _build(ExperimentConfig, data, "")
-    n = len(np.asarray(cfg.graph.pinning, dtype=object).reshape(-1))
+    # The graph fixes N, so its shapes are checked before the agents are matched against it.
+    n = graph_arrays(cfg.graph)[0].shape[0]
     agents = _agent_entries(agents_raw, n)
     built = []
     for i, raw in enumerate(agents):
+        if not isinstance(raw, dict):
+            raise ConfigError(f"agents.{i + 1}: expected a mapping of settings (x0, Q, ...), "
+                              f"got {raw!r}")
         built.append(_build(AgentConfig, _merge(defaults, raw), f"agents.{i + 1}"))
     cfg = dataclasses.replace(cfg, agents=tuple(built))
     validate(cfg)
@@ -311,10 +333,10 @@ def _agent_entries(raw, n):
         raise ConfigError(f"agents: expected a mapping from agent number to settings, got {raw!r}")
     keys = []
     for k in raw:
-        try:
-            keys.append(int(k))
-        except (TypeError, ValueError):
-            raise ConfigError(f"agents: keys are agent numbers 1..{n}, got {k!r}") from None
+        # int(1.5) or int(True) would quietly become agent 1; only whole numbers name an agent.
+        if isinstance(k, bool) or not (isinstance(k, int) or (isinstance(k, str) and k.isdigit())):
+            raise ConfigError(f"agents: keys are agent numbers 1..{n}, got {k!r}")
+        keys.append(int(k))
     if sorted(keys) != list(range(1, n + 1)):
         raise ConfigError(
             f"agents: the graph has {n} agents, so agents must list exactly 1..{n}; got "
@@ -380,10 +402,12 @@ def dynamics_dimensions(d: DynamicsConfig) -> tuple[int, int]:
         return 2, 1
     A = _array(d.A, "dynamics.A", ndim=2)
     B = _array(d.B, "dynamics.B", ndim=2)
-    if A.shape[0] != A.shape[1]:
-        raise ConfigError(f"dynamics.A: must be square, got shape {A.shape}")
+    if A.shape[0] != A.shape[1] or A.shape[0] == 0:
+        raise ConfigError(f"dynamics.A: must be square n x n with n >= 1, got shape {A.shape}")
     if B.shape[0] != A.shape[0]:
         raise ConfigError(f"dynamics.B: must have {A.shape[0]} rows (n, as A), got {B.shape}")
+    if B.shape[1] == 0:
+        raise ConfigError(f"dynamics.B: needs at least one column (one input), got {B.shape}")
     return A.shape[0], B.shape[1]
 
 
@@ -392,7 +416,7 @@ def _array(value, where, ndim):
         raise ConfigError(f"{where}: missing")
     try:
         a = np.asarray(value, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         raise ConfigError(f"{where}: expected a matrix of numbers, got {value!r}") from None
     if a.ndim != ndim:
         raise ConfigError(f"{where}: expected a {ndim}-d array, got shape {a.shape}")
@@ -401,16 +425,20 @@ def _array(value, where, ndim):
     return a
 
 
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
+
+
 def matrix(value, size: int, where: str) -> np.ndarray:
     """A scalar (times the identity) or a nested list, as a (size, size) array."""
-    if isinstance(value, (int, float)) and not isinstance(value, bool):
+    if _is_number(value):
+        if not math.isfinite(value):
+            raise ConfigError(f"{where}: must be finite, got {value!r}")
         a = float(value) * np.eye(size)
     else:
         a = _array(value, where, 2)
     if a.shape != (size, size):
         raise ConfigError(f"{where}: expected a {size} x {size} matrix, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ConfigError(f"{where}: entries must be finite")
     return a
 
 
@@ -421,15 +449,64 @@ def spd_matrix(value, size: int, where: str) -> np.ndarray:
     eig = np.linalg.eigvalsh(a)
     if eig.min() <= 0:
         raise ConfigError(
-            f"{where}: must be positive definite; its smallest eigenvalue is {eig.min():.4g}"
+            f"{where}: must be positive definite; got {a.tolist()}, whose smallest eigenvalue is "
+            f"{eig.min():.4g}"
         )
     return a
 
 
-def _positive(value, where, allow_zero=False):
+def _positive(value, where, allow_zero=False, allow_inf=False):
+    """``value > 0`` (or ``>= 0``), finite unless ``allow_inf``: gains the theory needs positive."""
+    need = "non-negative" if allow_zero else "positive"
+    if not allow_inf and math.isinf(value):
+        raise ConfigError(f"{where}: must be finite and {need}, got {value!r}")
     if not (value > 0 or (allow_zero and value == 0)) or math.isnan(value):
-        need = "non-negative" if allow_zero else "positive"
         raise ConfigError(f"{where}: must be {need}, got {value!r}")
+
+
+def _finite(value, where):
+    if not math.isfinite(value):
+        raise ConfigError(f"{where}: must be finite, got {value!r}")
+
+
+def graph_arrays(g: GraphConfig) -> tuple[np.ndarray, np.ndarray]:
+    """``(adjacency (N, N), pinning (N,))`` with shapes, signs and the diagonal checked.
+
+    Reachability from the leader is checked by :class:`aci.graph.Graph` in :func:`validate`.
+    """
+    A = _array(g.adjacency, "graph.adjacency", 2)
+    if A.shape[0] != A.shape[1] or A.shape[0] == 0:
+        raise ConfigError(
+            f"graph.adjacency: must be a square N x N matrix with N >= 1 (a_ij: agent i hears "
+            f"agent j), got shape {A.shape}"
+        )
+    a0 = _array(g.pinning, "graph.pinning", 1)
+    if a0.shape != (A.shape[0],):
+        raise ConfigError(
+            f"graph.pinning: needs one gain a_i0 per agent ({A.shape[0]}, the size of "
+            f"graph.adjacency), got {a0.size}: {a0.tolist()}"
+        )
+    loops = [(i + 1, A[i, i]) for i in range(A.shape[0]) if A[i, i] != 0]
+    if loops:
+        listed = ", ".join(f"a_{i}{i} = {w:g}" for i, w in loops)
+        raise ConfigError(
+            f"graph.adjacency: self-loops are not allowed ({listed}); the diagonal must be zero"
+        )
+    negative = np.argwhere(A < 0)
+    if negative.size:
+        listed = ", ".join(f"a_{i + 1}{j + 1} = {A[i, j]:g}" for i, j in negative)
+        raise ConfigError(
+            f"graph.adjacency: edge weights must be non-negative (> 0: an edge, 0: none); got "
+            f"{listed}"
+        )
+    negative = np.flatnonzero(a0 < 0)
+    if negative.size:
+        listed = ", ".join(f"a_{i + 1}0 = {a0[i]:g}" for i in negative)
+        raise ConfigError(
+            f"graph.pinning: pinning gains must be non-negative (> 0: hears the leader); got "
+            f"{listed}"
+        )
+    return A, a0
 
 
 def validate(cfg: ExperimentConfig) -> None:
@@ -438,21 +515,21 @@ def validate(cfg: ExperimentConfig) -> None:
     from .graph import Graph, GraphError
 
     n, m = dynamics_dimensions(cfg.dynamics)
-    adjacency = _array(cfg.graph.adjacency, "graph.adjacency", 2)
-    pinning = _array(cfg.graph.pinning, "graph.pinning", 1)
+    adjacency, pinning = graph_arrays(cfg.graph)
     try:
         graph = Graph(adjacency, pinning)
     except GraphError as err:
         raise ConfigError(f"graph: {err}") from None
     if cfg.dtype not in ("float64", "float32"):
         raise ConfigError(f"dtype: must be float64 or float32, got {cfg.dtype!r}")
+    _validate_run_fields(cfg)
 
     s = cfg.solver
     _positive(s.step_size, "solver.step_size")
     _positive(s.duration, "solver.duration")
     _positive(s.record_every, "solver.record_every")
     _positive(s.chunk, "solver.chunk")
-    _positive(s.divergence_bound, "solver.divergence_bound")
+    _positive(s.divergence_bound, "solver.divergence_bound", allow_inf=True)
     for name, value, unit in (("record_every", s.record_every, s.step_size),
                               ("chunk", s.chunk, s.record_every),
                               ("duration", s.duration, s.record_every)):
@@ -463,6 +540,13 @@ def validate(cfg: ExperimentConfig) -> None:
                 f"{'step_size' if name == 'record_every' else 'record_every'} ({unit:g}), "
                 f"got {value:g}"
             )
+    if s.checkpoint_every < 0:
+        raise ConfigError(
+            f"solver.checkpoint_every: must be a number of chunks >= 0 (0: only at the end), "
+            f"got {s.checkpoint_every}"
+        )
+    if cfg.log.every < 1:
+        raise ConfigError(f"log.every: must be a number of records >= 1, got {cfg.log.every}")
     from .solver import METHODS
 
     if s.method not in METHODS:
@@ -473,13 +557,15 @@ def validate(cfg: ExperimentConfig) -> None:
         raise ConfigError(f"identifier.kind: must be dnn or exact, got {ident.kind!r}")
     if ident.n_hidden < 1:
         raise ConfigError(f"identifier.n_hidden: must be at least 1, got {ident.n_hidden}")
-    for name in ("k_f", "alpha_f", "gamma_f", "beta_1f", "gamma_wf", "gamma_vf", "weight_bound"):
+    for name in ("k_f", "alpha_f", "gamma_f", "beta_1f", "gamma_wf", "gamma_vf"):
         _positive(getattr(ident, name), f"identifier.{name}")
+    _positive(ident.weight_bound, "identifier.weight_bound", allow_inf=True)
     _positive(ident.init_range, "identifier.init_range", allow_zero=True)
 
     p = cfg.probe
     _positive(p.amplitude, "probe.amplitude", allow_zero=True)
     _positive(p.decay, "probe.decay", allow_zero=True)
+    _finite(p.shift, "probe.shift")
 
     for i, agent in enumerate(cfg.agents):
         where = f"agents.{i + 1}"
@@ -489,10 +575,11 @@ def validate(cfg: ExperimentConfig) -> None:
         spd_matrix(agent.Q, n, f"{where}.Q")
         spd_matrix(agent.R, m, f"{where}.R")
         if not isinstance(agent.Q_neighbours, dict):
-            raise ConfigError(f"{where}.Q_neighbours: expected a mapping agent -> matrix")
+            raise ConfigError(f"{where}.Q_neighbours: expected a mapping agent -> matrix, got "
+                              f"{agent.Q_neighbours!r}")
         hood = [j + 1 for j in graph.in_neighbours(i)]
         for j, q in agent.Q_neighbours.items():
-            if not isinstance(j, int) or j not in hood:
+            if isinstance(j, bool) or not isinstance(j, int) or j not in hood:
                 raise ConfigError(
                     f"{where}.Q_neighbours: key {j!r} is not an in-neighbour of agent {i + 1}; "
                     f"its in-neighbours are {hood}"
@@ -512,25 +599,64 @@ def validate(cfg: ExperimentConfig) -> None:
             )
         _positive(a.eta_a, f"{where}.actor.eta_a")
         _positive(a.eta_a1, f"{where}.actor.eta_a1", allow_zero=True)
-        _positive(a.bound, f"{where}.actor.bound")
+        _positive(a.bound, f"{where}.actor.bound", allow_inf=True)
         if agent.basis.kind not in BASES:
             raise ConfigError(
                 f"{where}.basis.kind: unknown {agent.basis.kind!r}; valid: {', '.join(BASES)}"
             )
-        n_basis = _basis_size(agent.basis, len(graph.neighbourhood(i)), n)
-        for part, w in (("critic", c.initial_weights), ("actor", a.initial_weights)):
-            weights_vector(w, n_basis, f"{where}.{part}.initial_weights")
+        n_basis = basis_size(agent.basis, len(graph.neighbourhood(i)), n, f"{where}.basis")
+        weights_vector(c.initial_weights, n_basis, f"{where}.critic.initial_weights")
+        wa = weights_vector(a.initial_weights, n_basis, f"{where}.actor.initial_weights")
+        if np.linalg.norm(wa) > a.bound:
+            raise ConfigError(
+                f"{where}.actor.initial_weights: ||Wa(0)|| = {np.linalg.norm(wa):.4g} lies outside "
+                f"the projection ball ||Wa|| <= actor.bound = {a.bound:g}; start inside it"
+            )
 
 
-def _basis_size(basis: BasisConfig, n_blocks: int, n: int) -> int:
-    from .basis import QuadraticBasis
+def _validate_run_fields(cfg: ExperimentConfig) -> None:
+    if not 0 <= cfg.seed < 2**64:
+        raise ConfigError(f"seed: must be an integer in [0, 2**64), got {cfg.seed}")
+    if not cfg.name or any(c in cfg.name for c in "/\\") or cfg.name in (".", ".."):
+        raise ConfigError(
+            f"name: must be a non-empty file name without path separators (it names the run "
+            f"directory), got {cfg.name!r}"
+        )
+    import torch
 
-    return len(QuadraticBasis.monomials(n_blocks, n, basis.cross_terms))
+    try:
+        torch.device(cfg.device)
+    except (RuntimeError, ValueError):
+        raise ConfigError(f"device: not a torch device, got {cfg.device!r}; e.g. cpu, cuda, "
+                          f"cuda:1") from None
+
+
+def basis_size(basis: BasisConfig, n_blocks: int, n: int, where: str) -> int:
+    """``M_i`` of an agent's basis, which must vanish at the origin (``V_i(0) = 0``)."""
+    import torch
+
+    from .experiment import make_basis
+
+    module = make_basis(basis, n_blocks, n, torch.float64)
+    with torch.no_grad():
+        at_zero = module(torch.zeros(n_blocks * n, dtype=torch.float64))
+    if at_zero.ndim != 1 or at_zero.shape[0] < 1:
+        raise ConfigError(f"{where}.kind: {basis.kind!r} must map E_i to a non-empty vector of "
+                          f"features, got shape {tuple(at_zero.shape)}")
+    # A feature that is not zero at e = 0 gives V_i(0) != 0 for generic weights, and Wc' omega
+    # never sees a constant; 1e-12 is far above the rounding of any basis evaluated at exact zeros.
+    if not bool((at_zero.abs() <= 1e-12).all()):
+        raise ConfigError(
+            f"{where}.kind: the basis {basis.kind!r} is not zero at the origin: sigma(0) = "
+            f"{at_zero.tolist()}; every feature must vanish at E_i = 0 so that V_i(0) = 0"
+        )
+    return at_zero.shape[0]
 
 
 def weights_vector(value, size: int, where: str) -> np.ndarray:
     """A scalar (every entry) or a list of exactly ``size`` numbers."""
-    if isinstance(value, (int, float)) and not isinstance(value, bool):
+    if _is_number(value):
+        _finite(value, where)
         return np.full(size, float(value))
     a = _array(value, where, 1)
     if a.shape != (size,):
@@ -539,4 +665,3 @@ def weights_vector(value, size: int, where: str) -> np.ndarray:
             f"got {a.size}"
         )
     return a
-

@@ -10,7 +10,7 @@ import torch
 from .actor import Actor
 from .basis import BASES, NetworkBasis
 from .closed_loop import ClosedLoop
-from .config import ExperimentConfig, matrix, weights_vector
+from .config import ConfigError, ExperimentConfig, matrix, weights_vector
 from .critic import Critic
 from .dynamics import LinearAgent, PaperAgent
 from .graph import Graph
@@ -38,6 +38,21 @@ def make_basis(cfg, n_blocks: int, n_states: int, dtype):
     if kind == "quadratic":
         return cls(n_blocks, n_states, cross_terms=cfg.cross_terms, dtype=dtype)
     return cls(n_blocks, n_states, dtype=dtype)  # pragma: no cover - future registry entries
+
+
+def _available_device(name: str) -> torch.device:
+    """The config's device, or a ConfigError where this machine has no such device.
+
+    Not part of :func:`aci.config.validate`: a config written on a GPU machine stays valid (and
+    plottable) on a CPU one.
+    """
+    device = torch.device(name)
+    try:
+        torch.empty(0, device=device)
+    except (RuntimeError, AssertionError) as err:
+        raise ConfigError(f"device: {name!r} is not available on this machine ({err}); use cpu "
+                          f"or --device cpu") from None
+    return device
 
 
 def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
@@ -112,5 +127,5 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
         states.append(loop.initial_state(x0[b:b + 1], critic_weights=padded("critic"),
                                          actor_weights=padded("actor"), generator=gen))
     y0 = torch.cat(states)
-    device = torch.device(cfg.device)
+    device = _available_device(cfg.device)
     return Experiment(cfg, graph, loop.to(device), y0.to(device))
