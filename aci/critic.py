@@ -11,9 +11,10 @@ Weights are padded to ``M = max_i M_i``: ``weights`` (B, N, M), ``gain`` (B, N, 
 features are identically zero, so padded weights never move and ``gain`` stays block-diagonal
 between real and padded entries (``gain(0)`` is diagonal).
 
-The optional gain reset (SPEC section 4) puts ``gamma_i`` back to ``gamma_i(0)`` when its smallest
-eigenvalue drops below ``reset_floor``. It is a discrete event and is applied between integration
-chunks, never inside the right-hand side.
+The optional gain reset (SPEC section 4) puts ``gamma_i`` back to ``gamma_i(0)`` when the smallest
+eigenvalue of its real block (:meth:`Critic.smallest_gain_eigenvalue`) drops below ``reset_floor``.
+It is a discrete event and is applied between integration chunks, never inside the right-hand
+side.
 """
 
 from __future__ import annotations
@@ -86,17 +87,30 @@ class Critic(nn.Module):
         return critic_flow(weights, gain, omega, r, h, eta_c=self.eta_c, nu=self.nu,
                            forgetting=self.forgetting if self.has_forgetting else None)
 
+    def smallest_gain_eigenvalue(self, gain: torch.Tensor) -> torch.Tensor:
+        """``lambda_min`` of each agent's real ``M_i x M_i`` block of ``gamma_i``; (B, N).
+
+        Padded rows and columns of ``gain`` are zero and never move, so they would always be the
+        minimum. They are lifted above every eigenvalue of the real block (by the Gershgorin bound
+        ``max_r sum_c |gamma_rc|``, of the size of the real block: no loss of precision). NaN
+        where ``gamma_i`` is not finite (that is reported as non-finite, not as indefinite).
+        """
+        finite = torch.isfinite(gain).all(-1).all(-1)
+        g = torch.where(finite[..., None, None], gain, torch.zeros_like(gain))
+        lift = g.abs().sum(-1).amax(-1) + 1
+        g = g + torch.diag_embed((1 - self.mask) * lift[..., None])
+        smallest = torch.linalg.eigvalsh(g)[..., 0]
+        return torch.where(finite, smallest, torch.full_like(smallest, float("nan")))
+
     def reset_gain(self, gain: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Gain reset: ``gamma_i <- gamma_i(0)`` where ``lambda_min(gamma_i) < reset_floor``.
 
-        Returns the new gain and a (B, N) bool tensor of the agents that were reset.
+        Returns the new gain and a (B, N) bool tensor of the agents that were reset. A non-finite
+        ``gamma_i`` is left alone (the divergence check reports it).
         """
         floor = self.reset_floor
         if not self.has_reset:
             return gain, torch.zeros(gain.shape[:2], dtype=torch.bool, device=gain.device)
-        # Padded entries sit on the diagonal at initial_gain; shift them out of the minimum.
-        big = torch.diag_embed((1 - self.mask) * torch.finfo(gain.dtype).max ** 0.25)
-        smallest = torch.linalg.eigvalsh(gain + big)[..., 0]
-        reset = (smallest < floor) & (floor > 0)
+        reset = (self.smallest_gain_eigenvalue(gain) < floor) & (floor > 0)
         fresh = self.initial_gain_matrix(gain.shape[0])
         return torch.where(reset[..., None, None], fresh, gain), reset

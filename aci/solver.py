@@ -1,9 +1,10 @@
 """Time integration of the closed loop: torchdiffeq's fixed-grid methods or the split scheme.
 
 :func:`integrate_interval` advances the state over one recording interval; :func:`simulate` runs
-a whole experiment interval by interval, applying the critic's gain reset between intervals (a
-discrete event that must not happen at Runge-Kutta stage times) and calling ``on_chunk`` every
-``chunk`` seconds, where the caller logs, shows progress and checkpoints.
+a whole experiment interval by interval, checking for divergence and applying the critic's gain
+reset between intervals (discrete events that must not happen at Runge-Kutta stage times) and
+calling ``on_chunk`` every ``chunk`` seconds, where the caller logs, shows progress and
+checkpoints. Nothing is logged from inside the right-hand side.
 
 Fixed steps are the honest default: the identifier's ``sgn`` makes the right-hand side
 discontinuous (SPEC section 8), and adaptive step control chatters on it.
@@ -77,35 +78,52 @@ class SimulationResult:
     """What :func:`run_simulation` returns.
 
     ``times`` (T,), ``states`` (T, B, D); ``diverged_at`` (B,) holds the first recorded time at
-    which a scenario's state was non-finite or beyond the bound (NaN where it never was), and
+    which a scenario diverged (NaN where it never did; see :func:`diverged_rows`), and
     ``divergence`` one message per diverged scenario. A diverged scenario's later records repeat
-    its last finite state, so that it can neither poison the batch nor look converged.
+    its last good state, so that it can neither poison the batch nor look converged.
+    ``interrupted``: ``stop()`` ended the run before ``duration``.
     """
 
     times: torch.Tensor
     states: torch.Tensor
     diverged_at: torch.Tensor
     divergence: dict
+    interrupted: bool = False
 
     @property
     def any_diverged(self) -> bool:
         return bool(torch.isfinite(self.diverged_at).any())
 
 
-def _diverged_rows(loop, y, bound):
-    x = loop.layout.unpack(y)["x"]
+def diverged_rows(loop, y: torch.Tensor, bound: float) -> torch.Tensor:
+    """(B,) bool: scenarios whose state ``y`` (B, D) has diverged.
+
+    A scenario has diverged when any state is non-finite, when some ``|x_i|`` exceeds ``bound``,
+    or when some critic gain ``gamma_i`` is no longer positive definite (smallest eigenvalue of
+    its real block ``<= 0``). The exact least-squares flow keeps ``gamma_i`` positive definite
+    (:mod:`aci.split`), so losing it is an integration failure, and it makes the critic climb
+    the Bellman error instead of descending it.
+    """
+    parts = loop.layout.unpack(y)
     finite = torch.isfinite(y).all(dim=1)
-    big = x.abs().amax(dim=(1, 2)) > bound
-    return ~finite | big
+    big = parts["x"].abs().amax(dim=(1, 2)) > bound
+    indefinite = (loop.critic.smallest_gain_eigenvalue(parts["critic_gain"]) <= 0).any(dim=1)
+    return ~finite | big | indefinite
 
 
-def _divergence_message(loop, y_bad, t, bound):
+def divergence_message(loop, y_bad: torch.Tensor, t: float, bound: float) -> str:
+    """Why the state ``y_bad`` (D,) diverged at ``t``: the agent, the quantity and the time."""
     parts = loop.layout.unpack(y_bad[None])
     for name, value in parts.items():
         bad = ~torch.isfinite(value[0])
         if bad.any():
             agent = int(bad.reshape(value.shape[1], -1).any(dim=1).nonzero()[0, 0]) + 1
             return f"agent {agent}: {name} became non-finite at t = {t:.3f} s"
+    smallest = loop.critic.smallest_gain_eigenvalue(parts["critic_gain"])[0]
+    if bool((smallest <= 0).any()):
+        agent = int((smallest <= 0).nonzero()[0, 0])
+        return (f"agent {agent + 1}: the critic gain gamma lost positive definiteness (smallest "
+                f"eigenvalue {float(smallest[agent]):.3g}) at t = {t:.3f} s")
     x = parts["x"][0]
     agent = int(x.abs().amax(dim=1).argmax()) + 1
     return (f"agent {agent}: |x| = {float(x.abs().max()):.3g} exceeded the divergence bound "
@@ -115,15 +133,22 @@ def _divergence_message(loop, y_bad, t, bound):
 def run_simulation(loop, y0: torch.Tensor, *, duration: float, method: str = "rk4",
                    step_size: float = 1e-3, record_every: float = 0.01, chunk: float = 1.0,
                    t0: float = 0.0, on_chunk: Callable | None = None, start_index: int = 0,
-                   times=None, states=None, compile: bool = False,
-                   divergence_bound: float = math.inf, stop_when_all_diverged: bool = True,
-                   ) -> SimulationResult:
+                   times=None, states=None, diverged_at: torch.Tensor | None = None,
+                   divergence: dict | None = None, stop: Callable | None = None,
+                   compile: bool = False, divergence_bound: float = math.inf,
+                   stop_when_all_diverged: bool = True) -> SimulationResult:
     """Integrate from ``t0`` to ``duration`` in intervals of ``record_every``.
 
-    Between intervals: the critic's gain reset, the divergence check, and, every ``chunk``
-    seconds, ``on_chunk(k, t, y, times, states)`` (logging, progress, checkpoints; it may raise
-    to stop the run). ``times``/``states`` (lists) and ``start_index`` continue an interrupted
-    run. The run stops early once every scenario has diverged.
+    After each interval: the divergence check (:func:`diverged_rows`), the critic's gain reset
+    and, every ``chunk`` seconds, ``on_chunk(k, t, y, times, states)`` with ``k`` the number of
+    intervals done (logging, progress, checkpoints; it may raise to stop the run). Then
+    ``stop()``, if given, may end the run at this record (``interrupted`` in the result).
+
+    To continue an interrupted run, pass its ``times``/``states`` lists (they are appended to in
+    place, so the caller always holds the records so far), ``start_index = len(states) - 1``,
+    ``y0 = states[-1]`` and its ``diverged_at``/``divergence``: the continuation equals the
+    uninterrupted run bitwise, as every interval depends only on its start state and index. The
+    run stops early once every scenario has diverged.
     """
     n_records = round(duration / record_every)
     per_chunk = max(1, round(chunk / record_every))
@@ -131,33 +156,40 @@ def run_simulation(loop, y0: torch.Tensor, *, duration: float, method: str = "rk
     states = [y0.detach().clone()] if states is None else states
     integrator = Integrator(loop, method=method, step_size=step_size, compile=compile)
     B = y0.shape[0]
-    diverged_at = torch.full((B,), math.nan, dtype=torch.float64)
-    messages: dict = {}
+    diverged_at = (torch.full((B,), math.nan, dtype=torch.float64) if diverged_at is None
+                   else diverged_at.clone())
+    messages: dict = {} if divergence is None else dict(divergence)
     last_good = y0.detach().clone()
     y = y0
+    interrupted = False
     with torch.no_grad():
         for k in range(start_index, n_records):
             ta, tb = t0 + k * record_every, t0 + (k + 1) * record_every
             y = integrator(y, ta, tb)
-            y, _ = loop.reset_gains(y)
-            bad = _diverged_rows(loop, y, divergence_bound)
+            # Checked before the gain reset, which would replace an indefinite gamma by gamma(0)
+            # and so hide the failure.
+            bad = diverged_rows(loop, y, divergence_bound)
             if bool(bad.any()):
                 for b in bad.nonzero()[:, 0].tolist():
                     if b not in messages:
-                        messages[b] = _divergence_message(loop, y[b], tb, divergence_bound)
+                        messages[b] = divergence_message(loop, y[b], tb, divergence_bound)
                         diverged_at[b] = tb
                 frozen = torch.isfinite(diverged_at).to(y.device)[:, None]
                 y = torch.where(frozen, last_good, y)
+            y, _ = loop.reset_gains(y)
             last_good = y.detach().clone()
-            times.append(tb)
             states.append(last_good)
+            times.append(tb)
             done = k + 1 == n_records or (stop_when_all_diverged and len(messages) == B)
             if on_chunk is not None and ((k + 1) % per_chunk == 0 or done):
                 on_chunk(k + 1, tb, y, times, states)
             if done:
                 break
+            if stop is not None and stop():
+                interrupted = True
+                break
     return SimulationResult(torch.tensor(times, dtype=y0.dtype), torch.stack(states),
-                            diverged_at, messages)
+                            diverged_at, messages, interrupted)
 
 
 def simulate(loop, y0: torch.Tensor, **kwargs):
