@@ -10,6 +10,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from .trajectory import atomic_write  # noqa: E402
+
 
 def _agent_colors(n):
     return plt.get_cmap("tab10")(np.arange(n) % 10)
@@ -108,16 +110,27 @@ def plot_topology(graph, x0):
     return fig
 
 
-def save_figures(traj, graph, out_dir: Path, scenario: int = 0) -> list[Path]:
-    """Write the run's PNG figures; returns their paths."""
+def make_figures(traj, graph, scenario: int = 0) -> dict:
+    """The run's figures, ``{name: Figure}`` (the caller closes them)."""
+    return {"topology": plot_topology(graph, traj.x[0, scenario]),
+            "states": plot_states(traj, scenario),
+            "controls": plot_controls(traj, scenario),
+            "value_weights": plot_weights(traj, scenario)}
+
+
+def write_figures(figs: dict, out_dir: Path, *, close: bool = True) -> list[Path]:
+    """Write ``{name: Figure}`` as ``<name>.png`` (atomically); returns their paths."""
     out_dir = Path(out_dir)
-    figs = {"topology.png": plot_topology(graph, traj.x[0, scenario]),
-            "states.png": plot_states(traj, scenario),
-            "controls.png": plot_controls(traj, scenario),
-            "value_weights.png": plot_weights(traj, scenario)}
     paths = []
     for name, fig in figs.items():
-        fig.savefig(out_dir / name, dpi=120)
-        plt.close(fig)
-        paths.append(out_dir / name)
+        path = out_dir / f"{name}.png"
+        atomic_write(path, lambda f, fig=fig: fig.savefig(f, dpi=120, format="png"), binary=True)
+        if close:
+            plt.close(fig)
+        paths.append(path)
     return paths
+
+
+def save_figures(traj, graph, out_dir: Path, scenario: int = 0) -> list[Path]:
+    """Write the run's PNG figures; returns their paths."""
+    return write_figures(make_figures(traj, graph, scenario), out_dir)

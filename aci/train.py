@@ -1,21 +1,34 @@
 """Command line: ``python -m aci.train --config FILE [--set a.b=value ...] [--out DIR]``.
 
 Runs one experiment and writes a run directory with ``config.yaml`` (the resolved config),
-``trajectory.npz`` and ``summary.json`` (formats in the README), and figures where the
-experiment has them.
+``trajectory.npz``, ``summary.json`` (formats in the README), ``checkpoint.pt``, a TensorBoard
+event file and the figures. ``python -m aci.train --resume RUN_DIR`` continues an interrupted run
+from its checkpoint; the result equals the uninterrupted run bitwise.
+
+The run integrates in chunks of simulated time (``solver.chunk``); between chunks it logs,
+updates the progress bar and, every ``solver.checkpoint_every`` chunks, checkpoints. Ctrl-C or
+SIGTERM stop it at the next record with a checkpoint (a second signal stops at once).
+
+Exit status: 0 done; 2 invalid config or nothing to resume; 3 diverged (the trajectory up to the
+divergence, the summary marked diverged and a checkpoint are written); 128 + signal number when
+interrupted (130 for Ctrl-C, 143 for SIGTERM).
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime as dt
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
 import torch
+import yaml
 
-from .config import ConfigError, load_config
+from .checkpoint import CHECKPOINT, Checkpoint, CheckpointError
+from .config import ConfigError, from_dict, load_config
 from .experiment import build
 from .solver import run_simulation
 from .trajectory import Trajectory, atomic_write, summarize, write_json
@@ -23,90 +36,264 @@ from .trajectory import Trajectory, atomic_write, summarize, write_json
 
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m aci.train", description=__doc__.splitlines()[0])
-    p.add_argument("--config", required=True, help="YAML experiment config")
+    source = p.add_mutually_exclusive_group(required=True)
+    source.add_argument("--config", help="YAML experiment config")
+    source.add_argument("--resume", metavar="RUN_DIR",
+                        help="continue the interrupted run in RUN_DIR from its checkpoint, with "
+                             "its own config.yaml")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set solver.step_size=1e-3 "
                         "or --set agents.2.critic.eta_c=2 (repeatable)")
     p.add_argument("--out", help="run directory (default: runs/<name>__<seed>__<time>)")
     p.add_argument("--device", help="torch device, e.g. cpu or cuda (overrides the config)")
-    p.add_argument("--quiet", action="store_true", help="no progress output")
-    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--quiet", action="store_true", help="no progress bar and no final report")
+    p.add_argument("--no-figures", action="store_true",
+                   help="skip the figures (PNG and TensorBoard); `python -m aci.plot` makes them")
     return p.parse_args(argv)
 
 
 class Progress:
-    """A tqdm bar over simulated time; silent with --quiet or when stderr is not a terminal."""
+    """A tqdm bar over simulated time: ``t``, sim-seconds per wall-second and the ETA.
 
-    def __init__(self, duration: float, quiet: bool):
-        self.enabled = not quiet and sys.stderr.isatty()
-        self.start = time.perf_counter()
+    Silent with ``--quiet`` or when ``stream`` (default stderr) is not a terminal, so that logs
+    and pipes get no control characters. ``initial`` is where a resumed run starts.
+    """
+
+    BAR = ("{l_bar}{bar}| t = {n:.2f}/{total:.2f} s [{elapsed}<{remaining}, {rate_fmt}"
+           "{postfix}]")
+
+    def __init__(self, duration: float, *, quiet: bool = False, initial: float = 0.0,
+                 stream=None):
+        stream = sys.stderr if stream is None else stream
+        self.enabled = not quiet and stream.isatty()
         self.bar = None
         if self.enabled:
             from tqdm import tqdm
-            self.bar = tqdm(total=duration, unit="sim s", bar_format=(
-                "{l_bar}{bar}| {n:.2f}/{total:.2f} sim s [{elapsed}<{remaining}, {rate_fmt}]"))
 
-    def update(self, t: float):
-        if self.bar is not None:
-            self.bar.n = t
-            self.bar.refresh()
+            # unit " sim s" makes tqdm's rate read "12.3 sim s/s": simulated seconds per wall
+            # second. smoothing weighs recent chunks, so the compile time of the first one fades.
+            self.bar = tqdm(total=duration, initial=initial, file=stream, unit=" sim s",
+                            bar_format=self.BAR, smoothing=0.3, dynamic_ncols=True)
+
+    def update(self, t: float, postfix: str | None = None):
+        if self.bar is None:
+            return
+        if postfix:
+            self.bar.set_postfix_str(postfix, refresh=False)
+        self.bar.update(t - self.bar.n)
 
     def close(self):
         if self.bar is not None:
             self.bar.close()
 
 
-def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True) -> dict:
-    """Run ``cfg`` and write its run directory; returns the summary."""
-    out_dir.mkdir(parents=True, exist_ok=True)
-    atomic_write(out_dir / "config.yaml", lambda f: f.write(cfg.to_yaml()))
+class StopRequest:
+    """Ctrl-C (SIGINT) or SIGTERM ask the run to stop at its next record and checkpoint.
+
+    A second signal raises ``KeyboardInterrupt`` at once. Handlers are installed only in the main
+    thread (Python allows no other) and restored on exit.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._previous: dict = {}
+
+    def __call__(self) -> bool:
+        return self.signum is not None
+
+    @property
+    def name(self) -> str | None:
+        return None if self.signum is None else signal.Signals(self.signum).name
+
+    def _handle(self, signum, frame):
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for s in self.SIGNALS:
+                self._previous[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+        self._previous.clear()
+
+
+def resumable_checkpoint(cfg, out_dir: Path) -> Checkpoint:
+    """The checkpoint of ``out_dir``, checked to belong to ``cfg`` and to have work left."""
+    checkpoint = Checkpoint.load(out_dir / CHECKPOINT)
+    try:
+        same = from_dict(yaml.safe_load(checkpoint.config)) == cfg
+    except ConfigError:
+        same = False
+    if not same:
+        raise CheckpointError(f"{out_dir / 'config.yaml'} differs from the config the checkpoint "
+                              f"was written with; resuming would not continue the same run")
+    if checkpoint.status == "complete":
+        raise CheckpointError(f"the run in {out_dir} is complete (t = {checkpoint.time:g} s); "
+                              f"nothing to resume")
+    if checkpoint.status == "diverged":
+        why = "; ".join(checkpoint.divergence[b] for b in sorted(checkpoint.divergence))
+        raise CheckpointError(f"the run in {out_dir} diverged ({why}); nothing to resume. Its "
+                              f"checkpoint holds the state at the last good record")
+    return checkpoint
+
+
+def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume: bool = False,
+        stop=None) -> dict:
+    """Run ``cfg`` (or continue it from ``out_dir``'s checkpoint) and write its run directory.
+
+    ``stop`` (a callable, checked at every record, like Ctrl-C) may interrupt the run. Returns
+    the summary; its ``status`` is ``complete``, ``diverged`` or ``interrupted``.
+    """
+    out_dir = Path(out_dir)
+    checkpoint = resumable_checkpoint(cfg, out_dir) if resume else None
     torch.manual_seed(cfg.seed)
     experiment = build(cfg)
-    s = cfg.solver
-    progress = Progress(s.duration, quiet)
-    start = time.perf_counter()
-    try:
-        result = run_simulation(
-            experiment.loop, experiment.initial_state, duration=s.duration, method=s.method,
-            step_size=s.step_size, record_every=s.record_every, chunk=s.chunk,
-            compile=s.compile, divergence_bound=s.divergence_bound,
-            on_chunk=lambda k, t, y, ts, ys: progress.update(t))
-    finally:
-        progress.close()
-    wall = time.perf_counter() - start
-    traj = Trajectory.from_states(experiment.loop, result.times, result.states)
-    traj.save(out_dir / "trajectory.npz")
-    n_steps = round(float(result.times[-1]) / s.step_size)
-    summary = summarize(traj, wall_time_s=wall, n_steps=n_steps, step_size=s.step_size,
-                        method=s.method, name=cfg.name, diverged=result.any_diverged,
-                        divergence=[result.divergence[b] for b in sorted(result.divergence)])
-    write_json(out_dir / "summary.json", summary)
-    if figures:
-        from .figures import save_figures
-        save_figures(traj, experiment.graph, out_dir)
+    loop, s = experiment.loop, cfg.solver
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if checkpoint is None:
+        atomic_write(out_dir / "config.yaml", lambda f: f.write(cfg.to_yaml()))
+        times, states = [0.0], [experiment.initial_state.detach().clone()]
+        diverged_at = torch.full((len(experiment.initial_state),), float("nan"),
+                                 dtype=torch.float64)
+        divergence, wall_before = {}, 0.0
+    else:
+        device = experiment.initial_state.device
+        times = checkpoint.times.tolist()
+        states = [y.to(device) for y in checkpoint.states]
+        diverged_at, divergence = checkpoint.diverged_at, dict(checkpoint.divergence)
+        wall_before = checkpoint.wall_time_s
+    start = len(states) - 1
+
+    logger = None
+    if cfg.log.tensorboard:
+        from .logger import TensorBoardLogger
+
+        logger = TensorBoardLogger(out_dir, loop, every=cfg.log.every,
+                                   first_record=0 if checkpoint is None else start + 1)
+        if checkpoint is None:
+            logger.log_hyperparameters(cfg)
+            logger.log_records(times, states)  # record 0, the initial state
+
+    per_chunk = max(1, round(s.chunk / s.record_every))
+    n_records = round(s.duration / s.record_every)
+    clock = time.perf_counter()
+    last = {"t": times[-1], "wall": clock}
+
+    def snapshot(status: str) -> Checkpoint:
+        return Checkpoint.from_run(times, states, config=cfg.to_yaml(), status=status,
+                                   wall_time_s=wall_before + time.perf_counter() - clock,
+                                   diverged_at=diverged_at.clone(), divergence=dict(divergence))
+
+    progress = Progress(s.duration, quiet=quiet, initial=times[-1])
+
+    def on_chunk(k, t, y, times, states):
+        now = time.perf_counter()
+        if logger is not None:
+            logger.log_records(times, states)
+            logger.log_speed(k, (t - last["t"]) / max(now - last["wall"], 1e-9))
+        last.update(t=t, wall=now)
+        progress.update(t, f"max|x| = {float(loop.layout.unpack(y)['x'].abs().max()):.2e}")
+        chunk_index, boundary = divmod(k, per_chunk)
+        if (s.checkpoint_every and boundary == 0 and k < n_records
+                and chunk_index % s.checkpoint_every == 0):
+            snapshot("running").save(out_dir / CHECKPOINT)
+
+    request = StopRequest()
+    with request:
+        try:
+            result = run_simulation(
+                loop, states[-1], duration=s.duration, method=s.method, step_size=s.step_size,
+                record_every=s.record_every, chunk=s.chunk, compile=s.compile,
+                divergence_bound=s.divergence_bound, on_chunk=on_chunk, start_index=start,
+                times=times, states=states, diverged_at=diverged_at, divergence=divergence,
+                stop=lambda: request() or (stop is not None and bool(stop())))
+        finally:
+            progress.close()
+        status = ("diverged" if result.any_diverged else
+                  "interrupted" if result.interrupted else "complete")
+        # The records since the last chunk, so that the checkpoint and the log agree.
+        if logger is not None:
+            logger.log_records(times, states)
+        final = snapshot(status)
+        final.save(out_dir / CHECKPOINT)
+        traj = Trajectory.from_states(loop, result.times, result.states)
+        traj.save(out_dir / "trajectory.npz")
+        n_steps = round(float(result.times[-1]) / s.step_size)
+        summary = summarize(traj, wall_time_s=final.wall_time_s, n_steps=n_steps,
+                            step_size=s.step_size, method=s.method, name=cfg.name,
+                            status=status, diverged=result.any_diverged,
+                            divergence=[divergence[b] for b in sorted(divergence)],
+                            interrupted=status == "interrupted", signal=request.name)
+        write_json(out_dir / "summary.json", summary)
+        # An interrupted run leaves quickly (a scheduler's SIGTERM grace is short); its figures
+        # can be made from the saved trajectory with `python -m aci.plot`.
+        if status != "interrupted":
+            figs = None
+            if figures:
+                from .figures import make_figures, write_figures
+
+                figs = make_figures(traj, experiment.graph)
+                write_figures(figs, out_dir, close=logger is None)
+            if logger is not None:
+                logger.log_final(cfg, summary, step=len(times) - 1, figures=figs)
+        if logger is not None:
+            logger.close()
     return summary
 
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    overrides = list(args.overrides)
-    if args.device:
-        overrides.append(f"device={args.device}")
+    if args.resume:
+        if args.overrides or args.out or args.device:
+            print("aci.train: --resume continues a run with its own config.yaml; --set, --out and "
+                  "--device do not apply", file=sys.stderr)
+            return 2
+        out = Path(args.resume)
+        try:
+            cfg = load_config(out / "config.yaml")
+        except ConfigError as err:
+            print(f"aci.train: cannot resume {out}: {err}", file=sys.stderr)
+            return 2
+    else:
+        overrides = list(args.overrides)
+        if args.device:
+            overrides.append(f"device={args.device}")
+        try:
+            cfg = load_config(args.config, overrides)
+        except ConfigError as err:
+            print(f"aci.train: invalid config: {err}", file=sys.stderr)
+            return 2
+        if args.out:
+            out = Path(args.out)
+        else:
+            stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+            out = Path("runs") / f"{cfg.name}__{cfg.seed}__{stamp}"
     try:
-        cfg = load_config(args.config, overrides)
+        summary = run(cfg, out, quiet=args.quiet, figures=not args.no_figures,
+                      resume=bool(args.resume))
     except ConfigError as err:
         print(f"aci.train: invalid config: {err}", file=sys.stderr)
         return 2
-    if args.out:
-        out = Path(args.out)
-    else:
-        stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-        out = Path("runs") / f"{cfg.name}__{cfg.seed}__{stamp}"
-    summary = run(cfg, out, quiet=args.quiet, figures=not args.no_figures)
-    if summary["diverged"]:
+    except CheckpointError as err:
+        print(f"aci.train: cannot resume: {err}", file=sys.stderr)
+        return 2
+    if summary["status"] == "diverged":
         print(f"aci.train: the run diverged: {'; '.join(summary['divergence'])}. The trajectory up "
-              f"to that point and the summary (marked diverged) are in {out}", file=sys.stderr)
+              f"to that point, the summary (marked diverged) and a checkpoint are in {out}",
+              file=sys.stderr)
         return 3
+    if summary["status"] == "interrupted":
+        print(f"aci.train: interrupted ({summary['signal'] or 'stop request'}) at "
+              f"t = {summary['duration']:.3f} s; checkpoint written. Continue with: "
+              f"python -m aci.train --resume {out}", file=sys.stderr)
+        return 128 + signal.Signals[summary["signal"]].value if summary["signal"] else 1
     if not args.quiet:
         print(f"run directory: {out}")
         for a in summary["agents"]:

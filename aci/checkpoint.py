@@ -1,0 +1,93 @@
+"""Checkpoints: everything a run needs to continue exactly where it stopped.
+
+A run's state at record ``k`` is the full flat ODE state ``y(t_k)`` (B, D): the agents, the
+identifiers (their random initial weights included, so nothing is re-drawn), the critics, the
+actors and the accumulated costs (:mod:`aci.state`). Integration from record ``k`` on depends only
+on ``y(t_k)`` and ``k`` (the interval ``[t_k, t_k+1]`` is computed from ``k``), so a run resumed
+from a checkpoint equals the uninterrupted run bitwise with the fixed-step methods of
+:mod:`aci.solver`. The recorded history ``states[0..k]`` is kept too: ``trajectory.npz`` and the
+TensorBoard log are derived from it.
+
+``checkpoint.pt`` (``torch.save``, written atomically) holds a :class:`Checkpoint` as plain data.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import torch
+
+from .trajectory import atomic_write
+
+CHECKPOINT = "checkpoint.pt"
+"""The checkpoint's file name inside a run directory."""
+
+FORMAT = 1
+
+STATUSES = ("running", "interrupted", "diverged", "complete")
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that is missing, unreadable, or does not belong to the run's config."""
+
+
+@dataclass
+class Checkpoint:
+    """A run after ``record_index`` recorded intervals.
+
+    ``times`` (k+1,) and ``states`` (k+1, B, D) are every record so far; ``states[-1]`` is the
+    state to continue from. ``diverged_at`` (B,) and ``divergence`` carry the divergence check's
+    findings; ``wall_time_s`` the wall time spent so far; ``config`` the resolved config (YAML);
+    ``status`` one of :data:`STATUSES`.
+    """
+
+    times: torch.Tensor
+    states: torch.Tensor
+    config: str
+    status: str = "running"
+    wall_time_s: float = 0.0
+    diverged_at: torch.Tensor | None = None
+    divergence: dict = field(default_factory=dict)
+    format: int = FORMAT
+
+    def __post_init__(self):
+        if self.status not in STATUSES:
+            raise ValueError(f"status must be one of {STATUSES}, got {self.status!r}")
+        if self.diverged_at is None:
+            self.diverged_at = torch.full((self.states.shape[1],), math.nan, dtype=torch.float64)
+
+    @property
+    def record_index(self) -> int:
+        """``k``: the records ``0..k`` are done."""
+        return self.states.shape[0] - 1
+
+    @property
+    def time(self) -> float:
+        return float(self.times[-1])
+
+    @classmethod
+    def from_run(cls, times: list, states: list, **kwargs) -> Checkpoint:
+        """From the lists that :func:`aci.solver.run_simulation` appends to (moved to the CPU)."""
+        return cls(times=torch.tensor(times, dtype=torch.float64),
+                   states=torch.stack(states).detach().cpu(), **kwargs)
+
+    def save(self, path: Path) -> None:
+        data = asdict(self)
+        data["diverged_at"] = self.diverged_at.cpu()
+        atomic_write(path, lambda f: torch.save(data, f), binary=True)
+
+    @classmethod
+    def load(cls, path: Path) -> Checkpoint:
+        path = Path(path)
+        if not path.is_file():
+            raise CheckpointError(f"no checkpoint {str(path)!r}: the run never reached its first "
+                                  f"checkpoint, or this is not a run directory")
+        try:
+            data = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as err:  # noqa: BLE001 - any unreadable file is reported the same way
+            raise CheckpointError(f"cannot read the checkpoint {str(path)!r}: {err}") from None
+        if not isinstance(data, dict) or data.get("format") != FORMAT:
+            raise CheckpointError(f"{str(path)!r} is not a checkpoint of format {FORMAT}")
+        return cls(**data)
