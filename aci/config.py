@@ -28,6 +28,11 @@ class ConfigError(ValueError):
     """An invalid configuration. The message names the field and what is wrong."""
 
 
+MAX_HIDDEN = 1000
+"""Hidden units per identifier: far beyond any use for these agents, and far below sizes that
+exhaust memory or overflow torch's size arguments."""
+
+
 # ---------------------------------------------------------------------------- the dataclasses
 @dataclass(frozen=True)
 class GraphConfig:
@@ -429,8 +434,19 @@ def _is_number(value) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
+def _number_text(value):
+    """``"1e-3"`` as 0.001: PyYAML (YAML 1.1) reads a number without a dot as a string."""
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
+
+
 def matrix(value, size: int, where: str) -> np.ndarray:
     """A scalar (times the identity) or a nested list, as a (size, size) array."""
+    value = _number_text(value)
     if _is_number(value):
         if not math.isfinite(value):
             raise ConfigError(f"{where}: must be finite, got {value!r}")
@@ -555,8 +571,9 @@ def validate(cfg: ExperimentConfig) -> None:
     ident = cfg.identifier
     if ident.kind not in ("dnn", "exact"):
         raise ConfigError(f"identifier.kind: must be dnn or exact, got {ident.kind!r}")
-    if ident.n_hidden < 1:
-        raise ConfigError(f"identifier.n_hidden: must be at least 1, got {ident.n_hidden}")
+    if not 1 <= ident.n_hidden <= MAX_HIDDEN:
+        raise ConfigError(f"identifier.n_hidden: must lie in [1, {MAX_HIDDEN}], got "
+                          f"{ident.n_hidden}")
     for name in ("k_f", "alpha_f", "gamma_f", "beta_1f", "gamma_wf", "gamma_vf"):
         _positive(getattr(ident, name), f"identifier.{name}")
     _positive(ident.weight_bound, "identifier.weight_bound", allow_inf=True)
@@ -655,6 +672,7 @@ def basis_size(basis: BasisConfig, n_blocks: int, n: int, where: str) -> int:
 
 def weights_vector(value, size: int, where: str) -> np.ndarray:
     """A scalar (every entry) or a list of exactly ``size`` numbers."""
+    value = _number_text(value)
     if _is_number(value):
         _finite(value, where)
         return np.full(size, float(value))

@@ -62,6 +62,7 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
     ``batch_x0`` (B, N, n) and ``seeds`` (B) make a batch of scenarios; by default one scenario
     with the configured ``x0`` and ``cfg.seed``.
     """
+    device = _available_device(cfg.device)
     dtype = getattr(torch, cfg.dtype)
     graph = Graph(cfg.graph.adjacency, cfg.graph.pinning)
     N = graph.n_agents
@@ -127,5 +128,4 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
         states.append(loop.initial_state(x0[b:b + 1], critic_weights=padded("critic"),
                                          actor_weights=padded("actor"), generator=gen))
     y0 = torch.cat(states)
-    device = _available_device(cfg.device)
     return Experiment(cfg, graph, loop.to(device), y0.to(device))

@@ -144,9 +144,10 @@ def run_simulation(loop, y0: torch.Tensor, *, duration: float, method: str = "rk
     intervals done (logging, progress, checkpoints; it may raise to stop the run). Then
     ``stop()``, if given, may end the run at this record (``interrupted`` in the result).
 
-    To continue an interrupted run, pass its ``times``/``states`` lists (they are appended to in
-    place, so the caller always holds the records so far), ``start_index = len(states) - 1``,
-    ``y0 = states[-1]`` and its ``diverged_at``/``divergence``: the continuation equals the
+    ``times``/``states`` (lists, appended to) and ``diverged_at`` (B,)/``divergence`` (dict) are
+    updated in place when given, so the caller always holds the run so far. To continue an
+    interrupted run, pass those of the run, ``start_index = len(states) - 1`` and
+    ``y0 = states[-1]``: the continuation equals the
     uninterrupted run bitwise, as every interval depends only on its start state and index. The
     run stops early once every scenario has diverged.
     """
@@ -156,9 +157,10 @@ def run_simulation(loop, y0: torch.Tensor, *, duration: float, method: str = "rk
     states = [y0.detach().clone()] if states is None else states
     integrator = Integrator(loop, method=method, step_size=step_size, compile=compile)
     B = y0.shape[0]
-    diverged_at = (torch.full((B,), math.nan, dtype=torch.float64) if diverged_at is None
-                   else diverged_at.clone())
-    messages: dict = {} if divergence is None else dict(divergence)
+    # Updated in place, like times and states, so the caller can checkpoint at any chunk.
+    diverged_at = torch.full((B,), math.nan, dtype=torch.float64) if diverged_at is None \
+        else diverged_at
+    messages: dict = {} if divergence is None else divergence
     last_good = y0.detach().clone()
     y = y0
     interrupted = False

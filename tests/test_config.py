@@ -7,8 +7,10 @@ import math
 import re
 
 import pytest
+import torch
 from conftest import FIVE_AGENT_ADJACENCY, FIVE_AGENT_PINNING, ROOT
 
+from aci.basis import BASES, QuadraticBasis
 from aci.config import (
     ConfigError,
     ExperimentConfig,
@@ -293,3 +295,138 @@ def test_bad_overrides(override, fragment):
     with pytest.raises(ConfigError) as info:
         load_config(SINGLE, [override])
     assert fragment in str(info.value)
+
+
+# ----------------------------------------------------------------------------- graph entries
+@pytest.mark.parametrize("adjacency, pinning, fragment", [
+    ([[0, 1], [1, 1]], [1, 0], "graph.adjacency: self-loops are not allowed (a_22 = 1)"),
+    ([[0, -1], [1, 0]], [1, 0], "graph.adjacency: edge weights must be non-negative"),
+    ([[0, 1], [1, 0]], [1, -0.5], "graph.pinning: pinning gains must be non-negative"),
+    ([[0, 1], [1, 0]], [1, 0, 0], "graph.pinning: needs one gain a_i0 per agent (2"),
+    ([[0, 1, 0], [1, 0, 0]], [1, 0], "graph.adjacency: must be a square N x N matrix"),
+    ([[0, 1], [1, 0]], [float("inf"), 0], "graph.pinning: entries must be finite"),
+])
+def test_bad_graph_entries_are_named_with_their_value(raw, adjacency, pinning, fragment):
+    raw["graph"] = {"adjacency": adjacency, "pinning": pinning}
+    raw["agents"] = {1: raw["agents"][1], 2: {"x0": [0.0, 0.0]}}
+    msg = error_of(raw)
+    assert msg.startswith(fragment), msg
+    if "non-negative" in fragment:
+        assert ("a_12 = -1" if "adjacency" in fragment else "a_20 = -0.5") in msg
+
+
+# ----------------------------------------------------------------------------- values and ranges
+@pytest.mark.parametrize("override, fragment", [
+    ("identifier.k_f=.inf", "identifier.k_f: must be finite and positive, got inf"),
+    ("agents.1.critic.eta_c=0", "agents.1.critic.eta_c: must be positive, got 0.0"),
+    ("agents.1.critic.nu=-1", "agents.1.critic.nu: must be positive, got -1.0"),
+    ("agents.1.critic.initial_gain=.inf", "agents.1.critic.initial_gain: must be finite"),
+    ("agents.1.actor.eta_a=.inf", "agents.1.actor.eta_a: must be finite"),
+    ("agents.1.critic.initial_weights=.inf", "agents.1.critic.initial_weights: must be finite"),
+    ("agents.1.actor.bound=1", "agents.1.actor.initial_weights: ||Wa(0)|| = 1.732"),
+    ("agents.1.Q=.inf", "agents.1.Q: must be finite"),
+    ("solver.duration=.inf", "solver.duration: must be finite and positive"),
+    ("solver.step_size=.inf", "solver.step_size: must be finite and positive"),
+    ("solver.checkpoint_every=-1", "solver.checkpoint_every: must be a number of chunks >= 0"),
+    ("solver.checkpoint_every=1.5", "solver.checkpoint_every: expected an integer"),
+    ("log.every=0", "log.every: must be a number of records >= 1, got 0"),
+    ("probe.decay=.inf", "probe.decay: must be finite"),
+    ("probe.shift=.inf", "probe.shift: must be finite, got inf"),
+    ("seed=-1", "seed: must be an integer in [0, 2**64), got -1"),
+    ("seed=18446744073709551616", "seed: must be an integer in [0, 2**64)"),
+    ("name=a/b", "name: must be a non-empty file name without path separators"),
+    ("name=''", "name: must be a non-empty file name"),
+    ("device=gpu0", "device: not a torch device, got 'gpu0'"),
+    ("identifier.k_f=" + "9" * 400, "identifier.k_f: " + "9" * 400 + " is too large"),
+    ("agents.1.basis.kind=cubic", "agents.1.basis.kind: unknown 'cubic'; valid: quadratic"),
+    ("identifier.n_hidden=" + "1" * 30, "identifier.n_hidden: must lie in [1, 1000], got 111"),
+    ("identifier.n_hidden=0", "identifier.n_hidden: must lie in [1, 1000], got 0"),
+])
+def test_bad_values_name_field_value_and_valid_range(override, fragment):
+    with pytest.raises(ConfigError) as info:
+        load_config(SINGLE, [override])
+    assert str(info.value).startswith(fragment), str(info.value)
+
+
+def test_inf_is_valid_where_a_bound_may_be_off():
+    cfg = load_config(SINGLE, ["solver.divergence_bound=.inf", "agents.1.actor.bound=.inf",
+                               "identifier.weight_bound=.inf"])
+    assert math.isinf(cfg.solver.divergence_bound) and math.isinf(cfg.agents[0].actor.bound)
+
+
+def test_linear_dynamics_need_an_input(raw):
+    msg = error_of(linear(raw, B=((), ())))
+    assert msg.startswith("dynamics.B: needs at least one column")
+
+
+@pytest.mark.parametrize("agents, fragment", [
+    ({1.5: {"x0": [0.0, 0.0]}}, "agents: keys are agent numbers 1..1, got 1.5"),
+    ({True: {"x0": [0.0, 0.0]}}, "agents: keys are agent numbers 1..1, got True"),
+    ({1: 5}, "agents.1: expected a mapping of settings"),
+    ([[1.0, 2.0]], "agents.1: expected a mapping of settings"),
+])
+def test_bad_agent_entries(raw, agents, fragment):
+    raw["agents"] = agents
+    assert error_of(raw).startswith(fragment)
+
+
+def test_q_neighbours_keys_are_agent_numbers_not_booleans():
+    raw = five_agent_raw()
+    raw["agents"][3]["Q_neighbours"] = {True: 0.5}  # True == 1, the neighbour, by accident
+    assert "agents.3.Q_neighbours: key True" in error_of(raw)
+
+
+class _ShiftedQuadratic(torch.nn.Module):
+    """A basis with a constant feature: not zero at the origin."""
+
+    def __init__(self, n_blocks, n_states, *, dtype=torch.float64):
+        super().__init__()
+        self.quadratic = QuadraticBasis(n_blocks, n_states, cross_terms=False, dtype=dtype)
+
+    def forward(self, E):
+        sigma = self.quadratic(E)
+        return torch.cat([sigma, torch.ones_like(sigma[..., :1])], dim=-1)
+
+
+def test_a_basis_must_vanish_at_the_origin(raw, monkeypatch):
+    monkeypatch.setitem(BASES, "shifted", _ShiftedQuadratic)
+    raw["agents"][1]["basis"] = {"kind": "shifted"}
+    raw["agents"][1]["critic"]["initial_weights"] = 1.0
+    raw["agents"][1]["actor"]["initial_weights"] = 1.0
+    msg = error_of(raw)
+    assert msg.startswith("agents.1.basis.kind: the basis 'shifted' is not zero at the origin")
+    assert "sigma(0) = [0.0, 0.0, 0.0, 1.0]" in msg
+
+
+def test_the_basis_size_comes_from_the_basis(raw, monkeypatch):
+    # A registered basis is sized by evaluating it, not by the quadratic monomial count.
+    class Wider(_ShiftedQuadratic):
+        def forward(self, E):
+            sigma = self.quadratic(E)
+            return torch.cat([sigma, sigma[..., :1] ** 2], dim=-1)  # 4 functions, zero at 0
+
+    monkeypatch.setitem(BASES, "wider", Wider)
+    raw["agents"][1]["basis"] = {"kind": "wider"}
+    raw["agents"][1]["critic"]["initial_weights"] = [1.0, 1.0, 1.0]
+    assert "4 functions" in error_of(raw)
+    raw["agents"][1]["critic"]["initial_weights"] = [1.0] * 4
+    raw["agents"][1]["actor"]["initial_weights"] = 0.5
+    from_dict(raw)
+
+
+def test_an_unavailable_device_is_a_config_error_at_build():
+    from aci.experiment import build
+
+    cfg = load_config(SINGLE, ["device=cuda:99"])  # a valid device name that no machine has
+    with pytest.raises(ConfigError, match=r"device: 'cuda:99' is not available"):
+        build(cfg)
+
+
+def test_matrices_and_weights_written_without_a_dot_are_numbers():
+    # YAML 1.1 reads 1e-3 as a string, for fields of any type.
+    from aci.experiment import build
+
+    cfg = load_config(SINGLE, ["agents.1.R=1e-3", "agents.1.critic.initial_weights=1e-1"])
+    assert cfg.agents[0].R == "1e-3"  # kept as written (config.yaml round-trips it) ...
+    loop = build(cfg).loop  # ... and read as the number
+    assert float(loop.input_weights[0, 0, 0]) == 1e-3
