@@ -1,0 +1,107 @@
+"""Divergence: detected between intervals, named (agent, quantity, time), and saved."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+
+import numpy as np
+import pytest
+import torch
+from conftest import ROOT
+
+from aci.checkpoint import CHECKPOINT, Checkpoint
+from aci.config import load_config
+from aci.experiment import build
+from aci.solver import diverged_rows, divergence_message, run_simulation
+from aci.train import main
+
+SINGLE = str(ROOT / "configs" / "single_agent.yaml")
+FIVE = str(ROOT / "configs" / "five_agents.yaml")
+FAST = ["solver.compile=false", "log.tensorboard=false"]
+
+
+@pytest.fixture(scope="module")
+def five():
+    return build(load_config(FIVE, FAST))
+
+
+def test_padded_gain_entries_are_not_indefinite(five):
+    # Agent 2's basis has 3 functions, agent 1's 6, the others 10: their gains are padded with
+    # zero rows and columns, whose eigenvalue 0 must not count as losing definiteness.
+    loop, y = five.loop, five.initial_state
+    assert loop.critic.basis.n_basis_per_agent == [6, 3, 10, 10, 10]
+    smallest = loop.critic.smallest_gain_eigenvalue(loop.layout.unpack(y)["critic_gain"])
+    torch.testing.assert_close(smallest, torch.full((1, 5), 100.0, dtype=torch.float64))
+    assert not bool(diverged_rows(loop, y, bound=1e6).any())
+
+
+def test_an_indefinite_gain_is_divergence_and_named(five):
+    loop, y = five.loop, five.initial_state.clone()
+    parts = loop.layout.unpack(y)
+    gain = parts["critic_gain"].clone()
+    gain[0, 2, 4, 4] = -0.5  # agent 3, inside its real block
+    y = loop.layout.pack(dict(parts, critic_gain=gain))
+    assert diverged_rows(loop, y, bound=1e6).tolist() == [True]
+    msg = divergence_message(loop, y[0], 1.25, 1e6)
+    assert msg.startswith("agent 3:") and "positive definiteness" in msg and "-0.5" in msg
+    assert "t = 1.250 s" in msg
+
+
+def test_a_non_finite_gain_is_reported_as_non_finite(five):
+    loop, y = five.loop, five.initial_state.clone()
+    y[0, loop.layout.slices["critic_gain"].start + 3] = math.nan  # agent 1's gain
+    smallest = loop.critic.smallest_gain_eigenvalue(loop.layout.unpack(y)["critic_gain"])
+    assert math.isnan(smallest[0, 0]) and torch.isfinite(smallest[0, 1:]).all()
+    loop.critic.reset_gain(loop.layout.unpack(y)["critic_gain"])  # does not raise on NaN
+    assert diverged_rows(loop, y, bound=1e6).tolist() == [True]
+    assert divergence_message(loop, y[0], 0.5, 1e6) == \
+        "agent 1: critic_gain became non-finite at t = 0.500 s"
+
+
+def test_rk4_beyond_its_critic_stability_limit_loses_definiteness():
+    # The paper's single-agent gains eta_c = 20, nu = 0.005: the critic's rate reaches
+    # eta_c / nu = 4000 /s, and h * 4000 = 4 at dt = 1e-3 lies outside RK4's stability interval
+    # (-2.79, 0). gamma overshoots through zero within the first record. With no state bound only
+    # the definiteness check can see it there; checked after the gain reset (floor 50), gamma
+    # would be back at gamma(0) and the run would go on.
+    cfg = load_config(SINGLE, [*FAST, "agents.1.critic.eta_c=20", "solver.step_size=1e-3",
+                               "solver.divergence_bound=.inf"])
+    ex = build(cfg)
+    result = run_simulation(ex.loop, ex.initial_state, duration=0.5, method="rk4",
+                            step_size=1e-3, record_every=0.01, divergence_bound=math.inf)
+    assert result.any_diverged
+    assert float(result.diverged_at[0]) == pytest.approx(0.01, abs=1e-12)
+    assert result.divergence[0].startswith("agent 1: the critic gain gamma lost positive")
+    assert result.divergence[0].endswith("at t = 0.010 s")
+    # The run stopped there; the last record repeats the last good (initial) state.
+    assert result.states.shape[0] == 2
+    torch.testing.assert_close(result.states[1], result.states[0], rtol=0, atol=0)
+
+
+def test_divergence_saves_trajectory_summary_and_checkpoint(tmp_path, capsys):
+    # x(0) = [3, -1] starts beyond a bound of 2.5: the first check, at t = 0.01, fires.
+    out = tmp_path / "run"
+    code = main(["--config", SINGLE, "--set", "solver.duration=0.1", "--set",
+                 "solver.divergence_bound=2.5", "--set", "solver.compile=false", "--out",
+                 str(out), "--quiet", "--no-figures"])
+    assert code == 3
+    err = capsys.readouterr().err
+    assert "diverged" in err and "agent 1" in err and "t = 0.010 s" in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "diverged" and summary["diverged"] is True
+    (msg,) = summary["divergence"]
+    # |x| is the largest entry; x_1 has moved from 3 towards 2.96 in 0.01 s.
+    assert re.fullmatch(r"agent 1: \|x\| = 2\.9\d exceeded the divergence bound 2\.5 at "
+                        r"t = 0\.010 s", msg), msg
+    with np.load(out / "trajectory.npz") as data:
+        np.testing.assert_allclose(data["times"], [0.0, 0.01], rtol=0, atol=1e-15)
+        np.testing.assert_array_equal(data["x"][-1], data["x"][0])  # frozen at the last good
+    ckpt = Checkpoint.load(out / CHECKPOINT)
+    assert ckpt.status == "diverged" and ckpt.record_index == 1
+    assert ckpt.divergence == {0: msg}
+    assert float(ckpt.diverged_at[0]) == pytest.approx(0.01, abs=1e-12)
+    # Nothing to resume: the command says so instead of integrating on.
+    assert main(["--resume", str(out), "--quiet"]) == 2
+    assert "diverged" in capsys.readouterr().err
