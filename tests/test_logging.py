@@ -1,0 +1,141 @@
+"""TensorBoard logging and the progress bar, read back the way TensorBoard reads them."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+from conftest import ROOT
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+from tensorboard.plugins.hparams import plugin_data_pb2
+from tensorboard.util import tensor_util
+
+from aci.config import load_config
+from aci.train import Progress, run
+from aci.trajectory import Trajectory
+
+SINGLE = str(ROOT / "configs" / "single_agent.yaml")
+FIVE = str(ROOT / "configs" / "five_agents.yaml")
+# 0.05 s in records of 0.01 s: records 0..5, chunks end at records 2, 4 and 5 (the last).
+SHORT = ["solver.duration=0.05", "solver.chunk=0.02", "solver.compile=false"]
+PER_AGENT = ("consensus/error_norm", "consensus/state_norm", "identifier/error_norm",
+             "critic/bellman_error", "critic/gain_trace", "critic/gain_min_eigenvalue",
+             "actor/weight_gap", "actor/policy", "cost/accumulated")
+
+
+def accumulator(run_dir):
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0, "tensors": 0, "images": 0})
+    acc.Reload()
+    return acc
+
+
+@pytest.fixture(scope="module")
+def single_run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tb") / "run"
+    run(load_config(SINGLE, SHORT), out, quiet=True, figures=True)
+    return out, accumulator(out)
+
+
+def test_every_tag_has_every_record(single_run):
+    _, acc = single_run
+    scalars = set(acc.Tags()["scalars"])
+    expected = {f"{group}/agent_1" for group in PER_AGENT}
+    expected |= {f"critic/weights/agent_1/w0{k}" for k in (1, 2, 3)}  # M_1 = 3
+    expected.add("time/simulated_s")
+    assert expected <= scalars, expected - scalars
+    for tag in expected:
+        assert [e.step for e in acc.Scalars(tag)] == list(range(6)), tag
+    # The step is the record index: t = step * record_every.
+    t = [e.value for e in acc.Scalars("time/simulated_s")]
+    np.testing.assert_allclose(t, 0.01 * np.arange(6), rtol=1e-7)  # float32 in the event file
+    # One speed point per chunk, at the chunk's last record.
+    assert [e.step for e in acc.Scalars("perf/sim_seconds_per_wall_second")] == [2, 4, 5]
+
+
+def test_logged_values_are_the_trajectory(single_run):
+    out, acc = single_run
+    traj = Trajectory.load(out / "trajectory.npz")
+    rows = {
+        "consensus/error_norm/agent_1": np.linalg.norm(traj.error[:, 0, 0], axis=-1),
+        "identifier/error_norm/agent_1": traj.identifier_error[:, 0, 0],
+        "critic/bellman_error/agent_1": traj.bellman_error[:, 0, 0],
+        "critic/weights/agent_1/w02": traj.critic_weights[:, 0, 0, 1],
+        "critic/gain_trace/agent_1": traj.critic_gain_trace[:, 0, 0],
+        "actor/weight_gap/agent_1": np.linalg.norm(
+            traj.actor_weights[:, 0, 0] - traj.critic_weights[:, 0, 0], axis=-1),
+        "actor/policy/agent_1": traj.policy[:, 0, 0, 0],
+        "cost/accumulated/agent_1": traj.cost[:, 0, 0],
+    }
+    for tag, expected in rows.items():
+        logged = np.array([e.value for e in acc.Scalars(tag)])
+        # The event file stores float32: a relative rounding of at most 6e-8.
+        np.testing.assert_allclose(logged, expected, rtol=2e-7, atol=0, err_msg=tag)
+    # The gain starts at 5000 I on 3 functions; its smallest eigenvalue is logged, not the
+    # padded zeros (there are none for one agent) nor the trace.
+    assert acc.Scalars("critic/gain_min_eigenvalue/agent_1")[0].value == 5000.0
+    assert acc.Scalars("critic/gain_trace/agent_1")[0].value == 15000.0
+
+
+def test_hyperparameters_metrics_and_figures(single_run):
+    _, acc = single_run
+    (text,) = acc.Tensors("hyperparameters/text_summary")
+    table = tensor_util.make_ndarray(text.tensor_proto).item().decode()
+    assert table.startswith("|parameter|value|\n|-|-|\n")
+    assert "|solver.step_size|0.0005|" in table and "|agents.1.critic.eta_c|2.0|" in table
+    content = acc.PluginTagToContent("hparams")
+    start = plugin_data_pb2.HParamsPluginData.FromString(content["_hparams_/session_start_info"])
+    assert start.session_start_info.hparams["agents.1.critic.eta_c"].number_value == 2.0
+    for tag in ("final/state_norm/agent_1", "final/cost/agent_1", "final/diverged"):
+        assert len(acc.Scalars(tag)) == 1, tag
+    assert acc.Scalars("final/diverged")[0].value == 0.0
+    assert set(acc.Tags()["images"]) == {"figures/topology", "figures/states",
+                                         "figures/controls", "figures/value_weights"}
+
+
+def test_log_every_and_five_agent_tags(tmp_path):
+    cfg = load_config(FIVE, ["solver.duration=0.04", "solver.chunk=0.02", "solver.compile=false",
+                             "log.every=2"])
+    run(cfg, tmp_path, quiet=True, figures=False)
+    acc = accumulator(tmp_path)
+    scalars = set(acc.Tags()["scalars"])
+    # Each agent logs one weight per basis function: M = 6, 3, 10, 10, 10.
+    for agent, n_basis in zip(range(1, 6), (6, 3, 10, 10, 10), strict=True):
+        weights = {t for t in scalars if t.startswith(f"critic/weights/agent_{agent}/")}
+        assert weights == {f"critic/weights/agent_{agent}/w{k:02d}"
+                           for k in range(1, n_basis + 1)}
+        for group in PER_AGENT:
+            assert [e.step for e in acc.Scalars(f"{group}/agent_{agent}")] == [0, 2, 4], group
+    # The padded block of agent 2's gain is not its smallest eigenvalue (100 I on 3 functions).
+    assert acc.Scalars("critic/gain_min_eigenvalue/agent_2")[0].value == 100.0
+
+
+def test_log_can_be_switched_off(tmp_path):
+    run(load_config(SINGLE, [*SHORT, "log.tensorboard=false"]), tmp_path, quiet=True,
+        figures=False)
+    assert not list(tmp_path.glob("events.out.tfevents.*"))
+
+
+class _Terminal(io.StringIO):
+    def isatty(self):
+        return True
+
+
+def test_progress_bar_shows_time_rate_and_eta():
+    stream = _Terminal()
+    bar = Progress(2.0, stream=stream)
+    bar.update(0.5, "max|x| = 1.0e+00")
+    bar.update(1.0)
+    bar.close()
+    text = stream.getvalue()
+    assert "t = 1.00/2.00 s" in text  # simulated time
+    assert "sim s/s" in text  # simulated seconds per wall second
+    assert "<" in text and "max|x| = 1.0e+00" in text  # elapsed<remaining (ETA), postfix
+
+
+def test_progress_bar_is_quiet_off_a_terminal_or_when_asked():
+    for stream, quiet in ((io.StringIO(), False), (_Terminal(), True)):
+        bar = Progress(2.0, quiet=quiet, stream=stream)
+        bar.update(1.0)
+        bar.close()
+        assert stream.getvalue() == "" and not bar.enabled

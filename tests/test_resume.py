@@ -1,0 +1,139 @@
+"""Checkpoints and --resume: an interrupted and resumed run equals the uninterrupted one.
+
+With fixed steps every interval depends only on its start state and its index, and the
+checkpoint holds the full state (the identifier's random initial weights included), so the
+resumed run must be bitwise equal, not merely within 1e-12: the comparisons are exact.
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+from conftest import ROOT
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+from aci.checkpoint import CHECKPOINT, Checkpoint, CheckpointError
+from aci.config import load_config
+from aci.train import main, run
+from aci.trajectory import Trajectory
+
+SINGLE = str(ROOT / "configs" / "single_agent.yaml")
+# 0.12 s of the single-agent benchmark at dt = 1e-3 (RK4 is stable there for eta_c = 2: the
+# critic's rate eta_c / nu = 400 /s, the RISE loop's |lambda| ~ 500 /s), chunks of 0.02 s and a
+# checkpoint after each chunk.
+SHORT = ["solver.duration=0.12", "solver.step_size=1e-3", "solver.chunk=0.02",
+         "solver.checkpoint_every=1", "solver.compile=false"]
+
+
+def assert_same_trajectory(a_dir, b_dir):
+    a, b = Trajectory.load(a_dir / "trajectory.npz"), Trajectory.load(b_dir / "trajectory.npz")
+    for name in a.__dataclass_fields__:
+        np.testing.assert_array_equal(np.asarray(getattr(a, name)), np.asarray(getattr(b, name)),
+                                      err_msg=name)
+
+
+def steps_of(run_dir, tag="critic/weights/agent_1/w01"):
+    acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
+    acc.Reload()
+    return [e.step for e in acc.Scalars(tag)]
+
+
+def stop_after(n_records):
+    """A stop request after ``n_records`` more records (the run checks it at every record)."""
+    calls = itertools.count(1)
+    return lambda: next(calls) >= n_records
+
+
+@pytest.mark.parametrize("method", ["rk4", "split_rk4"])
+def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, method):
+    cfg = load_config(SINGLE, [*SHORT, f"solver.method={method}"])
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    run(cfg, whole, quiet=True, figures=False)
+    summary = run(cfg, part, quiet=True, figures=False, stop=stop_after(5))
+    assert summary["status"] == "interrupted" and summary["interrupted"] is True
+    ckpt = Checkpoint.load(part / CHECKPOINT)
+    assert ckpt.status == "interrupted" and ckpt.record_index == 5  # between two chunks
+    summary = run(cfg, part, quiet=True, figures=False, resume=True)
+    assert summary["status"] == "complete"
+    assert Checkpoint.load(part / CHECKPOINT).status == "complete"
+    assert_same_trajectory(whole, part)
+    a = json.loads((whole / "summary.json").read_text())
+    b = json.loads((part / "summary.json").read_text())
+    assert a["agents"] == b["agents"] and a["n_steps"] == b["n_steps"] == 120
+    # Every record is logged once: the resumed log continues at record 6.
+    assert steps_of(part) == list(range(13))
+
+
+def test_resume_after_a_crash_purges_what_the_lost_records_logged(tmp_path):
+    # A killed run (SIGKILL) has logged records after its last checkpoint; the resumed run
+    # logs them again, and TensorBoard's purge_step must hide the first copies.
+    cfg = load_config(SINGLE, SHORT)
+    run(cfg, tmp_path, quiet=True, figures=False, stop=stop_after(5))
+    ckpt = Checkpoint.load(tmp_path / CHECKPOINT)
+    # Roll the checkpoint back to the chunk boundary at record 4, as if killed after record 5.
+    Checkpoint(times=ckpt.times[:5], states=ckpt.states[:5], config=ckpt.config,
+               status="running", wall_time_s=ckpt.wall_time_s).save(tmp_path / CHECKPOINT)
+    assert steps_of(tmp_path) == list(range(6))
+    run(cfg, tmp_path, quiet=True, figures=False, resume=True)
+    assert steps_of(tmp_path) == list(range(13))
+
+
+def test_resume_refuses_what_it_cannot_continue(tmp_path, capsys):
+    cfg = load_config(SINGLE, SHORT)
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        run(cfg, tmp_path / "empty", resume=True)
+    run(cfg, tmp_path / "done", quiet=True, figures=False)
+    with pytest.raises(CheckpointError, match="complete"):
+        run(cfg, tmp_path / "done", resume=True)
+    other = load_config(SINGLE, [*SHORT, "agents.1.critic.eta_c=3"])
+    with pytest.raises(CheckpointError, match="differs"):
+        run(other, tmp_path / "done", resume=True)
+    assert main(["--resume", str(tmp_path / "done"), "--set", "solver.duration=1"]) == 2
+    assert "do not apply" in capsys.readouterr().err
+    assert main(["--resume", str(tmp_path / "nowhere")]) == 2
+    assert "config.yaml" in capsys.readouterr().err
+
+
+def test_sigterm_checkpoints_and_the_checkpoint_resumes(tmp_path):
+    # A real process, stopped by SIGTERM right after its first periodic checkpoint. 0.6 s at
+    # dt = 2e-3 (RK4 stable: h * 500 /s = 1) is ~1200 right-hand sides, a few seconds here; the
+    # first checkpoint comes after 0.05 s, so the signal arrives with most of the run ahead.
+    overrides = ["solver.duration=0.6", "solver.step_size=2e-3", "solver.chunk=0.05",
+                 "solver.checkpoint_every=1", "solver.compile=false"]
+    out = tmp_path / "killed"
+    env = dict(os.environ, OMP_NUM_THREADS="1", MPLBACKEND="Agg")
+    args = [sys.executable, "-m", "aci.train", "--config", SINGLE, "--out", str(out), "--quiet"]
+    for o in overrides:
+        args += ["--set", o]
+    proc = subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not (out / CHECKPOINT).exists():
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "no checkpoint within 120 s"
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    assert "--resume" in err and "Traceback" not in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "interrupted" and summary["signal"] == "SIGTERM"
+    ckpt = Checkpoint.load(out / CHECKPOINT)
+    assert ckpt.status == "interrupted" and 5 <= ckpt.record_index < 60
+    assert main(["--resume", str(out), "--quiet", "--no-figures"]) == 0
+    whole = tmp_path / "whole"
+    run(load_config(SINGLE, overrides), whole, quiet=True, figures=False)
+    assert_same_trajectory(whole, out)
+    assert steps_of(out) == list(range(61))
