@@ -206,43 +206,45 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
             snapshot("running").save(out_dir / CHECKPOINT)
 
     request = StopRequest()
-    with request:
-        try:
-            result = run_simulation(
-                loop, states[-1], duration=s.duration, method=s.method, step_size=s.step_size,
-                record_every=s.record_every, chunk=s.chunk, compile=s.compile,
-                divergence_bound=s.divergence_bound, on_chunk=on_chunk, start_index=start,
-                times=times, states=states, diverged_at=diverged_at, divergence=divergence,
-                stop=lambda: request() or (stop is not None and bool(stop())))
-        finally:
-            progress.close()
-        status = ("diverged" if result.any_diverged else
-                  "interrupted" if result.interrupted else "complete")
-        # The records since the last chunk, so that the checkpoint and the log agree.
-        if logger is not None:
-            logger.log_records(times, states)
-        final = snapshot(status)
-        final.save(out_dir / CHECKPOINT)
-        traj = Trajectory.from_states(loop, result.times, result.states)
-        traj.save(out_dir / "trajectory.npz")
-        n_steps = round(float(result.times[-1]) / s.step_size)
-        summary = summarize(traj, wall_time_s=final.wall_time_s, n_steps=n_steps,
-                            step_size=s.step_size, method=s.method, name=cfg.name,
-                            status=status, diverged=result.any_diverged,
-                            divergence=[divergence[b] for b in sorted(divergence)],
-                            interrupted=status == "interrupted", signal=request.name)
-        write_json(out_dir / "summary.json", summary)
-        # An interrupted run leaves quickly (a scheduler's SIGTERM grace is short); its figures
-        # can be made from the saved trajectory with `python -m aci.plot`.
-        if status != "interrupted":
-            figs = None
-            if figures:
-                from .figures import make_figures, write_figures
-
-                figs = make_figures(traj, experiment.graph)
-                write_figures(figs, out_dir, close=logger is None)
+    try:
+        with request:
+            try:
+                result = run_simulation(
+                    loop, states[-1], duration=s.duration, method=s.method, step_size=s.step_size,
+                    record_every=s.record_every, chunk=s.chunk, compile=s.compile,
+                    divergence_bound=s.divergence_bound, on_chunk=on_chunk, start_index=start,
+                    times=times, states=states, diverged_at=diverged_at, divergence=divergence,
+                    stop=lambda: request() or (stop is not None and bool(stop())))
+            finally:
+                progress.close()
+            status = ("diverged" if result.any_diverged else
+                      "interrupted" if result.interrupted else "complete")
+            # The records since the last chunk, so that the checkpoint and the log agree.
             if logger is not None:
-                logger.log_final(cfg, summary, step=len(times) - 1, figures=figs)
+                logger.log_records(times, states)
+            final = snapshot(status)
+            final.save(out_dir / CHECKPOINT)
+            traj = Trajectory.from_states(loop, result.times, result.states)
+            traj.save(out_dir / "trajectory.npz")
+            n_steps = round(float(result.times[-1]) / s.step_size)
+            summary = summarize(traj, wall_time_s=final.wall_time_s, n_steps=n_steps,
+                                step_size=s.step_size, method=s.method, name=cfg.name,
+                                status=status, diverged=result.any_diverged,
+                                divergence=[divergence[b] for b in sorted(divergence)],
+                                interrupted=status == "interrupted", signal=request.name)
+            write_json(out_dir / "summary.json", summary)
+            # An interrupted run leaves quickly (a scheduler's SIGTERM grace is short); its figures
+            # can be made from the saved trajectory with `python -m aci.plot`.
+            if status != "interrupted":
+                figs = None
+                if figures:
+                    from .figures import make_figures, write_figures
+
+                    figs = make_figures(traj, experiment.graph)
+                    write_figures(figs, out_dir, close=logger is None)
+                if logger is not None:
+                    logger.log_final(cfg, summary, step=len(times) - 1, figures=figs)
+    finally:
         if logger is not None:
             logger.close()
     return summary
@@ -284,6 +286,10 @@ def main(argv=None) -> int:
     except CheckpointError as err:
         print(f"aci.train: cannot resume: {err}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"aci.train: stopped at once by a second signal; the last periodic checkpoint, if "
+              f"any, is in {out}", file=sys.stderr)
+        return 128 + signal.SIGINT
     if summary["status"] == "diverged":
         print(f"aci.train: the run diverged: {'; '.join(summary['divergence'])}. The trajectory up "
               f"to that point, the summary (marked diverged) and a checkpoint are in {out}",

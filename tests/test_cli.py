@@ -36,8 +36,9 @@ def run_dir(tmp_path_factory):
 
 
 def test_run_directory_files(run_dir):
-    for name in ("config.yaml", "trajectory.npz", "summary.json", *FIGURES):
+    for name in ("config.yaml", "trajectory.npz", "summary.json", "checkpoint.pt", *FIGURES):
         assert (run_dir / name).is_file(), name
+    assert list(run_dir.glob("events.out.tfevents.*"))  # the TensorBoard log
     for name in FIGURES:
         assert (run_dir / name).read_bytes()[:8] == PNG_MAGIC, name
     assert not list(run_dir.glob(".*.tmp"))  # atomic writes left nothing behind
@@ -52,6 +53,8 @@ def test_summary_keys(run_dir):
     summary = json.loads((run_dir / "summary.json").read_text())
     for key in ("agents", "wall_time_s", "n_steps", "step_size"):
         assert key in summary, key
+    assert summary["status"] == "complete" and summary["diverged"] is False
+    assert summary["interrupted"] is False and summary["signal"] is None
     assert summary["n_steps"] == 100  # 0.05 s at dt = 5e-4
     assert summary["step_size"] == 5e-4
     assert summary["wall_time_s"] > 0
@@ -108,3 +111,9 @@ def test_bad_config_in_process(capsys, tmp_path, args, fragment):
     assert len(err.strip().splitlines()) == 1, err
     assert fragment in err
     assert "Traceback" not in err
+
+
+def test_a_complete_run_has_nothing_to_resume(run_dir, capsys):
+    assert main(["--resume", str(run_dir), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "complete" in err and len(err.strip().splitlines()) == 1
