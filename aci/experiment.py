@@ -10,7 +10,7 @@ import torch
 from .actor import Actor
 from .basis import BASES, NetworkBasis
 from .closed_loop import ClosedLoop
-from .config import ExperimentConfig, matrix, weights_vector
+from .config import ConfigError, ExperimentConfig, matrix, weights_vector
 from .critic import Critic
 from .dynamics import LinearAgent, PaperAgent
 from .graph import Graph
@@ -40,6 +40,21 @@ def make_basis(cfg, n_blocks: int, n_states: int, dtype):
     return cls(n_blocks, n_states, dtype=dtype)  # pragma: no cover - future registry entries
 
 
+def _available_device(name: str) -> torch.device:
+    """The config's device, or a ConfigError where this machine has no such device.
+
+    Not part of :func:`aci.config.validate`: a config written on a GPU machine stays valid (and
+    plottable) on a CPU one.
+    """
+    device = torch.device(name)
+    try:
+        torch.empty(0, device=device)
+    except (RuntimeError, AssertionError) as err:
+        raise ConfigError(f"device: {name!r} is not available on this machine ({err}); use cpu "
+                          f"or --device cpu") from None
+    return device
+
+
 def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
           seeds: list[int] | None = None) -> Experiment:
     """Build the experiment of ``cfg``.
@@ -47,6 +62,7 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
     ``batch_x0`` (B, N, n) and ``seeds`` (B) make a batch of scenarios; by default one scenario
     with the configured ``x0`` and ``cfg.seed``.
     """
+    device = _available_device(cfg.device)
     dtype = getattr(torch, cfg.dtype)
     graph = Graph(cfg.graph.adjacency, cfg.graph.pinning)
     N = graph.n_agents
@@ -112,5 +128,4 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
         states.append(loop.initial_state(x0[b:b + 1], critic_weights=padded("critic"),
                                          actor_weights=padded("actor"), generator=gen))
     y0 = torch.cat(states)
-    device = torch.device(cfg.device)
     return Experiment(cfg, graph, loop.to(device), y0.to(device))
