@@ -141,7 +141,8 @@ class AgentConfig:
 class ProbeConfig:
     """Probing signal for persistence of excitation (:mod:`aci.probe`)."""
 
-    amplitude: float = 1.0
+    amplitude: Any = 1.0
+    """A scalar for every agent, or one amplitude per agent (in agent order)."""
     decay: float = 0.0
     """Exponential decay rate of the amplitude, 1/s."""
     off_after: float = 16.0
@@ -580,7 +581,9 @@ def validate(cfg: ExperimentConfig) -> None:
     _positive(ident.init_range, "identifier.init_range", allow_zero=True)
 
     p = cfg.probe
-    _positive(p.amplitude, "probe.amplitude", allow_zero=True)
+    amplitudes = probe_amplitudes(p.amplitude, graph.n_agents)
+    if (amplitudes < 0).any():
+        raise ConfigError(f"probe.amplitude: must be non-negative, got {p.amplitude!r}")
     _positive(p.decay, "probe.decay", allow_zero=True)
     _finite(p.shift, "probe.shift")
 
@@ -668,6 +671,20 @@ def basis_size(basis: BasisConfig, n_blocks: int, n: int, where: str) -> int:
             f"{at_zero.tolist()}; every feature must vanish at E_i = 0 so that V_i(0) = 0"
         )
     return at_zero.shape[0]
+
+
+def probe_amplitudes(value, n_agents: int) -> np.ndarray:
+    """``probe.amplitude`` as one amplitude per agent (a scalar applies to every agent)."""
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        a = np.full(n_agents, float(value))
+    else:
+        a = _array(value, "probe.amplitude", 1)
+        if a.shape != (n_agents,):
+            raise ConfigError(f"probe.amplitude: give one scalar or {n_agents} amplitudes (one per "
+                              f"agent), got {a.size}")
+    if not np.all(np.isfinite(a)):
+        raise ConfigError(f"probe.amplitude: must be finite, got {value!r}")
+    return a
 
 
 def weights_vector(value, size: int, where: str) -> np.ndarray:

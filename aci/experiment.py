@@ -10,7 +10,7 @@ import torch
 from .actor import Actor
 from .basis import BASES, NetworkBasis
 from .closed_loop import ClosedLoop
-from .config import ConfigError, ExperimentConfig, matrix, weights_vector
+from .config import ConfigError, ExperimentConfig, matrix, probe_amplitudes, weights_vector
 from .critic import Critic
 from .dynamics import LinearAgent, PaperAgent
 from .graph import Graph
@@ -105,7 +105,7 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
     input_weights = torch.stack([torch.as_tensor(matrix(a.R, m, "R"), dtype=dtype)
                                  for a in agents])
     pc = cfg.probe
-    probe = Probe(N, m, amplitude=pc.amplitude, decay=pc.decay, off_after=pc.off_after,
+    probe = Probe(N, m, amplitude=probe_amplitudes(pc.amplitude, N), decay=pc.decay, off_after=pc.off_after,
                   shift=pc.shift, dtype=dtype)
     loop = ClosedLoop(graph, dynamics, identifier, critic, actor, state_weights.to(dtype),
                       input_weights, probe)

@@ -5,7 +5,7 @@ of public re-implementations of the single-agent ACI (SPEC section 6) is
 
 ``n(t) = sin(t)^2 cos(t) + sin(2t)^2 cos(0.1t) + sin(-1.2t)^2 cos(0.5t) + sin(t)^5``.
 
-Here agent ``i`` receives ``amplitude * exp(-decay * t) * n(t + shift * i)`` on every input
+Here agent ``i`` receives ``amplitude_i * exp(-decay * t) * n(t + shift * i)`` on every input
 channel while ``t < off_after``, and zero afterwards.
 """
 
@@ -24,12 +24,15 @@ def sum_of_sines(t: torch.Tensor) -> torch.Tensor:
 class Probe(nn.Module):
     """``probe_i(t)`` (N, m) for all agents."""
 
-    def __init__(self, n_agents: int, n_inputs: int, *, amplitude: float = 1.0,
+    def __init__(self, n_agents: int, n_inputs: int, *, amplitude=1.0,
                  decay: float = 0.0, off_after: float = float("inf"), shift: float = 0.0,
                  dtype=torch.float64):
         super().__init__()
         self.n_inputs = n_inputs
-        self.amplitude, self.decay, self.off_after = amplitude, decay, off_after
+        self.decay, self.off_after = decay, off_after
+        amplitude = torch.as_tensor(amplitude, dtype=dtype)
+        self.register_buffer("amplitude", amplitude.expand(n_agents).clone()
+                             if amplitude.ndim == 0 else amplitude)
         self.register_buffer("shifts", shift * torch.arange(1, n_agents + 1, dtype=dtype))
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:

@@ -27,7 +27,9 @@ probe:
   # "Exponentially decreasing" (paper) without a formula. The SPEC section 6 signal, shifted by
   # i seconds for agent i so that neighbours are not excited in phase. Amplitude 0.3 and off at
   # 10 s: the setting SPEC section 8 saw approach consensus; amplitude 1 left agent 4 at 0.69.
-  amplitude: 0.3
+  # Agent 2 (the single-agent benchmark inside the network) gets the benchmark's amplitude 1:
+  # at 0.3 its critic ends 0.12 from W* by 10 s (gamma(0) = 5000 I) or 0.4 (20 I).
+  amplitude: [0.3, 1.0, 0.3, 0.3, 0.3]
   decay: 0.0
   off_after: 10.0
   shift: 1.0
@@ -36,7 +38,7 @@ solver:
   # RK4 at its accurate step 2.5e-5 (see README, "Stiffness").
   method: split_rk4
   step_size: 1.0e-3
-  duration: 30.0                # SPEC section 8 saw max |x_i| still falling at 14 s
+  duration: 30.0                # consensus to 1e-6 takes ~25 s (README); SPEC saw 14 s too short
   record_every: 0.01
   chunk: 1.0
   compile: true
@@ -47,42 +49,48 @@ agent_defaults:
   critic:
     eta_c: 20.0                 # (paper)
     nu: 0.005                   # (paper, agents 2-4)
-    forgetting: 0.0             # lambda: not given; 0 with no reset is the setting that converged
-    initial_gain: 100.0         # gamma(0): not given; 100 I (SPEC section 8); 5000 I diverged
-    reset_floor: 0.0            # no gain reset (SPEC section 8)
+    forgetting: 0.0             # lambda: not given; 0, the gain reset keeps gamma alive instead
+    initial_gain: 20.0          # gamma(0): not given; 20 I (experiments/gain_search.py)
+    reset_floor: 5.0            # gain reset at lambda_min < 5: without it agents 1, 3, 4 end in
+                                # an oscillation of amplitude ~1 (experiments/gain_search.py)
+    initial_weights: 1.0        # (paper) value-function weights initialised to one
   actor:
     eta_a: 0.1                  # (paper, agents 1, 3-5)
     bound: 100.0                # projection bound on ||Wa||: never reached in the converged run
+    initial_weights: 1.0        # (paper) policy weights initialised to one
 agents:
-  # Initial weights: the paper's "all ones" is not an admissible policy for the pair 1 <-> 3
-  # under the SPEC's conventions (linearised loop eigenvalue +3.1; SPEC section 8). Deviation
-  # from the paper: the own-error block starts at the single-agent W* = [0.5, 1, 0] and every
-  # other weight at 0 (linearised loop max real part -0.47). Block order: agents in increasing
-  # index, so agent 3's own block is the second one.
+  # Deviation for agents 1, 3, 4 (README "The paper's own gains"):
+  # - initial weights: the paper's "all ones" is not an admissible policy for the pair 1 <-> 3
+  #   under the SPEC's conventions (linearised loop eigenvalue +3.1; SPEC section 8, and
+  #   tests/test_network.py). Their own-error block starts at the single-agent W* = [0.5, 1, 0],
+  #   every other weight at 0 (linearised loop max real part -0.47). Block order: agents in
+  #   increasing index, so agent 3's and 4's own block is the second one.
+  # - eta_c = 2 instead of 20: with eta_c = 20 the pair 1 <-> 3 diverges or oscillates under
+  #   every gamma(0), reset floor and forgetting factor tried (experiments/gain_search.py).
   1:
     x0: [1.0, 1.0]
     Q_neighbours: {3: 0.5}      # (paper) Q_13 = 0.5 I
     basis: {kind: quadratic, cross_terms: false}   # (paper) no e_1-e_3 cross terms
-    critic: {nu: 0.0005, initial_weights: [0.5, 1, 0, 0, 0, 0]}   # (paper) nu_1
+    critic: {eta_c: 2.0, nu: 0.0005, initial_weights: [0.5, 1, 0, 0, 0, 0]}   # (paper) nu_1
     actor: {initial_weights: [0.5, 1, 0, 0, 0, 0]}
   2:
     x0: [3.0, -1.0]
     # Deviation: the paper's eta_c = 20, eta_a = 10 converge for this (single-agent) problem only
     # as an RK4 step-size artefact (SPEC section 8); eta_c = 2, eta_a = 5 converge at every step.
-    critic: {eta_c: 2.0, initial_weights: [0.5, 1, 0]}
-    actor: {eta_a: 5.0, initial_weights: [0.5, 1, 0]}
+    # gamma(0) = 5000 I with a reset floor of 50: the single-agent benchmark's (SPEC section 6).
+    critic: {eta_c: 2.0, initial_gain: 5000.0, reset_floor: 50.0}
+    actor: {eta_a: 5.0}
   3:
     x0: [-1.0, 2.0]
     Q_neighbours: {1: 0.5}      # (paper) Q_31 = 0.5 I
-    critic: {initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}
+    critic: {eta_c: 2.0, initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}
     actor: {initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}
   4:
     x0: [2.0, -2.0]
     Q_neighbours: {1: 0.1}      # (paper) Q_41 = 0.1 I
-    critic: {initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}
+    critic: {eta_c: 2.0, initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}
     actor: {initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}
   5:
     x0: [-2.0, -1.0]
     Q_neighbours: {2: 0.1}      # (paper) Q_52 = 0.1 I (the table's "Q_54" read as Q_55, SPEC 6)
-    critic: {eta_c: 10.0, nu: 0.0005, initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}
-    actor: {initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}
+    critic: {eta_c: 10.0, nu: 0.0005}   # (paper)
