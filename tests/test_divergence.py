@@ -33,7 +33,8 @@ def test_padded_gain_entries_are_not_indefinite(five):
     loop, y = five.loop, five.initial_state
     assert loop.critic.basis.n_basis_per_agent == [6, 3, 10, 10, 10]
     smallest = loop.critic.smallest_gain_eigenvalue(loop.layout.unpack(y)["critic_gain"])
-    torch.testing.assert_close(smallest, torch.full((1, 5), 100.0, dtype=torch.float64))
+    # gamma(0) = initial_gain * I on the real block: its smallest eigenvalue is initial_gain.
+    torch.testing.assert_close(smallest, loop.critic.initial_gain[None])
     assert not bool(diverged_rows(loop, y, bound=1e6).any())
 
 

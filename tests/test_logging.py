@@ -106,8 +106,10 @@ def test_log_every_and_five_agent_tags(tmp_path):
                            for k in range(1, n_basis + 1)}
         for group in PER_AGENT:
             assert [e.step for e in acc.Scalars(f"{group}/agent_{agent}")] == [0, 2, 4], group
-    # The padded block of agent 2's gain is not its smallest eigenvalue (100 I on 3 functions).
-    assert acc.Scalars("critic/gain_min_eigenvalue/agent_2")[0].value == 100.0
+    # The padded block of agent 2's gain is not its smallest eigenvalue: gamma(0) = g I on its 3
+    # functions, so the logged minimum at t = 0 is g itself.
+    assert acc.Scalars("critic/gain_min_eigenvalue/agent_2")[0].value == \
+        cfg.agents[1].critic.initial_gain
 
 
 def test_log_can_be_switched_off(tmp_path):
