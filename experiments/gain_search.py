@@ -5,7 +5,10 @@ that V variants integrate as one network of 5 V agents (one compile, one vectori
 side). A copy whose states leave ``|x| < 100`` is marked diverged and parked at the origin with
 zero weights each interval, so that it cannot poison the others (the copies are uncoupled).
 
-    python experiments/gain_search.py [--duration 20] [--out runs/gain_search]
+Every variant starts from SPEC_BASE (below), whatever the config file says per agent.
+
+    python experiments/gain_search.py --variants first --duration 20 \
+        --set probe.amplitude=0.3 --set probe.off_after=10
 """
 
 from __future__ import annotations
@@ -31,7 +34,22 @@ def _merge(a, b):
     return out
 
 
-ACTIVE = (1, 3, 4, 5)  # the agents whose published gains are kept in configs/five_agents.yaml
+ACTIVE = (1, 3, 4, 5)
+OWN_FIRST = [0.5, 1, 0, 0, 0, 0]
+OWN_SECOND = [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]
+# SPEC section 8's last five-agent setting, for every agent and in full, so that the variants
+# below do not depend on what configs/five_agents.yaml currently holds: the paper's gains (agent
+# 2 at eta_c = 2, eta_a = 5), gamma(0) = 100 I, no reset, lambda = 0, and the admissible initial
+# weights (own-error block at the single-agent W*, the rest 0). Run with
+# --set probe.amplitude=0.3 --set probe.off_after=10 (or 16) to reproduce the README's tables.
+SPEC_BASE = {
+    i: {"critic": {"eta_c": c, "nu": nu, "initial_gain": 100.0, "reset_floor": 0.0,
+                   "forgetting": 0.0, "initial_weights": w},
+        "actor": {"eta_a": a, "eta_a1": 0.0, "initial_weights": w}}
+    for i, (c, nu, a, w) in {1: (20.0, 5e-4, 0.1, OWN_FIRST), 2: (2.0, 5e-3, 5.0, [0.5, 1, 0]),
+                             3: (20.0, 5e-3, 0.1, OWN_SECOND), 4: (20.0, 5e-3, 0.1, OWN_SECOND),
+                             5: (10.0, 5e-4, 0.1, OWN_SECOND)}.items()
+}  # the agents whose published gains are kept in configs/five_agents.yaml
 
 VARIANTS = {
     "default": {},
@@ -89,6 +107,7 @@ def replicate(raw: dict, variants: dict) -> dict:
     for v, changes in enumerate(variants.values()):
         for i in range(1, n + 1):
             entry = _merge(defaults, raw["agents"][i])
+            entry = _merge(entry, SPEC_BASE.get(i, {}) if n == 5 else {})
             entry = _merge(entry, changes.get(i, {}))
             if "Q_neighbours" in entry:
                 entry["Q_neighbours"] = {int(j) + v * n: q for j, q in entry["Q_neighbours"].items()}

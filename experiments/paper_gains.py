@@ -7,9 +7,11 @@ integrator at dt = 1e-3 (which agrees with RK4 at its accurate step 2.5e-5; see 
 
 - ``paper``: every published gain, all-ones initial weights, gamma(0) = 5000 I with a reset floor
   of 50 and the probe at amplitude 1 until 16 s (SPEC section 8's first five-agent setting);
-- ``paper_admissible``: every published gain, with the admissible initial weights and the
-  remaining settings of ``configs/five_agents.yaml``;
-- ``default``: ``configs/five_agents.yaml`` itself (agent 2 at eta_c = 2, eta_a = 5);
+- ``paper_admissible``: every published gain, with the remaining settings of
+  ``configs/five_agents.yaml`` (admissible initial weights for agents 1, 3, 4, gamma(0), reset,
+  probe);
+- ``default``: ``configs/five_agents.yaml`` itself (agents 1-4 at eta_c = 2, agent 2 at
+  eta_a = 5);
 - ``default_all_ones``: the default with the paper's all-ones initial weights.
 
 and reports which agents converge (||x_i|| < 0.01 at the end, never diverged).
@@ -29,12 +31,15 @@ from _common import W_STAR, agent_outcomes, load, run_config, write  # noqa: E40
 
 CONFIG = "configs/five_agents.yaml"
 ALL_ONES = [f"agents.{i}.{p}.initial_weights=1.0" for i in range(1, 6) for p in ("critic", "actor")]
-PAPER_AGENT_2 = ["agents.2.critic.eta_c=20", "agents.2.actor.eta_a=10"]
+# The published table: eta_c = 20 (agent 5: 10), eta_a = 0.1 (agent 2: 10); nu as in the config.
+PAPER_GAINS = [f"agents.{i}.critic.eta_c={c}" for i, c in ((1, 20), (2, 20), (3, 20), (4, 20), (5, 10))] \
+    + [f"agents.{i}.actor.eta_a={a}" for i, a in ((1, 0.1), (2, 10), (3, 0.1), (4, 0.1), (5, 0.1))]
 VARIANTS = {
-    "paper": PAPER_AGENT_2 + ALL_ONES + [
-        "agent_defaults.critic.initial_gain=5000", "agent_defaults.critic.reset_floor=50",
+    "paper": PAPER_GAINS + ALL_ONES + [
+        f"agents.{i}.critic.{k}={v}" for i in range(1, 6)
+        for k, v in (("initial_gain", 5000), ("reset_floor", 50))] + [
         "probe.amplitude=1.0", "probe.off_after=16.0"],
-    "paper_admissible": PAPER_AGENT_2,
+    "paper_admissible": PAPER_GAINS,
     "default": [],
     "default_all_ones": ALL_ONES,
 }
