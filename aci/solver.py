@@ -95,19 +95,31 @@ class SimulationResult:
         return bool(torch.isfinite(self.diverged_at).any())
 
 
+# gamma_i's smallest eigenvalue may round to slightly below 0 once the least-squares flow has
+# collapsed a direction (seen: -9.9e-14 with gamma(0) = 5000 I); eigenvalues are accurate to
+# about eps * ||gamma||, so only values below -1e-9 * gamma(0) count as lost definiteness.
+GAIN_TOLERANCE = 1e-9
+
+
+def _indefinite(loop, gain: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """(B, N) bool of gains that lost positive definiteness, and the smallest eigenvalues."""
+    smallest = loop.critic.smallest_gain_eigenvalue(gain)
+    return smallest < -GAIN_TOLERANCE * loop.critic.initial_gain, smallest
+
+
 def diverged_rows(loop, y: torch.Tensor, bound: float) -> torch.Tensor:
     """(B,) bool: scenarios whose state ``y`` (B, D) has diverged.
 
     A scenario has diverged when any state is non-finite, when some ``|x_i|`` exceeds ``bound``,
     or when some critic gain ``gamma_i`` is no longer positive definite (smallest eigenvalue of
-    its real block ``<= 0``). The exact least-squares flow keeps ``gamma_i`` positive definite
+    its real block below ``-GAIN_TOLERANCE * gamma(0)``). The exact least-squares flow keeps ``gamma_i`` positive definite
     (:mod:`aci.split`), so losing it is an integration failure, and it makes the critic climb
     the Bellman error instead of descending it.
     """
     parts = loop.layout.unpack(y)
     finite = torch.isfinite(y).all(dim=1)
     big = parts["x"].abs().amax(dim=(1, 2)) > bound
-    indefinite = (loop.critic.smallest_gain_eigenvalue(parts["critic_gain"]) <= 0).any(dim=1)
+    indefinite = _indefinite(loop, parts["critic_gain"])[0].any(dim=1)
     return ~finite | big | indefinite
 
 
@@ -119,9 +131,10 @@ def divergence_message(loop, y_bad: torch.Tensor, t: float, bound: float) -> str
         if bad.any():
             agent = int(bad.reshape(value.shape[1], -1).any(dim=1).nonzero()[0, 0]) + 1
             return f"agent {agent}: {name} became non-finite at t = {t:.3f} s"
-    smallest = loop.critic.smallest_gain_eigenvalue(parts["critic_gain"])[0]
-    if bool((smallest <= 0).any()):
-        agent = int((smallest <= 0).nonzero()[0, 0])
+    indefinite, smallest = _indefinite(loop, parts["critic_gain"])
+    indefinite, smallest = indefinite[0], smallest[0]
+    if bool(indefinite.any()):
+        agent = int(indefinite.nonzero()[0, 0])
         return (f"agent {agent + 1}: the critic gain gamma lost positive definiteness (smallest "
                 f"eigenvalue {float(smallest[agent]):.3g}) at t = {t:.3f} s")
     x = parts["x"][0]

@@ -106,3 +106,15 @@ def test_divergence_saves_trajectory_summary_and_checkpoint(tmp_path, capsys):
     # Nothing to resume: the command says so instead of integrating on.
     assert main(["--resume", str(out), "--quiet"]) == 2
     assert "diverged" in capsys.readouterr().err
+
+
+def test_rounding_below_zero_is_not_divergence(five):
+    """A collapsed gain direction can round to -1e-13 (seen in the paper-gains run): not a failure,
+    while -1e-6 of gamma(0) is (both checked against the same tolerance)."""
+    loop, y = five.loop, five.initial_state.clone()
+    parts = loop.layout.unpack(y)
+    for value, expected in ((-9.9e-14, False), (-1e-6 * 20.0, True)):
+        gain = parts["critic_gain"].clone()
+        gain[0, 2, 4, 4] = value  # agent 3 (gamma(0) = 20 I), inside its real block
+        y_bad = loop.layout.pack(dict(parts, critic_gain=gain))
+        assert bool(diverged_rows(loop, y_bad, bound=1e6).any()) is expected
