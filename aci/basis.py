@@ -7,7 +7,9 @@ forward-mode autograd (:mod:`aci.autodiff`), never from hand-written derivatives
 
 :class:`NetworkBasis` evaluates the bases of all agents: agents whose basis modules compute the
 same function (same class, neighbourhood size and tensors) are evaluated in one batched call; the
-outputs are zero-padded to ``M = max_i M_i`` features and ``K`` neighbourhood slots.
+outputs are zero-padded to ``M = max_i M_i`` features and ``K`` neighbourhood slots. A basis
+class may also stack agents whose bases differ (``QuadraticBasis.batched``): the whole network of
+quadratic bases, of any neighbourhood sizes and with or without cross terms, is then one call.
 """
 
 from __future__ import annotations
@@ -34,7 +36,9 @@ class QuadraticBasis(nn.Module):
     For ``n = 2`` this is ``[a1^2, a2^2, a1 a2, b1^2, b2^2, b1 b2, a1 b1, a2 b2, a1 b2, a2 b1]``,
     the table of the paper's Sec. VI.
 
-    Buffer ``coefficients`` (M, D, D), symmetric, with ``D = n_blocks * n``.
+    Buffer ``coefficients`` (M, D, D), symmetric, with ``D = n_blocks * n``, defines the basis;
+    the evaluation uses the equivalent index buffers ``first``/``second`` (M,),
+    ``sigma_m = E[first_m] E[second_m]``: M products instead of a dense M x D x D contraction.
     """
 
     def __init__(self, n_blocks: int, n_states: int, *, cross_terms: bool = True,
@@ -43,11 +47,16 @@ class QuadraticBasis(nn.Module):
         self.n_blocks, self.n_states, self.cross_terms = n_blocks, n_states, cross_terms
         pairs = self.monomials(n_blocks, n_states, cross_terms)
         d = n_blocks * n_states
+        first = torch.tensor([p for p, _ in pairs], dtype=torch.long)
+        second = torch.tensor([q for _, q in pairs], dtype=torch.long)
         c = torch.zeros(len(pairs), d, d, dtype=dtype)
-        for m, (p, q) in enumerate(pairs):
-            c[m, p, q] += 0.5
-            c[m, q, p] += 0.5
+        rows = torch.arange(len(pairs))
+        half = torch.full((len(pairs),), 0.5, dtype=dtype)
+        c.index_put_((rows, first, second), half, accumulate=True)
+        c.index_put_((rows, second, first), half, accumulate=True)
         self.register_buffer("coefficients", c)
+        self.register_buffer("first", first)
+        self.register_buffer("second", second)
 
     @staticmethod
     def monomials(n_blocks: int, n_states: int, cross_terms: bool) -> list[tuple[int, int]]:
@@ -68,7 +77,54 @@ class QuadraticBasis(nn.Module):
         return self.coefficients.shape[0]
 
     def forward(self, E: torch.Tensor) -> torch.Tensor:
-        return torch.einsum("...d,mde,...e->...m", E, self.coefficients, E)
+        # = einsum("...d,mde,...e->...m", E, coefficients, E), exactly: C_m has 1/2 at (p, q)
+        # and (q, p), and 1/2 fl(E_p E_q) + 1/2 fl(E_q E_p) = fl(E_p E_q).
+        return E[..., self.first] * E[..., self.second]
+
+    @classmethod
+    def batched(cls, bases, neighbourhood_sizes, n_states: int) -> StackedQuadraticBasis:
+        """One module evaluating several agents' quadratic bases in one call (any sizes)."""
+        return StackedQuadraticBasis(bases, neighbourhood_sizes, n_states)
+
+
+class StackedQuadraticBasis(nn.Module):
+    """Quadratic bases of several agents, evaluated together on padded neighbourhood errors.
+
+    Agent ``g`` of the stack (with ``K_g`` blocks) maps the padded ``E`` (..., G, K * n) to
+    ``sigma_g`` padded to ``M = max_g M_g`` features: ``sigma_{g,m} = E_ext[first_{g,m}]
+    E_ext[second_{g,m}]`` with ``E_ext`` = ``E`` and one appended zero, at which the padded
+    monomials point. The first ``K_g * n`` entries of agent ``g``'s row are its own ``E_g``,
+    so a basis is the same function here as alone, and so is its jacobian.
+
+    Buffers ``first``, ``second`` (G, M).
+    """
+
+    def __init__(self, bases, neighbourhood_sizes, n_states: int):
+        super().__init__()
+        sizes = [int(k) for k in neighbourhood_sizes]
+        self.width = max(sizes) * n_states  # K * n, the zero entry sits at this index
+        M = max(b.n_basis for b in bases)
+        first = torch.full((len(bases), M), self.width, dtype=torch.long)
+        second = first.clone()
+        for g, (b, k) in enumerate(zip(bases, sizes, strict=True)):
+            if b.n_blocks != k or b.n_states != n_states:
+                raise ValueError(f"basis {g}: {b.n_blocks} blocks of {b.n_states} states, but the "
+                                 f"neighbourhood has {k} blocks of {n_states}")
+            first[g, : b.n_basis] = b.first
+            second[g, : b.n_basis] = b.second
+        self.register_buffer("first", first)
+        self.register_buffer("second", second)
+
+    @property
+    def n_basis(self) -> int:
+        return self.first.shape[1]
+
+    def forward(self, E: torch.Tensor) -> torch.Tensor:
+        """``E`` (..., G, K * n) -> (..., G, M)."""
+        E_ext = torch.cat([E, torch.zeros_like(E[..., :1])], dim=-1)
+        index = self.first.expand(*E.shape[:-1], -1)
+        other = self.second.expand(*E.shape[:-1], -1)
+        return torch.gather(E_ext, -1, index) * torch.gather(E_ext, -1, other)
 
 
 class NetworkBasis(nn.Module):
@@ -117,16 +173,45 @@ class NetworkBasis(nn.Module):
         return type(basis), repr(basis), tensors, self.neighbourhood_sizes[i]
 
     def _build_groups(self):
+        """``groups``: agents computing the same function; ``units``: what one call evaluates.
+
+        A basis class with a ``batched(bases, neighbourhood_sizes, n_states)`` classmethod
+        evaluates all its agents in one call, whatever their sizes (one unit per class); other
+        classes get one unit per group of identical bases.
+        """
         groups: dict = {}
         for i in range(len(self.bases)):
             groups.setdefault(self._signature(i), []).append(i)
         self.groups = list(groups.values())
-        order = [i for g in self.groups for i in g]
+        by_class: dict = {}
+        for members in self.groups:
+            by_class.setdefault(type(self.bases[members[0]]), []).append(members)
+        units = []  # (module, members, K_u, M_u)
+        for cls, class_groups in by_class.items():
+            if hasattr(cls, "batched") and len(class_groups) > 1:
+                members = sorted(i for g in class_groups for i in g)
+                sizes = [self.neighbourhood_sizes[i] for i in members]
+                module = cls.batched([self.bases[i] for i in members], sizes, self.n_states)
+                units.append((module, members, max(sizes),
+                              max(self.n_basis_per_agent[i] for i in members)))
+            else:
+                for members in class_groups:
+                    units.append((self.bases[members[0]], members,
+                                  self.neighbourhood_sizes[members[0]],
+                                  self.n_basis_per_agent[members[0]]))
+        self.unit_modules = nn.ModuleList([u[0] for u in units])
+        self.unit_members = [u[1] for u in units]
+        self.unit_slots = [u[2] for u in units]
+        self.unit_features = [u[3] for u in units]
+        order = [i for members in self.unit_members for i in members]
         inverse = torch.empty(len(order), dtype=torch.long)
         inverse[torch.tensor(order)] = torch.arange(len(order))
         self.register_buffer("inverse_order", inverse)
-        for g, members in enumerate(self.groups):
-            self.register_buffer(f"group_{g}_index", torch.tensor(members))
+        for u, members in enumerate(self.unit_members):
+            self.register_buffer(f"unit_{u}_index", torch.tensor(members))
+        # One unit over all agents in order, reading every slot: no gather, pad or reorder.
+        self.single_unit = (len(units) == 1 and order == list(range(len(self.bases)))
+                            and self.unit_slots[0] == self.max_neighbourhood)
 
     def forward(self, E: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Features and jacobians for every agent.
@@ -146,23 +231,23 @@ class NetworkBasis(nn.Module):
         """
         n, M, K = self.n_states, self.n_basis, self.max_neighbourhood
         B = E.shape[0]
-        if len(self.groups) == 1:
-            k_g, m_g = self.neighbourhood_sizes[0], self.n_basis_per_agent[0]
-            sig, jac = value_and_jacobian(self.bases[0], E[:, :, :k_g, :].flatten(-2))
-            return sig, jac.reshape(B, -1, m_g, k_g, n)
+        if self.single_unit:
+            sig, jac = value_and_jacobian(self.unit_modules[0], E.flatten(-2))
+            return sig, jac.reshape(B, -1, M, K, n)
         sigmas, jacobians = [], []
-        for g, members in enumerate(self.groups):
-            k_g = self.neighbourhood_sizes[members[0]]
-            m_g = self.n_basis_per_agent[members[0]]
-            index = getattr(self, f"group_{g}_index")
-            E_g = E[:, index, :k_g, :].reshape(B, len(members), k_g * n)
-            sig, jac = value_and_jacobian(self.bases[members[0]], E_g)
-            jac = jac.reshape(B, len(members), m_g, k_g, n)
-            sigmas.append(nn.functional.pad(sig, (0, M - m_g)))
-            jacobians.append(nn.functional.pad(jac, (0, 0, 0, K - k_g, 0, M - m_g)))
-        sigma = torch.cat(sigmas, dim=1)[:, self.inverse_order]
-        jacobian = torch.cat(jacobians, dim=1)[:, self.inverse_order]
-        return sigma, jacobian
+        for u, members in enumerate(self.unit_members):
+            k_u, m_u = self.unit_slots[u], self.unit_features[u]
+            index = getattr(self, f"unit_{u}_index")
+            E_u = E[:, index, :k_u, :].reshape(B, len(members), k_u * n)
+            sig, jac = value_and_jacobian(self.unit_modules[u], E_u)
+            jac = jac.reshape(B, len(members), m_u, k_u, n)
+            sigmas.append(nn.functional.pad(sig, (0, M - m_u)))
+            jacobians.append(nn.functional.pad(jac, (0, 0, 0, K - k_u, 0, M - m_u)))
+        if len(sigmas) == 1:
+            sigma, jacobian = sigmas[0], jacobians[0]
+        else:
+            sigma, jacobian = torch.cat(sigmas, dim=1), torch.cat(jacobians, dim=1)
+        return sigma[:, self.inverse_order], jacobian[:, self.inverse_order]
 
 
 BASES = {"quadratic": QuadraticBasis}

@@ -80,6 +80,14 @@ class ClosedLoop(nn.Module):
         shapes = {"x": (n,), **identifier.state_shapes, "critic_weights": (M,),
                   "critic_gain": (M, M), "actor_weights": (M,), "cost": ()}
         self.layout = StateLayout(N, shapes)
+        # The split integrator keeps the critic (the stiff part, adjacent in the layout) apart
+        # from the rest: its Runge-Kutta stages then never copy or combine the critic's gain.
+        critic_names = ("critic_weights", "critic_gain")
+        self.nonstiff_layout = StateLayout(
+            N, {k: v for k, v in shapes.items() if k not in critic_names})
+        self.critic_layout = StateLayout(N, {k: shapes[k] for k in critic_names})
+        self._critic_columns = (self.layout.slices["critic_weights"].start,
+                                self.layout.slices["critic_gain"].stop)
         self.n_agents, self.n_states, self.n_inputs, self.n_basis = N, n, dynamics.n_inputs, M
 
     # ------------------------------------------------------------------ initial state
@@ -127,16 +135,29 @@ class ClosedLoop(nn.Module):
             w_dot, gain_dot = self.critic.derivatives(parts["critic_weights"],
                                                       parts["critic_gain"], omega, delta)
         else:
-            w_dot = torch.zeros_like(parts["critic_weights"])
-            gain_dot = torch.zeros_like(parts["critic_gain"])
+            w_dot = gain_dot = None
         actor_dot = self.actor.derivative(
             parts["actor_weights"], parts["critic_weights"], L_sigma=L_sigma, g=g,
             R_inv=self.input_weights_inv, omega=omega, delta=delta)
         return omega, r, delta, w_dot, gain_dot, actor_dot
 
     def evaluate(self, t: torch.Tensor, y: torch.Tensor, *, with_critic: bool = True) -> Evaluation:
-        """All intermediate quantities at ``(t, y)``; see the module docstring for the steps."""
-        p = self.layout.unpack(y)
+        """All intermediate quantities at ``(t, y)``; see the module docstring for the steps.
+
+        With ``with_critic=False`` the critic's rates are not computed and reported as zero.
+        """
+        ev = self.evaluate_parts(t, self.layout.unpack(y), with_critic=with_critic)
+        if not with_critic:
+            p = ev.parts
+            ev.derivatives["critic_weights"] = torch.zeros_like(p["critic_weights"])
+            ev.derivatives["critic_gain"] = torch.zeros_like(p["critic_gain"])
+        return ev
+
+    def evaluate_parts(self, t: torch.Tensor, p: dict, *, with_critic: bool = True) -> Evaluation:
+        """:meth:`evaluate` from the state's components (``StateLayout.unpack``).
+
+        With ``with_critic=False`` the derivatives hold no critic components.
+        """
         x = p["x"]
         e = self.ops.upsilon(x)
         E, sigma, jac, L_sigma, g, u = self.policy_terms(e, x, p["actor_weights"])
@@ -145,8 +166,9 @@ class ClosedLoop(nn.Module):
         omega, r, delta, w_dot, gain_dot, actor_dot = self.learning_rates(
             E, jac, L_sigma, g, u, F_hat, p, with_critic=with_critic)
         d = {"x": self.dynamics.drift(x) + (g @ u_applied[..., None])[..., 0], **ident_dot,
-             "critic_weights": w_dot, "critic_gain": gain_dot, "actor_weights": actor_dot,
-             "cost": r}
+             "actor_weights": actor_dot, "cost": r}
+        if with_critic:
+            d["critic_weights"], d["critic_gain"] = w_dot, gain_dot
         return Evaluation(p, e, sigma, u, u_applied, F_hat, omega, r, delta, d, L_sigma, g)
 
     def forward(self, t: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -163,25 +185,49 @@ class ClosedLoop(nn.Module):
             delta=delta)
 
     # ------------------------------------------------------------------ split integration
-    # The SplitProblem protocol of aci.split: the critic (Wc, gamma) is the stiff part.
-    def nonstiff(self, t, y):
-        """The rate of everything but the critic, and the evaluation (it holds omega and r)."""
-        ev = self.evaluate(t, y, with_critic=False)
-        return self.layout.pack(ev.derivatives), ev
+    # The SplitProblem protocol of aci.split: the critic (Wc, gamma) is the stiff part. The split
+    # state is the pair (rest (B, D - D_c), critic (B, D_c)), laid out by ``nonstiff_layout`` and
+    # ``critic_layout``; the rates of the non-stiff part cover the rest only.
+    def split_state(self, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The flat state (B, D) as the pair (rest, critic)."""
+        c0, c1 = self._critic_columns
+        return torch.cat([y[:, :c0], y[:, c1:]], dim=1), y[:, c0:c1].clone()
 
-    def stiff(self, y, evaluation: Evaluation, h: float):
+    def merge_state(self, state) -> torch.Tensor:
+        """The pair (rest, critic) as the flat state (B, D)."""
+        rest, critic = state
+        c0 = self._critic_columns[0]
+        return torch.cat([rest[:, :c0], critic, rest[:, c0:]], dim=1)
+
+    def _split_parts(self, state) -> dict:
+        rest, critic = state
+        return {**self.nonstiff_layout.unpack(rest), **self.critic_layout.unpack(critic)}
+
+    def nonstiff(self, t, state):
+        """The rate of everything but the critic, and the evaluation (it holds omega and r)."""
+        ev = self.evaluate_parts(t, self._split_parts(state), with_critic=False)
+        return self.nonstiff_layout.pack(ev.derivatives), ev
+
+    def advance(self, state, rate, h):
+        """The rest moved by ``h * rate``; the critic as it is."""
+        rest, critic = state
+        return rest + h * rate, critic
+
+    def stiff(self, state, evaluation: Evaluation, h: float):
         """The exact critic flow over ``h`` with ``omega`` and ``r`` of ``evaluation`` held."""
-        parts = self.layout.unpack(y)
+        rest, critic = state
+        parts = self.critic_layout.unpack(critic)
         w, gain = self.critic.exact_flow(parts["critic_weights"], parts["critic_gain"],
                                          evaluation.regressor, evaluation.instantaneous_cost, h)
-        return self.layout.pack(dict(parts, critic_weights=w, critic_gain=gain))
+        return rest, self.critic_layout.pack({"critic_weights": w, "critic_gain": gain})
 
-    def refresh(self, rate, evaluation: Evaluation, y):
-        """``rate`` with the actor's part recomputed for the critic weights now in ``y``."""
-        sl = self.layout.slices["actor_weights"]
-        actor = self.actor_rate(evaluation, self.layout.unpack(y)["critic_weights"])
-        return torch.cat([rate[:, : sl.start], actor.reshape(y.shape[0], -1), rate[:, sl.stop:]],
-                         dim=1)
+    def refresh(self, rate, evaluation: Evaluation, state):
+        """``rate`` with the actor's part recomputed for the critic weights now in ``state``."""
+        sl = self.nonstiff_layout.slices["actor_weights"]
+        weights = self.critic_layout.unpack(state[1])["critic_weights"]
+        actor = self.actor_rate(evaluation, weights)
+        return torch.cat([rate[:, : sl.start], actor.reshape(rate.shape[0], -1),
+                          rate[:, sl.stop:]], dim=1)
 
     # ------------------------------------------------------------------ discrete events
     def reset_gains(self, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -131,11 +131,12 @@ class Graph:
         hood_index = np.full((n, k), n, dtype=np.int64)
         coeff = np.zeros((n, k))
         self_slot = np.zeros(n, dtype=np.int64)
+        degree = self.in_degree
         for i, h in enumerate(hoods):
             hood_index[i, : len(h)] = h
             for slot, j in enumerate(h):
                 if j == i:
-                    coeff[i, slot] = self.pinning[i] + self.in_degree[i]
+                    coeff[i, slot] = self.pinning[i] + degree[i]
                     self_slot[i] = slot
                 else:
                     coeff[i, slot] = -self.adjacency[j, i]

@@ -14,8 +14,12 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .autodiff import value_and_jacobian
+from .autodiff import value_and_diagonal_jacobian, value_and_jacobian
 from .dynamics import ControlAffine
+
+ELEMENTWISE_ACTIVATIONS = (nn.Sigmoid, nn.Tanh, nn.ReLU, nn.LeakyReLU, nn.ELU, nn.SiLU, nn.GELU,
+                           nn.Softplus, nn.Identity)
+"""Activations applied entry by entry: their jacobian is diagonal (one forward-mode pass)."""
 
 
 def _per_agent(value, n_agents, dtype):
@@ -55,23 +59,30 @@ class DynamicNeuralIdentifier(nn.Module):
     (B, N, n), constant, kept in the state so that a batch of scenarios and a resumed run carry it.
 
     Gains are scalars or per-agent tensors (N,). ``weight_bound`` bounds the Frobenius norm of each
-    weight matrix by projection (``inf``: inactive).
+    weight matrix by projection (``inf``: inactive, and not evaluated). ``s'`` comes from one
+    forward-mode pass when the activation is elementwise (``elementwise``; by default, when it is
+    one of :data:`ELEMENTWISE_ACTIVATIONS`), else from one pass per hidden unit.
     """
 
     def __init__(self, dynamics: ControlAffine, n_agents: int, *, n_hidden: int = 5,
                  k_f=600.0, alpha_f=300.0, gamma_f=5.0, beta_1f=0.2, gamma_wf=0.1,
                  gamma_vf=0.1, weight_bound=float("inf"), init_range: float = 1.0,
-                 activation: nn.Module | None = None, dtype=torch.float64):
+                 activation: nn.Module | None = None, elementwise: bool | None = None,
+                 dtype=torch.float64):
         super().__init__()
         self.dynamics = dynamics
         self.n_agents, self.n_hidden = n_agents, n_hidden
         self.n_states = dynamics.n_states
         self.init_range = init_range
         self.activation = nn.Sigmoid() if activation is None else activation
+        if elementwise is None:
+            elementwise = isinstance(self.activation, ELEMENTWISE_ACTIVATIONS)
+        self.elementwise = elementwise
         for name, value in dict(k_f=k_f, alpha_f=alpha_f, gamma_f=gamma_f, beta_1f=beta_1f,
                                 gamma_wf=gamma_wf, gamma_vf=gamma_vf,
                                 weight_bound=weight_bound).items():
             self.register_buffer(name, _per_agent(value, n_agents, dtype))
+        self.has_bound = bool(torch.isfinite(self.weight_bound).any())
         n, m = self.n_states, n_hidden
         self.state_shapes = {"xhat": (n,), "identifier_W": (m + 1, n),
                              "identifier_V": (n, m), "rise_v": (n,), "xtilde0": (n,)}
@@ -92,7 +103,10 @@ class DynamicNeuralIdentifier(nn.Module):
 
     def _features(self, z):
         """``s(z)`` (..., M_f + 1) and ``s'(z)`` (..., M_f + 1, M_f); ``s'`` from autograd."""
-        a, jac = value_and_jacobian(self.activation, z)
+        if self.elementwise:
+            a, jac = value_and_diagonal_jacobian(self.activation, z)
+        else:
+            a, jac = value_and_jacobian(self.activation, z)
         s = torch.cat([a, torch.ones_like(a[..., :1])], dim=-1)
         ds = torch.cat([jac, torch.zeros_like(jac[..., :1, :])], dim=-2)
         return s, ds
@@ -130,8 +144,8 @@ class DynamicNeuralIdentifier(nn.Module):
         # Vf' = Gamma_vf xhat' xtilde' Wf' s'   (n, M_f)
         b = (xtilde[..., None, :] @ W.transpose(-1, -2)) @ ds  # (B, N, 1, M_f)
         V_dot = self.gamma_vf[:, None, None] * (xhat_dot[..., :, None] @ b)
-        bound = self.weight_bound
-        W_dot = self._project(W, W_dot, bound)
-        V_dot = self._project(V, V_dot, bound)
+        if self.has_bound:
+            W_dot = self._project(W, W_dot, self.weight_bound)
+            V_dot = self._project(V, V_dot, self.weight_bound)
         return F_hat, {"xhat": xhat_dot, "identifier_W": W_dot, "identifier_V": V_dot,
                        "rise_v": v_dot, "xtilde0": torch.zeros_like(xtilde)}

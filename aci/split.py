@@ -93,7 +93,12 @@ class SplitProblem:
       closed loop: ``omega`` and ``r``), which must not depend on the stiff components;
     - ``stiff(y, aux, h) -> y``: the flow of ``A`` over ``h`` with ``aux`` held;
     - ``refresh(rate, aux, y) -> rate``: ``B`` at ``y`` from a rate computed before the stiff
-      components changed to their values in ``y`` (identity when ``B`` ignores them).
+      components changed to their values in ``y`` (identity when ``B`` ignores them);
+    - ``advance(y, rate, h) -> y``: ``y`` moved by ``h * rate`` along ``B`` (default
+      ``y + h * rate``). A problem whose ``B`` leaves the stiff components alone may keep them
+      apart: ``rate`` then covers only the rest, and the Runge-Kutta stages never touch them;
+    - ``split_state(y)`` / ``merge_state(state)``: from the caller's ``y`` to the state the
+      other methods take and back (default: ``y`` itself).
     """
 
     def nonstiff(self, t, y):  # pragma: no cover - protocol
@@ -104,6 +109,23 @@ class SplitProblem:
 
     def refresh(self, rate, aux, y):
         return rate
+
+    def advance(self, y, rate, h):
+        return y + h * rate
+
+    def split_state(self, y):
+        return y
+
+    def merge_state(self, state):
+        return state
+
+
+def _method(problem, name):
+    """``problem.name``, or :class:`SplitProblem`'s default for a problem that lacks it."""
+    bound = getattr(problem, name, None)
+    if bound is not None:
+        return bound
+    return getattr(SplitProblem, name).__get__(problem)
 
 
 class SplitRK4:
@@ -118,24 +140,29 @@ class SplitRK4:
 
     def __init__(self, problem, *, compile: bool = False):
         self.problem = problem
+        self._advance = _method(problem, "advance")
+        self._refresh = _method(problem, "refresh")
+        self._split_state = _method(problem, "split_state")
+        self._merge_state = _method(problem, "merge_state")
         self._step = torch.compile(self.step, dynamic=False) if compile else self.step
 
     def step(self, t, y, h: float):
-        """One step of size ``h`` from ``y`` at time ``t``."""
-        p = self.problem
+        """One step of size ``h`` from ``y`` (in the problem's split state) at time ``t``."""
+        p, advance = self.problem, self._advance
         k1, aux = p.nonstiff(t, y)
         y = p.stiff(y, aux, 0.5 * h)
-        k1 = p.refresh(k1, aux, y)
-        k2, _ = p.nonstiff(t + 0.5 * h, y + 0.5 * h * k1)
-        k3, _ = p.nonstiff(t + 0.5 * h, y + 0.5 * h * k2)
-        k4, _ = p.nonstiff(t + h, y + h * k3)
-        y = y + (h / 6.0) * (k1 + 2 * k2 + 2 * k3 + k4)
+        k1 = self._refresh(k1, aux, y)
+        k2, _ = p.nonstiff(t + 0.5 * h, advance(y, k1, 0.5 * h))
+        k3, _ = p.nonstiff(t + 0.5 * h, advance(y, k2, 0.5 * h))
+        k4, _ = p.nonstiff(t + h, advance(y, k3, h))
+        y = advance(y, k1 + 2 * k2 + 2 * k3 + k4, h / 6.0)
         _, aux = p.nonstiff(t + h, y)
         return p.stiff(y, aux, 0.5 * h)
 
     def integrate(self, t0, y, h, n_steps):
         """Advance ``y`` from ``t0`` by ``n_steps`` steps of size ``h``."""
         t0 = torch.as_tensor(t0, dtype=y.dtype, device=y.device)
+        state = self._split_state(y)
         for k in range(n_steps):
-            y = self._step(t0 + k * h, y, h)
-        return y
+            state = self._step(t0 + k * h, state, h)
+        return self._merge_state(state)
