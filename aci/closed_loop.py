@@ -234,7 +234,7 @@ class ClosedLoop(nn.Module):
         """Apply the critic's gain reset (between chunks). Returns the new state and the mask."""
         p = self.layout.unpack(y)
         gain, reset = self.critic.reset_gain(p["critic_gain"])
-        if not bool(reset.any()):
+        if not self.critic.has_reset or not bool(reset.any()):  # no host sync without a reset
             return y, reset
         p = dict(p, critic_gain=gain)
         return self.layout.pack(p), reset

@@ -11,6 +11,7 @@ discontinuous (SPEC section 8), and adaptive step control chatters on it.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -18,11 +19,11 @@ from dataclasses import dataclass
 import torch
 from torchdiffeq import odeint
 
+from .compiling import compiled, steady_state
 from .split import SplitRK4
 
 TORCHDIFFEQ_METHODS = ("rk4", "euler", "midpoint", "heun2", "heun3")
 METHODS = ("split_rk4", *TORCHDIFFEQ_METHODS)
-
 
 def _uniform_grid(n_steps: int):
     """A torchdiffeq grid constructor: exactly ``n_steps`` equal steps between the end points."""
@@ -46,10 +47,12 @@ class Integrator:
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
         self.loop, self.method, self.step_size = loop, method, step_size
+        self.compile = compile
+        self._warm: set = set()  # (shape, dtype, device) already integrated once
         if method == "split_rk4":
             self._split = SplitRK4(loop, compile=compile)
         else:
-            self._rhs = torch.compile(loop, dynamic=False) if compile else loop
+            self._rhs = compiled(loop) if compile else loop
 
     def steps_between(self, t0: float, t1: float) -> int:
         return max(1, round((t1 - t0) / self.step_size))
@@ -57,14 +60,19 @@ class Integrator:
     def __call__(self, y, t0: float, t1: float):
         """Advance ``y`` (B, D) from ``t0`` to ``t1`` in ``round((t1 - t0) / step_size)`` steps."""
         n_steps = self.steps_between(t0, t1)
-        if self.method == "split_rk4":
-            # The configured step itself, not (t1 - t0) / n_steps: that float differs in its last
-            # bits from interval to interval, and torch.compile would recompile for each value.
-            return self._split.integrate(t0, y, self.step_size, n_steps)
-        t = torch.tensor([t0, t1], dtype=y.dtype, device=y.device)
-        out = odeint(self._rhs, y, t, method=self.method,
-                     options={"grid_constructor": _uniform_grid(n_steps)})
-        return out[-1]
+        key = (tuple(y.shape), y.dtype, y.device)
+        fast = self.compile and key in self._warm
+        with steady_state() if fast else contextlib.nullcontext():
+            if self.method == "split_rk4":
+                # The configured step itself, not (t1 - t0) / n_steps: that float differs in its
+                # last bits from interval to interval, and torch.compile would recompile for each.
+                out = self._split.integrate(t0, y, self.step_size, n_steps)
+            else:
+                t = torch.tensor([t0, t1], dtype=y.dtype, device=y.device)
+                out = odeint(self._rhs, y, t, method=self.method,
+                             options={"grid_constructor": _uniform_grid(n_steps)})[-1]
+        self._warm.add(key)
+        return out
 
 
 def integrate_interval(loop, y, t0: float, t1: float, *, method: str, step_size: float):
@@ -117,19 +125,22 @@ def run_simulation(loop, y0: torch.Tensor, *, duration: float, method: str = "rk
                    t0: float = 0.0, on_chunk: Callable | None = None, start_index: int = 0,
                    times=None, states=None, compile: bool = False,
                    divergence_bound: float = math.inf, stop_when_all_diverged: bool = True,
-                   ) -> SimulationResult:
+                   integrator: Integrator | None = None) -> SimulationResult:
     """Integrate from ``t0`` to ``duration`` in intervals of ``record_every``.
 
     Between intervals: the critic's gain reset, the divergence check, and, every ``chunk``
     seconds, ``on_chunk(k, t, y, times, states)`` (logging, progress, checkpoints; it may raise
     to stop the run). ``times``/``states`` (lists) and ``start_index`` continue an interrupted
-    run. The run stops early once every scenario has diverged.
+    run. The run stops early once every scenario has diverged. ``integrator`` reuses an
+    :class:`Integrator` of ``loop`` (and what it has compiled); ``method``, ``step_size`` and
+    ``compile`` are then its own.
     """
     n_records = round(duration / record_every)
     per_chunk = max(1, round(chunk / record_every))
     times = [t0] if times is None else times
     states = [y0.detach().clone()] if states is None else states
-    integrator = Integrator(loop, method=method, step_size=step_size, compile=compile)
+    if integrator is None:
+        integrator = Integrator(loop, method=method, step_size=step_size, compile=compile)
     B = y0.shape[0]
     diverged_at = torch.full((B,), math.nan, dtype=torch.float64)
     messages: dict = {}

@@ -51,6 +51,8 @@ from __future__ import annotations
 
 import torch
 
+from .compiling import compiled
+
 NEWTON_ITERATIONS = 12
 
 
@@ -144,7 +146,7 @@ class SplitRK4:
         self._refresh = _method(problem, "refresh")
         self._split_state = _method(problem, "split_state")
         self._merge_state = _method(problem, "merge_state")
-        self._step = torch.compile(self.step, dynamic=False) if compile else self.step
+        self._step = compiled(self.step) if compile else self.step
 
     def step(self, t, y, h: float):
         """One step of size ``h`` from ``y`` (in the problem's split state) at time ``t``."""
@@ -161,7 +163,11 @@ class SplitRK4:
 
     def integrate(self, t0, y, h, n_steps):
         """Advance ``y`` from ``t0`` by ``n_steps`` steps of size ``h``."""
-        t0 = torch.as_tensor(t0, dtype=y.dtype, device=y.device)
+        # full() fills on the device: no host-to-device copy (and no synchronisation) on a GPU
+        if torch.is_tensor(t0):
+            t0 = t0.to(dtype=y.dtype, device=y.device)
+        else:
+            t0 = torch.full((), t0, dtype=y.dtype, device=y.device)
         state = self._split_state(y)
         for k in range(n_steps):
             state = self._step(t0 + k * h, state, h)
