@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import random
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,9 @@ torch.set_num_threads(1)
 
 SEED = 20130413
 ROOT = Path(__file__).resolve().parents[1]
-"""The repository root (configs/ lives there)."""
+"""The repository root (configs/ and benchmarks/ live there)."""
+if str(ROOT) not in sys.path:  # benchmarks/ is imported by tests, whatever the working directory
+    sys.path.insert(0, str(ROOT))
 
 # The paper's five-agent network (SPEC section 6), 0-based: N_1={3}, N_2={}, N_3={1}, N_4={1},
 # N_5={2} in the paper's numbering; all edge weights 1; a_10 = a_20 = 1.

@@ -1,0 +1,1 @@
+"""Benchmarks of aci against a plain NumPy implementation (``python -m benchmarks.run``)."""

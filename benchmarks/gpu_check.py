@@ -1,0 +1,129 @@
+"""Run ``configs/five_agents.yaml`` on a CUDA device and on the CPU; compare results and timings.
+
+Usage (from the repository root)::
+
+    python -m benchmarks.gpu_check [--horizon 0.2] [--batch 256] [--compile]
+
+On a machine without CUDA it prints a skip message and exits with status 0 (``--device cpu``
+runs the same comparison CPU against CPU, a dry run of the script). Otherwise it
+
+1. integrates one scenario of the five-agent config over ``--horizon`` seconds with the
+   configured split integrator on ``cpu`` and on ``cuda`` and compares the final states
+   (relative to ``max(1, |entry|)``; the tolerance 1e-6 allows for the stiff critic amplifying
+   rounding differences between the devices' kernels, ~1e6 in the first 10 ms, see
+   ``benchmarks/agreement.py``);
+2. checks that one integration interval on ``cuda`` makes no host-device synchronisation
+   (``torch.cuda.set_sync_debug_mode("error")``): nothing in the hot path creates a tensor on
+   the CPU or reads a value back;
+3. times the run for one scenario and for ``--batch`` scenarios on both devices.
+
+It exits with status 1 if a check fails.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    __package__ = "benchmarks"
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from aci.config import load_config  # noqa: E402
+from aci.experiment import build  # noqa: E402
+from aci.solver import Integrator, run_simulation  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "configs" / "five_agents.yaml"
+TOLERANCE = 1e-6
+
+
+def _sync(device):
+    if torch.device(device).type == "cuda":
+        torch.cuda.synchronize()
+
+
+def run(device: str, *, horizon: float, batch: int, compile: bool):
+    """Final state (B, D) on the CPU and wall seconds of a run of ``horizon`` seconds."""
+    cfg = load_config(CONFIG, [f"device={device}", f"solver.compile={str(compile).lower()}"])
+    x0 = np.array([a.x0 for a in cfg.agents])[None].repeat(batch, 0)
+    if batch > 1:
+        x0 = x0 + np.random.default_rng(0).uniform(-0.5, 0.5, x0.shape)
+    ex = build(cfg, batch_x0=x0, seeds=list(range(batch)))
+    s = cfg.solver
+    integrator = Integrator(ex.loop, method=s.method, step_size=s.step_size, compile=compile)
+    with torch.no_grad():  # warm-up (and compile) on one recording interval
+        integrator(ex.initial_state, 0.0, s.record_every)
+    _sync(device)
+    start = time.perf_counter()
+    result = run_simulation(ex.loop, ex.initial_state, duration=horizon,
+                            record_every=s.record_every, chunk=s.chunk, integrator=integrator)
+    _sync(device)
+    return result.states[-1].cpu(), time.perf_counter() - start, ex, integrator
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(prog="python -m benchmarks.gpu_check", description=__doc__.splitlines()[0])
+    p.add_argument("--horizon", type=float, default=0.2, help="simulated seconds (0.2)")
+    p.add_argument("--batch", type=int, default=256, help="scenarios of the batched timing (256)")
+    p.add_argument("--compile", action="store_true", help="torch.compile as the config does")
+    p.add_argument("--device", default="cuda", help="the device compared with the CPU (cuda)")
+    args = p.parse_args(argv)
+    device = args.device
+    if torch.device(device).type == "cuda" and not torch.cuda.is_available():
+        print("SKIP: no CUDA device (torch.cuda.is_available() is False, torch "
+              f"{torch.__version__}); nothing to compare. Run this on a machine with a GPU.")
+        return 0
+    torch.set_default_dtype(torch.float64)
+    name = torch.cuda.get_device_name() if torch.device(device).type == "cuda" else device
+    print(f"device: {name}, torch {torch.__version__}, horizon {args.horizon:g} s, "
+          f"compile {args.compile}")
+    failures = []
+
+    y_cpu, wall_cpu, _, _ = run("cpu", horizon=args.horizon, batch=1, compile=args.compile)
+    y_dev, wall_dev, ex, integrator = run(device, horizon=args.horizon, batch=1,
+                                          compile=args.compile)
+    rel = ((y_dev - y_cpu).abs() / y_cpu.abs().clamp_min(1.0)).max().item()
+    ok = bool(torch.isfinite(y_dev).all()) and rel < TOLERANCE
+    print(f"1. final state, {device} vs cpu: max relative difference {rel:.2e} "
+          f"(tolerance {TOLERANCE:g}): {'pass' if ok else 'FAIL'}")
+    if not ok:
+        failures.append(f"{device} and cpu results differ")
+
+    # 2. no host-device synchronisation inside one integration interval
+    if torch.device(device).type == "cuda":
+        y = ex.initial_state
+        torch.cuda.synchronize()
+        try:
+            torch.cuda.set_sync_debug_mode("error")
+            with torch.no_grad():
+                integrator(y, 0.0, ex.config.solver.record_every)
+            print("2. no host-device synchronisation in an integration interval: pass")
+        except RuntimeError as err:
+            print(f"2. host-device synchronisation in the hot path: FAIL ({err})")
+            failures.append("synchronisation in the hot path")
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+
+    # 3. timings
+    _, wall_cpu_b, _, _ = run("cpu", horizon=args.horizon, batch=args.batch, compile=args.compile)
+    _, wall_dev_b, _, _ = run(device, horizon=args.horizon, batch=args.batch,
+                              compile=args.compile)
+    print("3. wall seconds per simulated second (lower is better):")
+    print(f"   | scenarios | cpu | {device} | cpu / {device} |")
+    print("   | --- | --- | --- | --- |")
+    for B, c, g in ((1, wall_cpu, wall_dev), (args.batch, wall_cpu_b, wall_dev_b)):
+        print(f"   | {B} | {c / args.horizon:.3g} | {g / args.horizon:.3g} | {c / g:.2f} |")
+    if failures:
+        print("FAILED: " + "; ".join(failures))
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,420 @@
+"""Benchmarks of aci against a plain NumPy implementation, measured in one run.
+
+Usage (from the repository root)::
+
+    python -m benchmarks.run                 # the full table (several minutes on 2 cores)
+    python -m benchmarks.run --quick         # a reduced version (about a minute or two)
+    python -m benchmarks.run --no-compile    # eager rows only
+
+It prints a markdown table and writes it to ``--out`` (default ``benchmarks/results.md``):
+
+0. the agreement check, asserted before anything is timed: with the exact drift, the framework
+   and the NumPy baseline (``benchmarks/numpy_baseline.py``) integrate the same trajectory to
+   1e-9 over 1 s (RK4, Kutta's 3/8 rule, at dt = 5e-5);
+1. microseconds per right-hand-side evaluation of ``configs/five_agents.yaml`` (eager and
+   compiled against the baseline);
+2. simulated seconds per wall second for that config over a fixed horizon, the same for both
+   sides: the configured split integrator at dt = 1e-3 against the baseline's RK4 at the step it
+   needs (5e-5; 2.5e-4 and 1.25e-4 go to NaN, SPEC section 8), and at equal step;
+3. cost per agent per evaluation for N identical paper agents on random graphs
+   (``benchmarks/networks.py``);
+4. cost per step for a batch of B independent five-agent scenarios (different initial states
+   and identifier seeds, built by ``aci.experiment.build(cfg, batch_x0=..., seeds=...)``).
+
+Every ratio compares numbers measured in this run, interleaved where they are short, so that
+other jobs on the machine slow both sides alike; each timing is the best of a few repeats.
+Compile times are reported separately and never included in a timing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import math
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+if __package__ in (None, ""):  # run as a script: make the repository importable
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    __package__ = "benchmarks"
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from aci.config import load_config  # noqa: E402
+from aci.experiment import build  # noqa: E402
+from aci.solver import Integrator, run_simulation  # noqa: E402
+from aci.split import SplitRK4  # noqa: E402
+
+from .agreement import baseline_of, trajectory_difference  # noqa: E402
+from .networks import network_config  # noqa: E402
+from .numpy_baseline import rk4_step  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = ROOT / "configs" / "five_agents.yaml"
+BASELINE_STEP = 5e-5  # RK4 at 2.5e-4 and 1.25e-4 goes to NaN in the first second (SPEC 8)
+TOLERANCE = 1e-9
+
+
+# ----------------------------------------------------------------------------- timing helpers
+def per_call(fn, *, min_time: float, repeats: int) -> float:
+    """Seconds per call of ``fn``: the best, over ``repeats``, of the mean over >= min_time."""
+    best = math.inf
+    for _ in range(repeats):
+        n, start = 0, time.perf_counter()
+        while True:
+            fn()
+            n += 1
+            elapsed = time.perf_counter() - start
+            if elapsed >= min_time:
+                break
+        best = min(best, elapsed / n)
+    return best
+
+
+def interleaved(fns: dict, *, min_time: float, repeats: int) -> dict:
+    """``per_call`` of several functions, repeat by repeat in turn (contention hits all alike)."""
+    best = {k: math.inf for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            best[k] = min(best[k], per_call(fn, min_time=min_time, repeats=1))
+    return best
+
+
+def timed(fn):
+    start = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - start
+
+
+def fmt(x, digits=3):
+    if x is None or (isinstance(x, float) and not math.isfinite(x)):
+        return "-"
+    if abs(x) >= 100:
+        return f"{x:,.0f}"
+    return f"{x:.{digits}g}"
+
+
+# ----------------------------------------------------------------------------- the sections
+class Report:
+    def __init__(self):
+        self.lines: list[str] = []
+        self.targets: list[tuple[str, str, str]] = []
+
+    def add(self, *lines):
+        for line in lines:
+            self.lines.append(line)
+            print(line, flush=True)
+
+    def table(self, header, rows):
+        self.add("| " + " | ".join(header) + " |", "| " + " | ".join("---" for _ in header) + " |")
+        for r in rows:
+            self.add("| " + " | ".join(str(c) for c in r) + " |")
+        self.add("")
+
+    def target(self, name, measured, met):
+        self.targets.append((name, measured, "yes" if met else "**no**"))
+
+
+def five_agents(args, overrides=()):
+    return load_config(CONFIG, [f"device={args.device}", *overrides])
+
+
+def section_check(rep: Report, args):
+    rep.add("## 0. Agreement with the NumPy baseline (asserted before timing)", "")
+    cfg = five_agents(args)
+    out = trajectory_difference(cfg, duration=args.check_horizon, step_size=BASELINE_STEP,
+                                compile=args.compile)
+    ok = out["finite"] and out["max_relative_difference"] < TOLERANCE
+    rep.table(["check", "horizon", "step", "max relative difference", "tolerance", "result"],
+              [["exact drift, RK4 (3/8 rule), five agents", f"{args.check_horizon:g} s",
+                f"{BASELINE_STEP:g}", f"{out['max_relative_difference']:.2e}", f"{TOLERANCE:g}",
+                "pass" if ok else "FAIL"]])
+    rep.add(f"(max |entry| {out['largest_entry']:.3g}; relative to max(1, |entry|); wall "
+            f"{out['framework_s']:.1f} s aci, {out['baseline_s']:.1f} s NumPy)", "")
+    if not ok:
+        raise SystemExit(f"the framework and the NumPy baseline disagree: {out}")
+
+
+def section_rhs(rep: Report, args, state):
+    rep.add("## 1. Right-hand side, `configs/five_agents.yaml` (one scenario)", "")
+    cfg = five_agents(args)
+    ex = build(cfg)
+    loop, y = ex.loop, ex.initial_state
+    base, yb = baseline_of(cfg, ex)
+    t = torch.tensor(0.37, dtype=y.dtype, device=y.device)
+    fns = {"numpy": lambda: base.rhs(0.37, yb), "eager": lambda: loop(t, y)}
+    compile_s = {}
+    if args.compile:
+        from aci.compiling import compiled
+
+        rhs = compiled(loop)
+        _, compile_s["rhs"] = timed(lambda: rhs(t, y))
+        fns["compiled"] = lambda: rhs(t, y)
+        split = SplitRK4(loop, compile=True)
+        s = loop.split_state(y)
+        _, compile_s["split"] = timed(lambda: split._step(t, s, cfg.solver.step_size))
+        fns["split step"] = lambda: split._step(t, s, cfg.solver.step_size)
+    with torch.no_grad():
+        best = interleaved(fns, min_time=args.min_time, repeats=args.repeats)
+    us = {k: v * 1e6 for k, v in best.items()}
+    rows = [["NumPy baseline (Python loop over agents)", fmt(us["numpy"]), "1"],
+            ["aci, eager", fmt(us["eager"]), fmt(us["numpy"] / us["eager"])]]
+    if args.compile:
+        per_eval = us["split step"] / 5
+        rows += [["aci, compiled (`torch.compile(loop)`, one call)", fmt(us["compiled"]),
+                  fmt(us["numpy"] / us["compiled"])],
+                 ["aci, compiled split step / 5 (the configured run's evaluations)",
+                  fmt(per_eval), fmt(us["numpy"] / per_eval)]]
+        rep.target("RHS >= 5x faster than NumPy (compiled, one call)",
+                   f"{us['numpy'] / us['compiled']:.1f}x", us["numpy"] / us["compiled"] >= 5)
+        rep.target("RHS >= 5x faster than NumPy (compiled, inside the split step)",
+                   f"{us['numpy'] / per_eval:.1f}x", us["numpy"] / per_eval >= 5)
+    rep.table(["implementation", "us / evaluation", "speed-up vs NumPy"], rows)
+    if compile_s:
+        rep.add(f"(compile: {compile_s['rhs']:.0f} s for the right-hand side, "
+                f"{compile_s['split']:.0f} s for the split step; a split step makes five "
+                "evaluations and two exact critic flows in one compiled call)", "")
+    state["numpy_us"] = us["numpy"]
+
+
+def section_run(rep: Report, args, state):
+    H = args.horizon
+    rep.add(f"## 2. Whole run, `configs/five_agents.yaml`, {H:g} simulated seconds", "")
+    cfg = five_agents(args)
+    s = cfg.solver
+    rows, final = [], {}
+
+    # NumPy baseline: RK4 at the step it needs, recording every record_every like a run does.
+    ex = build(cfg)
+    base, yb = baseline_of(cfg, ex)
+    n_rec, per_rec = round(H / s.record_every), round(s.record_every / BASELINE_STEP)
+
+    def numpy_run():
+        y, record = yb, []
+        for k in range(n_rec):
+            for j in range(per_rec):
+                y = rk4_step(base.rhs, (k * per_rec + j) * BASELINE_STEP, y, BASELINE_STEP)
+            record.append(y.copy())
+        return y
+
+    y_np, wall_np = timed(numpy_run)
+    final["numpy"] = y_np
+    rows.append(["NumPy baseline, RK4 (3/8 rule)", f"{BASELINE_STEP:g}", 4, fmt(wall_np),
+                 fmt(H / wall_np), "1"])
+
+    def aci_run(method, step, compile, label):
+        ex = build(cfg)
+        integrator = Integrator(ex.loop, method=method, step_size=step, compile=compile)
+        compile_s = 0.0
+        if compile:  # compile (and warm) on a throw-away run of one record interval
+            with torch.no_grad():
+                _, compile_s = timed(lambda: integrator(ex.initial_state, 0.0, s.record_every))
+        result, wall = timed(lambda: run_simulation(
+            ex.loop, ex.initial_state, duration=H, record_every=s.record_every, chunk=s.chunk,
+            divergence_bound=s.divergence_bound, integrator=integrator))
+        evals = 5 if method == "split_rk4" else 4
+        rows.append([label, f"{step:g}", evals, fmt(wall), fmt(H / wall), fmt(wall_np / wall)])
+        final[label] = result.states[-1]
+        return wall, compile_s
+
+    configured = f"aci {s.method}, {'compiled' if args.compile else 'eager'} (the config)"
+    wall_cfg, comp = aci_run(s.method, s.step_size, args.compile, configured)
+    if args.compile:
+        aci_run("split_rk4", s.step_size, False, "aci split_rk4, eager")
+        wall_eq, _ = aci_run("split_rk4", BASELINE_STEP, True, "aci split_rk4, compiled, equal step")
+        wall_rk4, _ = aci_run("rk4", BASELINE_STEP, True,
+                              "aci rk4 (torchdiffeq, 3/8 rule), compiled RHS, equal step")
+        rep.target("whole run >= 5x faster (split at 1e-3 vs NumPy RK4 at 5e-5)",
+                   f"{wall_np / wall_cfg:.0f}x", wall_np / wall_cfg >= 5)
+        rep.target("whole run at equal step 5e-5 (split, compiled), for the record",
+                   f"{wall_np / wall_eq:.1f}x", wall_np / wall_eq >= 5)
+        rep.target("whole run at equal step 5e-5 (RK4 vs RK4, compiled), for the record",
+                   f"{wall_np / wall_rk4:.1f}x", wall_np / wall_rk4 >= 5)
+    rep.table(["integrator", "step", "evaluations / step", "wall s", "simulated s / wall s",
+               "speed-up vs NumPy"], rows)
+    # Are they computing the same run? The split scheme at 1e-3 vs the baseline's RK4 at 5e-5.
+    lay = ex.loop.layout
+    ref = np.concatenate([base.unpack_agent(y_np, i)["x"] for i in range(cfg.n_agents)])
+    x_cfg = lay.unpack(final[configured])["x"][0].cpu().numpy().reshape(-1)
+    rep.add(f"Final states after {H:g} s: max |x(aci {s.method} at {s.step_size:g}) - x(NumPy RK4 "
+            f"at {BASELINE_STEP:g})| = {np.abs(x_cfg - ref).max():.2e} (max |x| = "
+            f"{np.abs(ref).max():.2f}). The split scheme integrates the stiff critic exactly, so "
+            f"its step is 20x the one explicit RK4 needs for stability; at equal step it makes "
+            f"five evaluations per step to RK4's four.", "")
+    if args.compile:
+        rep.add(f"(compile of the configured step: {comp:.0f} s, not included)", "")
+
+
+def _agents_case(N, args):
+    """Per-agent cost of one right-hand-side evaluation for a random network of N agents."""
+    cfg = network_config(N, seed=N, overrides={"device": args.device})
+    ex = build(cfg)
+    loop, y = ex.loop, ex.initial_state
+    base, yb = baseline_of(cfg, ex)
+    t = torch.tensor(0.37, dtype=y.dtype, device=y.device)
+    fns = {"numpy": lambda: base.rhs(0.37, yb), "eager": lambda: loop(t, y)}
+    comp = None
+    if args.compile:
+        from aci.compiling import compiled
+
+        rhs = compiled(loop)
+        _, comp = timed(lambda: rhs(t, y))
+        fns["compiled"] = lambda: rhs(t, y)
+    min_time = args.min_time if N < 500 else 2 * args.min_time
+    with torch.no_grad():
+        best = interleaved(fns, min_time=min_time, repeats=args.repeats)
+    us = {k: v * 1e6 / N for k, v in best.items()}
+    row = [N, loop.n_basis, int(ex.graph.max_neighbourhood), fmt(us["numpy"]), fmt(us["eager"]),
+           fmt(us.get("compiled")), fmt(comp, 2) if comp is not None else "-"]
+    return us, row
+
+
+def section_agents(rep: Report, args):
+    rep.add("## 3. Scaling in the number of agents (random graphs, paper agents, one scenario)",
+            "")
+    rep.add("Spanning tree from one pinned agent, in-degree <= 2, quadratic bases with cross terms "
+            "over each neighbourhood (M = 21 for three blocks), DNN identifiers. Cost per agent "
+            "per right-hand-side evaluation.", "")
+    rows, per_agent = [], {}
+    for N in args.agents:
+        us, row = _agents_case(N, args)
+        per_agent[N] = us
+        rows.append(row)
+    rep.table(["N", "M (padded)", "K", "NumPy us / agent", "aci eager us / agent",
+               "aci compiled us / agent", "compile s"], rows)
+    big = [n for n in per_agent if n >= 50]
+    for mode in ("eager", "compiled"):
+        vals = [per_agent[n][mode] for n in big if mode in per_agent[n]]
+        if len(vals) >= 2:
+            spread = max(vals) / min(vals)
+            grow = per_agent[big[-1]][mode] / per_agent[big[0]][mode]
+            rep.add(f"{mode}: cost per agent from N = {big[0]} to N = {big[-1]} varies by "
+                    f"{spread:.2f}x (N = {big[-1]} / N = {big[0]}: {grow:.2f})")
+            rep.target(f"cost per agent within 2x from N = {big[0]} to {big[-1]} ({mode})",
+                       f"max/min {spread:.2f}x", spread <= 2)
+    rep.add("")
+
+
+def _batch_case(cfg, x0, h, args):
+    """Cost of one split step (us) for the batch of scenarios starting at ``x0`` (B, N, n)."""
+    B = len(x0)
+    ex = build(cfg, batch_x0=x0, seeds=list(range(B)))
+    loop = ex.loop
+    state = loop.split_state(ex.initial_state)
+    t = torch.tensor(0.37, dtype=ex.initial_state.dtype, device=ex.initial_state.device)
+    eager = SplitRK4(loop)
+    fns = {"eager": lambda: eager._step(t, state, h)}
+    if args.compile:
+        fast = SplitRK4(loop, compile=True)
+        with torch.no_grad():
+            fast._step(t, state, h)  # compile
+        fns["compiled"] = lambda: fast._step(t, state, h)
+    with torch.no_grad():
+        best = interleaved(fns, min_time=args.min_time * (1 if B < 500 else 2),
+                           repeats=args.repeats)
+    return {k: v * 1e6 for k, v in best.items()}
+
+
+def section_batch(rep: Report, args):
+    rep.add("## 4. Scaling in the batch of independent scenarios (`configs/five_agents.yaml`)", "")
+    rep.add("Different initial states (configured x0 + U(-0.5, 0.5)) and identifier seeds per "
+            "scenario; cost per split step (dt = 1e-3), all scenarios together.", "")
+    cfg = five_agents(args)
+    h = cfg.solver.step_size
+    rows, cost = [], {}
+    rng = np.random.default_rng(0)
+    for B in args.batches:
+        x0 = np.array([a.x0 for a in cfg.agents])[None] + rng.uniform(-0.5, 0.5, (B, 5, 2))
+        cost[B] = _batch_case(cfg, x0, h, args)
+    b0 = args.batches[0]
+    for B in args.batches:
+        c = cost[B]
+        rows.append([B, fmt(c["eager"]), fmt(c["eager"] / cost[b0]["eager"]),
+                     fmt(c["eager"] / B),
+                     fmt(c.get("compiled")),
+                     fmt(c["compiled"] / cost[b0]["compiled"]) if "compiled" in c else "-",
+                     fmt(c["compiled"] / B) if "compiled" in c else "-"])
+    rep.table(["B", "eager us / step", f"eager / B = {b0}", "eager us / step / scenario",
+               "compiled us / step", f"compiled / B = {b0}", "compiled us / step / scenario"],
+              rows)
+    if 256 in cost and 1 in cost:
+        for mode in ("eager", "compiled"):
+            if mode in cost[256]:
+                r = cost[256][mode] / cost[1][mode]
+                rep.target(f"B = 256 costs <= 8x B = 1 per step ({mode})", f"{r:.1f}x", r <= 8)
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(prog="python -m benchmarks.run", description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true",
+                   help="reduced version: short horizons, N = 5, 50, B = 1, 16")
+    p.add_argument("--no-compile", dest="compile", action="store_false",
+                   help="eager rows only (no torch.compile)")
+    p.add_argument("--horizon", type=float, help="simulated seconds of section 2 (default 0.5)")
+    p.add_argument("--check-horizon", type=float, help="seconds of the agreement check (1.0)")
+    p.add_argument("--agents", help="comma-separated N of section 3 (5,50,200,1000)")
+    p.add_argument("--batches", help="comma-separated B of section 4 (1,16,256,1024)")
+    p.add_argument("--sections", default="0,1,2,3,4", help="which sections to run")
+    p.add_argument("--device", default="cpu", help="torch device (cpu or cuda)")
+    p.add_argument("--out", default=str(ROOT / "benchmarks" / "results.md"),
+                   help="markdown file to write ('-' for none)")
+    args = p.parse_args(argv)
+    quick = args.quick
+    args.horizon = args.horizon or (0.05 if quick else 0.5)
+    args.check_horizon = args.check_horizon or (0.02 if quick else 1.0)
+    args.agents = [int(a) for a in (args.agents or ("5,50" if quick else "5,50,200,1000")).split(",")]
+    args.batches = [int(b) for b in (args.batches or ("1,16" if quick else "1,16,256,1024")).split(",")]
+    args.sections = {int(s) for s in args.sections.split(",")}
+    args.min_time = 0.2 if quick else 0.5
+    args.repeats = 3 if quick else 5
+    return args
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    torch.set_default_dtype(torch.float64)
+    torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+    # Many compiled versions (every N and B) of the same two functions in one process; never
+    # fall back to eager silently when there are more than dynamo's default eight.
+    torch._dynamo.config.recompile_limit = 64
+    torch._dynamo.config.fail_on_recompile_limit_hit = True
+    rep = Report()
+    command = "python -m benchmarks.run " + " ".join(argv if argv is not None else sys.argv[1:])
+    load = os.getloadavg()
+    rep.add("# aci benchmarks", "",
+            f"`{command.strip()}` on {datetime.datetime.now():%Y-%m-%d %H:%M}: "
+            f"{platform.processor() or platform.machine()}, "
+            f"{os.cpu_count()} cores, torch {torch.__version__} ({torch.get_num_threads()} "
+            f"thread), NumPy {np.__version__}, float64, device {args.device}. Load average at the "
+            f"start {load[0]:.2f}: other jobs were running on this machine, so absolute times are "
+            "inflated; ratios compare numbers measured in this run.", "")
+    start = time.perf_counter()
+    state: dict = {}
+    with torch.no_grad():  # compile and time in the same grad mode, the one runs use
+        if 0 in args.sections:
+            section_check(rep, args)
+        if 1 in args.sections:
+            section_rhs(rep, args, state)
+        if 2 in args.sections:
+            section_run(rep, args, state)
+        if 3 in args.sections:
+            section_agents(rep, args)
+        if 4 in args.sections:
+            section_batch(rep, args)
+    if rep.targets:
+        rep.add("## Targets", "")
+        rep.table(["target", "measured", "met"], rep.targets)
+    load = os.getloadavg()
+    rep.add(f"Total wall time {time.perf_counter() - start:.0f} s; load average at the end "
+            f"{load[0]:.2f}.")
+    if args.out != "-":
+        Path(args.out).write_text("\n".join(rep.lines) + "\n")
+        print(f"\nwritten to {args.out}")
+
+
+if __name__ == "__main__":
+    main()

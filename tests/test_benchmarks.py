@@ -1,0 +1,50 @@
+"""The benchmark scripts run (eager, tiny sizes; no timing is asserted) and skip cleanly."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from aci.graph import Graph
+from benchmarks import gpu_check
+from benchmarks import run as bench
+from benchmarks.networks import network_config, random_graph
+
+
+@pytest.mark.parametrize("n", [1, 5, 200])
+def test_random_graph_has_a_spanning_tree_and_bounded_in_degree(n):
+    A, pin = random_graph(np.random.default_rng(n), n)
+    g = Graph(A, pin)  # raises if an agent is unreachable from the leader
+    assert g.unreachable_agents() == []
+    assert (A > 0).sum(axis=1).max(initial=0) <= 2
+    assert pin.sum() == 1.0
+
+
+def test_network_config_builds_paper_agents_with_quadratic_bases():
+    cfg = network_config(12, seed=4)
+    assert cfg.n_agents == 12 and cfg.dynamics.kind == "paper"
+    assert all(a.basis.kind == "quadratic" and a.basis.cross_terms for a in cfg.agents)
+
+
+def test_gpu_check_skips_without_cuda(monkeypatch, capsys):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert gpu_check.main([]) == 0
+    assert "SKIP: no CUDA device" in capsys.readouterr().out
+
+
+def test_gpu_check_dry_run_on_cpu(capsys):
+    assert gpu_check.main(["--device", "cpu", "--horizon", "0.01", "--batch", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "max relative difference 0.00e+00" in out and "pass" in out
+
+
+def test_benchmark_writes_its_tables(tmp_path):
+    out = tmp_path / "results.md"
+    bench.main(["--quick", "--no-compile", "--sections", "1,3,4", "--agents", "5",
+                "--batches", "1,2", "--out", str(out)])
+    text = out.read_text()
+    for heading in ("## 1. Right-hand side", "## 3. Scaling in the number of agents",
+                    "## 4. Scaling in the batch"):
+        assert heading in text
+    assert "NumPy baseline (Python loop over agents)" in text
