@@ -126,6 +126,7 @@ class ClosedLoop(nn.Module):
 
         Agent ``i`` reads ``E_i``, its own ``u_i``, ``g_i`` and weights, and ``Upsilon_k(Fhat)``
         for ``k in {i} | N_i``, which needs ``Fhat`` of the in-neighbours of ``k``: two hops.
+        With ``with_critic=False`` the critic's rates are not computed (returned as ``None``).
         """
         omega = self.critic.regressor(jac, self.ops.gather_neighbourhood(self.ops.upsilon(F_hat)))
         r = torch.einsum("bnkd,nkde,bnke->bn", E, self.state_weights, E) \

@@ -4,11 +4,16 @@ from __future__ import annotations
 
 import torch
 
-COMPILE_OPTIONS = {"cpp.simdlen": 1}
-"""Inductor options of ``compile``. Scalar C++ (``simdlen`` 1) for CPU kernels: the closed loop's
-innermost axes are tiny (n = 2, M <= 21), where masked vector loops lose; measured on a 2-core
-CPU, scalar kernels were 1.5x faster (five agents, 256 scenarios; 1000 agents) and compiled
-sooner. GPU (Triton) kernels ignore it."""
+COMPILE_OPTIONS = {"cpp.simdlen": 1, "cpp_wrapper": True}
+"""Inductor options of ``compile``, both measured on a 2-core CPU:
+
+- scalar C++ (``cpp.simdlen`` 1) for CPU kernels: the closed loop's innermost axes are tiny
+  (n = 2, M <= 21), where masked vector loops lose; scalar kernels were 1.5x faster (five
+  agents with 256 scenarios; 1000 agents) and compiled sooner. GPU (Triton) kernels ignore it.
+- the C++ wrapper (``cpp_wrapper``): the code that allocates buffers and launches the kernels
+  runs in C++ instead of Python; for one five-agent scenario, where that code is most of the
+  cost, a compiled split step took 0.55-0.6 ms instead of 0.7 ms.
+"""
 
 
 def compiled(fn):

@@ -2,9 +2,9 @@
 
 Usage (from the repository root)::
 
-    python -m benchmarks.run                 # the full table (several minutes on 2 cores)
-    python -m benchmarks.run --quick         # a reduced version (about a minute or two)
-    python -m benchmarks.run --no-compile    # eager rows only
+    python -m benchmarks.run                 # the full table (about 9 minutes on 2 busy cores)
+    python -m benchmarks.run --quick         # a reduced version (about 3 minutes, most compiling)
+    python -m benchmarks.run --quick --no-compile   # eager rows only (about 1 minute)
 
 It prints a markdown table and writes it to ``--out`` (default ``benchmarks/results.md``):
 
@@ -44,6 +44,7 @@ if __package__ in (None, ""):  # run as a script: make the repository importable
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from aci.compiling import compiled, steady_state  # noqa: E402
 from aci.config import load_config  # noqa: E402
 from aci.experiment import build  # noqa: E402
 from aci.solver import Integrator, run_simulation  # noqa: E402
@@ -127,14 +128,18 @@ def section_check(rep: Report, args):
     rep.add("## 0. Agreement with the NumPy baseline (asserted before timing)", "")
     cfg = five_agents(args)
     out = trajectory_difference(cfg, duration=args.check_horizon, step_size=BASELINE_STEP,
-                                compile=args.compile)
+                                compile=args.compile and not args.quick)
     ok = out["finite"] and out["max_relative_difference"] < TOLERANCE
-    rep.table(["check", "horizon", "step", "max relative difference", "tolerance", "result"],
+    rep.table(["check", "horizon", "step", "max relative difference (per quantity)",
+               "at the end", "entry by entry", "tolerance", "result"],
               [["exact drift, RK4 (3/8 rule), five agents", f"{args.check_horizon:g} s",
-                f"{BASELINE_STEP:g}", f"{out['max_relative_difference']:.2e}", f"{TOLERANCE:g}",
+                f"{BASELINE_STEP:g}", f"{out['max_relative_difference']:.2e}",
+                f"{out['final_relative_difference']:.2e}",
+                f"{out['max_entrywise_difference']:.2e}", f"{TOLERANCE:g}",
                 "pass" if ok else "FAIL"]])
-    rep.add(f"(max |entry| {out['largest_entry']:.3g}; relative to max(1, |entry|); wall "
-            f"{out['framework_s']:.1f} s aci, {out['baseline_s']:.1f} s NumPy)", "")
+    rep.add("(Compared at ten times; per agent and state component, max |difference| / max(1, "
+            "max |entry| of the component); why not entry by entry: `benchmarks/agreement.py`. "
+            f"Wall {out['framework_s']:.1f} s aci, {out['baseline_s']:.1f} s NumPy.)", "")
     if not ok:
         raise SystemExit(f"the framework and the NumPy baseline disagree: {out}")
 
@@ -149,11 +154,16 @@ def section_rhs(rep: Report, args, state):
     fns = {"numpy": lambda: base.rhs(0.37, yb), "eager": lambda: loop(t, y)}
     compile_s = {}
     if args.compile:
-        from aci.compiling import compiled
-
         rhs = compiled(loop)
         _, compile_s["rhs"] = timed(lambda: rhs(t, y))
         fns["compiled"] = lambda: rhs(t, y)
+
+        def ten_steady():
+            with steady_state():
+                for _ in range(10):
+                    rhs(t, y)
+
+        fns["steady x10"] = ten_steady
         split = SplitRK4(loop, compile=True)
         s = loop.split_state(y)
         _, compile_s["split"] = timed(lambda: split._step(t, s, cfg.solver.step_size))
@@ -165,8 +175,11 @@ def section_rhs(rep: Report, args, state):
             ["aci, eager", fmt(us["eager"]), fmt(us["numpy"] / us["eager"])]]
     if args.compile:
         per_eval = us["split step"] / 5
+        steady = us["steady x10"] / 10
         rows += [["aci, compiled (`torch.compile(loop)`, one call)", fmt(us["compiled"]),
                   fmt(us["numpy"] / us["compiled"])],
+                 ["aci, compiled, calls in steady state (guards skipped, as in `Integrator`)",
+                  fmt(steady), fmt(us["numpy"] / steady)],
                  ["aci, compiled split step / 5 (the configured run's evaluations)",
                   fmt(per_eval), fmt(us["numpy"] / per_eval)]]
         rep.target("RHS >= 5x faster than NumPy (compiled, one call)",
@@ -186,7 +199,7 @@ def section_run(rep: Report, args, state):
     rep.add(f"## 2. Whole run, `configs/five_agents.yaml`, {H:g} simulated seconds", "")
     cfg = five_agents(args)
     s = cfg.solver
-    rows, final = [], {}
+    rows, final = [], {}  # final: max |x - x_NumPy| at the end, per row
 
     # NumPy baseline: RK4 at the step it needs, recording every record_every like a run does.
     ex = build(cfg)
@@ -202,9 +215,9 @@ def section_run(rep: Report, args, state):
         return y
 
     y_np, wall_np = timed(numpy_run)
-    final["numpy"] = y_np
+    x_np = np.stack([base.unpack_agent(y_np, i)["x"] for i in range(cfg.n_agents)])
     rows.append(["NumPy baseline, RK4 (3/8 rule)", f"{BASELINE_STEP:g}", 4, fmt(wall_np),
-                 fmt(H / wall_np), "1"])
+                 fmt(H / wall_np), "1", "0"])
 
     def aci_run(method, step, compile, label):
         ex = build(cfg)
@@ -217,34 +230,33 @@ def section_run(rep: Report, args, state):
             ex.loop, ex.initial_state, duration=H, record_every=s.record_every, chunk=s.chunk,
             divergence_bound=s.divergence_bound, integrator=integrator))
         evals = 5 if method == "split_rk4" else 4
-        rows.append([label, f"{step:g}", evals, fmt(wall), fmt(H / wall), fmt(wall_np / wall)])
-        final[label] = result.states[-1]
+        x = ex.loop.layout.unpack(result.states[-1])["x"][0].cpu().numpy()
+        final[label] = np.abs(x - x_np).max()
+        rows.append([label, f"{step:g}", evals, fmt(wall), fmt(H / wall), fmt(wall_np / wall),
+                     f"{final[label]:.1e}"])
         return wall, compile_s
 
     configured = f"aci {s.method}, {'compiled' if args.compile else 'eager'} (the config)"
     wall_cfg, comp = aci_run(s.method, s.step_size, args.compile, configured)
     if args.compile:
         aci_run("split_rk4", s.step_size, False, "aci split_rk4, eager")
+        rep.target("whole run >= 5x faster (split at 1e-3 vs NumPy RK4 at 5e-5)",
+                   f"{wall_np / wall_cfg:.0f}x", wall_np / wall_cfg >= 5)
+    if args.compile and not args.quick:  # two more compiles: the full version only
         wall_eq, _ = aci_run("split_rk4", BASELINE_STEP, True, "aci split_rk4, compiled, equal step")
         wall_rk4, _ = aci_run("rk4", BASELINE_STEP, True,
                               "aci rk4 (torchdiffeq, 3/8 rule), compiled RHS, equal step")
-        rep.target("whole run >= 5x faster (split at 1e-3 vs NumPy RK4 at 5e-5)",
-                   f"{wall_np / wall_cfg:.0f}x", wall_np / wall_cfg >= 5)
-        rep.target("whole run at equal step 5e-5 (split, compiled), for the record",
+        rep.target("(for the record) whole run at equal step 5e-5, split vs RK4",
                    f"{wall_np / wall_eq:.1f}x", wall_np / wall_eq >= 5)
-        rep.target("whole run at equal step 5e-5 (RK4 vs RK4, compiled), for the record",
+        rep.target("(for the record) whole run at equal step 5e-5, RK4 vs RK4",
                    f"{wall_np / wall_rk4:.1f}x", wall_np / wall_rk4 >= 5)
     rep.table(["integrator", "step", "evaluations / step", "wall s", "simulated s / wall s",
-               "speed-up vs NumPy"], rows)
-    # Are they computing the same run? The split scheme at 1e-3 vs the baseline's RK4 at 5e-5.
-    lay = ex.loop.layout
-    ref = np.concatenate([base.unpack_agent(y_np, i)["x"] for i in range(cfg.n_agents)])
-    x_cfg = lay.unpack(final[configured])["x"][0].cpu().numpy().reshape(-1)
-    rep.add(f"Final states after {H:g} s: max |x(aci {s.method} at {s.step_size:g}) - x(NumPy RK4 "
-            f"at {BASELINE_STEP:g})| = {np.abs(x_cfg - ref).max():.2e} (max |x| = "
-            f"{np.abs(ref).max():.2f}). The split scheme integrates the stiff critic exactly, so "
-            f"its step is 20x the one explicit RK4 needs for stability; at equal step it makes "
-            f"five evaluations per step to RK4's four.", "")
+               "speed-up vs NumPy", f"max abs x(t={H:g}) - NumPy's"], rows)
+    rep.add(f"Last column: are they computing the same run (max |x| = {np.abs(x_np).max():.2f})? "
+            "The split scheme integrates the stiff critic exactly, so its step can be 20x the one "
+            "explicit RK4 needs for stability; it is second order, so at 1e-3 it differs from "
+            "RK4 at 5e-5 by its O(h^2) splitting error, and at equal step it makes five "
+            "evaluations per step to RK4's four.", "")
     if args.compile:
         rep.add(f"(compile of the configured step: {comp:.0f} s, not included)", "")
 
@@ -259,8 +271,6 @@ def _agents_case(N, args):
     fns = {"numpy": lambda: base.rhs(0.37, yb), "eager": lambda: loop(t, y)}
     comp = None
     if args.compile:
-        from aci.compiling import compiled
-
         rhs = compiled(loop)
         _, comp = timed(lambda: rhs(t, y))
         fns["compiled"] = lambda: rhs(t, y)
@@ -351,10 +361,11 @@ def section_batch(rep: Report, args):
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m benchmarks.run", description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true",
-                   help="reduced version: short horizons, N = 5, 50, B = 1, 16")
+                   help="reduced version: short horizons, N = 5, 50, B = 1, 16, an eager "
+                        "agreement check over 0.01 s, no equal-step rows")
     p.add_argument("--no-compile", dest="compile", action="store_false",
                    help="eager rows only (no torch.compile)")
-    p.add_argument("--horizon", type=float, help="simulated seconds of section 2 (default 0.5)")
+    p.add_argument("--horizon", type=float, help="simulated seconds of section 2 (default 0.25)")
     p.add_argument("--check-horizon", type=float, help="seconds of the agreement check (1.0)")
     p.add_argument("--agents", help="comma-separated N of section 3 (5,50,200,1000)")
     p.add_argument("--batches", help="comma-separated B of section 4 (1,16,256,1024)")
@@ -364,12 +375,12 @@ def parse_args(argv=None):
                    help="markdown file to write ('-' for none)")
     args = p.parse_args(argv)
     quick = args.quick
-    args.horizon = args.horizon or (0.05 if quick else 0.5)
-    args.check_horizon = args.check_horizon or (0.02 if quick else 1.0)
+    args.horizon = args.horizon or (0.05 if quick else 0.25)
+    args.check_horizon = args.check_horizon or (0.01 if quick else 1.0)
     args.agents = [int(a) for a in (args.agents or ("5,50" if quick else "5,50,200,1000")).split(",")]
     args.batches = [int(b) for b in (args.batches or ("1,16" if quick else "1,16,256,1024")).split(",")]
     args.sections = {int(s) for s in args.sections.split(",")}
-    args.min_time = 0.2 if quick else 0.5
+    args.min_time = 0.2 if quick else 0.3
     args.repeats = 3 if quick else 5
     return args
 

@@ -88,9 +88,12 @@ def test_trajectory_matches_the_baseline_to_1e9():
     cfg = load_config(FIVE, ["solver.compile=false"])
     out = trajectory_difference(cfg, duration=0.02, step_size=5e-5)
     assert out["finite"]
-    # Rounding differences (1e-16 relative per operation) grow slowly along a stable
-    # trajectory; 1e-9 is the requirement.
+    # Compared every 2 ms, through the gain collapse of the first 15 ms that amplifies rounding
+    # differences ~1e6-fold (benchmarks/agreement.py): per quantity, seen <= 1.5e-10 (1e-9 is
+    # the requirement); entry by entry, seen 1.7e-9, which a 1e-15 perturbation of the
+    # baseline against itself reaches too (1.0e-9), hence the looser 1e-8 there.
     assert out["max_relative_difference"] < 1e-9, out
+    assert out["max_entrywise_difference"] < 1e-8, out
 
 
 @pytest.mark.slow
@@ -98,6 +101,7 @@ def test_trajectory_matches_the_baseline_over_1s():
     cfg = load_config(FIVE, ["solver.compile=false"])
     out = trajectory_difference(cfg, duration=1.0, step_size=5e-5)
     assert out["finite"] and out["max_relative_difference"] < 1e-9, out
+    assert out["final_relative_difference"] < 1e-9, out
 
 
 def test_baseline_initial_state_round_trips():
