@@ -108,7 +108,9 @@ class NumpyACI:
         self.k_f, self.alpha_f, self.gamma_f, self.beta_1f = ic.k_f, ic.alpha_f, ic.gamma_f, ic.beta_1f
         self.gamma_wf, self.gamma_vf, self.weight_bound = ic.gamma_wf, ic.gamma_vf, ic.weight_bound
         p = cfg.probe
-        self.probe = (p.amplitude, p.decay, p.off_after, p.shift)
+        # one amplitude per agent (the config may give a scalar or a list)
+        self.probe = (np.broadcast_to(np.asarray(p.amplitude, dtype=float), (N,)), p.decay,
+                      p.off_after, p.shift)
         self.agents = []
         for i, a in enumerate(cfg.agents):
             hood = self.hood[i]
@@ -224,7 +226,7 @@ class NumpyACI:
                 Li = Li + c * ds[:, slot * n:(slot + 1) * n].T
             gi = input_gain(x[i])
             ui = -0.5 * ag["R_inv"] @ gi.T @ Li @ s[i]["Wa"]
-            pr = amp * np.exp(-decay * t) * probe_signal(t + shift * (i + 1)) if t < off else 0.0
+            pr = amp[i] * np.exp(-decay * t) * probe_signal(t + shift * (i + 1)) if t < off else 0.0
             ua = ui + pr
             d = {"x": drift(x[i]) + gi @ ua}
             if self.dnn:
