@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
 
 from aci.config import apply_overrides, from_dict, load_raw
 from aci.experiment import build
 from aci.solver import Integrator
+
 
 def _merge(a, b):
     out = copy.deepcopy(a)
@@ -176,7 +176,6 @@ def main(argv=None):
     (out / "gain_search.json").write_text(json.dumps({"variants": list(variants), "diverged_at": diverged_at,
                                                        "final": final.tolist()}, indent=2))
     print(text)
-    _ = yaml
 
 
 if __name__ == "__main__":
