@@ -121,8 +121,8 @@ def diverged_rows(loop, y: torch.Tensor, bound: float) -> torch.Tensor:
     A scenario has diverged when any state is non-finite, when some ``|x_i|`` exceeds ``bound``,
     or when some critic gain ``gamma_i`` is no longer positive definite (smallest eigenvalue of
     its real block below ``-GAIN_TOLERANCE * gamma(0)``). The exact least-squares flow keeps
-    ``gamma_i`` positive definite (:mod:`aci.split`), so losing it is an integration failure, and it makes the critic climb
-    the Bellman error instead of descending it.
+    ``gamma_i`` positive definite (:mod:`aci.split`), so losing it is an integration failure,
+    and it makes the critic climb the Bellman error instead of descending it.
     """
     parts = loop.layout.unpack(y)
     finite = torch.isfinite(y).all(dim=1)
