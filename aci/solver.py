@@ -1,6 +1,6 @@
 """Time integration of the closed loop: torchdiffeq's fixed-grid methods or the split scheme.
 
-:func:`integrate_interval` advances the state over one recording interval; :func:`simulate` runs
+:class:`Integrator` advances the state over one recording interval; :func:`run_simulation` runs
 a whole experiment interval by interval, checking for divergence and applying the critic's gain
 reset between intervals (discrete events that must not happen at Runge-Kutta stage times) and
 calling ``on_chunk`` every ``chunk`` seconds, where the caller logs, shows progress and
@@ -76,9 +76,6 @@ class Integrator:
         return out
 
 
-def integrate_interval(loop, y, t0: float, t1: float, *, method: str, step_size: float):
-    """Advance ``y`` (B, D) from ``t0`` to ``t1`` with ``round((t1 - t0) / step_size)`` steps."""
-    return Integrator(loop, method=method, step_size=step_size)(y, t0, t1)
 
 
 @dataclass
