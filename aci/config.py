@@ -156,7 +156,8 @@ class SolverConfig:
     """Time integration (:mod:`aci.solver`)."""
 
     method: str = "rk4"
-    """``split_rk4`` (:mod:`aci.split`) or a fixed-grid torchdiffeq method (``rk4``, ...)."""
+    """``split_rk4`` (:mod:`aci.split`), ``rk4_fused`` (torchdiffeq's ``rk4`` as one compiled
+    step, :class:`aci.solver.FusedRK4`) or a fixed-grid torchdiffeq method (``rk4``, ...)."""
     step_size: float = 5e-4
     duration: float = 40.0
     """Simulated time, s."""

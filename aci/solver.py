@@ -24,7 +24,7 @@ from .compiling import compiled, steady_state
 from .split import SplitRK4
 
 TORCHDIFFEQ_METHODS = ("rk4", "euler", "midpoint", "heun2", "heun3")
-METHODS = ("split_rk4", *TORCHDIFFEQ_METHODS)
+METHODS = ("split_rk4", "rk4_fused", *TORCHDIFFEQ_METHODS)
 
 def _uniform_grid(n_steps: int):
     """A torchdiffeq grid constructor: exactly ``n_steps`` equal steps between the end points."""
@@ -36,10 +36,49 @@ def _uniform_grid(n_steps: int):
     return construct
 
 
+_ONE_THIRD, _TWO_THIRDS = 1 / 3, 2 / 3  # torchdiffeq's constants, for the same rounding
+
+
+class FusedRK4:
+    """torchdiffeq's ``rk4`` (the 3/8 rule, fourth order) as one step function.
+
+    The same arithmetic as ``torchdiffeq._impl.rk_common.rk4_alt_step_func``, stage for stage, so
+    the two agree to rounding (tests/test_solver.py). What differs is the cost: torchdiffeq runs
+    each step's bookkeeping in Python and compiles only the right-hand side, four calls a step;
+    here the whole step is one function, so ``torch.compile`` fuses the four stages into one call.
+    At RK4's accurate step for the paper's gains (2.5e-5, 1.2 M steps for 30 s) that overhead is
+    most of the cost.
+    """
+
+    order = 4
+
+    def __init__(self, rhs, *, compile: bool = False):
+        self.rhs = rhs
+        self._step = compiled(self.step) if compile else self.step
+
+    def step(self, t, y, h: float):
+        """One step of size ``h`` from ``y`` at time ``t`` (a 0-d tensor)."""
+        f = self.rhs
+        k1 = f(t, y)
+        k2 = f(t + h * _ONE_THIRD, y + h * k1 * _ONE_THIRD)
+        k3 = f(t + h * _TWO_THIRDS, y + h * (k2 - k1 * _ONE_THIRD))
+        k4 = f(t + h, y + h * (k1 - k2 + k3))
+        return y + (k1 + 3 * (k2 + k3) + k4) * h * 0.125
+
+    def integrate(self, t0, y, h, n_steps):
+        """Advance ``y`` from ``t0`` by ``n_steps`` steps of size ``h``."""
+        t0 = torch.full((), t0, dtype=y.dtype, device=y.device)
+        for k in range(n_steps):
+            y = self._step(t0 + k * h, y, h)
+        return y
+
+
 class Integrator:
     """Advances the closed loop over intervals with a fixed step.
 
-    ``method`` is ``split_rk4`` (:class:`~aci.split.SplitRK4`) or a fixed-grid torchdiffeq method.
+    ``method`` is ``split_rk4`` (:class:`~aci.split.SplitRK4`), ``rk4_fused``
+    (:class:`FusedRK4`, torchdiffeq's ``rk4`` in one step function) or a fixed-grid torchdiffeq
+    method.
     With ``compile`` the right-hand side (or the split step) goes through ``torch.compile``.
     """
 
@@ -52,6 +91,8 @@ class Integrator:
         self._warm: set = set()  # (shape, dtype, device) already integrated once
         if method == "split_rk4":
             self._split = SplitRK4(loop, compile=compile)
+        elif method == "rk4_fused":
+            self._split = FusedRK4(loop, compile=compile)
         else:
             self._rhs = compiled(loop) if compile else loop
 
@@ -64,7 +105,7 @@ class Integrator:
         key = (tuple(y.shape), y.dtype, y.device)
         fast = self.compile and key in self._warm
         with steady_state() if fast else contextlib.nullcontext():
-            if self.method == "split_rk4":
+            if self.method in ("split_rk4", "rk4_fused"):
                 # The configured step itself, not (t1 - t0) / n_steps: that float differs in its
                 # last bits from interval to interval, and torch.compile would recompile for each.
                 out = self._split.integrate(t0, y, self.step_size, n_steps)

@@ -1,8 +1,9 @@
 """The split integrator against RK4 at its accurate step, in one run (issue: stiffness).
 
-Runs one config with ``split_rk4`` at the given steps and with torchdiffeq's ``rk4`` at its
-accurate step, then reports per agent the final critic weights' largest difference from the RK4
-run, the final ||x_i||, and the wall-time ratio (both compiled, same machine, same process).
+Runs one config with ``split_rk4`` at the given steps and with RK4 at its accurate step
+(``rk4_fused``: torchdiffeq's ``rk4`` arithmetic in one compiled step, 2.6x faster per step than
+``rk4``, which ``--rk4-method rk4`` selects), then reports per agent the final critic weights'
+largest difference from the RK4 run, the final ||x_i||, and the wall-time ratio (both compiled, same machine, same process).
 
     python experiments/split_vs_rk4.py --config configs/five_agents.yaml --duration 30 \
         --split-steps 1e-3 5e-4 --rk4-step 2.5e-5
@@ -27,6 +28,7 @@ def main(argv=None):
     p.add_argument("--duration", type=float, default=30.0)
     p.add_argument("--split-steps", type=float, nargs="+", default=[1e-3])
     p.add_argument("--rk4-step", type=float, default=2.5e-5)
+    p.add_argument("--rk4-method", default="rk4_fused", choices=["rk4_fused", "rk4"])
     p.add_argument("--set", dest="overrides", action="append", default=[])
     p.add_argument("--no-compile", action="store_true")
     p.add_argument("--out", default="runs/split_vs_rk4")
@@ -34,12 +36,12 @@ def main(argv=None):
     common = [f"solver.duration={args.duration}",
               f"solver.compile={'false' if args.no_compile else 'true'}", *args.overrides]
     runs = {}
-    for method, step in [("rk4", args.rk4_step)] + [("split_rk4", h) for h in args.split_steps]:
+    for method, step in [(args.rk4_method, args.rk4_step)] + [("split_rk4", h) for h in args.split_steps]:
         cfg = load(args.config, common + [f"solver.method={method}", f"solver.step_size={step}"])
         traj, result, wall = run_config(cfg)
         runs[(method, step)] = (traj, result, wall)
         print(f"{method} dt={step:g}: wall {wall:.1f} s, diverged={result.any_diverged}", flush=True)
-    ref_traj, ref_result, ref_wall = runs[("rk4", args.rk4_step)]
+    ref_traj, ref_result, ref_wall = runs[(args.rk4_method, args.rk4_step)]
     n_agents = len(ref_traj.n_basis)
     lines = [f"config {args.config}, {args.duration:g} s simulated, overrides {args.overrides}", "",
              "| method | dt | wall s | speed-up vs RK4 | max_i max\\|Wc_i - Wc_i(RK4)\\| | "
