@@ -28,6 +28,8 @@ class ConfigError(ValueError):
     """An invalid configuration. The message names the field and what is wrong."""
 
 
+MAX_SCENARIOS = 1_000_000
+"""Scenarios per batch: a bound that catches a typo before it allocates the batch."""
 MAX_HIDDEN = 1000
 """Hidden units per identifier: far beyond any use for these agents, and far below sizes that
 exhaust memory or overflow torch's size arguments."""
@@ -185,6 +187,32 @@ class LogConfig:
     """Log every this many records (global step = record index, ``t = step * record_every``)."""
 
 
+SCENARIO_DRAWS = ("perturb", "uniform")
+
+
+@dataclass(frozen=True)
+class ScenariosConfig:
+    """A batch of ``count`` independent scenarios, integrated together as one (B, D) state.
+
+    Scenario 0 is the configured run: each agent's ``x0`` and identifier seed ``seed`` (the
+    experiment's). Scenario ``b >= 1`` draws its initial states (see ``initial_state``) and seeds
+    its identifier's initial weights with ``seed + b``. The summary and figures then report
+    statistics across scenarios (README, "Batches of scenarios").
+    """
+
+    count: int = 1
+    """``B``, the number of scenarios; 1 runs the configured scenario alone."""
+    initial_state: str = "perturb"
+    """How scenarios ``1..B-1`` draw ``x_i(0)``: ``perturb``, the configured ``x0`` plus
+    ``U[-spread, spread]`` per component; ``uniform``, ``U[-spread, spread]`` per component."""
+    spread: float = 1.0
+    """Half-width of the uniform draws, in state units."""
+    seed: int = 1
+    """Seeds the draws of the initial states (NumPy ``default_rng``)."""
+    consensus_tolerance: float = 0.01
+    """A scenario reaches consensus when it never diverged and every ``||x_i(T)||`` is below this."""
+
+
 @dataclass(frozen=True)
 class ExperimentConfig:
     """A whole experiment."""
@@ -200,6 +228,7 @@ class ExperimentConfig:
     probe: ProbeConfig = field(default_factory=ProbeConfig)
     solver: SolverConfig = field(default_factory=SolverConfig)
     log: LogConfig = field(default_factory=LogConfig)
+    scenarios: ScenariosConfig = field(default_factory=ScenariosConfig)
     agents: tuple = ()
     """One :class:`AgentConfig` per agent, in agent order."""
 
@@ -565,6 +594,20 @@ def validate(cfg: ExperimentConfig) -> None:
         )
     if cfg.log.every < 1:
         raise ConfigError(f"log.every: must be a number of records >= 1, got {cfg.log.every}")
+    sc = cfg.scenarios
+    if not 1 <= sc.count <= MAX_SCENARIOS:
+        raise ConfigError(f"scenarios.count: must lie in [1, {MAX_SCENARIOS}] (1: the configured "
+                          f"scenario alone), got {sc.count}")
+    if sc.initial_state not in SCENARIO_DRAWS:
+        raise ConfigError(f"scenarios.initial_state: unknown {sc.initial_state!r}; valid: "
+                          f"{', '.join(SCENARIO_DRAWS)}")
+    _positive(sc.spread, "scenarios.spread", allow_zero=True)
+    if sc.seed < 0:
+        raise ConfigError(f"scenarios.seed: must be a non-negative integer, got {sc.seed}")
+    if cfg.seed + sc.count - 1 >= 2**64:
+        raise ConfigError(f"scenarios.count: the identifier seeds seed + b of scenarios "
+                          f"b < {sc.count} must stay below 2**64; lower seed ({cfg.seed})")
+    _positive(sc.consensus_tolerance, "scenarios.consensus_tolerance")
     from .solver import METHODS
 
     if s.method not in METHODS:

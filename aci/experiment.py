@@ -55,12 +55,29 @@ def _available_device(name: str) -> torch.device:
     return device
 
 
+def scenario_initial_states(cfg: ExperimentConfig) -> tuple[np.ndarray, list[int]]:
+    """The batch of ``cfg.scenarios``: initial states (B, N, n) and identifier seeds (B).
+
+    Scenario 0 is the configured one; the others draw ``x_i(0)`` from a NumPy generator seeded
+    with ``scenarios.seed`` (:class:`~aci.config.ScenariosConfig`), the same batch every time.
+    """
+    sc = cfg.scenarios
+    configured = np.array([a.x0 for a in cfg.agents], dtype=float)  # (N, n)
+    rng = np.random.default_rng(sc.seed)
+    draws = rng.uniform(-sc.spread, sc.spread, size=(sc.count - 1, *configured.shape))
+    if sc.initial_state == "perturb":
+        draws = configured + draws
+    x0 = np.concatenate([configured[None], draws])
+    return x0, [cfg.seed + b for b in range(sc.count)]
+
+
 def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
           seeds: list[int] | None = None) -> Experiment:
     """Build the experiment of ``cfg``.
 
-    ``batch_x0`` (B, N, n) and ``seeds`` (B) make a batch of scenarios; by default one scenario
-    with the configured ``x0`` and ``cfg.seed``.
+    ``batch_x0`` (B, N, n) and ``seeds`` (B) make a batch of scenarios; by default the batch of
+    ``cfg.scenarios`` (:func:`scenario_initial_states`), which is one scenario with the
+    configured ``x0`` and ``cfg.seed`` unless ``scenarios.count > 1``.
     """
     device = _available_device(cfg.device)
     dtype = getattr(torch, cfg.dtype)
@@ -119,7 +136,8 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
         return w
 
     if batch_x0 is None:
-        batch_x0 = np.array([[a.x0 for a in agents]], dtype=float)
+        batch_x0, default_seeds = scenario_initial_states(cfg)
+        seeds = default_seeds if seeds is None else seeds
     seeds = [cfg.seed] * len(batch_x0) if seeds is None else seeds
     x0 = torch.as_tensor(batch_x0, dtype=dtype)
     states = []

@@ -29,7 +29,7 @@ def plot_states(traj, scenario=0):
         ax.grid(alpha=0.3)
     axes[0, 0].legend(ncol=min(N, 5), fontsize=8, loc="upper right")
     axes[-1, 0].set_xlabel("time t (s)")
-    axes[0, 0].set_title("State trajectories")
+    axes[0, 0].set_title("State trajectories" + (f" (scenario {scenario} of {B})" if B > 1 else ""))
     fig.tight_layout()
     return fig
 
@@ -110,12 +110,82 @@ def plot_topology(graph, x0):
     return fig
 
 
-def make_figures(traj, graph, scenario: int = 0) -> dict:
-    """The run's figures, ``{name: Figure}`` (the caller closes them)."""
-    return {"topology": plot_topology(graph, traj.x[0, scenario]),
+def plot_scenario_outcomes(traj, diverged_at, tolerance):
+    """Final ``||x_i||`` of every scenario per agent (log scale), diverged ones marked."""
+    T, B, N, n = traj.x.shape
+    diverged = np.isfinite(np.asarray(diverged_at, dtype=float))
+    norms = np.linalg.norm(traj.x[-1], axis=-1)  # (B, N)
+    consensus = ~diverged & (norms < tolerance).all(axis=1)
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * N + 2), 3.6))
+    colors = _agent_colors(N)
+    jitter = np.random.default_rng(0).uniform(-0.18, 0.18, size=B)  # fixed: same figure each time
+    floor = 1e-16  # an exact zero would vanish from a log axis
+    for i in range(N):
+        y = np.maximum(norms[:, i], floor)
+        ax.scatter(i + 1 + jitter[~diverged], y[~diverged], s=14, color=colors[i], alpha=0.7)
+        if diverged.any():
+            ax.scatter(i + 1 + jitter[diverged], y[diverged], s=22, marker="x", color="k",
+                       label="diverged (last good state)" if i == 0 else None)
+    ax.axhline(tolerance, color="tab:red", ls="--", lw=1, label=f"consensus tolerance {tolerance:g}")
+    ax.set_yscale("log")
+    ax.set_xticks(np.arange(1, N + 1), [f"agent {i + 1}" for i in range(N)])
+    ax.set_ylabel("final $\\|x_i(T)\\|$ (state units)")
+    ax.set_xlim(0.5, N + 0.5)
+    ax.set_title(f"{B} scenarios at T = {traj.times[-1]:g} s\nconsensus in {consensus.sum()}/{B}, "
+                 f"diverged {diverged.sum()}/{B}", fontsize=10)
+    ax.legend(fontsize=8, loc="best")
+    ax.grid(alpha=0.3, which="both", axis="y")
+    fig.tight_layout()
+    return fig
+
+
+def plot_scenario_weights(traj, diverged_at):
+    """Each agent's critic weights over time: mean and min-max band over the scenarios that did
+    not diverge."""
+    N = len(traj.n_basis)
+    kept = ~np.isfinite(np.asarray(diverged_at, dtype=float))
+    cols = min(N, 2) if N > 1 else 1
+    rows = int(np.ceil(N / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(6 * cols, 2.8 * rows), squeeze=False)
+    for i in range(N):
+        ax = axes[i // cols, i % cols]
+        if kept.any():
+            w = traj.critic_weights[:, kept, i, : traj.n_basis[i]]  # (T, B_kept, M_i)
+            colors = plt.get_cmap("tab10")(np.arange(w.shape[2]) % 10)
+            for k in range(w.shape[2]):
+                ax.plot(traj.times, w[:, :, k].mean(1), color=colors[k], label=f"$W_{{c,{k + 1}}}$")
+                ax.fill_between(traj.times, w[:, :, k].min(1), w[:, :, k].max(1), color=colors[k],
+                                alpha=0.2, lw=0)
+            ax.legend(fontsize=7, ncol=2)
+        else:
+            ax.text(0.5, 0.5, "every scenario diverged", ha="center", transform=ax.transAxes)
+        ax.set_title(f"agent {i + 1}: value-function weights over {int(kept.sum())} scenarios")
+        ax.set_xlabel("time t (s)")
+        ax.set_ylabel("$\\hat W_c$: mean, min-max band")
+        ax.grid(alpha=0.3)
+    for j in range(N, rows * cols):
+        axes[j // cols, j % cols].axis("off")
+    fig.tight_layout()
+    return fig
+
+
+def make_figures(traj, graph, scenario: int = 0, *, diverged_at=None,
+                 tolerance: float = 0.01) -> dict:
+    """The run's figures, ``{name: Figure}`` (the caller closes them).
+
+    A batch (B > 1) adds ``scenario_outcomes`` and ``scenario_weights``, statistics across its
+    scenarios; ``diverged_at`` (B,) (NaN: never diverged) tells which to leave out of them.
+    """
+    figs = {"topology": plot_topology(graph, traj.x[0, scenario]),
             "states": plot_states(traj, scenario),
             "controls": plot_controls(traj, scenario),
             "value_weights": plot_weights(traj, scenario)}
+    B = traj.x.shape[1]
+    if B > 1:
+        diverged_at = np.full(B, np.nan) if diverged_at is None else diverged_at
+        figs["scenario_outcomes"] = plot_scenario_outcomes(traj, diverged_at, tolerance)
+        figs["scenario_weights"] = plot_scenario_weights(traj, diverged_at)
+    return figs
 
 
 def write_figures(figs: dict, out_dir: Path, *, close: bool = True) -> list[Path]:
@@ -131,6 +201,6 @@ def write_figures(figs: dict, out_dir: Path, *, close: bool = True) -> list[Path
     return paths
 
 
-def save_figures(traj, graph, out_dir: Path, scenario: int = 0) -> list[Path]:
-    """Write the run's PNG figures; returns their paths."""
-    return write_figures(make_figures(traj, graph, scenario), out_dir)
+def save_figures(traj, graph, out_dir: Path, scenario: int = 0, **batch) -> list[Path]:
+    """Write the run's PNG figures; returns their paths (``batch``: see :func:`make_figures`)."""
+    return write_figures(make_figures(traj, graph, scenario, **batch), out_dir)

@@ -20,6 +20,11 @@ global step is the record index ``k``: simulated time ``t = k * solver.record_ev
 ``perf/sim_seconds_per_wall_second``  speed over the last chunk (at the chunk's last step)
 ==================================== ==========================================================
 
+A batch (``scenarios.count > 1``) adds ``scenarios/within_tolerance_fraction`` (the fraction of
+scenarios whose every ``||x_i||`` is below ``scenarios.consensus_tolerance``; a diverged scenario
+is frozen at its last good state) and ``scenarios/critic_weight_spread/agent_i`` (the largest
+standard deviation across scenarios of an entry of ``Wc_i``).
+
 At the start: the resolved config as a markdown table (``add_text("hyperparameters")``). At the
 end: ``add_hparams`` with the final metrics (``final/...``) and the figures of
 :mod:`aci.figures` (``add_figure``, tags ``figures/<name>``).
@@ -75,15 +80,19 @@ class TensorBoardLogger:
         Records before this index are already logged (a resumed run); also the ``purge_step``.
     scenario : int
         Which scenario of the batch is logged.
+    tolerance : float
+        A batch's ``scenarios/within_tolerance_fraction`` counts scenarios whose every
+        ``||x_i||`` is below this.
     """
 
     def __init__(self, log_dir: Path, loop, *, every: int = 1, first_record: int = 0,
-                 scenario: int = 0):
+                 scenario: int = 0, tolerance: float = 0.01):
         from torch.utils.tensorboard import SummaryWriter
 
         self.writer = SummaryWriter(log_dir=str(log_dir),
                                     purge_step=first_record if first_record > 0 else None)
         self.loop, self.every, self.scenario = loop, every, scenario
+        self.tolerance = tolerance
         self.logged = first_record
         """Records ``0..logged-1`` are in the log."""
         self.has_identifier = "xhat" in loop.layout
@@ -134,6 +143,13 @@ class TensorBoardLogger:
             for j, tag in enumerate(tags["policy"][i]):
                 out.append((tag, traj.policy[:, s, i, j]))
             out.append((tags["cost"][i], traj.cost[:, s, i]))
+        if traj.x.shape[1] > 1:
+            norms = np.linalg.norm(traj.x, axis=-1)  # (T, B, N)
+            out.append(("scenarios/within_tolerance_fraction",
+                        (norms < self.tolerance).all(axis=2).mean(axis=1)))
+            for i, m in enumerate(traj.n_basis):
+                spread = traj.critic_weights[:, :, i, :m].std(axis=1).max(axis=1)
+                out.append((f"scenarios/critic_weight_spread/agent_{i + 1}", spread))
         out.append(("time/simulated_s", traj.times))
         return out
 
@@ -178,6 +194,14 @@ class TensorBoardLogger:
         metrics["final/max_state_norm"] = max(a["final_state_norm"] for a in summary["agents"])
         metrics["final/total_cost"] = sum(a["cost"] for a in summary["agents"])
         metrics["final/diverged"] = float(summary["diverged"])
+        batch = summary.get("scenarios")
+        if batch is not None:
+            metrics["scenarios/consensus_fraction"] = batch["consensus_fraction"]
+            metrics["scenarios/diverged_fraction"] = batch["diverged_fraction"]
+            for a in batch["agents"]:
+                if a["critic_weights"] is not None:  # None: every scenario diverged
+                    metrics[f"scenarios/critic_weight_std_max/agent_{a['agent']}"] = max(
+                        a["critic_weights"]["std"])
         # run_name "." keeps the hparams session in the run's own directory, beside its scalars.
         self.writer.add_hparams(hparams, metrics, run_name=".", global_step=step)
         for name, fig in (figures or {}).items():

@@ -7,8 +7,12 @@ the run's ``config.yaml``. Works on finished, diverged and interrupted runs alik
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import sys
 from pathlib import Path
+
+import numpy as np
 
 from .config import ConfigError, load_config
 from .graph import Graph
@@ -20,6 +24,24 @@ def parse_args(argv=None):
     p.add_argument("--out", help="where to write the PNGs (default: RUN_DIR)")
     p.add_argument("--scenario", type=int, default=0, help="scenario of a batch (default 0)")
     return p.parse_args(argv)
+
+
+def _diverged_at(run_dir: Path, B: int):
+    """(B,) divergence times from ``summary.json`` (NaN: never diverged); None for one scenario.
+
+    A run interrupted before its summary was written reads as not diverged, with a warning:
+    the scenario figures would then count frozen diverged scenarios as if they had run on.
+    """
+    if B == 1:
+        return None
+    try:
+        per_scenario = json.loads((run_dir / "summary.json").read_text())["scenarios"]["per_scenario"]
+    except (OSError, ValueError, KeyError) as err:
+        print(f"aci.plot: warning: no scenario outcomes in {run_dir / 'summary.json'} ({err}); "
+              f"the batch figures treat every scenario as not diverged", file=sys.stderr)
+        return np.full(B, np.nan)
+    return np.array([math.nan if s["diverged_at"] is None else s["diverged_at"]
+                     for s in per_scenario])
 
 
 def main(argv=None) -> int:
@@ -39,10 +61,16 @@ def main(argv=None) -> int:
     from .trajectory import Trajectory
 
     traj = Trajectory.load(trajectory)
+    B = traj.x.shape[1]
+    if not 0 <= args.scenario < B:
+        print(f"aci.plot: --scenario {args.scenario}: the run has scenarios 0..{B - 1}",
+              file=sys.stderr)
+        return 2
     out = Path(args.out) if args.out else run_dir
     out.mkdir(parents=True, exist_ok=True)
     for path in save_figures(traj, Graph(cfg.graph.adjacency, cfg.graph.pinning), out,
-                             scenario=args.scenario):
+                             scenario=args.scenario, diverged_at=_diverged_at(run_dir, B),
+                             tolerance=cfg.scenarios.consensus_tolerance):
         print(path)
     return 0
 

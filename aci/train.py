@@ -9,8 +9,12 @@ The run integrates in chunks of simulated time (``solver.chunk``); between chunk
 updates the progress bar and, every ``solver.checkpoint_every`` chunks, checkpoints. Ctrl-C or
 SIGTERM stop it at the next record with a checkpoint (a second signal stops at once).
 
-Exit status: 0 done; 2 invalid config or nothing to resume; 3 diverged (the trajectory up to the
-divergence, the summary marked diverged and a checkpoint are written); 128 + signal number when
+A config with ``scenarios.count: B`` runs B scenarios as one batch; the summary, the console and
+the figures then add statistics across them (consensus fraction, mean and spread of the weights).
+
+Exit status: 0 done; 2 invalid config or nothing to resume; 3 diverged (every scenario of a
+batch; the trajectory up to the divergence, the summary marked diverged and a checkpoint are
+written); 128 + signal number when
 interrupted (130 for Ctrl-C, 143 for SIGTERM).
 """
 
@@ -29,9 +33,9 @@ import yaml
 
 from .checkpoint import CHECKPOINT, Checkpoint, CheckpointError
 from .config import ConfigError, from_dict, load_config
-from .experiment import build
+from .experiment import build, scenario_initial_states
 from .solver import run_simulation
-from .trajectory import Trajectory, atomic_write, summarize, write_json
+from .trajectory import Trajectory, atomic_write, scenario_statistics, summarize, write_json
 
 
 def parse_args(argv=None):
@@ -176,7 +180,8 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
         from .logger import TensorBoardLogger
 
         logger = TensorBoardLogger(out_dir, loop, every=cfg.log.every,
-                                   first_record=0 if checkpoint is None else start + 1)
+                                   first_record=0 if checkpoint is None else start + 1,
+                                   tolerance=cfg.scenarios.consensus_tolerance)
         if checkpoint is None:
             logger.log_hyperparameters(cfg)
             logger.log_records(times, states)  # record 0, the initial state
@@ -217,7 +222,12 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
                     stop=lambda: request() or (stop is not None and bool(stop())))
             finally:
                 progress.close()
-            status = ("diverged" if result.any_diverged else
+            # In a batch, diverged scenarios are an outcome, counted in the statistics; the run
+            # itself diverged only when every scenario did.
+            n_diverged = int(torch.isfinite(diverged_at).sum())
+            batch = len(diverged_at) > 1
+            run_diverged = n_diverged == len(diverged_at) if batch else n_diverged > 0
+            status = ("diverged" if run_diverged else
                       "interrupted" if result.interrupted else "complete")
             # The records since the last chunk, so that the checkpoint and the log agree.
             if logger is not None:
@@ -232,6 +242,10 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
                                 status=status, diverged=result.any_diverged,
                                 divergence=[divergence[b] for b in sorted(divergence)],
                                 interrupted=status == "interrupted", signal=request.name)
+            if batch:
+                summary["scenarios"] = scenario_statistics(
+                    traj, diverged_at.numpy(), tolerance=cfg.scenarios.consensus_tolerance,
+                    seeds=scenario_initial_states(cfg)[1])
             write_json(out_dir / "summary.json", summary)
             # An interrupted run leaves quickly (a scheduler's SIGTERM grace is short); its figures
             # can be made from the saved trajectory with `python -m aci.plot`.
@@ -240,7 +254,8 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
                 if figures:
                     from .figures import make_figures, write_figures
 
-                    figs = make_figures(traj, experiment.graph)
+                    figs = make_figures(traj, experiment.graph, diverged_at=diverged_at.numpy(),
+                                        tolerance=cfg.scenarios.consensus_tolerance)
                     write_figures(figs, out_dir, close=logger is None)
                 if logger is not None:
                     logger.log_final(cfg, summary, step=len(times) - 1, figures=figs)
@@ -248,6 +263,24 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
         if logger is not None:
             logger.close()
     return summary
+
+
+def batch_report(stats: dict) -> str:
+    """The console lines of a batch: consensus fraction, and per agent the weights' spread."""
+    B, tol = stats["count"], stats["consensus_tolerance"]
+    n_consensus = round(stats["consensus_fraction"] * B)
+    n_diverged = round(stats["diverged_fraction"] * B)
+    lines = [f"{B} scenarios: {n_consensus}/{B} reached consensus (every ||x_i|| < {tol:g}), "
+             f"{n_diverged}/{B} diverged"]
+    for a in stats["agents"]:
+        w = a["critic_weights"]
+        if w is None:
+            lines.append(f"agent {a['agent']}: every scenario diverged")
+            continue
+        text = ", ".join(f"{m:.4f}±{sd:.2g}" for m, sd in zip(w["mean"], w["std"], strict=True))
+        lines.append(f"agent {a['agent']}: consensus in {a['consensus_fraction']:.0%}  "
+                     f"Wc = [{text}] (mean±std over the {B - n_diverged} not diverged)")
+    return "\n".join(lines)
 
 
 def main(argv=None) -> int:
@@ -302,10 +335,14 @@ def main(argv=None) -> int:
         return 128 + signal.Signals[summary["signal"]].value if summary["signal"] else 1
     if not args.quiet:
         print(f"run directory: {out}")
+        if "scenarios" in summary:
+            print("scenario 0 (the configured one):")
         for a in summary["agents"]:
             w = ", ".join(f"{v:.4f}" for v in a["critic_weights"])
             print(f"agent {a['agent']}: ||x|| = {a['final_state_norm']:.3e}  Wc = [{w}]  "
                   f"cost = {a['cost']:.4f}")
+        if "scenarios" in summary:
+            print(batch_report(summary["scenarios"]))
         print(f"wall time {summary['wall_time_s']:.1f} s, {summary['n_steps']} steps of "
               f"{summary['step_size']:g} s ({summary['method']})")
     return 0

@@ -120,5 +120,53 @@ def summarize(traj: Trajectory, *, wall_time_s: float, n_steps: int, step_size: 
             **extra}
 
 
+def _stats(values: np.ndarray) -> dict | None:
+    """Mean, standard deviation (population), min and max over axis 0; None for no values."""
+    if len(values) == 0:
+        return None
+    as_list = (lambda a: a.tolist()) if values.ndim > 1 else float  # noqa: E731
+    return {"mean": as_list(values.mean(0)), "std": as_list(values.std(0)),
+            "min": as_list(values.min(0)), "max": as_list(values.max(0))}
+
+
+def consensus_mask(traj: Trajectory, diverged_at: np.ndarray, tolerance: float) -> np.ndarray:
+    """(B,) bool: never diverged and every ``||x_i(T)|| < tolerance``."""
+    norms = np.linalg.norm(traj.x[-1], axis=-1)  # (B, N)
+    return ~np.isfinite(diverged_at) & (norms < tolerance).all(axis=1)
+
+
+def scenario_statistics(traj: Trajectory, diverged_at, *, tolerance: float, seeds) -> dict:
+    """Statistics across a batch's scenarios, the ``scenarios`` entry of ``summary.json``.
+
+    Fractions count all ``B`` scenarios; the weight, state and cost statistics are over the
+    scenarios that did not diverge (a diverged scenario's frozen last state says nothing about
+    where learning goes), ``None`` where every scenario diverged.
+    """
+    diverged_at = np.asarray(diverged_at, dtype=float)
+    diverged = np.isfinite(diverged_at)
+    consensus = consensus_mask(traj, diverged_at, tolerance)
+    kept = ~diverged
+    norms = np.linalg.norm(traj.x[-1], axis=-1)  # (B, N)
+    per_agent = []
+    for i, m in enumerate(traj.n_basis):
+        per_agent.append({
+            "agent": i + 1,
+            "consensus_fraction": float(((norms[:, i] < tolerance) & kept).mean()),
+            "final_state_norm": _stats(norms[kept, i]),
+            "critic_weights": _stats(traj.critic_weights[-1, kept, i, :m]),
+            "actor_weights": _stats(traj.actor_weights[-1, kept, i, :m]),
+            "cost": _stats(traj.cost[-1, kept, i]),
+        })
+    per_scenario = [{"scenario": b, "identifier_seed": int(seeds[b]),
+                     "x0": traj.x[0, b].tolist(), "diverged": bool(diverged[b]),
+                     "diverged_at": float(diverged_at[b]) if diverged[b] else None,
+                     "consensus": bool(consensus[b]),
+                     "max_final_state_norm": float(norms[b].max())}
+                    for b in range(len(diverged_at))]
+    return {"count": len(diverged_at), "consensus_tolerance": tolerance,
+            "consensus_fraction": float(consensus.mean()), "diverged_fraction": float(diverged.mean()),
+            "agents": per_agent, "per_scenario": per_scenario}
+
+
 def write_json(path: Path, data: dict) -> None:
     atomic_write(path, lambda f: json.dump(data, f, indent=2))

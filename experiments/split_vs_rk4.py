@@ -3,7 +3,8 @@
 Runs one config with ``split_rk4`` at the given steps and with RK4 at its accurate step
 (``rk4_fused``: torchdiffeq's ``rk4`` arithmetic in one compiled step, 2.6x faster per step than
 ``rk4``, which ``--rk4-method rk4`` selects), then reports per agent the final critic weights'
-largest difference from the RK4 run, the final ||x_i||, and the wall-time ratio (both compiled, same machine, same process).
+largest difference from the RK4 run, the final ||x_i||, and the wall-time ratio (both compiled,
+same machine, same process).
 
     python experiments/split_vs_rk4.py --config configs/five_agents.yaml --duration 30 \
         --split-steps 1e-3 5e-4 --rk4-step 2.5e-5

@@ -52,9 +52,9 @@ def stop_after(n_records):
     return lambda: next(calls) >= n_records
 
 
-@pytest.mark.parametrize("method", ["rk4", "split_rk4"])
-def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, method):
-    cfg = load_config(SINGLE, [*SHORT, f"solver.method={method}"])
+@pytest.mark.parametrize("method, scenarios", [("rk4", 1), ("split_rk4", 1), ("rk4", 3)])
+def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, method, scenarios):
+    cfg = load_config(SINGLE, [*SHORT, f"solver.method={method}", f"scenarios.count={scenarios}"])
     whole, part = tmp_path / "whole", tmp_path / "part"
     run(cfg, whole, quiet=True, figures=False)
     summary = run(cfg, part, quiet=True, figures=False, stop=stop_after(5))
@@ -68,6 +68,7 @@ def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, method):
     a = json.loads((whole / "summary.json").read_text())
     b = json.loads((part / "summary.json").read_text())
     assert a["agents"] == b["agents"] and a["n_steps"] == b["n_steps"] == 120
+    assert a.get("scenarios") == b.get("scenarios")
     # Every record is logged once: the resumed log continues at record 6.
     assert steps_of(part) == list(range(13))
 
