@@ -42,6 +42,10 @@ solver:
   record_every: 0.01
   chunk: 1.0
   compile: true
+scenarios:
+  # One scenario: the configured x0. A batch, e.g. --set scenarios.count=16 --set
+  # scenarios.initial_state=uniform --set scenarios.spread=3 (README, "Batches of scenarios").
+  count: 1
 agent_defaults:
   Q: 1.0                        # (paper) Q_ii = I_2
   R: 1.0                        # (paper) R_i = 1

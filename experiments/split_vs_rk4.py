@@ -41,6 +41,8 @@ def main(argv=None):
         cfg = load(args.config, common + [f"solver.method={method}", f"solver.step_size={step}"])
         traj, result, wall = run_config(cfg)
         runs[(method, step)] = (traj, result, wall)
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        traj.save(Path(args.out) / f"{method}_{step:g}.npz")  # for a look at where they part
         print(f"{method} dt={step:g}: wall {wall:.1f} s, diverged={result.any_diverged}", flush=True)
     ref_traj, ref_result, ref_wall = runs[(args.rk4_method, args.rk4_step)]
     n_agents = len(ref_traj.n_basis)

@@ -430,3 +430,19 @@ def test_matrices_and_weights_written_without_a_dot_are_numbers():
     assert cfg.agents[0].R == "1e-3"  # kept as written (config.yaml round-trips it) ...
     loop = build(cfg).loop  # ... and read as the number
     assert float(loop.input_weights[0, 0, 0]) == 1e-3
+
+
+def test_a_key_given_twice_is_an_error_naming_both_lines(tmp_path):
+    path = tmp_path / "dup.yaml"
+    path.write_text("name: a\nsolver:\n  step_size: 1.0e-3\n  duration: 1.0\n  step_size: 2.0e-3\n"
+                    "agents:\n  1: {x0: [1.0, 2.0]}\n")
+    with pytest.raises(ConfigError, match=r"line 5: the key 'step_size' appears twice .*line 3"):
+        load_config(path)
+
+
+def test_yaml_merge_keys_may_still_be_overridden(tmp_path):
+    path = tmp_path / "merge.yaml"
+    path.write_text("name: a\nsolver:\n  <<: {step_size: 1.0e-3, duration: 1.0}\n  duration: 2.0\n"
+                    "agents:\n  1: {x0: [1.0, 2.0]}\n")
+    cfg = load_config(path)
+    assert cfg.solver.duration == 2.0 and cfg.solver.step_size == 1e-3
