@@ -172,6 +172,14 @@ class SolverConfig:
     divergence_bound: float = 1e6
     """A scenario whose ``|x|`` exceeds this, whose state is non-finite or whose critic gain
     ``gamma_i`` is no longer positive definite, has diverged."""
+    startup_duration: float = 0.0
+    """The first seconds, integrated at ``step_size / startup_substeps`` (a multiple of
+    ``record_every``; 0: none). At the start the critic collapses the initial Bellman error and
+    the identifier's RISE loop settles, both within milliseconds: there the splitting error of
+    ``split_rk4`` is largest, and without forgetting the critic keeps it (README, "Stiffness")."""
+    startup_substeps: int = 1
+    """Steps per ``step_size`` during ``startup_duration`` (integrated eagerly, see
+    :func:`aci.solver.run_simulation`)."""
     checkpoint_every: int = 5
     """Write ``checkpoint.pt`` every this many chunks (0: only at the end, on divergence and on
     Ctrl-C or SIGTERM); ``python -m aci.train --resume RUN_DIR`` continues from it."""
@@ -615,6 +623,17 @@ def validate(cfg: ExperimentConfig) -> None:
                 f"{'step_size' if name == 'record_every' else 'record_every'} ({unit:g}), "
                 f"got {value:g}"
             )
+    _positive(s.startup_duration, "solver.startup_duration", allow_zero=True)
+    if s.startup_duration > s.duration:
+        raise ConfigError(f"solver.startup_duration: must not exceed duration ({s.duration:g}), "
+                          f"got {s.startup_duration:g}")
+    ratio = s.startup_duration / s.record_every
+    if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
+        raise ConfigError(f"solver.startup_duration: must be a whole multiple of record_every "
+                          f"({s.record_every:g}), got {s.startup_duration:g}")
+    if not 1 <= s.startup_substeps <= 1_000_000:
+        raise ConfigError(f"solver.startup_substeps: must be an integer in [1, 1e6] (1: the normal "
+                          f"step), got {s.startup_substeps}")
     if s.checkpoint_every < 0:
         raise ConfigError(
             f"solver.checkpoint_every: must be a number of chunks >= 0 (0: only at the end), "

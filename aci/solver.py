@@ -196,7 +196,8 @@ def run_simulation(loop, y0: torch.Tensor, *, duration: float, method: str = "rk
                    divergence: dict | None = None, stop: Callable | None = None,
                    compile: bool = False, divergence_bound: float = math.inf,
                    stop_when_all_diverged: bool = True,
-                   integrator: Integrator | None = None) -> SimulationResult:
+                   integrator: Integrator | None = None, startup_duration: float = 0.0,
+                   startup_substeps: int = 1) -> SimulationResult:
     """Integrate from ``t0`` to ``duration`` in intervals of ``record_every``.
 
     After each interval: the divergence check (:func:`diverged_rows`), the critic's gain reset
@@ -212,6 +213,10 @@ def run_simulation(loop, y0: torch.Tensor, *, duration: float, method: str = "rk
     run stops early once every scenario has diverged. ``integrator`` reuses an
     :class:`Integrator` of ``loop`` (and what it has compiled); ``method``, ``step_size`` and
     ``compile`` are then its own.
+
+    The intervals before ``startup_duration`` take ``startup_substeps`` steps per step, through
+    an eager integrator: a compiled one for a second step size would cost a second compile
+    (~30 s on 2 cores), more than the few hundred eager steps of a startup layer (~3 s).
     """
     n_records = round(duration / record_every)
     per_chunk = max(1, round(chunk / record_every))
@@ -219,6 +224,10 @@ def run_simulation(loop, y0: torch.Tensor, *, duration: float, method: str = "rk
     states = [y0.detach().clone()] if states is None else states
     if integrator is None:
         integrator = Integrator(loop, method=method, step_size=step_size, compile=compile)
+    n_startup = round(startup_duration / record_every)
+    startup = (Integrator(loop, method=integrator.method,
+                          step_size=integrator.step_size / startup_substeps)
+               if n_startup > 0 and startup_substeps > 1 else integrator)
     B = y0.shape[0]
     # Updated in place, like times and states, so the caller can checkpoint at any chunk.
     diverged_at = torch.full((B,), math.nan, dtype=torch.float64) if diverged_at is None \
@@ -230,7 +239,7 @@ def run_simulation(loop, y0: torch.Tensor, *, duration: float, method: str = "rk
     with torch.no_grad():
         for k in range(start_index, n_records):
             ta, tb = t0 + k * record_every, t0 + (k + 1) * record_every
-            y = integrator(y, ta, tb)
+            y = (startup if k < n_startup else integrator)(y, ta, tb)
             # Checked before the gain reset, which would replace an indefinite gamma by gamma(0)
             # and so hide the failure.
             bad = diverged_rows(loop, y, divergence_bound)

@@ -217,6 +217,7 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
                 result = run_simulation(
                     loop, states[-1], duration=s.duration, method=s.method, step_size=s.step_size,
                     record_every=s.record_every, chunk=s.chunk, compile=s.compile,
+                    startup_duration=s.startup_duration, startup_substeps=s.startup_substeps,
                     divergence_bound=s.divergence_bound, on_chunk=on_chunk, start_index=start,
                     times=times, states=states, diverged_at=diverged_at, divergence=divergence,
                     stop=lambda: request() or (stop is not None and bool(stop())))

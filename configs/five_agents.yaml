@@ -34,10 +34,17 @@ probe:
   off_after: 10.0
   shift: 1.0
 solver:
-  # The split scheme integrates the stiff critic exactly (aci/split.py), so dt = 1e-3 matches
-  # RK4 at its accurate step 2.5e-5 (see README, "Stiffness").
+  # The split scheme integrates the stiff critic exactly (aci/split.py). At dt = 5e-4 with the
+  # startup layer below, every agent's final critic weights lie within 7e-4 of RK4 at its
+  # accurate step 2.5e-5, 8x faster; at 1e-3 one of agent 4's ~100 gain resets falls one record
+  # later than RK4's and its weights end 0.08 away (README, "Stiffness").
   method: split_rk4
-  step_size: 1.0e-3
+  step_size: 5.0e-4
+  # The first 20 ms at step_size / 16: the initial transients (the critic collapsing its Bellman
+  # error, the RISE loop settling) are where the split errs most, and without forgetting the
+  # critic keeps that error for the whole run (at 1e-3: 5e-2 in the weights, 2e-4 with the layer).
+  startup_duration: 0.02
+  startup_substeps: 16
   duration: 30.0                # consensus to 1e-6 takes ~25 s (README); SPEC saw 14 s too short
   record_every: 0.01
   chunk: 1.0

@@ -25,6 +25,8 @@ def run_config(cfg, *, batch_x0=None, seeds=None):
     result = run_simulation(ex.loop, ex.initial_state, duration=s.duration, method=s.method,
                             step_size=s.step_size, record_every=s.record_every, chunk=s.chunk,
                             compile=s.compile, divergence_bound=s.divergence_bound,
+                            startup_duration=s.startup_duration,
+                            startup_substeps=s.startup_substeps,
                             stop_when_all_diverged=True)
     wall = time.perf_counter() - start
     return Trajectory.from_states(ex.loop, result.times, result.states), result, wall

@@ -33,7 +33,10 @@ def main(argv=None):
     p.add_argument("--set", dest="overrides", action="append", default=[])
     p.add_argument("--no-compile", action="store_true")
     p.add_argument("--out", default="runs/split_vs_rk4")
+    p.add_argument("--replot", metavar="DIR", help="only redraw the figure from the trajectories in DIR")
     args = p.parse_args(argv)
+    if args.replot:
+        return replot(Path(args.replot))
     common = [f"solver.duration={args.duration}",
               f"solver.compile={'false' if args.no_compile else 'true'}", *args.overrides]
     runs = {}
@@ -64,7 +67,63 @@ def main(argv=None):
                                       "diverged": result.any_diverged, "end_time": float(traj.times[-1])}
     text = "\n".join(lines) + "\n"
     write(Path(args.out) / "split_vs_rk4.md", text, data)
+    plot_differences({k: v[0] for k, v in runs.items()}, (args.rk4_method, args.rk4_step),
+                     Path(args.out) / "weight_difference.png")
     print(text)
+
+
+def gain_resets(traj, agent):
+    """Record times at which agent ``agent``'s gain was reset to gamma(0).
+
+    Without forgetting the least-squares flow only shrinks gamma, so its trace rises only at
+    a reset."""
+    trace = traj.critic_gain_trace[:, 0, agent]
+    return traj.times[1:][np.diff(trace) > 1e-9 * trace[0]]
+
+
+def plot_differences(trajs: dict, ref_key, path: Path):
+    """Per agent, max_k |Wc_ik - Wc_ik(reference)| over time for each run, resets marked."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ref = trajs[ref_key]
+    N = len(ref.n_basis)
+    fig, axes = plt.subplots(N, 1, figsize=(8, 1.9 * N + 0.6), sharex=True, squeeze=False)
+    for i in range(N):
+        ax = axes[i, 0]
+        for key, traj in trajs.items():
+            if key == ref_key or len(traj.times) != len(ref.times):
+                continue
+            diff = np.abs(traj.critic_weights_of(i) - ref.critic_weights_of(i)).max(axis=1)
+            (line,) = ax.semilogy(traj.times, np.maximum(diff, 1e-16), label=f"{key[0]} dt={key[1]:g}")
+            for t in gain_resets(traj, i):
+                ax.axvline(t, color=line.get_color(), lw=0.6, alpha=0.5)
+        for t in gain_resets(ref, i):
+            ax.axvline(t, color="k", lw=0.6, ls=":")
+        ax.axhline(0.01, color="tab:red", lw=0.8, ls="--")
+        ax.set_ylabel(f"agent {i + 1}")
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_title(f"max_k |Wc_ik - Wc_ik({ref_key[0]} dt={ref_key[1]:g})| (thin lines: gain "
+                         "resets; dotted: the reference's; dashed: 0.01)", fontsize=9)
+    axes[0, 0].legend(fontsize=8)
+    axes[-1, 0].set_xlabel("time t (s)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def replot(out: Path):
+    """The figure again from the trajectories a run saved in ``out``."""
+    from aci.trajectory import Trajectory
+
+    trajs = {}
+    for f in sorted(out.glob("*.npz")):
+        method, step = f.stem.rsplit("_", 1)
+        trajs[(method, float(step))] = Trajectory.load(f)
+    ref_key = min((k for k in trajs if k[0] != "split_rk4"), key=lambda k: k[1])
+    plot_differences(trajs, ref_key, out / "weight_difference.png")
 
 
 if __name__ == "__main__":

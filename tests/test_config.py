@@ -192,6 +192,18 @@ def test_non_positive_solver_times(raw, field, value):
     assert f"solver.{field}" in error_of(raw)
 
 
+@pytest.mark.parametrize("settings, fragment", [
+    ({"startup_duration": -0.01}, "non-negative"),
+    ({"startup_duration": 0.015}, "multiple of record_every"),
+    ({"startup_duration": 1e3}, "must not exceed duration"),
+    ({"startup_substeps": 0}, "integer in [1, 1e6]"),
+])
+def test_bad_startup_layer(raw, settings, fragment):
+    raw["solver"].update(settings)
+    msg = error_of(raw)
+    assert f"solver.{next(iter(settings))}" in msg and fragment in msg, msg
+
+
 def test_record_every_must_be_a_multiple_of_the_step(raw):
     raw["solver"]["record_every"] = 0.0103
     msg = error_of(raw)

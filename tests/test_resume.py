@@ -52,9 +52,13 @@ def stop_after(n_records):
     return lambda: next(calls) >= n_records
 
 
-@pytest.mark.parametrize("method, scenarios", [("rk4", 1), ("split_rk4", 1), ("rk4", 3)])
-def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, method, scenarios):
-    cfg = load_config(SINGLE, [*SHORT, f"solver.method={method}", f"scenarios.count={scenarios}"])
+@pytest.mark.parametrize("method, extra", [
+    ("rk4", []), ("split_rk4", []), ("rk4", ["scenarios.count=3"]),
+    # a startup layer of 0.06 s: the interruption after 5 records falls inside it
+    ("split_rk4", ["solver.startup_duration=0.06", "solver.startup_substeps=4"]),
+])
+def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, method, extra):
+    cfg = load_config(SINGLE, [*SHORT, f"solver.method={method}", *extra])
     whole, part = tmp_path / "whole", tmp_path / "part"
     run(cfg, whole, quiet=True, figures=False)
     summary = run(cfg, part, quiet=True, figures=False, stop=stop_after(5))

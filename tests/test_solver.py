@@ -6,7 +6,7 @@ import torch
 
 from aci.config import load_config
 from aci.experiment import build
-from aci.solver import FusedRK4, Integrator
+from aci.solver import FusedRK4, Integrator, run_simulation
 from tests.conftest import ROOT
 
 
@@ -55,3 +55,44 @@ def test_fused_rk4_convergence_order_is_four():
     slopes = [math.log(errors[k] / errors[k + 1]) / math.log(2) for k in range(len(errors) - 1)]
     # Order 4; 3.8..4.2 leaves room for the pre-asymptotic term at a h = 0.25 (seen 3.89, 3.96).
     assert all(3.8 < s < 4.2 for s in slopes), (slopes, errors)
+
+
+def _weights(ex, y):
+    return ex.loop.layout.unpack(y)["critic_weights"]
+
+
+def test_startup_layer_integrates_its_intervals_at_the_fine_step():
+    """The first startup intervals are the fine integrator's, the rest the normal one's: the
+    same numbers as calling them by hand, bit for bit."""
+    ex = _five_agents()
+    with torch.no_grad():
+        result = run_simulation(ex.loop, ex.initial_state, duration=0.04, method="split_rk4",
+                                step_size=1e-3, record_every=0.01, startup_duration=0.02,
+                                startup_substeps=4)
+        fine = Integrator(ex.loop, method="split_rk4", step_size=2.5e-4)
+        coarse = Integrator(ex.loop, method="split_rk4", step_size=1e-3)
+        y = ex.initial_state
+        expected = [y]
+        for k, integ in enumerate([fine, fine, coarse, coarse]):
+            y, _ = ex.loop.reset_gains(integ(y, 0.01 * k, 0.01 * (k + 1)))
+            expected.append(y)
+    assert torch.equal(result.states, torch.stack(expected))
+
+
+def test_startup_layer_removes_the_initial_splitting_error():
+    """At t = 0 the critic collapses the initial Bellman error and the RISE loop settles within
+    milliseconds, where Strang splitting at dt = 1e-3 errs most: after 0.02 s its weights are
+    ~5e-2 from RK4 at its accurate step 2.5e-5 (seen 5.8e-2); 16 substeps over those 0.02 s
+    cut that by ~16^2 = 256 (seen 2.0e-4, 290x)."""
+    ex = _five_agents()
+    with torch.no_grad():
+        ref = Integrator(ex.loop, method="rk4_fused", step_size=2.5e-5)(ex.initial_state, 0.0,
+                                                                        0.02)
+        runs = {substeps: run_simulation(ex.loop, ex.initial_state, duration=0.02,
+                                         method="split_rk4", step_size=1e-3, record_every=0.02,
+                                         startup_duration=0.02, startup_substeps=substeps)
+                for substeps in (1, 16)}
+    error = {k: (_weights(ex, r.states[-1]) - _weights(ex, ref)).abs().max().item()
+             for k, r in runs.items()}
+    assert error[1] > 1e-2, error  # the error the layer is there for
+    assert error[16] < error[1] / 50 and error[16] < 1e-3, error
