@@ -10,17 +10,34 @@ same function (same class, neighbourhood size and tensors) are evaluated in one 
 outputs are zero-padded to ``M = max_i M_i`` features and ``K`` neighbourhood slots. A basis
 class may also stack agents whose bases differ (``QuadraticBasis.batched``): the whole network of
 quadratic bases, of any neighbourhood sizes and with or without cross terms, is then one call.
+
+:data:`BASES` is the registry used by configs (``basis.kind``): ``quadratic`` (the paper's
+table), ``polynomial`` (monomials of total degree 2..d), ``mlp`` (a fixed random network); a
+``kind`` of the form ``module:Class`` names a user class. :func:`build_basis` builds one agent's
+basis from its :class:`~aci.config.BasisConfig`. Every basis vanishes with its gradient at
+``E = 0``: quadratic and polynomial bases by their monomials, the others through
+:class:`Centered`.
 """
 
 from __future__ import annotations
 
+import importlib
 import itertools
+import math
 from collections.abc import Sequence
 
 import torch
 from torch import nn
 
 from .autodiff import value_and_jacobian
+
+
+class BasisError(ValueError):
+    """A basis that cannot be built from its config; ``field`` names the BasisConfig field."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(message)
+        self.field = field
 
 
 class QuadraticBasis(nn.Module):
@@ -250,4 +267,287 @@ class NetworkBasis(nn.Module):
         return sigma[:, self.inverse_order], jacobian[:, self.inverse_order]
 
 
-BASES = {"quadratic": QuadraticBasis}
+
+
+class PolynomialBasis(nn.Module):
+    """Monomials of the neighbourhood error of total degree ``2 .. degree``.
+
+    No constant (``V(0) = 0``) and no degree-1 monomials: a linear feature gives ``Vhat`` a
+    non-zero gradient at ``E = 0`` for generic weights, hence a control ``u = -1/2 R^-1 g'
+    grad Vhat`` that does not vanish at ``e = 0``, and the origin would no longer be an
+    equilibrium of the closed loop.
+
+    Order: degree 2 first, exactly :class:`QuadraticBasis`'s monomials in the paper's table
+    order (so ``degree = 2`` is the same function as ``QuadraticBasis``, and the quadratic
+    weights of a higher degree keep their meaning); then each degree ``k >= 3``: per block the
+    monomials within that block (index tuples in lexicographic order), then, with
+    ``cross_terms``, those that mix blocks (lexicographic). Without cross terms every monomial
+    lies within one block.
+
+    ``M = C(D + d, d) - 1 - D`` with ``D = n_blocks * n``, with cross terms; without them
+    ``n_blocks * (C(n + d, d) - 1 - n)``.
+
+    Buffers ``index_k`` (M_k, k) for each degree ``k``: ``sigma = prod_j E[index_k[:, j]]``.
+    """
+
+    def __init__(self, n_blocks: int, n_states: int, *, degree: int, cross_terms: bool = True,
+                 dtype=torch.float64):
+        super().__init__()
+        self.n_blocks, self.n_states, self.degree, self.cross_terms = n_blocks, n_states, degree, cross_terms
+        for k, tuples in self.monomials(n_blocks, n_states, degree, cross_terms).items():
+            self.register_buffer(f"index_{k}", torch.tensor(tuples, dtype=torch.long).reshape(-1, k))
+
+    @staticmethod
+    def monomials(n_blocks: int, n_states: int, degree: int, cross_terms: bool) -> dict[int, list[tuple]]:
+        """``{k: [index tuples of the degree-k monomials]}`` for ``k = 2 .. degree``, in order."""
+        n, D = n_states, n_blocks * n_states
+        out = {2: QuadraticBasis.monomials(n_blocks, n_states, cross_terms)}
+        for k in range(3, degree + 1):
+            tuples = []
+            for a in range(n_blocks):
+                tuples += list(itertools.combinations_with_replacement(range(a * n, (a + 1) * n), k))
+            if cross_terms:
+                tuples += [c for c in itertools.combinations_with_replacement(range(D), k)
+                           if len({p // n for p in c}) > 1]
+            out[k] = tuples
+        return out
+
+    @staticmethod
+    def size(n_blocks: int, n_states: int, degree: int, cross_terms: bool) -> int:
+        """``M`` by the binomial formula (see the class docstring)."""
+        if cross_terms:
+            D = n_blocks * n_states
+            return math.comb(D + degree, degree) - 1 - D
+        return n_blocks * (math.comb(n_states + degree, degree) - 1 - n_states)
+
+    @property
+    def n_basis(self) -> int:
+        return sum(getattr(self, f"index_{k}").shape[0] for k in range(2, self.degree + 1))
+
+    def forward(self, E: torch.Tensor) -> torch.Tensor:
+        parts = []
+        for k in range(2, self.degree + 1):
+            index = getattr(self, f"index_{k}")
+            term = E[..., index[:, 0]]
+            for j in range(1, k):  # products, not torch.prod: its derivative divides by E
+                term = term * E[..., index[:, j]]
+            parts.append(term)
+        return torch.cat(parts, dim=-1)
+
+
+def _softplus(x):
+    return nn.functional.softplus(x)
+
+
+ACTIVATIONS = {"tanh": torch.tanh, "sigmoid": torch.sigmoid, "softplus": _softplus,
+               "silu": nn.functional.silu, "gelu": nn.functional.gelu}
+"""Hidden-layer activations of :class:`MLPBasis`: smooth ones only. The actor uses ``d sigma / d e``
+and the theory a continuously differentiable basis; ``relu`` is not, and after
+:class:`Centered` removes the linear part its features would be piecewise linear with no
+curvature at all."""
+
+
+class MLPBasis(nn.Module):
+    """A fixed random multilayer perceptron: the features are its last hidden layer.
+
+    ``h_0 = E``, ``h_l = act(W_l h_{l-1} + b_l)`` for the widths ``hidden = [w_1, .., w_L]``;
+    ``f(E) = h_L`` (``M = w_L``). The hidden layers are buffers, fixed during the run (the
+    learnt weights are the critic's ``Wc``, ODE states, never ``nn.Parameter``).
+
+    Initialisation (seeded, reproducible across torch versions): a ``torch.Generator`` seeded
+    with ``seed`` draws, layer after layer, ``W_l`` then ``b_l``, every entry uniform in
+    ``[-1/sqrt(fan_in), 1/sqrt(fan_in)]`` (the bound of torch's default ``nn.Linear`` init),
+    in float64, then cast to ``dtype``. Agents with the same ``seed`` and neighbourhood size get
+    the same network, so :class:`NetworkBasis` evaluates them in one call.
+
+    ``f`` does not vanish at 0 and has a non-zero gradient there; :func:`build_basis` wraps
+    it in :class:`Centered`. The default activation is softplus: a centred softplus unit is
+    convex and non-negative, with curvature ``sigmoid'(b) > 0`` at the origin, like a value
+    function; a centred tanh unit's curvature ``-2 tanh(b) sech(b)^2`` changes sign with the bias
+    and is small under this init (the fits in ``experiments/deeper_critic.py`` need larger
+    weights with tanh).
+    """
+
+    def __init__(self, n_inputs: int, hidden: Sequence[int], *, activation: str = "softplus", seed: int = 0,
+                 dtype=torch.float64):
+        super().__init__()
+        if activation not in ACTIVATIONS:
+            raise ValueError(f"unknown activation {activation!r}; valid: {', '.join(ACTIVATIONS)}")
+        self.activation, self.seed, self.widths = activation, seed, [n_inputs, *hidden]
+        gen = torch.Generator().manual_seed(seed)
+        for layer, (fan_in, fan_out) in enumerate(itertools.pairwise(self.widths)):
+            bound = 1.0 / math.sqrt(fan_in)
+            weight = (2 * torch.rand(fan_out, fan_in, generator=gen, dtype=torch.float64) - 1) * bound
+            bias = (2 * torch.rand(fan_out, generator=gen, dtype=torch.float64) - 1) * bound
+            self.register_buffer(f"weight_{layer}", weight.to(dtype))
+            self.register_buffer(f"bias_{layer}", bias.to(dtype))
+
+    def extra_repr(self) -> str:
+        return f"widths={self.widths}, activation={self.activation!r}, seed={self.seed}"
+
+    def forward(self, E: torch.Tensor) -> torch.Tensor:
+        act = ACTIVATIONS[self.activation]
+        h = E
+        for layer in range(len(self.widths) - 1):
+            h = act(h @ getattr(self, f"weight_{layer}").T + getattr(self, f"bias_{layer}"))
+        return h
+
+
+class Centered(nn.Module):
+    """``sigma(E) = f(E) - f(0) - f'(0) E``: ``f`` without its first-order Taylor part at 0.
+
+    This makes any smooth ``f`` a valid critic basis by construction: ``sigma(0) = 0`` (so
+    ``Vhat(0) = 0``) and ``d sigma / d E (0) = 0`` (so the policy ``u = -1/2 R^-1 g' grad Vhat``
+    vanishes at ``e = 0`` and the origin stays an equilibrium). Only the affine part is removed:
+    the curvature of ``f`` at 0, which sets the local (LQR-like) value, is kept, and ``sigma``
+    need not be even. (The alternative ``f(E) + f(-E) - 2 f(0)`` also has a zero gradient, but
+    costs two evaluations and can only represent even value functions.) For a convex ``f``, e.g.
+    softplus units, each ``sigma_m`` is convex and non-negative.
+
+    Buffers ``value_at_zero`` (M,) and ``jacobian_at_zero`` (M, D), computed once.
+    """
+
+    def __init__(self, inner: nn.Module, n_inputs: int, dtype=torch.float64):
+        super().__init__()
+        self.inner = inner
+        with torch.no_grad():
+            value, jacobian = value_and_jacobian(inner, torch.zeros(n_inputs, dtype=dtype))
+        self.register_buffer("value_at_zero", value.clone())
+        self.register_buffer("jacobian_at_zero", jacobian.clone())
+
+    def forward(self, E: torch.Tensor) -> torch.Tensor:
+        return self.inner(E) - self.value_at_zero - E @ self.jacobian_at_zero.T
+
+
+# ---------------------------------------------------------------------------- the registry
+def _reject_unused(cfg, kind: str, used: tuple[str, ...]) -> None:
+    """Fields of :class:`~aci.config.BasisConfig` that ``kind`` does not use must stay unset."""
+    for name in ("degree", "hidden", "activation", "seed", "options"):
+        if name not in used and getattr(cfg, name) is not None:
+            raise BasisError(name, f"not used by basis kind {kind!r} (got {getattr(cfg, name)!r}); "
+                                   f"remove it")
+
+
+def _integer(value, field: str, minimum: int, what: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int) or value < minimum:
+        raise BasisError(field, f"must be an integer >= {minimum} ({what}), got {value!r}")
+    return value
+
+
+def quadratic_basis(cfg, n_blocks: int, n_states: int, dtype) -> nn.Module:
+    """``kind: quadratic`` (fields: ``cross_terms``): :class:`QuadraticBasis`, the paper's table."""
+    _reject_unused(cfg, "quadratic", ())
+    return QuadraticBasis(n_blocks, n_states, cross_terms=cfg.cross_terms, dtype=dtype)
+
+
+MAX_POLYNOMIAL_FEATURES = 2000
+"""The critic's gain is M x M per agent: far beyond this it would not fit in memory."""
+
+
+def polynomial_basis(cfg, n_blocks: int, n_states: int, dtype) -> nn.Module:
+    """``kind: polynomial`` (fields: ``degree`` >= 2, ``cross_terms``): :class:`PolynomialBasis`."""
+    _reject_unused(cfg, "polynomial", ("degree",))
+    if cfg.degree is None:
+        raise BasisError("degree", "missing: kind polynomial needs the highest total degree, an "
+                                   "integer >= 2 (monomials of degree 2..degree)")
+    degree = _integer(cfg.degree, "degree", 2, "monomials of degree 2..degree; no linear terms")
+    size = PolynomialBasis.size(n_blocks, n_states, min(degree, 64), cfg.cross_terms)
+    if degree > 64 or size > MAX_POLYNOMIAL_FEATURES:
+        raise BasisError("degree", f"degree {degree} gives more than {MAX_POLYNOMIAL_FEATURES} "
+                                   f"monomials for {n_blocks} blocks of {n_states} states; lower it")
+    return PolynomialBasis(n_blocks, n_states, degree=degree, cross_terms=cfg.cross_terms, dtype=dtype)
+
+
+MAX_WIDTH = 2000
+"""Widest hidden layer of ``kind: mlp`` (the last width is M, and the critic's gain is M x M)."""
+
+
+def mlp_basis(cfg, n_blocks: int, n_states: int, dtype) -> nn.Module:
+    """``kind: mlp`` (fields: ``hidden`` widths, ``activation`` = softplus, ``seed`` = 0):
+    :class:`MLPBasis` inside :class:`Centered`."""
+    _reject_unused(cfg, "mlp", ("hidden", "activation", "seed"))
+    hidden = cfg.hidden
+    if hidden is None:
+        raise BasisError("hidden", "missing: kind mlp needs the hidden widths, e.g. [16] or [16, 16] "
+                                   "(the last width is the number of features M)")
+    if isinstance(hidden, int) and not isinstance(hidden, bool):
+        hidden = [hidden]
+    if not isinstance(hidden, (list, tuple)) or not hidden or not all(
+            isinstance(w, int) and not isinstance(w, bool) and 1 <= w <= MAX_WIDTH for w in hidden):
+        raise BasisError("hidden", f"must be a non-empty list of integer widths in [1, {MAX_WIDTH}], "
+                                   f"got {cfg.hidden!r}")
+    activation = "softplus" if cfg.activation is None else cfg.activation
+    if not isinstance(activation, str) or activation not in ACTIVATIONS:
+        extra = " (relu is not continuously differentiable)" if activation == "relu" else ""
+        raise BasisError("activation", f"unknown {activation!r}{extra}; valid: {', '.join(ACTIVATIONS)}")
+    seed = 0 if cfg.seed is None else cfg.seed
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**63:
+        raise BasisError("seed", f"must be an integer in [0, 2**63), got {seed!r}")
+    D = n_blocks * n_states
+    return Centered(MLPBasis(D, list(hidden), activation=activation, seed=seed, dtype=dtype), D, dtype)
+
+
+def user_basis(cfg, n_blocks: int, n_states: int, dtype) -> nn.Module:
+    """``kind: "module:Class"`` (field: ``options``, keyword arguments): a user's ``nn.Module``.
+
+    Built as ``Class(n_blocks, n_states, **options)`` and cast to ``dtype``; wrapped in
+    :class:`Centered` unless it already vanishes with its gradient at ``E = 0``.
+    """
+    kind = cfg.kind
+    _reject_unused(cfg, kind, ("options",))
+    module_name, _, class_name = kind.partition(":")
+    if not module_name or not class_name:
+        raise BasisError("kind", f"{kind!r}: a user class is given as 'module:Class', e.g. "
+                                 f"'mypkg.features:MyBasis'")
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as err:  # any failure while importing user code is the config's problem
+        raise BasisError("kind", f"cannot import module {module_name!r} for the basis {kind!r}: "
+                                 f"{type(err).__name__}: {err} (is it on PYTHONPATH?)") from None
+    cls = getattr(module, class_name, None)
+    if cls is None:
+        raise BasisError("kind", f"module {module_name!r} has no attribute {class_name!r}")
+    if not (isinstance(cls, type) and issubclass(cls, nn.Module)):
+        raise BasisError("kind", f"{kind!r} is not an nn.Module subclass (got {cls!r}); a basis maps "
+                                 f"(..., K_i * n) to (..., M_i) in forward()")
+    options = {} if cfg.options is None else cfg.options
+    if not isinstance(options, dict) or not all(isinstance(k, str) for k in options):
+        raise BasisError("options", f"must be a mapping of keyword arguments for {kind}, got {options!r}")
+    try:
+        basis = cls(n_blocks, n_states, **options)
+    except Exception as err:
+        raise BasisError("options", f"{class_name}({n_blocks}, {n_states}, **{options!r}) failed: "
+                                    f"{type(err).__name__}: {err}") from None
+    if not isinstance(basis, nn.Module):
+        raise BasisError("kind", f"{kind!r} did not construct an nn.Module")
+    basis = basis.to(dtype)
+    D = n_blocks * n_states
+    with torch.no_grad():
+        try:
+            value, jacobian = value_and_jacobian(basis, torch.zeros(D, dtype=dtype))
+        except Exception as err:
+            raise BasisError("kind", f"{kind!r} cannot be evaluated with its jacobian by forward-mode "
+                                     f"autograd at E = 0 ({D} zeros): {type(err).__name__}: {err}") from None
+    if bool((value == 0).all()) and bool((jacobian == 0).all()):
+        return basis
+    return Centered(basis, D, dtype)
+
+
+BASES = {"quadratic": quadratic_basis, "polynomial": polynomial_basis, "mlp": mlp_basis}
+"""Registered basis kinds: ``name -> builder(BasisConfig, n_blocks, n_states, dtype) -> nn.Module``.
+
+A ``kind`` containing ``:`` is a user class instead (:func:`user_basis`)."""
+
+
+def build_basis(cfg, n_blocks: int, n_states: int, dtype=torch.float64) -> nn.Module:
+    """Agent basis of a :class:`~aci.config.BasisConfig` for ``n_blocks`` blocks of ``n_states``.
+
+    Raises :class:`BasisError` (naming the field) for an invalid config.
+    """
+    kind = cfg.kind
+    if isinstance(kind, str) and ":" in kind:
+        return user_basis(cfg, n_blocks, n_states, dtype)
+    if kind not in BASES:
+        raise BasisError("kind", f"unknown {kind!r}; valid: {', '.join(BASES)}, or a user class "
+                                 f"'module:Class'")
+    return BASES[kind](cfg, n_blocks, n_states, dtype)

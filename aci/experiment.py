@@ -8,7 +8,7 @@ import numpy as np
 import torch
 
 from .actor import Actor
-from .basis import BASES, NetworkBasis
+from .basis import NetworkBasis, build_basis
 from .closed_loop import ClosedLoop
 from .config import ConfigError, ExperimentConfig, matrix, probe_amplitudes, weights_vector
 from .critic import Critic
@@ -30,14 +30,6 @@ class Experiment:
     @property
     def n_basis_per_agent(self) -> list[int]:
         return self.loop.critic.basis.n_basis_per_agent
-
-
-def make_basis(cfg, n_blocks: int, n_states: int, dtype):
-    kind = cfg.kind
-    cls = BASES[kind]
-    if kind == "quadratic":
-        return cls(n_blocks, n_states, cross_terms=cfg.cross_terms, dtype=dtype)
-    return cls(n_blocks, n_states, dtype=dtype)  # pragma: no cover - future registry entries
 
 
 def _available_device(name: str) -> torch.device:
@@ -82,7 +74,7 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
             weight_bound=ic.weight_bound, init_range=ic.init_range, dtype=dtype)
 
     sizes = graph.neighbourhood_sizes
-    bases = [make_basis(a.basis, int(sizes[i]), n, dtype) for i, a in enumerate(cfg.agents)]
+    bases = [build_basis(a.basis, int(sizes[i]), n, dtype) for i, a in enumerate(cfg.agents)]
     basis = NetworkBasis(bases, sizes, n, dtype=dtype)
     agents = cfg.agents
     col = lambda f: torch.tensor([f(a) for a in agents], dtype=dtype)  # noqa: E731

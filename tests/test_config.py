@@ -338,7 +338,8 @@ def test_bad_graph_entries_are_named_with_their_value(raw, adjacency, pinning, f
     ("name=''", "name: must be a non-empty file name"),
     ("device=gpu0", "device: not a torch device, got 'gpu0'"),
     ("identifier.k_f=" + "9" * 400, "identifier.k_f: " + "9" * 400 + " is too large"),
-    ("agents.1.basis.kind=cubic", "agents.1.basis.kind: unknown 'cubic'; valid: quadratic"),
+    ("agents.1.basis.kind=cubic", "agents.1.basis.kind: unknown 'cubic'; valid: quadratic, polynomial, mlp, or a user "
+                                  "class 'module:Class'"),
     ("identifier.n_hidden=" + "1" * 30, "identifier.n_hidden: must lie in [1, 1000], got 111"),
     ("identifier.n_hidden=0", "identifier.n_hidden: must lie in [1, 1000], got 0"),
 ])
@@ -389,7 +390,7 @@ class _ShiftedQuadratic(torch.nn.Module):
 
 
 def test_a_basis_must_vanish_at_the_origin(raw, monkeypatch):
-    monkeypatch.setitem(BASES, "shifted", _ShiftedQuadratic)
+    monkeypatch.setitem(BASES, "shifted", lambda cfg, k, n, dtype: _ShiftedQuadratic(k, n, dtype=dtype))
     raw["agents"][1]["basis"] = {"kind": "shifted"}
     raw["agents"][1]["critic"]["initial_weights"] = 1.0
     raw["agents"][1]["actor"]["initial_weights"] = 1.0
@@ -405,7 +406,7 @@ def test_the_basis_size_comes_from_the_basis(raw, monkeypatch):
             sigma = self.quadratic(E)
             return torch.cat([sigma, sigma[..., :1] ** 2], dim=-1)  # 4 functions, zero at 0
 
-    monkeypatch.setitem(BASES, "wider", Wider)
+    monkeypatch.setitem(BASES, "wider", lambda cfg, k, n, dtype: Wider(k, n, dtype=dtype))
     raw["agents"][1]["basis"] = {"kind": "wider"}
     raw["agents"][1]["critic"]["initial_weights"] = [1.0, 1.0, 1.0]
     assert "4 functions" in error_of(raw)
