@@ -29,8 +29,8 @@ contains the quadratic monomials), so that all bases start from (nearly) the sam
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import copy
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -47,6 +47,7 @@ from aci.config import BasisConfig, from_dict, load_raw  # noqa: E402
 from aci.dynamics import PaperAgent  # noqa: E402
 from aci.graph import Graph  # noqa: E402
 
+ROOT = Path(__file__).resolve().parents[1]
 SINGLE = "configs/single_agent.yaml"
 NETWORK = "configs/five_agents.yaml"
 BASES = {
@@ -147,7 +148,7 @@ def hjb_on_grid(basis, weights):
 
 
 def single_agent(name, spec, args):
-    raw = load_raw(SINGLE)
+    raw = load_raw(ROOT / SINGLE)
     raw["solver"] = {**raw["solver"], "duration": args.single_duration, "compile": not args.no_compile}
     if args.quick:
         raw["solver"]["step_size"] = 1e-3
@@ -185,7 +186,7 @@ def time_to_consensus(times, x, tol=CONSENSUS_TOL) -> float:
 
 
 def network(name, spec, args):
-    raw = load_raw(NETWORK)
+    raw = load_raw(ROOT / NETWORK)
     raw["solver"] = {**raw["solver"], "duration": args.network_duration, "compile": not args.no_compile}
     raw, fit_error = with_basis(raw, spec)
     cfg = from_dict(raw)
@@ -221,7 +222,8 @@ def table(single_rows, network_rows, args) -> str:
             f"| {r['basis']} ({describe(r['spec'])}) | {r['n_basis']} | {r['diverged']} | "
             f"{fmt(r.get('weight_error_max'))} | {fmt(r.get('weight_error_higher_max'))} | "
             f"{fmt(r['value_error_max'])} | {fmt(r['value_error_rms'])} | {fmt(r['hjb_residual_max'])} | "
-            f"{fmt(r['hjb_residual_rms'])} | {fmt(r['final_state_norm'], '.2e')} | {fmt(r['initial_fit_error'], '.1e')} | "
+            f"{fmt(r['hjb_residual_rms'])} | {fmt(r['final_state_norm'], '.2e')} | "
+            f"{fmt(r['initial_fit_error'], '.1e')} | "
             f"{r['wall_time_s']:.0f} |")
     lines += ["", f"Five agents (`{NETWORK}`, {args.network_duration:g} s): accumulated cost per agent; "
               f"time to consensus = first time after which max_i ‖x_i‖ < {CONSENSUS_TOL} for the rest of the "

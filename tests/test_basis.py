@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -163,3 +165,173 @@ def test_value_and_jacobian_nonlinear_finite_differences():
     # And exactly the analytic sigmoid derivative on the diagonal block.
     s = torch.sigmoid(z)
     torch.testing.assert_close(J[..., :4, :], torch.diag_embed(s * (1 - s)), rtol=0, atol=1e-15)
+
+
+# ---------------------------------------------------------------------------- the registry
+def _cfg(**kw):
+    from aci.config import BasisConfig
+
+    return BasisConfig(**kw)
+
+
+def test_registry_builds_the_paper_table_from_the_config(five_agent_graph):
+    """``quadratic`` from each agent's neighbourhood and configs/five_agents.yaml: the table."""
+    from conftest import ROOT
+
+    from aci.basis import build_basis
+    from aci.config import load_config
+
+    cfg = load_config(ROOT / "configs" / "five_agents.yaml")
+    for i, agent in enumerate(cfg.agents):
+        k = len(five_agent_graph.neighbourhood(i))
+        n_blocks, _, sigma, jac = PAPER_TABLE[i]
+        assert k == n_blocks
+        basis = build_basis(agent.basis, k, 2)
+        E = 3 * torch.randn(20, 2 * k)
+        value, J = value_and_jacobian(basis, E)
+        # Products of O(3) numbers against the hand-written table: rounding only.
+        torch.testing.assert_close(value, table_value(sigma, E), rtol=0, atol=1e-12)
+        torch.testing.assert_close(J, table_jacobian(jac, E), rtol=0, atol=1e-12)
+
+
+# Every registered kind, in several settings; a new registry entry must be added here (checked).
+REGISTERED = [
+    dict(kind="quadratic", cross_terms=True), dict(kind="quadratic", cross_terms=False),
+    dict(kind="polynomial", degree=2), dict(kind="polynomial", degree=3),
+    dict(kind="polynomial", degree=4), dict(kind="polynomial", degree=3, cross_terms=False),
+    *[dict(kind="mlp", hidden=[6], activation=a) for a in ("tanh", "sigmoid", "softplus", "silu", "gelu")],
+    dict(kind="mlp", hidden=[5, 4], activation="tanh", seed=3),
+    dict(kind="mlp", hidden=[5, 4]),
+    dict(kind="user_basis:LogCosh", options={"n_features": 6}),
+    dict(kind="user_basis:GaussianBumps"),
+]
+
+
+def _name(spec):
+    return "-".join(f"{v}" for v in spec.values())
+
+
+def test_every_registered_kind_is_tested():
+    from aci.basis import ACTIVATIONS, BASES
+
+    assert {s["kind"] for s in REGISTERED} >= set(BASES)
+    assert {s.get("activation") for s in REGISTERED if s["kind"] == "mlp"} >= set(ACTIVATIONS)
+
+
+@pytest.mark.parametrize("spec", REGISTERED, ids=_name)
+def test_every_basis_jacobian_matches_finite_differences(spec, five_agent_graph):
+    """Through the network path (NetworkBasis, grouped and padded), for every agent."""
+    from aci.basis import build_basis
+
+    g = five_agent_graph
+    sizes = g.neighbourhood_sizes
+    net = NetworkBasis([build_basis(_cfg(**spec), int(k), 2) for k in sizes], sizes, 2)
+    ops = g.operators()
+    e = torch.randn(3, 5, 2)
+    sigma, J = net(ops.gather_neighbourhood(e))
+    h = 1e-6
+    for agent in range(5):
+        for slot, k in enumerate(g.neighbourhood(agent)):
+            for d in range(2):
+                plus, minus = e.clone(), e.clone()
+                plus[:, k, d] += h
+                minus[:, k, d] -= h
+                fd = (net(ops.gather_neighbourhood(plus))[0][:, agent]
+                      - net(ops.gather_neighbourhood(minus))[0][:, agent]) / (2 * h)
+                # Central differences: truncation h^2 |sigma'''| / 6 ~ 1e-12 (|sigma'''| = O(10) at
+                # |e| = O(1) for these smooth features), rounding eps |sigma| / h ~ 1e-16 * 10 / 1e-6
+                # = 1e-9; 1e-7 relative to max(1, |J|) leaves two orders of margin.
+                scale = max(1.0, J[:, agent].abs().max().item())
+                torch.testing.assert_close(fd, J[:, agent, :, slot, d], rtol=0, atol=1e-7 * scale)
+    assert net.n_basis_per_agent == [int(b) for b in net.n_basis_per_agent]
+
+
+@pytest.mark.parametrize("spec", REGISTERED, ids=_name)
+@pytest.mark.parametrize("n_blocks", [1, 2, 3])
+def test_every_basis_vanishes_with_its_gradient_at_the_origin(spec, n_blocks):
+    from aci.basis import build_basis
+
+    basis = build_basis(_cfg(**spec), n_blocks, 2)
+    value, J = value_and_jacobian(basis, torch.zeros(4, 2 * n_blocks))
+    # Exactly zero for monomials; Centered subtracts f(0) and f'(0) computed for one row, and a
+    # batched matmul may round the same f(0) differently: a few ulps of O(1) numbers.
+    assert value.abs().max() <= 1e-14 and J.abs().max() <= 1e-14
+
+
+@pytest.mark.parametrize("n_blocks, n_states, degree, cross", [
+    (1, 2, 3, True), (2, 2, 4, True), (2, 2, 4, False), (3, 2, 3, True), (2, 3, 5, False), (1, 1, 6, True)])
+def test_polynomial_size_is_the_binomial_count(n_blocks, n_states, degree, cross):
+    from aci.basis import PolynomialBasis
+
+    monomials = PolynomialBasis.monomials(n_blocks, n_states, degree, cross)
+    flat = [tuple(sorted(t)) for k in monomials for t in monomials[k]]
+    assert len(set(flat)) == len(flat)  # no monomial twice
+    assert all(len(t) == k for k in monomials for t in monomials[k])
+    D = n_blocks * n_states
+    expected = math.comb(D + degree, degree) - 1 - D if cross else \
+        n_blocks * (math.comb(n_states + degree, degree) - 1 - n_states)
+    assert len(flat) == expected == PolynomialBasis.size(n_blocks, n_states, degree, cross)
+    basis = PolynomialBasis(n_blocks, n_states, degree=degree, cross_terms=cross)
+    assert basis(torch.randn(7, D)).shape == (7, expected) and basis.n_basis == expected
+    if not cross:  # every monomial within one block
+        assert all(len({p // n_states for p in t}) == 1 for t in flat)
+
+
+def test_polynomial_matches_a_hand_written_cubic():
+    from aci.basis import PolynomialBasis
+
+    E = torch.randn(9, 2)
+    e1, e2 = E.unbind(-1)
+    hand = torch.stack([e1**2, e2**2, e1 * e2, e1**3, e1**2 * e2, e1 * e2**2, e2**3], dim=-1)
+    torch.testing.assert_close(PolynomialBasis(1, 2, degree=3)(E), hand, rtol=1e-15, atol=0)
+
+
+@pytest.mark.parametrize("cross", [True, False])
+def test_polynomial_of_degree_two_is_the_quadratic_basis(cross):
+    from aci.basis import PolynomialBasis
+
+    E = torch.randn(6, 3, 4)
+    torch.testing.assert_close(PolynomialBasis(2, 2, degree=2, cross_terms=cross)(E),
+                               QuadraticBasis(2, 2, cross_terms=cross)(E), rtol=0, atol=0)
+    # and a higher degree starts with the same monomials, in the same order
+    torch.testing.assert_close(PolynomialBasis(2, 2, degree=4, cross_terms=cross)(E)[..., :10 if cross else 6],
+                               QuadraticBasis(2, 2, cross_terms=cross)(E), rtol=0, atol=0)
+
+
+def test_mlp_is_fixed_seeded_and_centred():
+    from aci.basis import Centered, MLPBasis, build_basis
+
+    basis = build_basis(_cfg(kind="mlp", hidden=[7, 5], activation="tanh", seed=11), 2, 2)
+    assert isinstance(basis, Centered) and isinstance(basis.inner, MLPBasis)
+    assert list(basis.parameters()) == []  # nothing trainable: the learnt weights are ODE states
+    same = build_basis(_cfg(kind="mlp", hidden=[7, 5], activation="tanh", seed=11), 2, 2)
+    other = build_basis(_cfg(kind="mlp", hidden=[7, 5], activation="tanh", seed=12), 2, 2)
+    for name, t in basis.named_buffers():
+        assert torch.equal(t, dict(same.named_buffers())[name])
+    assert not torch.equal(basis.inner.weight_0, other.inner.weight_0)
+    # The documented init: uniform in [-1/sqrt(fan_in), 1/sqrt(fan_in)] (fan_in 4, then 7).
+    assert basis.inner.weight_0.shape == (7, 4) and basis.inner.weight_0.abs().max() <= 0.5
+    assert basis.inner.weight_1.shape == (5, 7) and basis.inner.bias_1.abs().max() <= 7**-0.5
+    # sigma = f(E) - f(0) - f'(0) E with the inner network f.
+    E = torch.randn(10, 4)
+    f0, J0 = value_and_jacobian(basis.inner, torch.zeros(4))
+    torch.testing.assert_close(basis(E), basis.inner(E) - f0 - E @ J0.T, rtol=0, atol=1e-15)
+
+
+def test_user_class_is_centred_only_when_needed():
+    from user_basis import GaussianBumps, LogCosh
+
+    from aci.basis import Centered, build_basis
+
+    log_cosh = build_basis(_cfg(kind="user_basis:LogCosh", options={"n_features": 3, "seed": 2}), 2, 2)
+    assert isinstance(log_cosh, LogCosh) and log_cosh.directions.shape == (3, 4)
+    bumps = build_basis(_cfg(kind="user_basis:GaussianBumps"), 1, 2)
+    assert isinstance(bumps, Centered) and isinstance(bumps.inner, GaussianBumps)
+
+
+def test_identical_mlp_bases_share_one_evaluation(five_agent_graph):
+    from aci.basis import build_basis
+
+    sizes = five_agent_graph.neighbourhood_sizes  # [2, 1, 2, 2, 2]
+    net = NetworkBasis([build_basis(_cfg(kind="mlp", hidden=[6]), int(k), 2) for k in sizes], sizes, 2)
+    assert sorted(map(sorted, net.groups)) == [[0, 2, 3, 4], [1]]

@@ -8,6 +8,7 @@ import re
 
 import pytest
 import torch
+import yaml
 from conftest import FIVE_AGENT_ADJACENCY, FIVE_AGENT_PINNING, ROOT
 
 from aci.basis import BASES, QuadraticBasis
@@ -431,3 +432,86 @@ def test_matrices_and_weights_written_without_a_dot_are_numbers():
     assert cfg.agents[0].R == "1e-3"  # kept as written (config.yaml round-trips it) ...
     loop = build(cfg).loop  # ... and read as the number
     assert float(loop.input_weights[0, 0, 0]) == 1e-3
+
+
+# ---------------------------------------------------------------------------- basis kinds
+@pytest.mark.parametrize("overrides, fragment", [
+    (["agents.1.basis.kind=polynomial"], "agents.1.basis.degree: missing: kind polynomial needs"),
+    (["agents.1.basis.kind=polynomial", "agents.1.basis.degree=1"],
+     "agents.1.basis.degree: must be an integer >= 2 (monomials of degree 2..degree; no linear terms), got 1"),
+    (["agents.1.basis.kind=polynomial", "agents.1.basis.degree=2.5"], "agents.1.basis.degree: must be an integer"),
+    (["agents.1.basis.kind=polynomial", "agents.1.basis.degree=true"], "agents.1.basis.degree: must be an integer"),
+    (["agents.1.basis.kind=polynomial", "agents.1.basis.degree=100"],
+     "agents.1.basis.degree: degree 100 gives more than 2000 monomials"),
+    (["agents.1.basis.kind=mlp"], "agents.1.basis.hidden: missing: kind mlp needs the hidden widths"),
+    (["agents.1.basis.kind=mlp", "agents.1.basis.hidden=[]"], "agents.1.basis.hidden: must be a non-empty list"),
+    (["agents.1.basis.kind=mlp", "agents.1.basis.hidden=[8, 0]"],
+     "agents.1.basis.hidden: must be a non-empty list of integer widths in [1, 2000], got [8, 0]"),
+    (["agents.1.basis.kind=mlp", "agents.1.basis.hidden=[8.5]"], "agents.1.basis.hidden: must be a non-empty"),
+    (["agents.1.basis.kind=mlp", "agents.1.basis.hidden=wide"], "agents.1.basis.hidden: must be a non-empty"),
+    (["agents.1.basis.kind=mlp", "agents.1.basis.hidden=[8]", "agents.1.basis.activation=relu"],
+     "agents.1.basis.activation: unknown 'relu' (relu is not continuously differentiable); valid: tanh, "
+     "sigmoid, softplus, silu, gelu"),
+    (["agents.1.basis.kind=mlp", "agents.1.basis.hidden=[8]", "agents.1.basis.activation=swish"],
+     "agents.1.basis.activation: unknown 'swish'; valid: tanh"),
+    (["agents.1.basis.kind=mlp", "agents.1.basis.hidden=[8]", "agents.1.basis.seed=-1"],
+     "agents.1.basis.seed: must be an integer in [0, 2**63), got -1"),
+    (["agents.1.basis.degree=3"], "agents.1.basis.degree: not used by basis kind 'quadratic' (got 3); remove it"),
+    (["agents.1.basis.kind=polynomial", "agents.1.basis.degree=3", "agents.1.basis.hidden=[4]"],
+     "agents.1.basis.hidden: not used by basis kind 'polynomial'"),
+    (["agents.1.basis.kind=mlp", "agents.1.basis.hidden=[4]", "agents.1.basis.options={a: 1}"],
+     "agents.1.basis.options: not used by basis kind 'mlp'"),
+    (["agents.1.basis.kind=user_basis:LogCosh", "agents.1.basis.seed=1"],
+     "agents.1.basis.seed: not used by basis kind 'user_basis:LogCosh'"),
+    (["agents.1.basis.width=3"], "unknown key 'width' in agents.1.basis; valid keys: kind, cross_terms, degree, "
+                                 "hidden, activation, seed, options"),
+    (["agents.1.basis.kind=no_such_module_xyz:Basis"],
+     "agents.1.basis.kind: cannot import module 'no_such_module_xyz' for the basis 'no_such_module_xyz:Basis': "
+     "ModuleNotFoundError: No module named 'no_such_module_xyz'"),
+    (["agents.1.basis.kind=user_basis:Missing"], "agents.1.basis.kind: module 'user_basis' has no attribute 'Missing'"),
+    (["agents.1.basis.kind=user_basis:NotAModule"],
+     "agents.1.basis.kind: 'user_basis:NotAModule' is not an nn.Module subclass"),
+    (["agents.1.basis.kind='user_basis:'"], "agents.1.basis.kind: 'user_basis:': a user class is given as "
+                                            "'module:Class'"),
+    (["agents.1.basis.kind=':LogCosh'"], "agents.1.basis.kind: ':LogCosh': a user class is given as"),
+    (["agents.1.basis.kind=user_basis:LogCosh", "agents.1.basis.options={width: 3}"],
+     "agents.1.basis.options: LogCosh(1, 2, **{'width': 3}) failed: TypeError:"),
+    (["agents.1.basis.kind=user_basis:LogCosh", "agents.1.basis.options=[3]"],
+     "agents.1.basis.options: must be a mapping of keyword arguments"),
+    (["agents.1.basis.kind=user_basis:BatchMixing"], "agents.1.basis.kind: the basis 'user_basis:BatchMixing' "
+                                                     "must act on the last axis, row by row"),
+    (["agents.1.basis.kind=user_basis:Duplicated"],
+     "agents.1.basis.kind: the basis 'user_basis:Duplicated' has linearly dependent features: rank 2 of 3"),
+])
+def test_bad_basis_settings_name_the_field(overrides, fragment):
+    with pytest.raises(ConfigError) as info:
+        load_config(SINGLE, overrides)
+    assert str(info.value).startswith(fragment), str(info.value)
+
+
+def test_a_basis_with_a_gradient_at_the_origin_is_rejected(raw, monkeypatch):
+    # A registry entry that bypasses the centring: a linear feature next to the quadratic ones.
+    class WithLinear(_ShiftedQuadratic):
+        def forward(self, E):
+            return torch.cat([self.quadratic(E), E[..., :1]], dim=-1)
+
+    monkeypatch.setitem(BASES, "linear", lambda cfg, k, n, dtype: WithLinear(k, n, dtype=dtype))
+    raw["agents"][1]["basis"] = {"kind": "linear"}
+    msg = error_of(raw)
+    assert msg.startswith("agents.1.basis.kind: the basis 'linear' has a non-zero gradient at the origin "
+                          "(max |d sigma / d E (0)| = 1)"), msg
+
+
+@pytest.mark.parametrize("basis, size", [
+    ({"kind": "polynomial", "degree": 4, "cross_terms": False}, 12),
+    ({"kind": "mlp", "hidden": [16, 8], "activation": "gelu", "seed": 4}, 8),
+    ({"kind": "user_basis:LogCosh", "options": {"n_features": 5}}, 5),
+])
+def test_basis_kinds_load_and_round_trip(raw, basis, size):
+    raw["agents"][1]["basis"] = basis
+    cfg = from_dict(raw)
+    from aci.experiment import build
+
+    assert build(cfg).n_basis_per_agent == [size]
+    again = from_dict(yaml.safe_load(cfg.to_yaml()))
+    assert again == cfg
