@@ -97,3 +97,21 @@ def test_mlp_hidden_layers_stay_fixed_during_a_run():
     M = ex.n_basis_per_agent[0]
     w = result.states[:, 0]  # (T, D)
     assert not torch.equal(w[0], w[-1]) and M == 4
+
+
+@pytest.mark.slow
+def test_an_mlp_basis_compiles_and_matches_eager():
+    from aci.config import load_config
+    from aci.experiment import build
+    from aci.solver import run_simulation
+
+    cfg = load_config(ROOT / "configs" / "five_agents.yaml",
+                      [f"agents.{i}.basis={{kind: mlp, hidden: [6, 5]}}" for i in range(1, 6)]
+                      + [f"agents.{i}.{p}.initial_weights=0.5" for i in range(1, 6) for p in ("critic", "actor")])
+    runs = []
+    for compile in (False, True):
+        ex = build(cfg)
+        runs.append(run_simulation(ex.loop, ex.initial_state, duration=0.02, method="split_rk4",
+                                   step_size=1e-3, record_every=0.01, chunk=0.01, compile=compile).states)
+    # The same arithmetic up to the compiler's reassociation: rounding of O(10) numbers.
+    torch.testing.assert_close(runs[1], runs[0], rtol=1e-9, atol=1e-9)
