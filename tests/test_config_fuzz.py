@@ -1,8 +1,8 @@
 """Property: the loader builds an experiment that runs one step, or raises ConfigError.
 
 Configs are drawn as random but mostly sensible experiments (random graphs, which are often not
-reachable from the leader; paper or linear agents of random size; random gains, bases and initial
-weights), then 0-2 random corruptions put a bad value of any type at a known or unknown key.
+reachable from the leader; paper or linear agents of random size; random gains, bases of every
+kind and initial weights), then 0-2 random corruptions put a bad value of any type at a known or unknown key.
 Whatever comes out, ``from_dict`` + ``build`` + one integrator step must either work or raise
 :class:`ConfigError`; anything else is a bug of the loader. The counts of tried, built and
 rejected configs are printed (``pytest -s``) and written to ``$ACI_FUZZ_COUNTS`` when set.
@@ -47,8 +47,14 @@ FIELDS = [
     "agents.1.critic.reset_floor", "agents.1.critic.initial_weights", "agents.1.actor.eta_a",
     "agents.1.actor.eta_a1", "agents.1.actor.bound", "agents.1.actor.initial_weights",
     "agents.1.bogus", "agents.2.x0", "agents.2.Q", "agents.2.critic.nu", "agent_defaults.R",
-    "agent_defaults.critic.eta_c", "agent_defaults.basis.kind",
+    "agent_defaults.critic.eta_c", "agent_defaults.basis.kind", "agents.1.basis.degree",
+    "agents.1.basis.hidden", "agents.1.basis.activation", "agents.1.basis.seed", "agents.1.basis.options",
 ]
+# Bases other than the default quadratic (their sizes differ: list weights then mostly mismatch).
+OTHER_BASES = [{"kind": "polynomial", "degree": 3}, {"kind": "polynomial", "degree": 2, "cross_terms": False},
+               {"kind": "mlp", "hidden": [3]}, {"kind": "mlp", "hidden": [2, 3], "activation": "tanh"},
+               {"kind": "user_basis:LogCosh", "options": {"n_features": 3}}, {"kind": "polynomial"},
+               {"kind": "mlp", "hidden": [0]}, {"kind": "nowhere:Basis"}]
 
 
 @st.composite
@@ -94,7 +100,7 @@ def raw_configs(draw):
         agent = {"x0": [draw(SMALL) for _ in range(n)],
                  "Q": draw(st.sampled_from([1.0, 0.5, 2.0])),
                  "R": draw(st.sampled_from([1.0, 0.1])),
-                 "basis": {"cross_terms": cross_terms},
+                 "basis": draw(st.sampled_from([{"cross_terms": cross_terms}] * 6 + OTHER_BASES)),
                  "critic": {"eta_c": draw(st.sampled_from([20.0, 2.0])),
                             "nu": draw(st.sampled_from([0.005, 0.0005])),
                             "forgetting": draw(st.sampled_from([0.0, 0.0, 0.5])),
