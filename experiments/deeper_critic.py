@@ -202,7 +202,8 @@ def network(name, spec, args):
             "time_to_consensus": time_to_consensus(traj.times, traj.x[:, 0]),
             "weight_change_last_10pct": change,
             "weights_converged": (not diverged) and change < WEIGHT_TOL, "initial_fit_error": fit_error,
-            "wall_time_s": wall}
+            "wall_time_s": wall, "times": traj.times[::10].tolist(),
+            "max_state_norm": np.linalg.norm(traj.x[::10, 0], axis=-1).max(axis=-1).tolist()}
 
 
 def fmt(v, spec=".3g"):
@@ -254,21 +255,22 @@ def figure(path: Path, single_rows, residuals, value_errors, network_rows):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    n = len(single_rows)
-    fig, axes = plt.subplots(3, max(n, 1), figsize=(3.2 * max(n, 1), 9.0), squeeze=False)
+    n = max(len(single_rows), 2)
+    fig = plt.figure(figsize=(3.2 * n, 10.0))
+    grid = fig.add_gridspec(3, n)
     extent = [GRID[0], GRID[-1], GRID[0], GRID[-1]]
-    for k, r in enumerate(single_rows):
-        for row, (data, label) in enumerate(((residuals[k], "|HJB residual|"),
-                                             (value_errors[k], "|V̂ − V*|"))):
-            ax = axes[row, k]
-            im = ax.imshow(np.log10(np.abs(data).T + 1e-16), origin="lower", extent=extent, cmap="viridis")
-            ax.set_title(f"{r['basis']}: log10 {label}", fontsize=9)
+    for row, (data, label) in enumerate(((residuals, "|HJB residual|"), (value_errors, "|V̂ − V*|"))):
+        logs = [np.log10(np.abs(d) + 1e-8) for d in data]  # floor at 1e-8: the origin is exact
+        vmin, vmax = -8, max(float(np.max(v)) for v in logs)
+        for k, r in enumerate(single_rows):
+            ax = fig.add_subplot(grid[row, k])
+            im = ax.imshow(logs[k].T, origin="lower", extent=extent, cmap="viridis", vmin=vmin, vmax=vmax)
+            ax.set_title(f"single agent, {r['basis']}:\nlog10 {label}", fontsize=9)
             ax.set_xlabel("x1")
             ax.set_ylabel("x2")
             fig.colorbar(im, ax=ax, fraction=0.046)
-    ax = axes[2, 0]
-    for a in axes[2, 1:]:
-        a.remove()
+    half = n // 2
+    ax = fig.add_subplot(grid[2, :half])
     width = 0.8 / max(len(network_rows), 1)
     agents = np.arange(1, 6)
     for k, r in enumerate(network_rows):
@@ -278,6 +280,14 @@ def figure(path: Path, single_rows, residuals, value_errors, network_rows):
     ax.set_ylabel("accumulated cost")
     ax.set_yscale("log")
     ax.set_title("Five agents: accumulated cost per agent", fontsize=9)
+    ax.legend(fontsize=8)
+    ax = fig.add_subplot(grid[2, half:])
+    for r in network_rows:
+        ax.semilogy(r["times"], r["max_state_norm"], label=r["basis"])
+    ax.axhline(CONSENSUS_TOL, color="k", lw=0.8, ls="--")
+    ax.set_xlabel("time t (s)")
+    ax.set_ylabel("max_i ||x_i||")
+    ax.set_title("Five agents: distance from consensus", fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
