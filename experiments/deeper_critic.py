@@ -100,7 +100,7 @@ def fitted_weights(basis, quadratic, w0, n_inputs, max_norm=FIT_MAX_NORM, seed=0
     return w.tolist(), error
 
 
-def with_basis(raw: dict, spec) -> dict:
+def with_basis(raw: dict, spec) -> tuple[dict, float]:
     """``raw`` with every agent's basis replaced by ``spec`` and its initial weights refitted;
     and the largest relative RMS error of a fitted initial value."""
     raw = copy.deepcopy(raw)
