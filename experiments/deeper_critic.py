@@ -160,7 +160,7 @@ def single_agent(name, spec, args):
     basis = build_basis(cfg.agents[0].basis, 1, 2)
     value, v_star, residual = hjb_on_grid(basis, w)
     row = {"basis": name, "spec": dataclasses.asdict(cfg.agents[0].basis), "n_basis": int(len(w)),
-           "diverged": diverged, "final_state_norm": float(np.linalg.norm(traj.x[-1, 0, 0])),
+           "diverged": diverged, **divergence(result), "final_state_norm": float(np.linalg.norm(traj.x[-1, 0, 0])),
            "value_error_max": float(np.abs(value - v_star).max()),
            "value_error_rms": float(np.sqrt(np.mean((value - v_star) ** 2))),
            "hjb_residual_max": float(np.abs(residual).max()),
@@ -172,6 +172,16 @@ def single_agent(name, spec, args):
         row["weight_error_max"] = float(np.abs(w - w_star).max())
         row["weight_error_higher_max"] = float(np.abs(w[3:]).max()) if len(w) > 3 else 0.0
     return row, residual, value - v_star
+
+
+def divergence(result) -> dict:
+    """When and why the run stopped as diverged (``None`` if it did not)."""
+    t = result.diverged_at[0].item()
+    return {"diverged_at": t if np.isfinite(t) else None, "divergence": result.divergence.get(0)}
+
+
+def yes_no(r) -> str:
+    return f"at {r['diverged_at']:.2f} s" if r["diverged"] else "no"
 
 
 def time_to_consensus(times, x, tol=CONSENSUS_TOL) -> float:
@@ -196,7 +206,7 @@ def network(name, spec, args):
     late = int(round(0.9 * (T - 1)))
     change = max(float(np.abs(traj.critic_weights_of(i)[-1] - traj.critic_weights_of(i)[late]).max())
                  for i in range(cfg.n_agents))
-    return {"basis": name, "n_basis": list(traj.n_basis), "diverged": diverged,
+    return {"basis": name, "n_basis": list(traj.n_basis), "diverged": diverged, **divergence(result),
             "cost": traj.cost[-1, 0].tolist(),
             "final_state_norm": np.linalg.norm(traj.x[-1, 0], axis=-1).tolist(),
             "time_to_consensus": time_to_consensus(traj.times, traj.x[:, 0]),
@@ -220,7 +230,7 @@ def table(single_rows, network_rows, args) -> str:
              "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in single_rows:
         lines.append(
-            f"| {r['basis']} ({describe(r['spec'])}) | {r['n_basis']} | {r['diverged']} | "
+            f"| {r['basis']} ({describe(r['spec'])}) | {r['n_basis']} | {yes_no(r)} | "
             f"{fmt(r.get('weight_error_max'))} | {fmt(r.get('weight_error_higher_max'))} | "
             f"{fmt(r['value_error_max'])} | {fmt(r['value_error_rms'])} | {fmt(r['hjb_residual_max'])} | "
             f"{fmt(r['hjb_residual_rms'])} | {fmt(r['final_state_norm'], '.2e')} | "
@@ -228,17 +238,23 @@ def table(single_rows, network_rows, args) -> str:
             f"{r['wall_time_s']:.0f} |")
     lines += ["", f"Five agents (`{NETWORK}`, {args.network_duration:g} s): accumulated cost per agent; "
               f"time to consensus = first time after which max_i ‖x_i‖ < {CONSENSUS_TOL} for the rest of the "
-              f"run; weights converged = max \\|Wc(T) − Wc(0.9 T)\\| < {WEIGHT_TOL} over all agents.", "",
+              f"run; weights converged = max \\|Wc(T) − Wc(0.9 T)\\| < {WEIGHT_TOL} over all agents; diverged: "
+              "the run stopped at the divergence check (|x| > solver.divergence_bound = 1e6, non-finite, or "
+              "a critic gain no longer positive definite; the costs are then those up to that time).", "",
               "| basis | M_i | diverged | cost 1 | cost 2 | cost 3 | cost 4 | cost 5 | time to consensus (s) | "
               "max ‖x_i(T)‖ | weights converged (last-10% change) | V0 fit error | wall (s) |",
               "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in network_rows:
         costs = " | ".join(fmt(c) for c in r["cost"])
         lines.append(
-            f"| {r['basis']} | {','.join(map(str, r['n_basis']))} | {r['diverged']} | {costs} | "
+            f"| {r['basis']} | {','.join(map(str, r['n_basis']))} | {yes_no(r)} | {costs} | "
             f"{fmt(r['time_to_consensus'])} | {fmt(max(r['final_state_norm']), '.2e')} | "
             f"{r['weights_converged']} ({fmt(r['weight_change_last_10pct'], '.2e')}) | "
             f"{fmt(r['initial_fit_error'], '.1e')} | {r['wall_time_s']:.0f} |")
+    stopped = [f"- {r['basis']} ({part}): {r['divergence']}" for part, rows in
+               (("single agent", single_rows), ("five agents", network_rows)) for r in rows if r["diverged"]]
+    if stopped:
+        lines += ["", "Divergence messages:", "", *stopped]
     return "\n".join(lines) + "\n"
 
 
