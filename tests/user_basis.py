@@ -1,6 +1,8 @@
 """User basis classes for the tests, given in configs as ``kind: "user_basis:Class"``.
 
-:class:`LogCosh` is the README's example ("Writing your own basis"), verbatim.
+:class:`LogCosh` is the README's example ("Writing your own basis"), verbatim: each feature is
+smooth, even and ~ (a_m' E)^2 / 2 near 0, so it vanishes with its gradient at the origin and ACI
+uses it as it is.
 """
 
 import torch
@@ -8,11 +10,7 @@ from torch import nn
 
 
 class LogCosh(nn.Module):
-    """``sigma_m(E) = log cosh(a_m' E)`` for fixed random directions ``a_m``.
-
-    Each feature is smooth, even and ~ (a_m' E)^2 / 2 near 0: it vanishes with its gradient at
-    the origin, so ACI uses it as it is.
-    """
+    """sigma_m(E) = log cosh(a_m' E) for fixed random directions a_m."""
 
     def __init__(self, n_blocks, n_states, *, n_features=8, seed=0):
         super().__init__()
