@@ -8,6 +8,7 @@ import re
 
 import pytest
 import torch
+import yaml
 from conftest import FIVE_AGENT_ADJACENCY, FIVE_AGENT_PINNING, ROOT
 
 from aci.basis import BASES, QuadraticBasis
@@ -350,7 +351,8 @@ def test_bad_graph_entries_are_named_with_their_value(raw, adjacency, pinning, f
     ("name=''", "name: must be a non-empty file name"),
     ("device=gpu0", "device: not a torch device, got 'gpu0'"),
     ("identifier.k_f=" + "9" * 400, "identifier.k_f: " + "9" * 400 + " is too large"),
-    ("agents.1.basis.kind=cubic", "agents.1.basis.kind: unknown 'cubic'; valid: quadratic"),
+    ("agents.1.basis.kind=cubic", "agents.1.basis.kind: unknown 'cubic'; valid: quadratic, polynomial, mlp, or a user "
+                                  "class 'module:Class'"),
     ("identifier.n_hidden=" + "1" * 30, "identifier.n_hidden: must lie in [1, 1000], got 111"),
     ("identifier.n_hidden=0", "identifier.n_hidden: must lie in [1, 1000], got 0"),
 ])
@@ -401,7 +403,7 @@ class _ShiftedQuadratic(torch.nn.Module):
 
 
 def test_a_basis_must_vanish_at_the_origin(raw, monkeypatch):
-    monkeypatch.setitem(BASES, "shifted", _ShiftedQuadratic)
+    monkeypatch.setitem(BASES, "shifted", lambda cfg, k, n, dtype: _ShiftedQuadratic(k, n, dtype=dtype))
     raw["agents"][1]["basis"] = {"kind": "shifted"}
     raw["agents"][1]["critic"]["initial_weights"] = 1.0
     raw["agents"][1]["actor"]["initial_weights"] = 1.0
@@ -417,7 +419,7 @@ def test_the_basis_size_comes_from_the_basis(raw, monkeypatch):
             sigma = self.quadratic(E)
             return torch.cat([sigma, sigma[..., :1] ** 2], dim=-1)  # 4 functions, zero at 0
 
-    monkeypatch.setitem(BASES, "wider", Wider)
+    monkeypatch.setitem(BASES, "wider", lambda cfg, k, n, dtype: Wider(k, n, dtype=dtype))
     raw["agents"][1]["basis"] = {"kind": "wider"}
     raw["agents"][1]["critic"]["initial_weights"] = [1.0, 1.0, 1.0]
     assert "4 functions" in error_of(raw)
@@ -458,3 +460,86 @@ def test_yaml_merge_keys_may_still_be_overridden(tmp_path):
                     "agents:\n  1: {x0: [1.0, 2.0]}\n")
     cfg = load_config(path)
     assert cfg.solver.duration == 2.0 and cfg.solver.step_size == 1e-3
+
+
+# ---------------------------------------------------------------------------- basis kinds
+@pytest.mark.parametrize("overrides, fragment", [
+    (["agents.1.basis.kind=polynomial"], "agents.1.basis.degree: missing: kind polynomial needs"),
+    (["agents.1.basis.kind=polynomial", "agents.1.basis.degree=1"],
+     "agents.1.basis.degree: must be an integer >= 2 (monomials of degree 2..degree; no linear terms), got 1"),
+    (["agents.1.basis.kind=polynomial", "agents.1.basis.degree=2.5"], "agents.1.basis.degree: must be an integer"),
+    (["agents.1.basis.kind=polynomial", "agents.1.basis.degree=true"], "agents.1.basis.degree: must be an integer"),
+    (["agents.1.basis.kind=polynomial", "agents.1.basis.degree=100"],
+     "agents.1.basis.degree: degree 100 gives more than 2000 monomials"),
+    (["agents.1.basis.kind=mlp"], "agents.1.basis.hidden: missing: kind mlp needs the hidden widths"),
+    (["agents.1.basis.kind=mlp", "agents.1.basis.hidden=[]"], "agents.1.basis.hidden: must be a non-empty list"),
+    (["agents.1.basis.kind=mlp", "agents.1.basis.hidden=[8, 0]"],
+     "agents.1.basis.hidden: must be a non-empty list of integer widths in [1, 2000], got [8, 0]"),
+    (["agents.1.basis.kind=mlp", "agents.1.basis.hidden=[8.5]"], "agents.1.basis.hidden: must be a non-empty"),
+    (["agents.1.basis.kind=mlp", "agents.1.basis.hidden=wide"], "agents.1.basis.hidden: must be a non-empty"),
+    (["agents.1.basis.kind=mlp", "agents.1.basis.hidden=[8]", "agents.1.basis.activation=relu"],
+     "agents.1.basis.activation: unknown 'relu' (relu is not continuously differentiable); valid: tanh, "
+     "sigmoid, softplus, silu, gelu"),
+    (["agents.1.basis.kind=mlp", "agents.1.basis.hidden=[8]", "agents.1.basis.activation=swish"],
+     "agents.1.basis.activation: unknown 'swish'; valid: tanh"),
+    (["agents.1.basis.kind=mlp", "agents.1.basis.hidden=[8]", "agents.1.basis.seed=-1"],
+     "agents.1.basis.seed: must be an integer in [0, 2**63), got -1"),
+    (["agents.1.basis.degree=3"], "agents.1.basis.degree: not used by basis kind 'quadratic' (got 3); remove it"),
+    (["agents.1.basis.kind=polynomial", "agents.1.basis.degree=3", "agents.1.basis.hidden=[4]"],
+     "agents.1.basis.hidden: not used by basis kind 'polynomial'"),
+    (["agents.1.basis.kind=mlp", "agents.1.basis.hidden=[4]", "agents.1.basis.options={a: 1}"],
+     "agents.1.basis.options: not used by basis kind 'mlp'"),
+    (["agents.1.basis.kind=user_basis:LogCosh", "agents.1.basis.seed=1"],
+     "agents.1.basis.seed: not used by basis kind 'user_basis:LogCosh'"),
+    (["agents.1.basis.width=3"], "unknown key 'width' in agents.1.basis; valid keys: kind, cross_terms, degree, "
+                                 "hidden, activation, seed, options"),
+    (["agents.1.basis.kind=no_such_module_xyz:Basis"],
+     "agents.1.basis.kind: cannot import module 'no_such_module_xyz' for the basis 'no_such_module_xyz:Basis': "
+     "ModuleNotFoundError: No module named 'no_such_module_xyz'"),
+    (["agents.1.basis.kind=user_basis:Missing"], "agents.1.basis.kind: module 'user_basis' has no attribute 'Missing'"),
+    (["agents.1.basis.kind=user_basis:NotAModule"],
+     "agents.1.basis.kind: 'user_basis:NotAModule' is not an nn.Module subclass"),
+    (["agents.1.basis.kind='user_basis:'"], "agents.1.basis.kind: 'user_basis:': a user class is given as "
+                                            "'module:Class'"),
+    (["agents.1.basis.kind=':LogCosh'"], "agents.1.basis.kind: ':LogCosh': a user class is given as"),
+    (["agents.1.basis.kind=user_basis:LogCosh", "agents.1.basis.options={width: 3}"],
+     "agents.1.basis.options: LogCosh(1, 2, **{'width': 3}) failed: TypeError:"),
+    (["agents.1.basis.kind=user_basis:LogCosh", "agents.1.basis.options=[3]"],
+     "agents.1.basis.options: must be a mapping of keyword arguments"),
+    (["agents.1.basis.kind=user_basis:BatchMixing"], "agents.1.basis.kind: the basis 'user_basis:BatchMixing' "
+                                                     "must act on the last axis, row by row"),
+    (["agents.1.basis.kind=user_basis:Duplicated"],
+     "agents.1.basis.kind: the basis 'user_basis:Duplicated' has linearly dependent features: rank 2 of 3"),
+])
+def test_bad_basis_settings_name_the_field(overrides, fragment):
+    with pytest.raises(ConfigError) as info:
+        load_config(SINGLE, overrides)
+    assert str(info.value).startswith(fragment), str(info.value)
+
+
+def test_a_basis_with_a_gradient_at_the_origin_is_rejected(raw, monkeypatch):
+    # A registry entry that bypasses the centring: a linear feature next to the quadratic ones.
+    class WithLinear(_ShiftedQuadratic):
+        def forward(self, E):
+            return torch.cat([self.quadratic(E), E[..., :1]], dim=-1)
+
+    monkeypatch.setitem(BASES, "linear", lambda cfg, k, n, dtype: WithLinear(k, n, dtype=dtype))
+    raw["agents"][1]["basis"] = {"kind": "linear"}
+    msg = error_of(raw)
+    assert msg.startswith("agents.1.basis.kind: the basis 'linear' has a non-zero gradient at the origin "
+                          "(max |d sigma / d E (0)| = 1)"), msg
+
+
+@pytest.mark.parametrize("basis, size", [
+    ({"kind": "polynomial", "degree": 4, "cross_terms": False}, 12),
+    ({"kind": "mlp", "hidden": [16, 8], "activation": "gelu", "seed": 4}, 8),
+    ({"kind": "user_basis:LogCosh", "options": {"n_features": 5}}, 5),
+])
+def test_basis_kinds_load_and_round_trip(raw, basis, size):
+    raw["agents"][1]["basis"] = basis
+    cfg = from_dict(raw)
+    from aci.experiment import build
+
+    assert build(cfg).n_basis_per_agent == [size]
+    again = from_dict(yaml.safe_load(cfg.to_yaml()))
+    assert again == cfg
