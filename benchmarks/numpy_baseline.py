@@ -129,8 +129,8 @@ class NumpyACI:
                 P=np.array([p for p, _ in pairs]), Q=np.array([q for _, q in pairs]),
                 M=len(pairs), Qw=Qw, coeff=coeff, R=R, R_inv=np.linalg.inv(R),
                 eta_c=a.critic.eta_c, nu=a.critic.nu, lam=a.critic.forgetting,
-                gamma0=a.critic.initial_gain, eta_a=a.actor.eta_a, eta_a1=a.actor.eta_a1,
-                bound=a.actor.bound))
+                gamma0=a.critic.initial_gain, floor=a.critic.reset_floor, eta_a=a.actor.eta_a,
+                eta_a1=a.actor.eta_a1, bound=a.actor.bound))
         # offsets of every agent's block in the flat state
         self.offsets = [0]
         for ag in self.agents:
@@ -159,6 +159,17 @@ class NumpyACI:
             out[name] = b[k:k + size].reshape(shape)
             k += size
         return out
+
+    def reset_gains(self, y):
+        """The critic's covariance reset, a discrete event between steps (SPEC section 4):
+        ``gamma_i <- gamma_i(0) I`` for every agent whose smallest eigenvalue is below its floor.
+        Works in place on ``y`` and returns it."""
+        for i, ag in enumerate(self.agents):
+            if ag["floor"] > 0:
+                gamma = self.unpack_agent(y, i)["gamma"]  # a view into y
+                if np.linalg.eigvalsh(gamma).min() < ag["floor"]:
+                    gamma[...] = ag["gamma0"] * np.eye(ag["M"])
+        return y
 
     def pack_agent(self, d):
         names = ["x"] + (["xhat", "W", "V", "v", "xtilde0"] if self.dnn else []) \

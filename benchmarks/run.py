@@ -211,6 +211,7 @@ def section_run(rep: Report, args, state):
         for k in range(n_rec):
             for j in range(per_rec):
                 y = rk4_step(base.rhs, (k * per_rec + j) * BASELINE_STEP, y, BASELINE_STEP)
+            y = base.reset_gains(y)  # at the records, where aci resets too
             record.append(y.copy())
         return y
 
@@ -219,7 +220,7 @@ def section_run(rep: Report, args, state):
     rows.append(["NumPy baseline, RK4 (3/8 rule)", f"{BASELINE_STEP:g}", 4, fmt(wall_np),
                  fmt(H / wall_np), "1", "0"])
 
-    def aci_run(method, step, compile, label):
+    def aci_run(method, step, compile, label, startup=False):
         ex = build(cfg)
         integrator = Integrator(ex.loop, method=method, step_size=step, compile=compile)
         compile_s = 0.0
@@ -228,7 +229,9 @@ def section_run(rep: Report, args, state):
                 _, compile_s = timed(lambda: integrator(ex.initial_state, 0.0, s.record_every))
         result, wall = timed(lambda: run_simulation(
             ex.loop, ex.initial_state, duration=H, record_every=s.record_every, chunk=s.chunk,
-            divergence_bound=s.divergence_bound, integrator=integrator))
+            divergence_bound=s.divergence_bound, integrator=integrator,
+            startup_duration=s.startup_duration if startup else 0.0,
+            startup_substeps=s.startup_substeps))
         evals = 5 if method == "split_rk4" else 4
         x = ex.loop.layout.unpack(result.states[-1])["x"][0].cpu().numpy()
         final[label] = np.abs(x - x_np).max()
@@ -237,24 +240,48 @@ def section_run(rep: Report, args, state):
         return wall, compile_s
 
     configured = f"aci {s.method}, {'compiled' if args.compile else 'eager'} (the config)"
-    wall_cfg, comp = aci_run(s.method, s.step_size, args.compile, configured)
+    wall_cfg, comp = aci_run(s.method, s.step_size, args.compile, configured, startup=True)
     if args.compile:
-        aci_run("split_rk4", s.step_size, False, "aci split_rk4, eager")
-        rep.target("whole run >= 5x faster (split at 1e-3 vs NumPy RK4 at 5e-5)",
+        aci_run("split_rk4", s.step_size, False, "aci split_rk4, eager", startup=True)
+        rep.target(f"whole run >= 5x faster over {H:g} s (split at {s.step_size:g} vs NumPy RK4 "
+                   f"at {BASELINE_STEP:g})",
                    f"{wall_np / wall_cfg:.0f}x", wall_np / wall_cfg >= 5)
+    if args.compile and not args.quick:
+        # The configured run over its whole duration: its fixed costs (the eager startup layer,
+        # ~6 s) weigh on a 0.25 s horizon as they do not on the real run. NumPy's cost per step
+        # is constant (no compile, no layer), so its time for the duration is extrapolated.
+        ex = build(cfg)
+        integrator = Integrator(ex.loop, method=s.method, step_size=s.step_size, compile=True)
+        with torch.no_grad():
+            integrator(ex.initial_state, 0.0, s.record_every)  # compiled above: cache warm
+        _, wall_full = timed(lambda: run_simulation(
+            ex.loop, ex.initial_state, duration=s.duration, record_every=s.record_every,
+            chunk=s.chunk, divergence_bound=s.divergence_bound, integrator=integrator,
+            startup_duration=s.startup_duration, startup_substeps=s.startup_substeps))
+        numpy_full = wall_np * s.duration / H
+        rows.append([f"aci {s.method}, compiled (the config), its whole {s.duration:g} s; NumPy "
+                     f"extrapolated: {numpy_full:.0f} s", f"{s.step_size:g}", 5, fmt(wall_full),
+                     fmt(s.duration / wall_full), fmt(numpy_full / wall_full), "-"])
+        rep.target(f"whole run >= 5x faster, the config's {s.duration:g} s (NumPy extrapolated "
+                   f"from {H:g} s)", f"{numpy_full / wall_full:.0f}x", numpy_full / wall_full >= 5)
     if args.compile and not args.quick:  # two more compiles: the full version only
         wall_eq, _ = aci_run("split_rk4", BASELINE_STEP, True, "aci split_rk4, compiled, equal step")
         wall_rk4, _ = aci_run("rk4", BASELINE_STEP, True,
                               "aci rk4 (torchdiffeq, 3/8 rule), compiled RHS, equal step")
+        wall_fused, _ = aci_run("rk4_fused", BASELINE_STEP, True,
+                                "aci rk4_fused (the same steps, one compiled call each), equal step")
         rep.target("(for the record) whole run at equal step 5e-5, split vs RK4",
                    f"{wall_np / wall_eq:.1f}x", wall_np / wall_eq >= 5)
         rep.target("(for the record) whole run at equal step 5e-5, RK4 vs RK4",
                    f"{wall_np / wall_rk4:.1f}x", wall_np / wall_rk4 >= 5)
+        rep.target("(for the record) whole run at equal step 5e-5, rk4_fused vs RK4",
+                   f"{wall_np / wall_fused:.1f}x", wall_np / wall_fused >= 5)
     rep.table(["integrator", "step", "evaluations / step", "wall s", "simulated s / wall s",
                "speed-up vs NumPy", f"max abs x(t={H:g}) - NumPy's"], rows)
     rep.add(f"Last column: are they computing the same run (max |x| = {np.abs(x_np).max():.2f})? "
             "The split scheme integrates the stiff critic exactly, so its step can be 20x the one "
-            "explicit RK4 needs for stability; it is second order, so at 1e-3 it differs from "
+            "explicit RK4 needs for stability; it is second order, so at the configured step "
+            "(with its startup layer, README \"Stiffness\") it differs from "
             "RK4 at 5e-5 by its O(h^2) splitting error, and at equal step it makes five "
             "evaluations per step to RK4's four.", "")
     if args.compile:

@@ -41,7 +41,11 @@ def main(argv=None):
               f"solver.compile={'false' if args.no_compile else 'true'}", *args.overrides]
     runs = {}
     for method, step in [(args.rk4_method, args.rk4_step)] + [("split_rk4", h) for h in args.split_steps]:
-        cfg = load(args.config, common + [f"solver.method={method}", f"solver.step_size={step}"])
+        # The reference runs at its accurate step throughout: a startup layer at step / 16 would
+        # only add time to it (at 2.5e-5, 12,800 eager steps, ~90 s).
+        layer = ["solver.startup_duration=0.0"] if method != "split_rk4" else []
+        cfg = load(args.config, common + [f"solver.method={method}", f"solver.step_size={step}",
+                                          *layer])
         traj, result, wall = run_config(cfg)
         runs[(method, step)] = (traj, result, wall)
         Path(args.out).mkdir(parents=True, exist_ok=True)
@@ -82,7 +86,8 @@ def gain_resets(traj, agent):
 
 
 def plot_differences(trajs: dict, ref_key, path: Path):
-    """Per agent, max_k |Wc_ik - Wc_ik(reference)| over time for each run, resets marked."""
+    """Per agent, max_k |Wc_ik - Wc_ik(reference)| over time for each run; the records where
+    one run resets the agent's gain and the other does not are marked."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -93,20 +98,25 @@ def plot_differences(trajs: dict, ref_key, path: Path):
     fig, axes = plt.subplots(N, 1, figsize=(8, 1.9 * N + 0.6), sharex=True, squeeze=False)
     for i in range(N):
         ax = axes[i, 0]
+        ref_resets = set(np.round(gain_resets(ref, i), 6))
         for key, traj in trajs.items():
             if key == ref_key or len(traj.times) != len(ref.times):
                 continue
-            diff = np.abs(traj.critic_weights_of(i) - ref.critic_weights_of(i)).max(axis=1)
-            (line,) = ax.semilogy(traj.times, np.maximum(diff, 1e-16), label=f"{key[0]} dt={key[1]:g}")
-            for t in gain_resets(traj, i):
-                ax.axvline(t, color=line.get_color(), lw=0.6, alpha=0.5)
-        for t in gain_resets(ref, i):
-            ax.axvline(t, color="k", lw=0.6, ls=":")
+            diff = np.maximum(np.abs(traj.critic_weights_of(i) - ref.critic_weights_of(i)).max(axis=1),
+                              1e-16)
+            (line,) = ax.semilogy(traj.times, diff, label=f"{key[0]} dt={key[1]:g}")
+            # Gain resets at records where only one of the two runs resets: the discrete events
+            # on which the runs part.
+            own = set(np.round(gain_resets(traj, i), 6))
+            apart = np.array(sorted(own ^ ref_resets))
+            if apart.size:
+                k = np.searchsorted(traj.times, apart - 1e-9)
+                ax.plot(apart, diff[k], "v", color=line.get_color(), ms=6)
         ax.axhline(0.01, color="tab:red", lw=0.8, ls="--")
         ax.set_ylabel(f"agent {i + 1}")
         ax.grid(alpha=0.3)
-    axes[0, 0].set_title(f"max_k |Wc_ik - Wc_ik({ref_key[0]} dt={ref_key[1]:g})| (thin lines: gain "
-                         "resets; dotted: the reference's; dashed: 0.01)", fontsize=9)
+    axes[0, 0].set_title(f"max_k |Wc_ik - Wc_ik({ref_key[0]} dt={ref_key[1]:g})|; triangles: a gain "
+                         "reset in one run but not the other; dashed: 0.01", fontsize=9)
     axes[0, 0].legend(fontsize=8)
     axes[-1, 0].set_xlabel("time t (s)")
     fig.tight_layout()
