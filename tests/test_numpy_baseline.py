@@ -112,3 +112,34 @@ def test_baseline_initial_state_round_trips():
     x0 = np.array([a.x0 for a in cfg.agents])
     np.testing.assert_array_equal(np.stack([base.unpack_agent(yb, i)["x"] for i in range(5)]), x0)
     assert base.unpack_agent(yb, 0)["gamma"].shape == (6, 6)
+
+
+def test_gain_resets_match_the_baseline():
+    """The covariance reset at the records, implemented independently on both sides: with the
+    DNN identifier, agent 2 (gamma(0) = 5000 I, floor 50) resets every second record from
+    t = 0.02 s; over 0.05 s both give the same states to 1e-9 relative (seen ~1e-13; without the
+    reset on one side x differs by 1.1e-3)."""
+    from aci.solver import Integrator, run_simulation
+
+    cfg = load_config(FIVE, ["solver.compile=false"])
+    ex = build(cfg)
+    base, y = baseline_of(cfg, ex)
+    h, per_record = 5e-5, 200
+    resets = 0
+    for k in range(5):
+        for j in range(per_record):
+            y = rk4_step(base.rhs, (k * per_record + j) * h, y, h)
+        before = y.copy()
+        y = base.reset_gains(y)
+        resets += int(not np.array_equal(before, y))
+    with torch.no_grad():
+        result = run_simulation(ex.loop, ex.initial_state, duration=0.05, record_every=0.01,
+                                integrator=Integrator(ex.loop, method="rk4", step_size=h))
+    framework = base.from_framework(parts_of(ex.loop, result.states[-1], 0))
+    assert resets >= 2  # the test sees resets, not their absence
+    x = np.stack([base.unpack_agent(y, i)["x"] for i in range(base.N)])
+    x_aci = np.stack([base.unpack_agent(framework, i)["x"] for i in range(base.N)])
+    np.testing.assert_allclose(x_aci, x, rtol=1e-9, atol=1e-9)
+    for i in range(base.N):
+        np.testing.assert_allclose(base.unpack_agent(framework, i)["gamma"],
+                                   base.unpack_agent(y, i)["gamma"], rtol=1e-9, atol=1e-6)
