@@ -7,7 +7,7 @@ import torch
 from aci.config import load_config
 from aci.experiment import build
 from aci.solver import FusedRK4, Integrator, run_simulation
-from tests.conftest import ROOT
+from conftest import ROOT
 
 
 def _five_agents():
