@@ -3,11 +3,11 @@
 import math
 
 import torch
+from conftest import ROOT
 
 from aci.config import load_config
 from aci.experiment import build
 from aci.solver import FusedRK4, Integrator, run_simulation
-from conftest import ROOT
 
 
 def _five_agents():
