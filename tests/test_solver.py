@@ -1,4 +1,5 @@
-"""``rk4_fused``: torchdiffeq's rk4 in one step function — same numbers, order 4."""
+"""The solver: ``rk4_fused`` (torchdiffeq's rk4 in one step function: same numbers, order 4) and
+the startup layer of ``run_simulation``."""
 
 import math
 
