@@ -130,7 +130,8 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
     if batch_x0 is None:
         batch_x0, default_seeds = scenario_initial_states(cfg)
         seeds = default_seeds if seeds is None else seeds
-    seeds = [cfg.seed] * len(batch_x0) if seeds is None else seeds
+    elif seeds is None:
+        seeds = [cfg.seed] * len(batch_x0)
     x0 = torch.as_tensor(batch_x0, dtype=dtype)
     states = []
     for b, seed in enumerate(seeds):

@@ -10,7 +10,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from .trajectory import atomic_write  # noqa: E402
+from .trajectory import atomic_write, consensus_mask  # noqa: E402
 
 
 def _agent_colors(n):
@@ -51,13 +51,20 @@ def plot_controls(traj, scenario=0):
     return fig
 
 
-def plot_weights(traj, scenario=0):
-    N = len(traj.n_basis)
+def _agent_grid(N):
+    """A figure with one axes per agent, two columns; the unused cells are switched off."""
     cols = min(N, 2) if N > 1 else 1
     rows = int(np.ceil(N / cols))
     fig, axes = plt.subplots(rows, cols, figsize=(6 * cols, 2.8 * rows), squeeze=False)
-    for i in range(N):
-        ax = axes[i // cols, i % cols]
+    for j in range(N, rows * cols):
+        axes[j // cols, j % cols].axis("off")
+    return fig, [axes[i // cols, i % cols] for i in range(N)]
+
+
+def plot_weights(traj, scenario=0):
+    N = len(traj.n_basis)
+    fig, agent_axes = _agent_grid(N)
+    for i, ax in enumerate(agent_axes):
         w = traj.critic_weights_of(i, scenario)
         for k in range(w.shape[1]):
             ax.plot(traj.times, w[:, k], label=f"$W_{{c,{k + 1}}}$")
@@ -66,8 +73,6 @@ def plot_weights(traj, scenario=0):
         ax.set_ylabel("$\\hat W_c$ (dimensionless)")
         ax.legend(fontsize=7, ncol=2)
         ax.grid(alpha=0.3)
-    for j in range(N, rows * cols):
-        axes[j // cols, j % cols].axis("off")
     fig.tight_layout()
     return fig
 
@@ -113,9 +118,10 @@ def plot_topology(graph, x0):
 def plot_scenario_outcomes(traj, diverged_at, tolerance):
     """Final ``||x_i||`` of every scenario per agent (log scale), diverged ones marked."""
     T, B, N, n = traj.x.shape
-    diverged = np.isfinite(np.asarray(diverged_at, dtype=float))
+    diverged_at = np.asarray(diverged_at, dtype=float)
+    diverged = np.isfinite(diverged_at)
     norms = np.linalg.norm(traj.x[-1], axis=-1)  # (B, N)
-    consensus = ~diverged & (norms < tolerance).all(axis=1)
+    consensus = consensus_mask(traj, diverged_at, tolerance)
     fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * N + 2), 3.6))
     colors = _agent_colors(N)
     jitter = np.random.default_rng(0).uniform(-0.18, 0.18, size=B)  # fixed: same figure each time
@@ -144,11 +150,8 @@ def plot_scenario_weights(traj, diverged_at):
     not diverge."""
     N = len(traj.n_basis)
     kept = ~np.isfinite(np.asarray(diverged_at, dtype=float))
-    cols = min(N, 2) if N > 1 else 1
-    rows = int(np.ceil(N / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(6 * cols, 2.8 * rows), squeeze=False)
-    for i in range(N):
-        ax = axes[i // cols, i % cols]
+    fig, agent_axes = _agent_grid(N)
+    for i, ax in enumerate(agent_axes):
         if kept.any():
             w = traj.critic_weights[:, kept, i, : traj.n_basis[i]]  # (T, B_kept, M_i)
             colors = plt.get_cmap("tab10")(np.arange(w.shape[2]) % 10)
@@ -163,8 +166,6 @@ def plot_scenario_weights(traj, diverged_at):
         ax.set_xlabel("time t (s)")
         ax.set_ylabel("$\\hat W_c$: mean, min-max band")
         ax.grid(alpha=0.3)
-    for j in range(N, rows * cols):
-        axes[j // cols, j % cols].axis("off")
     fig.tight_layout()
     return fig
 
