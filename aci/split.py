@@ -26,7 +26,10 @@ and ``alpha' = c (1 + alpha s0) / (1 + alpha s0 + nu s0)`` integrates to the sca
 ``alpha + nu log(1 + alpha s0) = c t``. In ``q = log(1 + alpha s0)`` it reads
 ``H(q) = expm1(q) + nu s0 q - c t s0 = 0``, convex and increasing; Newton's method started at the
 upper bound ``q0 = min(log1p(c t s0), c t / nu)`` converges monotonically, and then
-``alpha = c t - nu q``. No matrix is inverted, ``gamma`` stays positive definite for any ``t``
+``alpha = c t - nu q``. Its error obeys ``e_{k+1} <= e_k^2 / 2`` (``H'' <= H'`` between the root
+and the iterate); :data:`NEWTON_ITERATIONS` = 8 reach the root to rounding for ``c t s0`` and
+``nu s0`` anywhere in ``[1e-12, 1e12]`` (7 suffice there; tests/test_split.py checks it against
+bisection). No matrix is inverted, ``gamma`` stays positive definite for any ``t``
 (``s(t) > 0``) and ``|delta|`` only shrinks: the update is stable for any step.
 
 The forgetting term ``c lambda gamma`` is non-stiff (rate ``c lambda``); it is split off inside
@@ -53,7 +56,22 @@ import torch
 
 from .compiling import compiled
 
-NEWTON_ITERATIONS = 12
+NEWTON_ITERATIONS = 8
+"""Newton steps on ``H(q) = 0`` (module docstring): 7 reach rounding over 24 decades of inputs."""
+
+
+def log_growth(ct, s0, nu):
+    """``q = log(1 + alpha s0)``: the root of ``H(q) = expm1(q) + nu s0 q - c t s0`` (module docstring).
+
+    ``ct = c t`` and ``nu`` (N,) or broadcastable, ``s0 >= 0`` (B, N). Newton's method from the
+    upper bound ``min(log1p(c t s0), c t / nu)``, :data:`NEWTON_ITERATIONS` steps.
+    """
+    q = torch.minimum(torch.log1p(ct * s0), ct / nu)
+    for _ in range(NEWTON_ITERATIONS):
+        # H' = exp(q) + nu s0 from the same expm1: one transcendental per step, not two
+        em1 = torch.expm1(q)
+        q = q - (em1 + nu * s0 * q - ct * s0) / (em1 + 1 + nu * s0)
+    return q
 
 
 def _least_squares_flow(weights, gain, omega, r, h, eta_c, nu):
@@ -62,10 +80,7 @@ def _least_squares_flow(weights, gain, omega, r, h, eta_c, nu):
     s0 = (omega * g0).sum(-1).clamp_min(0.0)
     delta0 = r + (weights * omega).sum(-1)
     ct = eta_c * h
-    q = torch.minimum(torch.log1p(ct * s0), ct / nu)
-    for _ in range(NEWTON_ITERATIONS):
-        H = torch.expm1(q) + nu * s0 * q - ct * s0
-        q = q - H / (torch.exp(q) + nu * s0)
+    q = log_growth(ct, s0, nu)
     alpha = ct - nu * q
     shrink = alpha * torch.exp(-q)  # alpha / (1 + alpha s0)
     new_weights = weights - (delta0 * shrink)[..., None] * g0

@@ -8,7 +8,7 @@ import torch
 from aci.config import from_dict
 from aci.experiment import build
 from aci.solver import Integrator
-from aci.split import SplitProblem, SplitRK4, critic_flow
+from aci.split import NEWTON_ITERATIONS, SplitProblem, SplitRK4, critic_flow, log_growth
 
 
 def _critic_rhs(w, gain, omega, r, eta_c, nu, lam):
@@ -53,6 +53,46 @@ def test_critic_flow_matches_fine_rk4(nu, scale):
                                forgetting=None)
     assert torch.allclose(w_new[0, 0], w_ref, rtol=1e-8, atol=1e-9)
     assert torch.allclose(g_new[0, 0], g_ref, rtol=1e-8, atol=1e-6)
+
+
+def _bisect_log_growth(ct, s0, nu, iterations=200):
+    """The root of expm1(q) + nu s0 q - ct s0 by bisection on [0, log1p(ct s0)] (H is increasing)."""
+    lo, hi = torch.zeros_like(s0), torch.log1p(ct * s0)
+    for _ in range(iterations):
+        mid = 0.5 * (lo + hi)
+        above = torch.expm1(mid) + nu * s0 * mid - ct * s0 > 0
+        lo, hi = torch.where(above, lo, mid), torch.where(above, mid, hi)
+    return 0.5 * (lo + hi)
+
+
+def test_newton_reaches_the_root_over_24_decades():
+    """log_growth's fixed Newton steps solve H(q) = 0 to rounding for c t s0, nu s0 in [1e-12, 1e12].
+
+    Reference: bisection (an independent method; 200 halvings of an interval of length <= 28
+    reach the spacing of doubles). Tolerance 8 ulp of q: the residual of a double q is rounding.
+    A step fewer than the module uses must still be converged (the margin the docstring claims).
+    """
+    a = torch.logspace(-12, 12, 97, dtype=torch.float64)[:, None]  # c t s0
+    b = torch.logspace(-12, 12, 97, dtype=torch.float64)[None, :]  # nu s0
+    s0 = torch.ones_like(a * b)
+    ct, nu = a * s0, b * s0  # s0 = 1: a and b are ct and nu themselves
+    reference = _bisect_log_growth(ct, s0, nu)
+    q = log_growth(ct, s0, nu)
+    tolerance = 8 * torch.finfo(torch.float64).eps * reference.abs().clamp_min(1e-300)
+    assert ((q - reference).abs() <= tolerance).all()
+    import aci.split as split
+    try:
+        split.NEWTON_ITERATIONS = NEWTON_ITERATIONS - 1
+        fewer = log_growth(ct, s0, nu)
+    finally:
+        split.NEWTON_ITERATIONS = NEWTON_ITERATIONS
+    assert ((fewer - reference).abs() <= tolerance).all()
+    # and the test can fail: three steps are far from converged somewhere on the grid
+    try:
+        split.NEWTON_ITERATIONS = 3
+        assert not ((log_growth(ct, s0, nu) - reference).abs() <= tolerance).all()
+    finally:
+        split.NEWTON_ITERATIONS = NEWTON_ITERATIONS
 
 
 def test_critic_flow_with_forgetting_is_second_order():
