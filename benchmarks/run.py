@@ -58,6 +58,7 @@ ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "five_agents.yaml"
 BASELINE_STEP = 5e-5  # RK4 at 2.5e-4 and 1.25e-4 goes to NaN in the first second (SPEC 8)
 TOLERANCE = 1e-9
+SPLIT_STEP = 1e-3  # section 3's split step: any step costs the same
 
 
 # ----------------------------------------------------------------------------- timing helpers
@@ -301,12 +302,19 @@ def _agents_case(N, args):
         rhs = compiled(loop)
         _, comp = timed(lambda: rhs(t, y))
         fns["compiled"] = lambda: rhs(t, y)
+        # the evaluations as a run makes them: five per compiled split step, one call per step
+        split, s, h = SplitRK4(loop, compile=True), loop.split_state(y), SPLIT_STEP
+        split._step(t, s, h)
+        fns["split step"] = lambda: split._step(t, s, h)
     min_time = args.min_time if N < 500 else 2 * args.min_time
     with torch.no_grad():
         best = interleaved(fns, min_time=min_time, repeats=args.repeats)
     us = {k: v * 1e6 / N for k, v in best.items()}
+    if "split step" in us:
+        us["split step"] /= 5
     row = [N, loop.n_basis, int(ex.graph.max_neighbourhood), fmt(us["numpy"]), fmt(us["eager"]),
-           fmt(us.get("compiled")), fmt(comp, 2) if comp is not None else "-"]
+           fmt(us.get("compiled")), fmt(us.get("split step")),
+           fmt(comp, 2) if comp is not None else "-"]
     return us, row
 
 
@@ -315,23 +323,27 @@ def section_agents(rep: Report, args):
             "")
     rep.add("Spanning tree from one pinned agent, in-degree <= 2, quadratic bases with cross terms "
             "over each neighbourhood (M = 21 for three blocks), DNN identifiers. Cost per agent "
-            "per right-hand-side evaluation.", "")
+            "per right-hand-side evaluation: one call, and inside a compiled split step "
+            f"(dt = {SPLIT_STEP:g}; its five evaluations and two critic flows / 5), where the "
+            "call's fixed cost is shared by five evaluations as in a run.", "")
     rows, per_agent = [], {}
     for N in args.agents:
         us, row = _agents_case(N, args)
         per_agent[N] = us
         rows.append(row)
     rep.table(["N", "M (padded)", "K", "NumPy us / agent", "aci eager us / agent",
-               "aci compiled us / agent", "compile s"], rows)
+               "aci compiled us / agent", "aci compiled split step / 5 us / agent",
+               "compile s (RHS)"], rows)
     big = [n for n in per_agent if n >= 50]
-    for mode in ("eager", "compiled"):
+    for mode in ("eager", "compiled", "split step"):
         vals = [per_agent[n][mode] for n in big if mode in per_agent[n]]
         if len(vals) >= 2:
             spread = max(vals) / min(vals)
             grow = per_agent[big[-1]][mode] / per_agent[big[0]][mode]
-            rep.add(f"{mode}: cost per agent from N = {big[0]} to N = {big[-1]} varies by "
-                    f"{spread:.2f}x (N = {big[-1]} / N = {big[0]}: {grow:.2f})")
-            rep.target(f"cost per agent within 2x from N = {big[0]} to {big[-1]} ({mode})",
+            label = "compiled, inside the split step" if mode == "split step" else mode
+            rep.add(f"{label}: cost per agent from N = {big[0]} to N = {big[-1]} varies by "
+                    f"{spread:.2f}x (N = {big[-1]} / N = {big[0]}: {grow:.2f})", "")
+            rep.target(f"cost per agent within 2x from N = {big[0]} to {big[-1]} ({label})",
                        f"max/min {spread:.2f}x", spread <= 2)
     rep.add("")
 
@@ -358,10 +370,11 @@ def _batch_case(cfg, x0, h, args):
 
 def section_batch(rep: Report, args):
     rep.add("## 4. Scaling in the batch of independent scenarios (`configs/five_agents.yaml`)", "")
-    rep.add("Different initial states (configured x0 + U(-0.5, 0.5)) and identifier seeds per "
-            "scenario; cost per split step (dt = 1e-3), all scenarios together.", "")
     cfg = five_agents(args)
     h = cfg.solver.step_size
+    rep.add("Different initial states (configured x0 + U(-0.5, 0.5)) and identifier seeds per "
+            f"scenario; cost per split step (dt = {h:g}, the config's), all scenarios together.",
+            "")
     rows, cost = [], {}
     rng = np.random.default_rng(0)
     for B in args.batches:
