@@ -48,3 +48,18 @@ def test_benchmark_writes_its_tables(tmp_path):
                     "## 4. Scaling in the batch"):
         assert heading in text
     assert "NumPy baseline (Python loop over agents)" in text
+
+
+def test_batch_layout_equations_are_acis_identifier():
+    """benchmarks/batch_layout.py times hand-written copies of the identifier's equations; they
+    must be aci's (relative 1e-12: rounding of sums in another order, outputs up to ~1e4)."""
+    from benchmarks import batch_layout
+
+    ident, inputs = batch_layout.problem(batch=7, n_agents=5, seed=1)
+    assert batch_layout.largest_difference(ident, inputs) < 1e-12
+    # and the check can fail: with another gain the hand-written V' is another one
+    reference, _ = batch_layout.problem(batch=7, n_agents=5, seed=1)
+    ident.gamma_vf.mul_(1.5)
+    last = batch_layout.scenario_last(ident, *[batch_layout.scenarios_last(t) for t in inputs])
+    ours = batch_layout.aci_derivatives(reference, *inputs)
+    assert (batch_layout.scenarios_last(ours[3]) - last[3]).abs().max() > 1e-6
