@@ -61,14 +61,15 @@ def value_and_jacobian(fn, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]
     return value[0], torch.movedim(jac, 0, -1)
 
 
-def value_and_diagonal_jacobian(fn, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """``fn(x)`` and ``d fn / d x`` (..., D, D) for an elementwise ``fn`` (``fn(x)_d = f(x_d)``).
+def value_and_derivative(fn, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``fn(x)`` and ``f'(x)`` (both shaped like ``x``) for an elementwise ``fn`` (``fn(x)_d = f(x_d)``).
 
     An elementwise function has a diagonal jacobian, so one forward-mode pass with the tangent
-    of all ones gives every entry: ``D`` times less work than :func:`value_and_jacobian`, and the
-    same numbers (the off-diagonal entries are exact zeros in both).
+    of all ones gives every entry of its diagonal: ``D`` times less work than
+    :func:`value_and_jacobian`, and the same numbers.
     """
     with fwAD.dual_level():
         out = fn(fwAD.make_dual(x, torch.ones_like(x)))
         value, derivative = fwAD.unpack_dual(out)
-    return value, torch.diag_embed(derivative)
+    return value, derivative
+

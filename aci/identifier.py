@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .autodiff import value_and_diagonal_jacobian, value_and_jacobian
+from .autodiff import value_and_derivative, value_and_jacobian
 from .dynamics import ControlAffine
 
 ELEMENTWISE_ACTIVATIONS = (nn.Sigmoid, nn.Tanh, nn.ReLU, nn.LeakyReLU, nn.ELU, nn.SiLU, nn.GELU,
@@ -61,7 +61,8 @@ class DynamicNeuralIdentifier(nn.Module):
     Gains are scalars or per-agent tensors (N,). ``weight_bound`` bounds the Frobenius norm of each
     weight matrix by projection (``inf``: inactive, and not evaluated). ``s'`` comes from one
     forward-mode pass when the activation is elementwise (``elementwise``; by default, when it is
-    one of :data:`ELEMENTWISE_ACTIVATIONS`), else from one pass per hidden unit.
+    one of :data:`ELEMENTWISE_ACTIVATIONS`), else from one pass per hidden unit. An elementwise
+    ``s'`` is diagonal and is kept as its diagonal: its products with vectors are entrywise.
     """
 
     def __init__(self, dynamics: ControlAffine, n_agents: int, *, n_hidden: int = 5,
@@ -102,14 +103,30 @@ class DynamicNeuralIdentifier(nn.Module):
                 "xtilde0": x0 - xhat}
 
     def _features(self, z):
-        """``s(z)`` (..., M_f + 1) and ``s'(z)`` (..., M_f + 1, M_f); ``s'`` from autograd."""
+        """``s(z)`` (..., M_f + 1) and ``s'(z)``: (..., M_f), its diagonal, for an elementwise
+        activation, else (..., M_f + 1, M_f) with a zero bias row. ``s'`` from autograd."""
         if self.elementwise:
-            a, jac = value_and_diagonal_jacobian(self.activation, z)
-        else:
-            a, jac = value_and_jacobian(self.activation, z)
+            a, slope = value_and_derivative(self.activation, z)
+            return torch.cat([a, torch.ones_like(a[..., :1])], dim=-1), slope
+        a, jac = value_and_jacobian(self.activation, z)
         s = torch.cat([a, torch.ones_like(a[..., :1])], dim=-1)
         ds = torch.cat([jac, torch.zeros_like(jac[..., :1, :])], dim=-2)
         return s, ds
+
+    def _weight_rates(self, W, V, ds, xhat_dot, xtilde):
+        """``Wf' = Gamma_wf s' Vf' xhat' xtilde'`` (M_f+1, n), ``Vf' = Gamma_vf xhat' xtilde' Wf' s'``
+        (n, M_f), per scenario and agent, before projection."""
+        V_xhat_dot = (V.transpose(-1, -2) @ xhat_dot[..., None])[..., 0]  # (B, N, M_f)
+        W_xtilde = (W @ xtilde[..., None])[..., 0]  # (B, N, M_f + 1)
+        if self.elementwise:  # s' = [diag(slope); 0]
+            a = torch.cat([ds * V_xhat_dot, torch.zeros_like(V_xhat_dot[..., :1])], dim=-1)
+            b = W_xtilde[..., :-1] * ds
+        else:
+            a = (ds @ V_xhat_dot[..., None])[..., 0]
+            b = (W_xtilde[..., None, :] @ ds)[..., 0, :]
+        W_dot = self.gamma_wf[:, None, None] * (a[..., :, None] * xtilde[..., None, :])
+        V_dot = self.gamma_vf[:, None, None] * (xhat_dot[..., :, None] * b[..., None, :])
+        return W_dot, V_dot
 
     @staticmethod
     def _project(weights, rate, bound):
@@ -138,12 +155,7 @@ class DynamicNeuralIdentifier(nn.Module):
         F_hat = fhat + g_u + mu
         v_dot = (k * self.alpha_f[:, None] + self.gamma_f[:, None]) * xtilde \
             + self.beta_1f[:, None] * torch.sign(xtilde)
-        # Wf' = Gamma_wf s' Vf' xhat' xtilde'   (M_f+1, n)
-        a = ds @ (V.transpose(-1, -2) @ xhat_dot[..., None])  # (B, N, M_f+1, 1)
-        W_dot = self.gamma_wf[:, None, None] * (a @ xtilde[..., None, :])
-        # Vf' = Gamma_vf xhat' xtilde' Wf' s'   (n, M_f)
-        b = (xtilde[..., None, :] @ W.transpose(-1, -2)) @ ds  # (B, N, 1, M_f)
-        V_dot = self.gamma_vf[:, None, None] * (xhat_dot[..., :, None] @ b)
+        W_dot, V_dot = self._weight_rates(W, V, ds, xhat_dot, xtilde)
         if self.has_bound:
             W_dot = self._project(W, W_dot, self.weight_bound)
             V_dot = self._project(V, V_dot, self.weight_bound)

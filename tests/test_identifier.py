@@ -110,3 +110,42 @@ def test_exact_identifier_is_the_true_closed_loop():
     F_hat, d = ExactIdentifier(plant).derivatives(x, u, u + 1.0, {})
     assert d == {}
     torch.testing.assert_close(F_hat, plant(x, u), rtol=0, atol=0)
+
+
+def _weight_rates_by_hand(state, x, xhat_dot, gamma_wf, gamma_vf):
+    """SPEC section 3's weight laws with s' = [diag(sigmoid'(z)); 0] written out as matrices."""
+    W, V, xhat = state["identifier_W"], state["identifier_V"], state["xhat"]
+    z = torch.einsum("bndm,bnd->bnm", V, xhat)
+    sig = torch.sigmoid(z)
+    ds = torch.diag_embed(sig * (1 - sig))
+    ds = torch.cat([ds, torch.zeros_like(ds[..., :1, :])], dim=-2)  # (B, N, M_f + 1, M_f)
+    xtilde = x - xhat
+    a = torch.einsum("bnjm,bndm,bnd->bnj", ds, V, xhat_dot)  # s' Vf' xhat'
+    W_dot = gamma_wf * a[..., :, None] * xtilde[..., None, :]
+    b = torch.einsum("bnd,bnjd,bnjm->bnm", xtilde, W, ds)  # xtilde' Wf' s'
+    V_dot = gamma_vf * xhat_dot[..., :, None] * b[..., None, :]
+    return W_dot, V_dot
+
+
+def test_elementwise_and_general_jacobian_paths_agree():
+    """The sigmoid's s' kept as its diagonal gives the weight rates of the full-jacobian path
+    (one forward-mode pass per hidden unit) and of the matrices written out, to rounding."""
+    torch.manual_seed(3)
+    plant = PaperAgent()
+    B, N = 4, 3
+    x = torch.randn(B, N, 2)
+    u = torch.randn(B, N, 1)
+    diagonal = DynamicNeuralIdentifier(plant, N, **GAINS)
+    general = DynamicNeuralIdentifier(plant, N, elementwise=False, **GAINS)
+    assert diagonal.elementwise and not general.elementwise
+    state = diagonal.initial_state(x + 0.1, torch.Generator().manual_seed(0))
+    state["xhat"] = x - 0.05 * torch.randn(B, N, 2)
+    state["rise_v"] = torch.randn(B, N, 2)
+    F1, d1 = diagonal.derivatives(x, u, u + 0.3, state)
+    F2, d2 = general.derivatives(x, u, u + 0.3, state)
+    for key in d1:
+        torch.testing.assert_close(d1[key], d2[key], rtol=1e-13, atol=1e-13)
+    torch.testing.assert_close(F1, F2, rtol=0, atol=0)
+    W_dot, V_dot = _weight_rates_by_hand(state, x, d1["xhat"], GAINS["gamma_wf"], GAINS["gamma_vf"])
+    torch.testing.assert_close(d1["identifier_W"], W_dot, rtol=1e-13, atol=1e-13)
+    torch.testing.assert_close(d1["identifier_V"], V_dot, rtol=1e-13, atol=1e-13)
