@@ -290,32 +290,24 @@ def section_run(rep: Report, args, state):
 
 
 def _agents_case(N, args):
-    """Per-agent cost of one right-hand-side evaluation for a random network of N agents."""
+    """The right-hand side of a random network of N agents (NumPy, eager, compiled) and the
+    compiled split step, as functions to time, and the table row's fixed entries."""
     cfg = network_config(N, seed=N, overrides={"device": args.device})
     ex = build(cfg)
     loop, y = ex.loop, ex.initial_state
     base, yb = baseline_of(cfg, ex)
     t = torch.tensor(0.37, dtype=y.dtype, device=y.device)
-    fns = {"numpy": lambda: base.rhs(0.37, yb), "eager": lambda: loop(t, y)}
+    fns = {(N, "numpy"): lambda: base.rhs(0.37, yb), (N, "eager"): lambda: loop(t, y)}
     comp = None
     if args.compile:
         rhs = compiled(loop)
         _, comp = timed(lambda: rhs(t, y))
-        fns["compiled"] = lambda: rhs(t, y)
+        fns[(N, "compiled")] = lambda: rhs(t, y)
         # the evaluations as a run makes them: five per compiled split step, one call per step
         split, s, h = SplitRK4(loop, compile=True), loop.split_state(y), SPLIT_STEP
         split._step(t, s, h)
-        fns["split step"] = lambda: split._step(t, s, h)
-    min_time = args.min_time if N < 500 else 2 * args.min_time
-    with torch.no_grad():
-        best = interleaved(fns, min_time=min_time, repeats=args.repeats)
-    us = {k: v * 1e6 / N for k, v in best.items()}
-    if "split step" in us:
-        us["split step"] /= 5
-    row = [N, loop.n_basis, int(ex.graph.max_neighbourhood), fmt(us["numpy"]), fmt(us["eager"]),
-           fmt(us.get("compiled")), fmt(us.get("split step")),
-           fmt(comp, 2) if comp is not None else "-"]
-    return us, row
+        fns[(N, "split step")] = lambda: split._step(t, s, h)
+    return fns, [N, loop.n_basis, int(ex.graph.max_neighbourhood)], comp
 
 
 def section_agents(rep: Report, args):
@@ -326,11 +318,21 @@ def section_agents(rep: Report, args):
             "per right-hand-side evaluation: one call, and inside a compiled split step "
             f"(dt = {SPLIT_STEP:g}; its five evaluations and two critic flows / 5), where the "
             "call's fixed cost is shared by five evaluations as in a run.", "")
-    rows, per_agent = [], {}
+    rows, per_agent, fns, fixed = [], {}, {}, {}
     for N in args.agents:
-        us, row = _agents_case(N, args)
+        case, fixed[N], comp = _agents_case(N, args)
+        fns.update(case)
+        fixed[N].append(comp)
+    with torch.no_grad():  # every N in turn, repeat by repeat: ratios across N from one round
+        best = interleaved(fns, min_time=args.min_time, repeats=args.repeats)
+    for N in args.agents:
+        us = {mode: best[(n, mode)] * 1e6 / n for (n, mode) in best if n == N}
+        if "split step" in us:
+            us["split step"] /= 5
         per_agent[N] = us
-        rows.append(row)
+        *head, comp = fixed[N]
+        rows.append([*head, fmt(us["numpy"]), fmt(us["eager"]), fmt(us.get("compiled")),
+                     fmt(us.get("split step")), fmt(comp, 2) if comp is not None else "-"])
     rep.table(["N", "M (padded)", "K", "NumPy us / agent", "aci eager us / agent",
                "aci compiled us / agent", "aci compiled split step / 5 us / agent",
                "compile s (RHS)"], rows)
@@ -348,24 +350,22 @@ def section_agents(rep: Report, args):
     rep.add("")
 
 
-def _batch_case(cfg, x0, h, args):
-    """Cost of one split step (us) for the batch of scenarios starting at ``x0`` (B, N, n)."""
+def _batch_case(cfg, x0, h, args) -> dict:
+    """The split step (eager, and compiled) for the batch of scenarios starting at ``x0`` (B, N, n),
+    as functions to time; compiled before it returns."""
     B = len(x0)
     ex = build(cfg, batch_x0=x0, seeds=list(range(B)))
     loop = ex.loop
     state = loop.split_state(ex.initial_state)
     t = torch.tensor(0.37, dtype=ex.initial_state.dtype, device=ex.initial_state.device)
     eager = SplitRK4(loop)
-    fns = {"eager": lambda: eager._step(t, state, h)}
+    fns = {(B, "eager"): lambda: eager._step(t, state, h)}
     if args.compile:
         fast = SplitRK4(loop, compile=True)
         with torch.no_grad():
             fast._step(t, state, h)  # compile
-        fns["compiled"] = lambda: fast._step(t, state, h)
-    with torch.no_grad():
-        best = interleaved(fns, min_time=args.min_time * (1 if B < 500 else 2),
-                           repeats=args.repeats)
-    return {k: v * 1e6 for k, v in best.items()}
+        fns[(B, "compiled")] = lambda: fast._step(t, state, h)
+    return fns
 
 
 def section_batch(rep: Report, args):
@@ -373,13 +373,20 @@ def section_batch(rep: Report, args):
     cfg = five_agents(args)
     h = cfg.solver.step_size
     rep.add("Different initial states (configured x0 + U(-0.5, 0.5)) and identifier seeds per "
-            f"scenario; cost per split step (dt = {h:g}, the config's), all scenarios together.",
-            "")
-    rows, cost = [], {}
-    rng = np.random.default_rng(0)
-    for B in args.batches:
+            f"scenario; cost per split step (dt = {h:g}, the config's), all scenarios together. "
+            "Every batch size is built and compiled first, then all are timed in turn, repeat by "
+            "repeat, so that the ratios compare timings taken minutes apart by no more than one "
+            "round.", "")
+    rows, fns = [], {}
+    # Largest first: a compiled call checks the guards of the versions compiled after its own
+    # before it finds its own, so the single scenario, compiled last, pays for none of them.
+    for B in sorted(args.batches, reverse=True):
+        rng = np.random.default_rng(B)
         x0 = np.array([a.x0 for a in cfg.agents])[None] + rng.uniform(-0.5, 0.5, (B, 5, 2))
-        cost[B] = _batch_case(cfg, x0, h, args)
+        fns.update(_batch_case(cfg, x0, h, args))
+    with torch.no_grad():
+        best = interleaved(fns, min_time=args.min_time, repeats=args.repeats)
+    cost = {B: {mode: best[(b, mode)] * 1e6 for (b, mode) in best if b == B} for B in args.batches}
     b0 = args.batches[0]
     for B in args.batches:
         c = cost[B]
