@@ -77,7 +77,9 @@ agents:
   #   every other weight at 0 (linearised loop max real part -0.47). Block order: agents in
   #   increasing index, so agent 3's and 4's own block is the second one.
   # - eta_c = 2 instead of 20: with eta_c = 20 the pair 1 <-> 3 diverges or oscillates under
-  #   every gamma(0), reset floor and forgetting factor tried (experiments/gain_search.py).
+  #   every gamma(0), reset floor and forgetting factor tried (experiments/gain_search.py), all
+  #   measured at split_rk4 dt = 1e-3. At this file's step the published gains with this file's
+  #   other settings reach consensus (README "The paper's own gains"): kept until re-searched.
   1:
     x0: [1.0, 1.0]
     Q_neighbours: {3: 0.5}      # (paper) Q_13 = 0.5 I
@@ -88,6 +90,7 @@ agents:
     x0: [3.0, -1.0]
     # Deviation: the paper's eta_c = 20, eta_a = 10 converge for this (single-agent) problem only
     # as an RK4 step-size artefact (SPEC section 8); eta_c = 2, eta_a = 5 converge at every step.
+    # (In this network with this file's other settings the published pair converged too: README.)
     # gamma(0) = 5000 I with a reset floor of 50: the single-agent benchmark's (SPEC section 6).
     critic: {eta_c: 2.0, initial_gain: 5000.0, reset_floor: 50.0}
     actor: {eta_a: 5.0}
