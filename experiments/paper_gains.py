@@ -18,7 +18,7 @@ not, README "The paper's own gains"):
 
 and reports which agents converge (||x_i|| < 0.01 at the end, never diverged).
 
-    python experiments/paper_gains.py [--duration 30] [--out runs/paper_gains]
+    python experiments/paper_gains.py [--duration 30] [--out runs/paper_gains] [--set KEY=VALUE ...]
 """
 
 from __future__ import annotations
@@ -53,13 +53,15 @@ def main(argv=None):
     p.add_argument("--variants", nargs="*", default=list(VARIANTS))
     p.add_argument("--out", default="runs/paper_gains")
     p.add_argument("--no-compile", action="store_true")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="an override applied after each variant's, e.g. solver.step_size=1e-3")
     args = p.parse_args(argv)
     lines = ["| variant | agent | converged | final ‖x_i‖ | ‖Wc_i‖ | note |",
              "| --- | --- | --- | --- | --- | --- |"]
     data = {}
     for name in args.variants:
         overrides = [*VARIANTS[name], f"solver.duration={args.duration}",
-                     f"solver.compile={'false' if args.no_compile else 'true'}"]
+                     f"solver.compile={'false' if args.no_compile else 'true'}", *args.overrides]
         cfg = load(CONFIG, overrides)
         traj, result, wall = run_config(cfg)
         rows, diverged = agent_outcomes(traj, result)
