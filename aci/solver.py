@@ -21,7 +21,7 @@ import torch
 from torchdiffeq import odeint
 
 from .compiling import compiled, steady_state
-from .split import SplitRK4
+from .split import SplitRK4, march
 
 TORCHDIFFEQ_METHODS = ("rk4", "euler", "midpoint", "heun2", "heun3")
 METHODS = ("split_rk4", "rk4_fused", *TORCHDIFFEQ_METHODS)
@@ -67,10 +67,7 @@ class FusedRK4:
 
     def integrate(self, t0, y, h, n_steps):
         """Advance ``y`` from ``t0`` by ``n_steps`` steps of size ``h``."""
-        t0 = torch.full((), t0, dtype=y.dtype, device=y.device)
-        for k in range(n_steps):
-            y = self._step(t0 + k * h, y, h)
-        return y
+        return march(self._step, t0, y, h, n_steps, like=y)
 
 
 class Integrator:
@@ -90,9 +87,9 @@ class Integrator:
         self.compile = compile
         self._warm: set = set()  # (shape, dtype, device) already integrated once
         if method == "split_rk4":
-            self._split = SplitRK4(loop, compile=compile)
+            self._stepper = SplitRK4(loop, compile=compile)
         elif method == "rk4_fused":
-            self._split = FusedRK4(loop, compile=compile)
+            self._stepper = FusedRK4(loop, compile=compile)
         else:
             self._rhs = compiled(loop) if compile else loop
 
@@ -108,7 +105,7 @@ class Integrator:
             if self.method in ("split_rk4", "rk4_fused"):
                 # The configured step itself, not (t1 - t0) / n_steps: that float differs in its
                 # last bits from interval to interval, and torch.compile would recompile for each.
-                out = self._split.integrate(t0, y, self.step_size, n_steps)
+                out = self._stepper.integrate(t0, y, self.step_size, n_steps)
             else:
                 t = torch.tensor([t0, t1], dtype=y.dtype, device=y.device)
                 out = odeint(self._rhs, y, t, method=self.method,

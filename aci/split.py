@@ -178,12 +178,19 @@ class SplitRK4:
 
     def integrate(self, t0, y, h, n_steps):
         """Advance ``y`` from ``t0`` by ``n_steps`` steps of size ``h``."""
-        # full() fills on the device: no host-to-device copy (and no synchronisation) on a GPU
-        if torch.is_tensor(t0):
-            t0 = t0.to(dtype=y.dtype, device=y.device)
-        else:
-            t0 = torch.full((), t0, dtype=y.dtype, device=y.device)
-        state = self._split_state(y)
-        for k in range(n_steps):
-            state = self._step(t0 + k * h, state, h)
-        return self._merge_state(state)
+        return self._merge_state(march(self._step, t0, self._split_state(y), h, n_steps, like=y))
+
+
+def march(step, t0, state, h: float, n_steps: int, *, like: torch.Tensor):
+    """``state`` after ``n_steps`` calls ``state = step(t0 + k h, state, h)``, ``k = 0, 1, ...``.
+
+    ``t0`` (float or 0-d tensor) becomes a 0-d tensor of ``like``'s dtype and device, made there:
+    no host-to-device copy (and no synchronisation) on a GPU.
+    """
+    if torch.is_tensor(t0):
+        t0 = t0.to(dtype=like.dtype, device=like.device)
+    else:
+        t0 = torch.full((), t0, dtype=like.dtype, device=like.device)
+    for k in range(n_steps):
+        state = step(t0 + k * h, state, h)
+    return state
