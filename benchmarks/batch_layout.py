@@ -149,18 +149,15 @@ def main(argv=None):
     ident, args_first = problem(B, N)
     args_last = [scenarios_last(t) for t in args_first]
 
-    def first():
-        return aci_derivatives(ident, *args_first)
-
     with torch.no_grad():
         diff = largest_difference(ident, args_first)
         assert diff < 1e-12, f"the hand-written equations differ from aci's by {diff:.3g} (relative)"
-        scalar = torch.compile(first, dynamic=False, options=dict(COMPILE_OPTIONS))
         vector_opts = dict(COMPILE_OPTIONS, **{"cpp.simdlen": None})
-        # a second compiled copy of the same code object needs its own function
-        first_vec = type(first)(first.__code__, first.__globals__, "first_vec", None,
-                                first.__closure__)
-        vector = torch.compile(first_vec, dynamic=False, options=vector_opts)
+        # one lambda per compiled version: each is its own code object, with its own cache entry
+        scalar = torch.compile(lambda: aci_derivatives(ident, *args_first), dynamic=False,
+                               options=dict(COMPILE_OPTIONS))
+        vector = torch.compile(lambda: aci_derivatives(ident, *args_first), dynamic=False,
+                               options=vector_opts)
         inner = torch.compile(lambda: scenario_last(ident, *args_last), dynamic=False,
                               options=vector_opts)
         hand_scalar = torch.compile(lambda: batch_first(ident, *args_first), dynamic=False,
