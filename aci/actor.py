@@ -26,6 +26,7 @@ class Actor(nn.Module):
         for name, value in dict(eta_a=eta_a, bound=bound, eta_a1=eta_a1).items():
             self.register_buffer(name, _per_agent(value, n_agents, dtype))
         self.has_extra_term = bool((self.eta_a1 > 0).any())
+        self.has_bound = bool(torch.isfinite(self.bound).any())
 
     @staticmethod
     def policy_jacobian(jacobian, policy_coefficients):
@@ -52,6 +53,8 @@ class Actor(nn.Module):
             G_sigma = gl.transpose(-1, -2) @ (R_inv @ gl)
             scale = self.eta_a1 / torch.sqrt(1 + (omega * omega).sum(-1))
             rate = rate - (scale * delta)[..., None] * (G_sigma @ diff[..., None])[..., 0]
+        if not self.has_bound:
+            return rate
         norm2 = (weights * weights).sum(-1)
         outward = (weights * rate).sum(-1)
         active = (norm2 >= self.bound**2) & (outward > 0)

@@ -50,6 +50,9 @@ class Checkpoint:
     wall_time_s: float = 0.0
     diverged_at: torch.Tensor | None = None
     divergence: dict = field(default_factory=dict)
+    solver_state: dict = field(default_factory=dict)
+    """The split integrator's carried evaluation (:func:`aci.solver.export_solver_state`): a
+    resumed run continues with it, as the uninterrupted run does, instead of a fresh one."""
     format: int = FORMAT
 
     def __post_init__(self):

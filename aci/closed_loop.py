@@ -25,6 +25,7 @@ from torch import nn
 from .actor import Actor
 from .critic import Critic
 from .dynamics import ControlAffine
+from .events import Event
 from .graph import Graph
 from .probe import Probe
 from .state import StateLayout
@@ -45,6 +46,20 @@ class Evaluation(NamedTuple):
     derivatives: dict  # d/dt of every state component
     policy_jacobian: torch.Tensor  # L_sigma (B, N, n, M)
     input_gain: torch.Tensor  # g(x) (B, N, n, m)
+
+
+class StiffData(NamedTuple):
+    """What the split integrator carries from an evaluation to the critic flow and to
+    :meth:`ClosedLoop.refresh` (batch-first shapes).
+
+    ``policy_jacobian`` and ``input_gain`` are ``None`` unless the actor's rate needs them (its
+    optional ``eta_a1`` term): fewer tensors cross the compiled step's boundary.
+    """
+
+    regressor: torch.Tensor  # omega (B, N, M)
+    instantaneous_cost: torch.Tensor  # r (B, N)
+    policy_jacobian: torch.Tensor | None  # L_sigma (B, N, n, M)
+    input_gain: torch.Tensor | None  # g(x) (B, N, n, m)
 
 
 class ClosedLoop(nn.Module):
@@ -204,38 +219,64 @@ class ClosedLoop(nn.Module):
         rest, critic = state
         return {**self.nonstiff_layout.unpack(rest), **self.critic_layout.unpack(critic)}
 
-    def nonstiff(self, t, state):
-        """The rate of everything but the critic, and the evaluation (it holds omega and r)."""
+    def nonstiff(self, t, state) -> tuple[torch.Tensor, StiffData]:
+        """The rate of everything but the critic, and the :class:`StiffData` of the evaluation."""
         ev = self.evaluate_parts(t, self._split_parts(state), with_critic=False)
-        return self.nonstiff_layout.pack(ev.derivatives), ev
+        extra = self.actor.has_extra_term
+        data = StiffData(ev.regressor, ev.instantaneous_cost,
+                         ev.policy_jacobian if extra else None, ev.input_gain if extra else None)
+        return self.nonstiff_layout.pack(ev.derivatives), data
 
     def advance(self, state, rate, h):
         """The rest moved by ``h * rate``; the critic as it is."""
         rest, critic = state
         return rest + h * rate, critic
 
-    def stiff(self, state, evaluation: Evaluation, h: float):
-        """The exact critic flow over ``h`` with ``omega`` and ``r`` of ``evaluation`` held."""
+    def stiff(self, state, data: StiffData, h: float):
+        """The exact critic flow over ``h`` with ``omega`` and ``r`` of ``data`` held."""
         rest, critic = state
         parts = self.critic_layout.unpack(critic)
         w, gain = self.critic.exact_flow(parts["critic_weights"], parts["critic_gain"],
-                                         evaluation.regressor, evaluation.instantaneous_cost, h)
+                                         data.regressor, data.instantaneous_cost, h)
         return rest, self.critic_layout.pack({"critic_weights": w, "critic_gain": gain})
 
-    def refresh(self, rate, evaluation: Evaluation, state):
-        """``rate`` with the actor's part recomputed for the critic weights now in ``state``."""
+    def refresh(self, rate, data: StiffData, state):
+        """``rate`` with the actor's part recomputed for the critic weights now in ``state``.
+
+        The actor's weights are read from ``state``: between the evaluation and now only the
+        critic moved.
+        """
         sl = self.nonstiff_layout.slices["actor_weights"]
-        weights = self.critic_layout.unpack(state[1])["critic_weights"]
-        actor = self.actor_rate(evaluation, weights)
+        rest, critic = state
+        weights = self.critic_layout.unpack(critic)["critic_weights"]
+        actor_weights = self.nonstiff_layout.unpack(rest)["actor_weights"]
+        delta = self.critic.bellman_error(data.instantaneous_cost, data.regressor, weights)
+        actor = self.actor.derivative(actor_weights, weights, L_sigma=data.policy_jacobian,
+                                      g=data.input_gain, R_inv=self.input_weights_inv,
+                                      omega=data.regressor, delta=delta)
         return torch.cat([rate[:, : sl.start], actor.reshape(rate.shape[0], -1),
                           rate[:, sl.stop:]], dim=1)
 
     # ------------------------------------------------------------------ discrete events
-    def reset_gains(self, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """Apply the critic's gain reset (between chunks). Returns the new state and the mask."""
+    def events(self) -> list[Event]:
+        """The discrete events of the closed loop, on the integration step grid.
+
+        The critic's gain reset (where some agent has a reset floor), every
+        ``critic.reset_every`` seconds per agent. It is state-triggered, so its interval is part
+        of the algorithm: results depend on it, and on nothing that only records or logs.
+        """
+        if not self.critic.has_reset:
+            return []
+        return [Event("gain_reset", tuple(float(v) for v in self.critic.reset_every),
+                      self.reset_gains, changes_rates=False)]
+
+    def reset_gains(self, y: torch.Tensor, due: torch.Tensor | None = None):
+        """The critic's gain reset applied to the flat state ``y`` (B, D).
+
+        ``due`` (N,) bool: the agents whose reset interval ends now (default all). Returns the
+        new state and ``lambda_min`` of every gain after the event (B, N), which the divergence
+        check reuses. Branch-free (no host synchronisation): it runs inside the integration.
+        """
         p = self.layout.unpack(y)
-        gain, reset = self.critic.reset_gain(p["critic_gain"])
-        if not self.critic.has_reset or not bool(reset.any()):  # no host sync without a reset
-            return y, reset
-        p = dict(p, critic_gain=gain)
-        return self.layout.pack(p), reset
+        gain, reset, smallest = self.critic.reset_gain(p["critic_gain"], due)
+        return self.layout.pack(dict(p, critic_gain=gain)), smallest

@@ -119,6 +119,11 @@ class CriticConfig:
     """``gamma(0) = initial_gain * I``."""
     reset_floor: float = 0.0
     """Gain reset: ``gamma <- gamma(0)`` when ``lambda_min(gamma) < reset_floor`` (0: off)."""
+    reset_every: float = 0.01
+    """Seconds between two checks of the gain reset, a whole number of ``solver.step_size``
+    steps (from ``t = 0``, on the step grid). The reset is state-triggered, so this interval is
+    part of the algorithm: changing it changes the results. It is independent of
+    ``solver.record_every``."""
     initial_weights: Any = 1.0
     """``Wc(0)``: a scalar for every entry, or a list of length ``M_i``."""
 
@@ -179,7 +184,8 @@ class SolverConfig:
     duration: float = 40.0
     """Simulated time, s."""
     record_every: float = 0.01
-    """Interval of the saved trajectory; a multiple of ``step_size``. Gain resets happen here."""
+    """Interval of the saved trajectory; a multiple of ``step_size``. Only observes: the results
+    do not depend on it (events such as the gain reset have intervals of their own)."""
     chunk: float = 1.0
     """Interval between progress updates, logs and checkpoints; a multiple of ``record_every``."""
     compile: bool = False
@@ -189,7 +195,7 @@ class SolverConfig:
     ``gamma_i`` is no longer positive definite, has diverged."""
     startup_duration: float = 0.0
     """The first seconds, integrated at ``step_size / startup_substeps`` (a multiple of
-    ``record_every``; 0: none). At the start the critic collapses the initial Bellman error and
+    ``step_size``; 0: none). At the start the critic collapses the initial Bellman error and
     the identifier's RISE loop settles, both within milliseconds: there the splitting error of
     ``split_rk4`` is largest, and without forgetting the critic keeps it (README, "Stiffness")."""
     startup_substeps: int = 1
@@ -641,10 +647,10 @@ def validate(cfg: ExperimentConfig) -> None:
     if s.startup_duration > s.duration:
         raise ConfigError(f"solver.startup_duration: must not exceed duration ({s.duration:g}), "
                           f"got {s.startup_duration:g}")
-    ratio = s.startup_duration / s.record_every
+    ratio = s.startup_duration / s.step_size
     if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
-        raise ConfigError(f"solver.startup_duration: must be a whole multiple of record_every "
-                          f"({s.record_every:g}), got {s.startup_duration:g}")
+        raise ConfigError(f"solver.startup_duration: must be a whole multiple of step_size "
+                          f"({s.step_size:g}), got {s.startup_duration:g}")
     if not 1 <= s.startup_substeps <= 1_000_000:
         raise ConfigError(f"solver.startup_substeps: must be an integer in [1, 1e6] (1: the normal "
                           f"step), got {s.startup_substeps}")
@@ -717,6 +723,13 @@ def validate(cfg: ExperimentConfig) -> None:
         _positive(c.reset_floor, f"{where}.critic.reset_floor", allow_zero=True)
         if not 0 <= c.forgetting < 1:
             raise ConfigError(f"{where}.critic.forgetting: must lie in [0, 1), got {c.forgetting}")
+        _positive(c.reset_every, f"{where}.critic.reset_every")
+        ratio = c.reset_every / cfg.solver.step_size
+        if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+            raise ConfigError(
+                f"{where}.critic.reset_every: must be a whole multiple of solver.step_size "
+                f"({cfg.solver.step_size:g}), got {c.reset_every:g}; the reset runs on the step "
+                f"grid")
         if c.reset_floor >= c.initial_gain:
             raise ConfigError(
                 f"{where}.critic.reset_floor: must be below initial_gain ({c.initial_gain:g}), "

@@ -13,8 +13,8 @@ between real and padded entries (``gain(0)`` is diagonal).
 
 The optional gain reset (SPEC section 4) puts ``gamma_i`` back to ``gamma_i(0)`` when the smallest
 eigenvalue of its real block (:meth:`Critic.smallest_gain_eigenvalue`) drops below ``reset_floor``.
-It is a discrete event and is applied between integration chunks, never inside the right-hand
-side.
+It is a discrete event on the integration step grid, every ``reset_every`` seconds
+(:meth:`aci.closed_loop.ClosedLoop.events`), never inside the right-hand side.
 """
 
 from __future__ import annotations
@@ -26,6 +26,12 @@ from .basis import NetworkBasis
 from .identifier import _per_agent
 from .split import critic_flow
 
+INDEFINITE_TOLERANCE = 1e-9
+"""``gamma_i``'s smallest eigenvalue may round to slightly below 0 once the least-squares flow
+has collapsed a direction (seen: -9.9e-14 with gamma(0) = 5000 I); eigenvalues are accurate to
+about eps * ||gamma||, so only values below ``-INDEFINITE_TOLERANCE * gamma(0)`` count as lost
+definiteness."""
+
 
 class Critic(nn.Module):
     """The critics of all agents.
@@ -33,13 +39,13 @@ class Critic(nn.Module):
     Parameters
     ----------
     basis : NetworkBasis
-    eta_c, nu, forgetting, initial_gain, reset_floor : float or (N,)
-        ``eta_c`` (the paper's ``phi_c``), ``nu``, ``lambda``, ``gamma(0) = initial_gain * I`` and
-        the reset floor (0 disables the reset).
+    eta_c, nu, forgetting, initial_gain, reset_floor, reset_every : float or (N,)
+        ``eta_c`` (the paper's ``phi_c``), ``nu``, ``lambda``, ``gamma(0) = initial_gain * I``,
+        the reset floor (0 disables the reset) and the reset's interval in seconds.
     """
 
     def __init__(self, basis: NetworkBasis, *, eta_c, nu, forgetting=0.0, initial_gain=5000.0,
-                 reset_floor=0.0, dtype=torch.float64):
+                 reset_floor=0.0, reset_every=0.01, dtype=torch.float64):
         super().__init__()
         self.basis = basis
         n = len(basis.bases)
@@ -48,6 +54,8 @@ class Critic(nn.Module):
                                 initial_gain=initial_gain, reset_floor=reset_floor).items():
             self.register_buffer(name, _per_agent(value, n, dtype))
         self.register_buffer("mask", basis.mask.to(dtype))
+        # seconds per agent; the integrator turns them into whole numbers of steps
+        self.reset_every = tuple(float(v) for v in _per_agent(reset_every, n, dtype))
         self.has_reset = bool((self.reset_floor > 0).any())
         self.has_forgetting = bool((self.forgetting > 0).any())
 
@@ -74,8 +82,9 @@ class Critic(nn.Module):
         normaliser = 1 + self.nu * (omega * g_omega).sum(-1)  # (B, N)
         eta = self.eta_c
         w_dot = -(eta * delta / normaliser)[..., None] * g_omega
-        gain_dot = (eta * self.forgetting)[:, None, None] * gain \
-            - (eta / normaliser)[..., None, None] * (g_omega[..., :, None] * g_omega[..., None, :])
+        gain_dot = -(eta / normaliser)[..., None, None] * (g_omega[..., :, None] * g_omega[..., None, :])
+        if self.has_forgetting:
+            gain_dot = gain_dot + (eta * self.forgetting)[:, None, None] * gain
         return w_dot, gain_dot
 
     def exact_flow(self, weights, gain, omega, r, h):
@@ -102,15 +111,22 @@ class Critic(nn.Module):
         smallest = torch.linalg.eigvalsh(g)[..., 0]
         return torch.where(finite, smallest, torch.full_like(smallest, float("nan")))
 
-    def reset_gain(self, gain: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def reset_gain(self, gain: torch.Tensor, due: torch.Tensor | None = None):
         """Gain reset: ``gamma_i <- gamma_i(0)`` where ``lambda_min(gamma_i) < reset_floor``.
 
-        Returns the new gain and a (B, N) bool tensor of the agents that were reset. A non-finite
-        ``gamma_i`` is left alone (the divergence check reports it).
+        ``due`` (N,) bool limits it to the agents whose reset interval ends now (default: all).
+        Returns the new gain, a (B, N) bool tensor of the agents that were reset, and
+        ``lambda_min`` of every gain after the reset (B, N). A gain that lost positive
+        definiteness (below ``-INDEFINITE_TOLERANCE * gamma(0)``) or is not finite is left
+        alone: it is an integration failure, for the divergence check to report, not a reset.
         """
         floor = self.reset_floor
-        if not self.has_reset:
-            return gain, torch.zeros(gain.shape[:2], dtype=torch.bool, device=gain.device)
-        reset = (self.smallest_gain_eigenvalue(gain) < floor) & (floor > 0)
+        smallest = self.smallest_gain_eigenvalue(gain)
+        lost = smallest < -INDEFINITE_TOLERANCE * self.initial_gain
+        reset = (smallest < floor) & (floor > 0) & ~lost  # NaN compares False: left alone
+        if due is not None:
+            reset = reset & due
         fresh = self.initial_gain_matrix(gain.shape[0])
-        return torch.where(reset[..., None, None], fresh, gain), reset
+        # gamma(0) = c I on the real block: its smallest eigenvalue is c, exactly
+        smallest = torch.where(reset, self.initial_gain.expand_as(smallest), smallest)
+        return torch.where(reset[..., None, None], fresh, gain), reset, smallest

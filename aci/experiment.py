@@ -98,7 +98,8 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
     critic = Critic(basis, eta_c=col(lambda a: a.critic.eta_c), nu=col(lambda a: a.critic.nu),
                     forgetting=col(lambda a: a.critic.forgetting),
                     initial_gain=col(lambda a: a.critic.initial_gain),
-                    reset_floor=col(lambda a: a.critic.reset_floor), dtype=dtype)
+                    reset_floor=col(lambda a: a.critic.reset_floor),
+                    reset_every=col(lambda a: a.critic.reset_every), dtype=dtype)
     actor = Actor(N, eta_a=col(lambda a: a.actor.eta_a), bound=col(lambda a: a.actor.bound),
                   eta_a1=col(lambda a: a.actor.eta_a1), dtype=dtype)
 

@@ -121,7 +121,9 @@ class Graph:
         n = self.n_agents
         nbrs = [self.in_neighbours(i) for i in range(n)]
         k_in = max(1, max(len(x) for x in nbrs))
-        in_index = np.zeros((n, k_in), dtype=np.int64)
+        # Padded slots point at row n, a zero row appended by GraphOperators.upsilon: a weight 0
+        # times a real agent's state would be 0 * inf = NaN once that agent diverges.
+        in_index = np.full((n, k_in), n, dtype=np.int64)
         in_weight = np.zeros((n, k_in))
         for i, js in enumerate(nbrs):
             in_index[i, : len(js)] = js
@@ -189,7 +191,8 @@ class GraphOperators(torch.nn.Module):
 
         ``y`` (..., N, n) -> (..., N, n); equals ``((L + A0) kron I_n) y``.
         """
-        neighbours = y[..., self.in_index, :]  # (..., N, K_in, n)
+        y_ext = torch.cat([y, torch.zeros_like(y[..., :1, :])], dim=-2)
+        neighbours = y_ext[..., self.in_index, :]  # (..., N, K_in, n); padded slots read zeros
         return self.diagonal[:, None] * y - (self.in_weight[..., None] * neighbours).sum(-2)
 
     def gather_neighbourhood(self, y: torch.Tensor) -> torch.Tensor:

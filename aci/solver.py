@@ -1,10 +1,11 @@
 """Time integration of the closed loop: torchdiffeq's fixed-grid methods or the split scheme.
 
-:class:`Integrator` advances the state over one recording interval; :func:`run_simulation` runs
-a whole experiment interval by interval, checking for divergence and applying the critic's gain
-reset between intervals (discrete events that must not happen at Runge-Kutta stage times) and
-calling ``on_chunk`` every ``chunk`` seconds, where the caller logs, shows progress and
-checkpoints. Nothing is logged from inside the right-hand side.
+:class:`Integrator` advances the state with a fixed step and applies the closed loop's discrete
+events (the critic's gain reset) on the step grid, between steps, never at Runge-Kutta stage
+times (:mod:`aci.events`). :func:`run_simulation` runs a whole experiment record by record,
+checking for divergence at each record and calling ``on_chunk`` every ``chunk`` seconds, where
+the caller logs, shows progress and checkpoints. Records only observe: a run's numbers do not
+depend on ``record_every``. Nothing is logged from inside the right-hand side.
 
 Fixed steps are the honest default: the identifier's ``sgn`` makes the right-hand side
 discontinuous (SPEC section 8), and adaptive step control chatters on it.
@@ -20,18 +21,25 @@ from dataclasses import dataclass
 import torch
 from torchdiffeq import odeint
 
+from .closed_loop import StiffData
 from .compiling import compiled, steady_state
-from .split import SplitRK4, march
+from .critic import INDEFINITE_TOLERANCE
+from .events import Schedule
+from .split import SplitRK4, as_time, march
 
 TORCHDIFFEQ_METHODS = ("rk4", "euler", "midpoint", "heun2", "heun3")
 METHODS = ("split_rk4", "rk4_fused", *TORCHDIFFEQ_METHODS)
 
-def _uniform_grid(n_steps: int):
-    """A torchdiffeq grid constructor: exactly ``n_steps`` equal steps between the end points."""
+def _grid(k0: int, n_steps: int, h: float):
+    """A torchdiffeq grid constructor: the step grid ``(k0 + j) h``, ``j = 0..n_steps``.
+
+    Each time is a function of its global step index alone, so the grid (and the result) does
+    not depend on how the run is cut into intervals.
+    """
 
     def construct(func, y0, t):
-        return torch.linspace(float(t[0]), float(t[-1]), n_steps + 1, dtype=t.dtype,
-                              device=t.device)
+        return torch.tensor([(k0 + j) * h for j in range(n_steps + 1)], dtype=t.dtype,
+                            device=t.device)
 
     return construct
 
@@ -66,21 +74,26 @@ class FusedRK4:
         return y + (k1 + 3 * (k2 + k3) + k4) * h * 0.125
 
     def integrate(self, t0, y, h, n_steps):
-        """Advance ``y`` from ``t0`` by ``n_steps`` steps of size ``h``."""
+        """Advance ``y`` from ``t0`` by ``n_steps`` steps of size ``h`` (no events)."""
         return march(self._step, t0, y, h, n_steps, like=y)
 
 
 class Integrator:
-    """Advances the closed loop over intervals with a fixed step.
+    """Advances the closed loop with a fixed step, applying its discrete events on the step grid.
 
     ``method`` is ``split_rk4`` (:class:`~aci.split.SplitRK4`), ``rk4_fused``
     (:class:`FusedRK4`, torchdiffeq's ``rk4`` in one step function) or a fixed-grid torchdiffeq
-    method.
-    With ``compile`` the right-hand side (or the split step) goes through ``torch.compile``.
+    method. With ``compile`` the right-hand side (or the step, and the events) go through
+    ``torch.compile``.
+
+    Step ``k`` (counted from ``t = 0``) starts at ``t = k * step_size``; after it the events of
+    ``loop.events()`` whose interval divides ``k`` are applied (:mod:`aci.events`). Both depend
+    on ``k`` alone, so integrating ``[t0, t1]`` in one call or in many gives the same numbers,
+    bit for bit. ``events=False`` integrates without them.
     """
 
     def __init__(self, loop, *, method: str = "rk4", step_size: float = 1e-3,
-                 compile: bool = False):
+                 compile: bool = False, events: bool = True):
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
         self.loop, self.method, self.step_size = loop, method, step_size
@@ -92,28 +105,90 @@ class Integrator:
             self._stepper = FusedRK4(loop, compile=compile)
         else:
             self._rhs = compiled(loop) if compile else loop
+        self.schedule = Schedule(loop.events() if events else [], step_size)
+        self._apply = {e.name: compiled(e.apply) if compile else e.apply
+                       for e in self.schedule.events}
+        self.last_event_info = None
+        """``(k, info)``: what the last event that returned something returned, after step k."""
 
     def steps_between(self, t0: float, t1: float) -> int:
         return max(1, round((t1 - t0) / self.step_size))
 
+    def step_index(self, t: float) -> int:
+        """The global index of the step that starts at ``t``."""
+        return round(t / self.step_size)
+
     def __call__(self, y, t0: float, t1: float):
         """Advance ``y`` (B, D) from ``t0`` to ``t1`` in ``round((t1 - t0) / step_size)`` steps."""
+        return self.advance(y, t0, t1)[0]
+
+    def advance(self, y, t0: float, t1: float, cache=None):
+        """:meth:`__call__` that also takes and returns the split step's carried evaluation.
+
+        ``cache`` is what an earlier call returned for the state it returned (``None``: start
+        afresh). A caller that changes the state in a way the right-hand side reads must pass
+        ``None``. Other methods return ``None``.
+        """
         n_steps = self.steps_between(t0, t1)
+        k, end = self.step_index(t0), self.step_index(t0) + n_steps
         key = (tuple(y.shape), y.dtype, y.device)
         fast = self.compile and key in self._warm
+        if self.schedule.device != y.device:
+            self.schedule = Schedule(self.schedule.events, self.step_size, device=y.device)
         with steady_state() if fast else contextlib.nullcontext():
-            if self.method in ("split_rk4", "rk4_fused"):
-                # The configured step itself, not (t1 - t0) / n_steps: that float differs in its
-                # last bits from interval to interval, and torch.compile would recompile for each.
-                out = self._stepper.integrate(t0, y, self.step_size, n_steps)
-            else:
-                t = torch.tensor([t0, t1], dtype=y.dtype, device=y.device)
-                out = odeint(self._rhs, y, t, method=self.method,
-                             options={"grid_constructor": _uniform_grid(n_steps)})[-1]
+            split = self.method == "split_rk4"
+            state = self._stepper._split_state(y) if split else y
+            while k < end:
+                event_at = self.schedule.next_after(k)
+                stop = end if event_at is None else min(end, event_at)
+                state, cache = self._march(state, k, stop - k, cache)
+                k = stop
+                if k == event_at:
+                    state, cache = self._events(state, k, cache)
+            out = self._stepper._merge_state(state) if split else state
         self._warm.add(key)
-        return out
+        return out, cache
+
+    def _march(self, state, k0: int, n_steps: int, cache):
+        h = self.step_size
+        like = state[0] if isinstance(state, tuple) else state
+        if self.method == "split_rk4":
+            stepper = self._stepper
+            rate, aux = stepper._start(as_time(k0 * h, like=like), state) if cache is None \
+                else cache
+            for k in range(k0, k0 + n_steps):
+                # the configured step itself, not a difference of times: that float differs in
+                # its last bits from step to step, and torch.compile would recompile for each
+                state, rate, aux = stepper._step(as_time(k * h, like=like), state, h, rate, aux)
+            return state, (rate, aux)
+        if self.method == "rk4_fused":
+            for k in range(k0, k0 + n_steps):
+                state = self._stepper._step(as_time(k * h, like=like), state, h)
+            return state, None
+        t = torch.tensor([k0 * h, (k0 + n_steps) * h], dtype=state.dtype, device=state.device)
+        out = odeint(self._rhs, state, t, method=self.method,
+                     options={"grid_constructor": _grid(k0, n_steps, self.step_size)})[-1]
+        return out, None
+
+    def _events(self, state, k: int, cache):
+        split = self.method == "split_rk4"
+        y = self._stepper._merge_state(state) if split else state
+        for event, due in self.schedule.due(k):
+            y, info = self._apply[event.name](y, due)
+            if info is not None:
+                self.last_event_info = (k, info)
+            if event.changes_rates:
+                cache = None
+        return (self._stepper._split_state(y) if split else y), cache
 
 
+def steps_taken(duration: float, step_size: float, startup_duration: float = 0.0,
+                startup_substeps: int = 1) -> int:
+    """The integration steps of a run of ``duration`` seconds, the startup layer's included."""
+    startup = min(duration, startup_duration)
+    fine = round(startup / step_size * startup_substeps) if startup_substeps > 1 else 0
+    coarse = round((duration - (startup if startup_substeps > 1 else 0.0)) / step_size)
+    return fine + coarse
 
 
 @dataclass
@@ -138,52 +213,95 @@ class SimulationResult:
         return bool(torch.isfinite(self.diverged_at).any())
 
 
-# gamma_i's smallest eigenvalue may round to slightly below 0 once the least-squares flow has
-# collapsed a direction (seen: -9.9e-14 with gamma(0) = 5000 I); eigenvalues are accurate to
-# about eps * ||gamma||, so only values below -1e-9 * gamma(0) count as lost definiteness.
-GAIN_TOLERANCE = 1e-9
+GAIN_TOLERANCE = INDEFINITE_TOLERANCE
 
 
-def _indefinite(loop, gain: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _indefinite(loop, gain: torch.Tensor, smallest: torch.Tensor | None = None):
     """(B, N) bool of gains that lost positive definiteness, and the smallest eigenvalues."""
-    smallest = loop.critic.smallest_gain_eigenvalue(gain)
+    if smallest is None:
+        smallest = loop.critic.smallest_gain_eigenvalue(gain)
     return smallest < -GAIN_TOLERANCE * loop.critic.initial_gain, smallest
 
 
-def diverged_rows(loop, y: torch.Tensor, bound: float) -> torch.Tensor:
+def diverged_rows(loop, y: torch.Tensor, bound: float,
+                  smallest: torch.Tensor | None = None) -> torch.Tensor:
     """(B,) bool: scenarios whose state ``y`` (B, D) has diverged.
 
     A scenario has diverged when any state is non-finite, when some ``|x_i|`` exceeds ``bound``,
     or when some critic gain ``gamma_i`` is no longer positive definite (smallest eigenvalue of
     its real block below ``-GAIN_TOLERANCE * gamma(0)``). The exact least-squares flow keeps
     ``gamma_i`` positive definite (:mod:`aci.split`), so losing it is an integration failure,
-    and it makes the critic climb the Bellman error instead of descending it.
+    and it makes the critic climb the Bellman error instead of descending it. ``smallest``
+    (B, N): those eigenvalues where already known (the gain reset computes them).
     """
     parts = loop.layout.unpack(y)
     finite = torch.isfinite(y).all(dim=1)
     big = parts["x"].abs().amax(dim=(1, 2)) > bound
-    indefinite = _indefinite(loop, parts["critic_gain"])[0].any(dim=1)
+    indefinite = _indefinite(loop, parts["critic_gain"], smallest)[0].any(dim=1)
     return ~finite | big | indefinite
 
 
-def divergence_message(loop, y_bad: torch.Tensor, t: float, bound: float) -> str:
-    """Why the state ``y_bad`` (D,) diverged at ``t``: the agent, the quantity and the time."""
-    parts = loop.layout.unpack(y_bad[None])
+def _agent_problems(loop, y: torch.Tensor, bound: float) -> list[tuple[int, str]]:
+    """``(agent, what)`` for every agent of the state ``y`` (D,) that has diverged."""
+    parts = loop.layout.unpack(y[None])
+    out = {}
     for name, value in parts.items():
-        bad = ~torch.isfinite(value[0])
-        if bad.any():
-            agent = int(bad.reshape(value.shape[1], -1).any(dim=1).nonzero()[0, 0]) + 1
-            return f"agent {agent}: {name} became non-finite at t = {t:.3f} s"
+        bad = ~torch.isfinite(value[0]).reshape(value.shape[1], -1).all(dim=1)
+        for agent in bad.nonzero()[:, 0].tolist():
+            out.setdefault(agent, f"{name} became non-finite")
     indefinite, smallest = _indefinite(loop, parts["critic_gain"])
-    indefinite, smallest = indefinite[0], smallest[0]
-    if bool(indefinite.any()):
-        agent = int(indefinite.nonzero()[0, 0])
-        return (f"agent {agent + 1}: the critic gain gamma lost positive definiteness (smallest "
-                f"eigenvalue {float(smallest[agent]):.3g}) at t = {t:.3f} s")
-    x = parts["x"][0]
-    agent = int(x.abs().amax(dim=1).argmax()) + 1
-    return (f"agent {agent}: |x| = {float(x.abs().max()):.3g} exceeded the divergence bound "
-            f"{bound:g} at t = {t:.3f} s")
+    for agent in indefinite[0].nonzero()[:, 0].tolist():
+        out.setdefault(agent, f"the critic gain gamma lost positive definiteness (smallest "
+                              f"eigenvalue {float(smallest[0, agent]):.3g})")
+    x = parts["x"][0].abs().amax(dim=1)
+    for agent in (x > bound).nonzero()[:, 0].tolist():
+        out.setdefault(agent, f"|x| = {float(x[agent]):.3g} exceeded the divergence bound "
+                              f"{bound:g}")
+    return sorted(out.items())
+
+
+def divergence_message(loop, y_bad: torch.Tensor, t: float, bound: float,
+                       y_before: torch.Tensor | None = None) -> str:
+    """Why the state ``y_bad`` (D,) diverged at ``t``: the agent, the quantity and the time.
+
+    Within one step a diverging agent's non-finite values reach the agents that hear it, so
+    several agents may look diverged at once. Where ``y_before`` (D,), the last good state, is
+    given, the agent named is the one whose state was largest there, among those diverged at
+    ``t`` (the one that led); otherwise the lowest-numbered.
+    """
+    problems = _agent_problems(loop, y_bad, bound)
+    if not problems:
+        return f"diverged at t = {t:.3f} s"
+    agent, what = problems[0]
+    if y_before is not None and len(problems) > 1:
+        parts = loop.layout.unpack(y_before[None])
+        size = torch.zeros(loop.n_agents, dtype=y_before.dtype, device=y_before.device)
+        for value in parts.values():
+            size = torch.maximum(size, value[0].reshape(loop.n_agents, -1).abs().amax(dim=1))
+        agent, what = max(problems, key=lambda p: float(size[p[0]]))
+    return f"agent {agent + 1}: {what} at t = {t:.3f} s"
+
+
+def first_divergence(integrator: Integrator, y_good: torch.Tensor, ta: float, tb: float,
+                     bound: float) -> tuple[str, float]:
+    """Replay ``[ta, tb]`` from the good state ``y_good`` (1, D) step by step: the message of
+    :func:`divergence_message` at the first step that diverged, and that step's end time.
+
+    Eager and with a fresh evaluation at each step, so it may differ from the run in the last
+    bits; it only locates the failure.
+    """
+    loop = integrator.loop
+    eager = Integrator(loop, method=integrator.method, step_size=integrator.step_size)
+    h = integrator.step_size
+    y, k0 = y_good, integrator.step_index(ta)
+    for k in range(k0, k0 + integrator.steps_between(ta, tb)):
+        y_next = eager(y, k * h, (k + 1) * h)
+        if bool(diverged_rows(loop, y_next, bound)[0]):
+            message = divergence_message(loop, y_next[0], (k + 1) * h, bound, y[0])
+            return f"{message} (seen at the record t = {tb:.3f} s)", (k + 1) * h
+        y = y_next
+    # the replay did not diverge (it differs from the run in rounding): report the record
+    return divergence_message(loop, y[0], tb, bound, y_good[0]), tb
 
 
 def run_simulation(loop, y0: torch.Tensor, *, duration: float, method: str = "rk4",
@@ -194,26 +312,29 @@ def run_simulation(loop, y0: torch.Tensor, *, duration: float, method: str = "rk
                    compile: bool = False, divergence_bound: float = math.inf,
                    stop_when_all_diverged: bool = True,
                    integrator: Integrator | None = None, startup_duration: float = 0.0,
-                   startup_substeps: int = 1) -> SimulationResult:
-    """Integrate from ``t0`` to ``duration`` in intervals of ``record_every``.
+                   startup_substeps: int = 1, solver_state: dict | None = None) -> SimulationResult:
+    """Integrate from ``t0`` to ``duration``, recording every ``record_every``.
 
-    After each interval: the divergence check (:func:`diverged_rows`), the critic's gain reset
-    and, every ``chunk`` seconds, ``on_chunk(k, t, y, times, states)`` with ``k`` the number of
-    intervals done (logging, progress, checkpoints; it may raise to stop the run). Then
-    ``stop()``, if given, may end the run at this record (``interrupted`` in the result).
+    The discrete events (the critic's gain reset) happen inside the integration, on the step
+    grid (:class:`Integrator`); the records only observe. After each record: the divergence
+    check (:func:`diverged_rows`) and, every ``chunk`` seconds,
+    ``on_chunk(k, t, y, times, states)`` with ``k`` the number of records done (logging,
+    progress, checkpoints; it may raise to stop the run). Then ``stop()``, if given, may end the
+    run at this record (``interrupted`` in the result).
 
-    ``times``/``states`` (lists, appended to) and ``diverged_at`` (B,)/``divergence`` (dict) are
+    ``times``/``states`` (lists, appended to), ``diverged_at`` (B,)/``divergence`` (dict) and
+    ``solver_state`` (dict: the split step's carried evaluation, :meth:`Integrator.advance`) are
     updated in place when given, so the caller always holds the run so far. To continue an
     interrupted run, pass those of the run, ``start_index = len(states) - 1`` and
-    ``y0 = states[-1]``: the continuation equals the
-    uninterrupted run bitwise, as every interval depends only on its start state and index. The
-    run stops early once every scenario has diverged. ``integrator`` reuses an
-    :class:`Integrator` of ``loop`` (and what it has compiled); ``method``, ``step_size`` and
-    ``compile`` are then its own.
+    ``y0 = states[-1]``: the continuation equals the uninterrupted run bitwise. A scenario that
+    diverged is frozen at its last good state from then on (a resumed one too). The run stops
+    early once every scenario has diverged. ``integrator`` reuses an :class:`Integrator` of
+    ``loop`` (and what it has compiled); ``method``, ``step_size`` and ``compile`` are then its
+    own.
 
-    The intervals before ``startup_duration`` take ``startup_substeps`` steps per step, through
-    an eager integrator: a compiled one for a second step size would cost a second compile
-    (~30 s on 2 cores), more than the few hundred eager steps of a startup layer (~3 s).
+    The time before ``startup_duration`` is integrated at ``step_size / startup_substeps``,
+    through an eager integrator: a compiled one for a second step size would cost a second
+    compile (~30 s on 2 cores), more than the few hundred eager steps of a startup layer (~3 s).
     """
     n_records = round(duration / record_every)
     per_chunk = max(1, round(chunk / record_every))
@@ -221,34 +342,56 @@ def run_simulation(loop, y0: torch.Tensor, *, duration: float, method: str = "rk
     states = [y0.detach().clone()] if states is None else states
     if integrator is None:
         integrator = Integrator(loop, method=method, step_size=step_size, compile=compile)
-    n_startup = round(startup_duration / record_every)
-    startup = (Integrator(loop, method=integrator.method,
-                          step_size=integrator.step_size / startup_substeps)
-               if n_startup > 0 and startup_substeps > 1 else integrator)
+    layered = startup_duration > 0 and startup_substeps > 1
+    startup = Integrator(loop, method=integrator.method,
+                         step_size=integrator.step_size / startup_substeps) if layered else None
     B = y0.shape[0]
     # Updated in place, like times and states, so the caller can checkpoint at any chunk.
     diverged_at = torch.full((B,), math.nan, dtype=torch.float64) if diverged_at is None \
         else diverged_at
     messages: dict = {} if divergence is None else divergence
+    solver_state = {} if solver_state is None else solver_state
+    carried = solver_state.get("carried")
     last_good = y0.detach().clone()
     y = y0
     interrupted = False
+
+    def advance(y, ta, tb, carried):
+        """``[ta, tb]`` through the startup layer and/or the main integrator."""
+        pieces = [(startup, "startup", ta, min(tb, startup_duration)),
+                  (integrator, "main", max(ta, startup_duration), tb)] if layered \
+            else [(integrator, "main", ta, tb)]
+        for integ, name, a, b in pieces:
+            if b - a <= 1e-12 * max(1.0, abs(b)):
+                continue
+            cache = carried[1] if carried is not None and carried[0] == name else None
+            y, cache = integ.advance(y, a, b, cache)
+            carried = (name, cache)
+        return y, carried
+
     with torch.no_grad():
         for k in range(start_index, n_records):
             ta, tb = t0 + k * record_every, t0 + (k + 1) * record_every
-            y = (startup if k < n_startup else integrator)(y, ta, tb)
-            # Checked before the gain reset, which would replace an indefinite gamma by gamma(0)
-            # and so hide the failure.
-            bad = diverged_rows(loop, y, divergence_bound)
+            y, carried = advance(y, ta, tb, carried)
+            info = None
+            used = startup if layered and tb <= startup_duration + 1e-12 else integrator
+            if used.last_event_info is not None and \
+                    used.last_event_info[0] == used.step_index(tb):
+                info = used.last_event_info[1]
+            bad = diverged_rows(loop, y, divergence_bound, info)
             if bool(bad.any()):
                 for b in bad.nonzero()[:, 0].tolist():
                     if b not in messages:
-                        messages[b] = divergence_message(loop, y[b], tb, divergence_bound)
+                        messages[b], _ = first_divergence(used, last_good[b:b + 1], ta, tb,
+                                                          divergence_bound)
                         diverged_at[b] = tb
-                frozen = torch.isfinite(diverged_at).to(y.device)[:, None]
-                y = torch.where(frozen, last_good, y)
-            y, _ = loop.reset_gains(y)
+            frozen = torch.isfinite(diverged_at)
+            if bool(frozen.any()):  # diverged_at lives on the host: no device synchronisation
+                # Rows do not interact, so the others' carried evaluation stays valid; the
+                # frozen rows' is stale, and they are put back here after every record.
+                y = torch.where(frozen.to(y.device)[:, None], last_good, y)
             last_good = y.detach().clone()
+            solver_state["carried"] = carried
             states.append(last_good)
             times.append(tb)
             done = k + 1 == n_records or (stop_when_all_diverged and len(messages) == B)
@@ -261,6 +404,24 @@ def run_simulation(loop, y0: torch.Tensor, *, duration: float, method: str = "rk
                 break
     return SimulationResult(torch.tensor(times, dtype=y0.dtype), torch.stack(states),
                             diverged_at, messages, interrupted)
+
+
+def export_solver_state(solver_state: dict) -> dict:
+    """``run_simulation``'s ``solver_state`` as plain data on the CPU (for a checkpoint)."""
+    carried = solver_state.get("carried")
+    if carried is None or carried[1] is None:
+        return {}
+    name, (rate, aux) = carried
+    return {"integrator": name, "rate": rate.detach().cpu(),
+            "aux": [None if a is None else a.detach().cpu() for a in aux]}
+
+
+def import_solver_state(plain: dict, device) -> dict:
+    """The inverse of :func:`export_solver_state`, on ``device``."""
+    if not plain:
+        return {}
+    aux = StiffData._make([None if a is None else a.to(device) for a in plain["aux"]])
+    return {"carried": (plain["integrator"], (plain["rate"].to(device), aux))}
 
 
 def simulate(loop, y0: torch.Tensor, **kwargs):

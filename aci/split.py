@@ -43,8 +43,8 @@ Strang's ``y <- A(h/2) B(h) A(h/2) y``. It is second order in ``h`` (the splitti
 ``O(h^3)`` per step; the exact ``A`` and fourth-order ``B`` add nothing lower). The identifier's
 RISE loop (eigenvalues near ``-300 +/- 300i``) stays inside RK4's region at ``h = 1e-3``
 (``|h lambda| ~ 0.42``). ``A`` changes neither ``omega`` nor ``r``, so the evaluation that gives
-them is also RK4's first stage once the actor's rate is refreshed for the new ``Wc``: a step
-costs five right-hand-side evaluations (RK4 alone: four).
+them at the end of a step is also the next step's first RK4 stage once the actor's rate is
+refreshed for the new ``Wc``: a step costs four right-hand-side evaluations, like RK4 alone.
 
 Everything is written in torch with a fixed number of Newton iterations, so gradients flow
 through the scheme.
@@ -151,6 +151,14 @@ class SplitRK4:
     A step is ``A(h/2) B(h) A(h/2)``: second order. ``problem`` follows :class:`SplitProblem`
     (:class:`~aci.closed_loop.ClosedLoop` does). With ``compile`` the step goes through
     ``torch.compile``.
+
+    The evaluation at the end of a step, ``B`` at ``(t + h, y)`` before the last half of ``A``,
+    gives the data of that half (``A`` changes neither ``omega`` nor ``r``), and, once
+    ``refresh`` has updated the part that reads the stiff components, the next step's first
+    stage: so a step costs four evaluations, like RK4. :meth:`step` takes that evaluation from
+    the step before (or from :meth:`start`) and returns the one it ends with. Whatever changes
+    the state between two steps in a way the rate depends on (an event, a freeze, a resume) must
+    start again from :meth:`start`.
     """
 
     order = 2
@@ -162,23 +170,45 @@ class SplitRK4:
         self._split_state = _method(problem, "split_state")
         self._merge_state = _method(problem, "merge_state")
         self._step = compiled(self.step) if compile else self.step
+        self._start = compiled(self.start) if compile else self.start
 
-    def step(self, t, y, h: float):
-        """One step of size ``h`` from ``y`` (in the problem's split state) at time ``t``."""
+    def start(self, t, y):
+        """``(rate, aux)`` of ``B`` at ``(t, y)``: what the first of a run of :meth:`step` needs."""
+        return self.problem.nonstiff(t, y)
+
+    def step(self, t, y, h: float, rate, aux):
+        """One step of size ``h`` from ``y`` (in the problem's split state) at time ``t``.
+
+        ``rate, aux``: ``B`` at ``(t, y)`` as :meth:`start` gives it, or as the previous step
+        returned it (evaluated before that step's last stiff half). Returns ``(y, rate, aux)`` at
+        ``t + h``.
+        """
         p, advance = self.problem, self._advance
-        k1, aux = p.nonstiff(t, y)
         y = p.stiff(y, aux, 0.5 * h)
-        k1 = self._refresh(k1, aux, y)
+        k1 = self._refresh(rate, aux, y)
         k2, _ = p.nonstiff(t + 0.5 * h, advance(y, k1, 0.5 * h))
         k3, _ = p.nonstiff(t + 0.5 * h, advance(y, k2, 0.5 * h))
         k4, _ = p.nonstiff(t + h, advance(y, k3, h))
         y = advance(y, k1 + 2 * k2 + 2 * k3 + k4, h / 6.0)
-        _, aux = p.nonstiff(t + h, y)
-        return p.stiff(y, aux, 0.5 * h)
+        rate, aux = p.nonstiff(t + h, y)
+        return p.stiff(y, aux, 0.5 * h), rate, aux
 
     def integrate(self, t0, y, h, n_steps):
-        """Advance ``y`` from ``t0`` by ``n_steps`` steps of size ``h``."""
-        return self._merge_state(march(self._step, t0, self._split_state(y), h, n_steps, like=y))
+        """Advance ``y`` from ``t0`` by ``n_steps`` steps of size ``h`` (no events)."""
+        t0 = as_time(t0, like=y)
+        state = self._split_state(y)
+        rate, aux = self._start(t0, state)
+        for k in range(n_steps):
+            state, rate, aux = self._step(t0 + k * h, state, h, rate, aux)
+        return self._merge_state(state)
+
+
+def as_time(t0, *, like: torch.Tensor) -> torch.Tensor:
+    """``t0`` (float or 0-d tensor) as a 0-d tensor of ``like``'s dtype and device, made there:
+    no host-to-device copy (and no synchronisation) on a GPU."""
+    if torch.is_tensor(t0):
+        return t0.to(dtype=like.dtype, device=like.device)
+    return torch.full((), t0, dtype=like.dtype, device=like.device)
 
 
 def march(step, t0, state, h: float, n_steps: int, *, like: torch.Tensor):
@@ -187,10 +217,7 @@ def march(step, t0, state, h: float, n_steps: int, *, like: torch.Tensor):
     ``t0`` (float or 0-d tensor) becomes a 0-d tensor of ``like``'s dtype and device, made there:
     no host-to-device copy (and no synchronisation) on a GPU.
     """
-    if torch.is_tensor(t0):
-        t0 = t0.to(dtype=like.dtype, device=like.device)
-    else:
-        t0 = torch.full((), t0, dtype=like.dtype, device=like.device)
+    t0 = as_time(t0, like=like)
     for k in range(n_steps):
         state = step(t0 + k * h, state, h)
     return state

@@ -34,7 +34,7 @@ import yaml
 from .checkpoint import CHECKPOINT, Checkpoint, CheckpointError
 from .config import ConfigError, from_dict, load_config
 from .experiment import build, scenario_initial_states
-from .solver import run_simulation
+from .solver import export_solver_state, import_solver_state, run_simulation, steps_taken
 from .trajectory import Trajectory, atomic_write, scenario_statistics, summarize, write_json
 
 
@@ -167,12 +167,14 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
         diverged_at = torch.full((len(experiment.initial_state),), float("nan"),
                                  dtype=torch.float64)
         divergence, wall_before = {}, 0.0
+        solver_state = {}
     else:
         device = experiment.initial_state.device
         times = checkpoint.times.tolist()
         states = [y.to(device) for y in checkpoint.states]
         diverged_at, divergence = checkpoint.diverged_at, dict(checkpoint.divergence)
         wall_before = checkpoint.wall_time_s
+        solver_state = import_solver_state(checkpoint.solver_state, device)
     start = len(states) - 1
 
     logger = None
@@ -194,7 +196,8 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
     def snapshot(status: str) -> Checkpoint:
         return Checkpoint.from_run(times, states, config=cfg.to_yaml(), status=status,
                                    wall_time_s=wall_before + time.perf_counter() - clock,
-                                   diverged_at=diverged_at.clone(), divergence=dict(divergence))
+                                   diverged_at=diverged_at.clone(), divergence=dict(divergence),
+                                   solver_state=export_solver_state(solver_state))
 
     progress = Progress(s.duration, quiet=quiet, initial=times[-1])
 
@@ -220,6 +223,7 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
                     startup_duration=s.startup_duration, startup_substeps=s.startup_substeps,
                     divergence_bound=s.divergence_bound, on_chunk=on_chunk, start_index=start,
                     times=times, states=states, diverged_at=diverged_at, divergence=divergence,
+                    solver_state=solver_state,
                     stop=lambda: request() or (stop is not None and bool(stop())))
             finally:
                 progress.close()
@@ -237,7 +241,8 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
             final.save(out_dir / CHECKPOINT)
             traj = Trajectory.from_states(loop, result.times, result.states)
             traj.save(out_dir / "trajectory.npz")
-            n_steps = round(float(result.times[-1]) / s.step_size)
+            n_steps = steps_taken(float(result.times[-1]), s.step_size, s.startup_duration,
+                                  s.startup_substeps)
             summary = summarize(traj, wall_time_s=final.wall_time_s, n_steps=n_steps,
                                 step_size=s.step_size, method=s.method, name=cfg.name,
                                 status=status, diverged=result.any_diverged,

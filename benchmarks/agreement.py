@@ -72,7 +72,10 @@ def trajectory_difference(cfg: ExperimentConfig, *, duration: float, step_size: 
     cfg = exact_drift(cfg)
     ex = build(cfg)
     base, yb = baseline_of(cfg, ex)
-    integrator = Integrator(ex.loop, method="rk4", step_size=step_size, compile=compile)
+    # no gain reset: the baseline's integrate() has none (test_gain_resets_match_the_baseline
+    # compares the reset separately)
+    integrator = Integrator(ex.loop, method="rk4", step_size=step_size, compile=compile,
+                            events=False)
     n_steps = round(duration / step_size / n_records)
     y, times = ex.initial_state, [0.0]
     framework, baseline = [], []

@@ -147,8 +147,8 @@ def main(argv=None):
     history = []
     with torch.no_grad():
         for k in range(round(args.duration / interval)):
+            # the gain reset is the integrator's event, every critic.reset_every on the step grid
             y = integ(y, k * interval, (k + 1) * interval)
-            y, _ = ex.loop.reset_gains(y)
             parts = lay.unpack(y)
             x = parts["x"].reshape(1, V, n, -1)
             bad = (~torch.isfinite(x)).any(-1).any(-1) | (x.abs().amax(dim=(-1, -2)) > 100)

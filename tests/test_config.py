@@ -195,7 +195,7 @@ def test_non_positive_solver_times(raw, field, value):
 
 @pytest.mark.parametrize("settings, fragment", [
     ({"startup_duration": -0.01}, "non-negative"),
-    ({"startup_duration": 0.015}, "multiple of record_every"),
+    ({"startup_duration": 0.01025}, "multiple of step_size"),
     ({"startup_duration": 1e3}, "must not exceed duration"),
     ({"startup_substeps": 0}, "integer in [1, 1e6]"),
 ])

@@ -75,7 +75,9 @@ def test_rk4_beyond_its_critic_stability_limit_loses_definiteness():
     assert result.any_diverged
     assert float(result.diverged_at[0]) == pytest.approx(0.01, abs=1e-12)
     assert result.divergence[0].startswith("agent 1: the critic gain gamma lost positive")
-    assert result.divergence[0].endswith("at t = 0.010 s")
+    # the step that diverged, found by replaying the interval, and the record that saw it
+    assert "at t = 0.003 s" in result.divergence[0]
+    assert result.divergence[0].endswith("(seen at the record t = 0.010 s)")
     # The run stopped there; the last record repeats the last good (initial) state.
     assert result.states.shape[0] == 2
     torch.testing.assert_close(result.states[1], result.states[0], rtol=0, atol=0)
@@ -93,9 +95,10 @@ def test_divergence_saves_trajectory_summary_and_checkpoint(tmp_path, capsys):
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] == "diverged" and summary["diverged"] is True
     (msg,) = summary["divergence"]
-    # |x| is the largest entry; x_1 has moved from 3 towards 2.96 in 0.01 s.
-    assert re.fullmatch(r"agent 1: \|x\| = 2\.9\d exceeded the divergence bound 2\.5 at "
-                        r"t = 0\.010 s", msg), msg
+    # x_1(0) = 3 lies beyond the bound: the replay of the first interval finds it after the
+    # first step (x_1 has barely moved), the record at 0.01 s saw it.
+    assert re.fullmatch(r"agent 1: \|x\| = 3 exceeded the divergence bound 2\.5 at "
+                        r"t = 0\.001 s \(seen at the record t = 0\.010 s\)", msg), msg
     with np.load(out / "trajectory.npz") as data:
         np.testing.assert_allclose(data["times"], [0.0, 0.01], rtol=0, atol=1e-15)
         np.testing.assert_array_equal(data["x"][-1], data["x"][0])  # frozen at the last good

@@ -71,7 +71,9 @@ def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, method, extra):
     assert_same_trajectory(whole, part)
     a = json.loads((whole / "summary.json").read_text())
     b = json.loads((part / "summary.json").read_text())
-    assert a["agents"] == b["agents"] and a["n_steps"] == b["n_steps"] == 120
+    # 0.12 s at 1e-3; with the startup layer 0.06 s of it at 1e-3 / 4: 240 + 60 steps
+    steps = 300 if "solver.startup_substeps=4" in extra else 120
+    assert a["agents"] == b["agents"] and a["n_steps"] == b["n_steps"] == steps
     assert a.get("scenarios") == b.get("scenarios")
     # Every record is logged once: the resumed log continues at record 6.
     assert steps_of(part) == list(range(13))

@@ -75,7 +75,7 @@ def test_startup_layer_integrates_its_intervals_at_the_fine_step():
         y = ex.initial_state
         expected = [y]
         for k, integ in enumerate([fine, fine, coarse, coarse]):
-            y, _ = ex.loop.reset_gains(integ(y, 0.01 * k, 0.01 * (k + 1)))
+            y = integ(y, 0.01 * k, 0.01 * (k + 1))  # the gain reset is the integrator's event
             expected.append(y)
     assert torch.equal(result.states, torch.stack(expected))
 

@@ -1,0 +1,76 @@
+"""Discrete events of the closed loop, on the integration step grid.
+
+An event changes the state between two integration steps, never at a Runge-Kutta stage time:
+the critic's gain reset (``critic.reset_every``), and any later event of the same kind (a redraw
+of extrapolation points, an update of a history stack). Its times are whole multiples of its
+interval, counted in steps from ``t = 0``, so they depend on the model and the step size alone:
+not on how often the run records, logs or checkpoints, and not on whether it was resumed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class Event:
+    """A discrete event every ``interval[i]`` seconds for agent ``i``.
+
+    ``apply(y, due) -> (y, info)`` takes the flat state (B, D) and a (N,) bool tensor of the
+    agents whose interval ends now, and returns the new state and a tensor (or ``None``) that the
+    integrator keeps for the caller (the gain reset's ``lambda_min``). It must be branch-free in
+    the data (no host synchronisation), so that it can run compiled inside the integration.
+    ``changes_rates``: whether the right-hand side reads what the event changes, so that an
+    evaluation made before the event cannot be reused after it.
+    """
+
+    name: str
+    interval: tuple[float, ...]
+    apply: Callable
+    changes_rates: bool = True
+
+
+def steps_per_interval(interval: float, step_size: float) -> int:
+    """``interval / step_size`` as a whole number; ``ValueError`` if it is not one."""
+    ratio = interval / step_size
+    steps = round(ratio)
+    if steps < 1 or abs(ratio - steps) > 1e-9 * max(1.0, ratio):
+        raise ValueError(f"an event interval of {interval:g} s is not a whole number of steps of "
+                         f"{step_size:g} s")
+    return steps
+
+
+class Schedule:
+    """Which events are due after global step ``k`` (steps of ``step_size`` counted from t = 0).
+
+    ``due(k)`` lists ``(event, mask)`` with ``mask`` an (N,) bool tensor on ``device``; masks are
+    made once per pattern, so a run makes no new tensors (and no host-to-device copies) for them.
+    """
+
+    def __init__(self, events: list[Event], step_size: float, device=None):
+        self.events = list(events)
+        self.periods = [[steps_per_interval(v, step_size) for v in e.interval] for e in self.events]
+        self.device = device
+        self._masks: dict = {}
+
+    def __bool__(self) -> bool:
+        return bool(self.events)
+
+    def due(self, k: int) -> list:
+        out = []
+        for event, periods in zip(self.events, self.periods, strict=True):
+            pattern = tuple(k % p == 0 for p in periods)
+            if any(pattern):
+                key = (event.name, pattern)
+                if key not in self._masks:
+                    self._masks[key] = torch.tensor(pattern, device=self.device)
+                out.append((event, self._masks[key]))
+        return out
+
+    def next_after(self, k: int) -> int | None:
+        """The first global step index ``> k`` at which some event is due (``None``: none)."""
+        steps = [(k // p + 1) * p for periods in self.periods for p in periods]
+        return min(steps) if steps else None
