@@ -8,7 +8,6 @@ grid the same floating-point operations must happen in the same order.
 
 from __future__ import annotations
 
-import json
 import math
 
 import pytest
