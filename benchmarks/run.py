@@ -167,21 +167,22 @@ def section_rhs(rep: Report, args, state):
         fns["steady x10"] = ten_steady
         split = SplitRK4(loop, compile=True)
         s = loop.split_state(y)
-        _, compile_s["split"] = timed(lambda: split._step(t, s, cfg.solver.step_size))
-        fns["split step"] = lambda: split._step(t, s, cfg.solver.step_size)
+        carried = split.start(t, s)  # the evaluation a step takes from the one before
+        _, compile_s["split"] = timed(lambda: split._step(t, s, cfg.solver.step_size, *carried))
+        fns["split step"] = lambda: split._step(t, s, cfg.solver.step_size, *carried)
     with torch.no_grad():
         best = interleaved(fns, min_time=args.min_time, repeats=args.repeats)
     us = {k: v * 1e6 for k, v in best.items()}
     rows = [["NumPy baseline (Python loop over agents)", fmt(us["numpy"]), "1"],
             ["aci, eager", fmt(us["eager"]), fmt(us["numpy"] / us["eager"])]]
     if args.compile:
-        per_eval = us["split step"] / 5
+        per_eval = us["split step"] / 4
         steady = us["steady x10"] / 10
         rows += [["aci, compiled (`torch.compile(loop)`, one call)", fmt(us["compiled"]),
                   fmt(us["numpy"] / us["compiled"])],
                  ["aci, compiled, calls in steady state (guards skipped, as in `Integrator`)",
                   fmt(steady), fmt(us["numpy"] / steady)],
-                 ["aci, compiled split step / 5 (the configured run's evaluations)",
+                 ["aci, compiled split step / 4 (the configured run's evaluations)",
                   fmt(per_eval), fmt(us["numpy"] / per_eval)]]
         rep.target("RHS >= 5x faster than NumPy (compiled, one call)",
                    f"{us['numpy'] / us['compiled']:.1f}x", us["numpy"] / us["compiled"] >= 5)
@@ -190,7 +191,7 @@ def section_rhs(rep: Report, args, state):
     rep.table(["implementation", "us / evaluation", "speed-up vs NumPy"], rows)
     if compile_s:
         rep.add(f"(compile: {compile_s['rhs']:.0f} s for the right-hand side, "
-                f"{compile_s['split']:.0f} s for the split step; a split step makes five "
+                f"{compile_s['split']:.0f} s for the split step; a split step makes four "
                 "evaluations and two exact critic flows in one compiled call)", "")
     state["numpy_us"] = us["numpy"]
 
@@ -233,7 +234,7 @@ def section_run(rep: Report, args, state):
             divergence_bound=s.divergence_bound, integrator=integrator,
             startup_duration=s.startup_duration if startup else 0.0,
             startup_substeps=s.startup_substeps))
-        evals = 5 if method == "split_rk4" else 4
+        evals = 4  # split_rk4 too: it carries its end evaluation into the next step
         x = ex.loop.layout.unpack(result.states[-1])["x"][0].cpu().numpy()
         final[label] = np.abs(x - x_np).max()
         rows.append([label, f"{step:g}", evals, fmt(wall), fmt(H / wall), fmt(wall_np / wall),
@@ -261,7 +262,7 @@ def section_run(rep: Report, args, state):
             startup_duration=s.startup_duration, startup_substeps=s.startup_substeps))
         numpy_full = wall_np * s.duration / H
         rows.append([f"aci {s.method}, compiled (the config), its whole {s.duration:g} s; NumPy "
-                     f"extrapolated: {numpy_full:.0f} s", f"{s.step_size:g}", 5, fmt(wall_full),
+                     f"extrapolated: {numpy_full:.0f} s", f"{s.step_size:g}", 4, fmt(wall_full),
                      fmt(s.duration / wall_full), fmt(numpy_full / wall_full), "-"])
         rep.target(f"whole run >= 5x faster, the config's {s.duration:g} s (NumPy extrapolated "
                    f"from {H:g} s)", f"{numpy_full / wall_full:.0f}x", numpy_full / wall_full >= 5)
@@ -283,8 +284,8 @@ def section_run(rep: Report, args, state):
             "The split scheme integrates the stiff critic exactly, so its step can be 20x the one "
             "explicit RK4 needs for stability; it is second order, so at the configured step "
             "(with its startup layer, README \"Stiffness\") it differs from "
-            "RK4 at 5e-5 by its O(h^2) splitting error, and at equal step it makes five "
-            "evaluations per step to RK4's four.", "")
+            "RK4 at 5e-5 by its O(h^2) splitting error, and at equal step it makes four "
+            "evaluations per step, as RK4 does, plus two exact critic flows.", "")
     if args.compile:
         rep.add(f"(compile of the configured step: {comp:.0f} s, not included)", "")
 
@@ -303,10 +304,11 @@ def _agents_case(N, args):
         rhs = compiled(loop)
         _, comp = timed(lambda: rhs(t, y))
         fns[(N, "compiled")] = lambda: rhs(t, y)
-        # the evaluations as a run makes them: five per compiled split step, one call per step
+        # the evaluations as a run makes them: four per compiled split step, one call per step
         split, s, h = SplitRK4(loop, compile=True), loop.split_state(y), SPLIT_STEP
-        split._step(t, s, h)
-        fns[(N, "split step")] = lambda: split._step(t, s, h)
+        carried = split.start(t, s)
+        split._step(t, s, h, *carried)
+        fns[(N, "split step")] = lambda: split._step(t, s, h, *carried)
     return fns, [N, loop.n_basis, int(ex.graph.max_neighbourhood)], comp
 
 
@@ -316,8 +318,8 @@ def section_agents(rep: Report, args):
     rep.add("Spanning tree from one pinned agent, in-degree <= 2, quadratic bases with cross terms "
             "over each neighbourhood (M = 21 for three blocks), DNN identifiers. Cost per agent "
             "per right-hand-side evaluation: one call, and inside a compiled split step "
-            f"(dt = {SPLIT_STEP:g}; its five evaluations and two critic flows / 5), where the "
-            "call's fixed cost is shared by five evaluations as in a run.", "")
+            f"(dt = {SPLIT_STEP:g}; its four evaluations and two critic flows / 4), where the "
+            "call's fixed cost is shared by four evaluations as in a run.", "")
     rows, per_agent, fns, fixed = [], {}, {}, {}
     for N in args.agents:
         case, fixed[N], comp = _agents_case(N, args)
@@ -328,13 +330,13 @@ def section_agents(rep: Report, args):
     for N in args.agents:
         us = {mode: best[(n, mode)] * 1e6 / n for (n, mode) in best if n == N}
         if "split step" in us:
-            us["split step"] /= 5
+            us["split step"] /= 4
         per_agent[N] = us
         *head, comp = fixed[N]
         rows.append([*head, fmt(us["numpy"]), fmt(us["eager"]), fmt(us.get("compiled")),
                      fmt(us.get("split step")), fmt(comp, 2) if comp is not None else "-"])
     rep.table(["N", "M (padded)", "K", "NumPy us / agent", "aci eager us / agent",
-               "aci compiled us / agent", "aci compiled split step / 5 us / agent",
+               "aci compiled us / agent", "aci compiled split step / 4 us / agent",
                "compile s (RHS)"], rows)
     big = [n for n in per_agent if n >= 50]
     for mode in ("eager", "compiled", "split step"):
@@ -359,12 +361,14 @@ def _batch_case(cfg, x0, h, args) -> dict:
     state = loop.split_state(ex.initial_state)
     t = torch.tensor(0.37, dtype=ex.initial_state.dtype, device=ex.initial_state.device)
     eager = SplitRK4(loop)
-    fns = {(B, "eager"): lambda: eager._step(t, state, h)}
+    with torch.no_grad():
+        carried = eager.start(t, state)
+    fns = {(B, "eager"): lambda: eager._step(t, state, h, *carried)}
     if args.compile:
         fast = SplitRK4(loop, compile=True)
         with torch.no_grad():
-            fast._step(t, state, h)  # compile
-        fns[(B, "compiled")] = lambda: fast._step(t, state, h)
+            fast._step(t, state, h, *carried)  # compile
+        fns[(B, "compiled")] = lambda: fast._step(t, state, h, *carried)
     return fns
 
 
