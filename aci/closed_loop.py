@@ -270,10 +270,11 @@ class ClosedLoop(nn.Module):
         return [Event("gain_reset", tuple(float(v) for v in self.critic.reset_every),
                       self.reset_gains, changes_rates=False)]
 
-    def reset_gains(self, y: torch.Tensor, due: torch.Tensor | None = None):
+    def reset_gains(self, y: torch.Tensor, due: torch.Tensor | None = None, k: int = 0):
         """The critic's gain reset applied to the flat state ``y`` (B, D).
 
-        ``due`` (N,) bool: the agents whose reset interval ends now (default all). Returns the
+        ``due`` (N,) bool: the agents whose reset interval ends now (default all); ``k``, the
+        step index, is not used (the reset reads only the state). Returns the
         new state and ``lambda_min`` of every gain after the event (B, N), which the divergence
         check reuses. Branch-free (no host synchronisation): it runs inside the integration.
         """

@@ -106,10 +106,17 @@ class Integrator:
         else:
             self._rhs = compiled(loop) if compile else loop
         self.schedule = Schedule(loop.events() if events else [], step_size)
-        self._apply = {e.name: compiled(e.apply) if compile else e.apply
+        self._apply = {e.name: self._compiled_event(e) if compile and e.compile else e.apply
                        for e in self.schedule.events}
         self.last_event_info = None
         """``(k, info)``: what the last event that returned something returned, after step k."""
+
+    @staticmethod
+    def _compiled_event(event):
+        # k is left out: an int argument would be a guard of the compiled graph, and every new
+        # value a recompile. A compiled event does not read it (Event's contract).
+        fn = compiled(lambda y, due: event.apply(y, due, None))
+        return lambda y, due, k: fn(y, due)
 
     def steps_between(self, t0: float, t1: float) -> int:
         return max(1, round((t1 - t0) / self.step_size))
@@ -174,7 +181,7 @@ class Integrator:
         split = self.method == "split_rk4"
         y = self._stepper._merge_state(state) if split else state
         for event, due in self.schedule.due(k):
-            y, info = self._apply[event.name](y, due)
+            y, info = self._apply[event.name](y, due, k)
             if info is not None:
                 self.last_event_info = (k, info)
             if event.changes_rates:
