@@ -20,10 +20,10 @@ from .identifier import _per_agent
 class Actor(nn.Module):
     """The actors of all agents; weights (B, N, M) padded like the critic's."""
 
-    def __init__(self, n_agents: int, *, eta_a, bound=float("inf"), eta_a1=0.0,
+    def __init__(self, n_agents: int, *, eta_a, bound=float("inf"), eta_a1=0.0, eta_a2=0.0,
                  dtype=torch.float64):
         super().__init__()
-        for name, value in dict(eta_a=eta_a, bound=bound, eta_a1=eta_a1).items():
+        for name, value in dict(eta_a=eta_a, bound=bound, eta_a1=eta_a1, eta_a2=eta_a2).items():
             self.register_buffer(name, _per_agent(value, n_agents, dtype))
         self.has_extra_term = bool((self.eta_a1 > 0).any())
         self.has_bound = bool(torch.isfinite(self.bound).any())
@@ -43,6 +43,33 @@ class Actor(nn.Module):
         grad = (L_sigma @ weights[..., None])  # (B, N, n, 1)
         return -0.5 * (R_inv @ (g.transpose(-1, -2) @ grad))[..., 0]
 
+    @staticmethod
+    def input_metric(L_sigma, g, R_inv):
+        """``G_i = L_sigma_i' g_i R_i^-1 g_i' L_sigma_i`` (..., M, M); ``u' R u = Wa' G Wa / 4``."""
+        gl = g.transpose(-1, -2) @ L_sigma  # (..., m, M)
+        return gl.transpose(-1, -2) @ (R_inv @ gl)
+
+    def extrapolated_derivative(self, weights, critic_weights, *, L_sigma, g, R_inv, omega,
+                                rho, point_L_sigma, point_g, point_omega, point_rho, eta_c,
+                                eta_c2):
+        """``Wa'`` of the authors' law with extrapolation (SPEC 9.3), projected like
+        :meth:`derivative`:
+
+        ``Wa' = -eta_a (Wa - Wc) - eta_a2 Wa + eta_c G Wa omega' Wc / (4 rho)
+        + (eta_c2 / (4P)) sum_k G^k Wa omega^k' Wc / rho^k`` (aci's ``eta_a`` is the authors'
+        ``eta_a1``). Trajectory terms (B, N, ...), the points' (B, P, N, ...).
+        """
+        P = point_omega.shape[1]
+        G = self.input_metric(L_sigma, g, R_inv)
+        G_pts = self.input_metric(point_L_sigma, point_g, R_inv)  # (B, P, N, M, M)
+        rate = -self.eta_a[:, None] * (weights - critic_weights) - self.eta_a2[:, None] * weights
+        G_wa = (G @ weights[..., None])[..., 0]
+        rate = rate + (eta_c * (omega * critic_weights).sum(-1) / (4 * rho))[..., None] * G_wa
+        Gp_wa = torch.einsum("bpnml,bnl->bpnm", G_pts, weights)
+        scale = eta_c2 * (point_omega * critic_weights[:, None]).sum(-1) / (4 * P * point_rho)
+        rate = rate + torch.einsum("bpn,bpnm->bnm", scale, Gp_wa)
+        return self._project(weights, rate)
+
     def derivative(self, weights, critic_weights, *, L_sigma=None, g=None, R_inv=None,
                    omega=None, delta=None):
         """``Wa' = proj(-eta_a (Wa - Wc) [- eta_a1 ...])``; (B, N, M)."""
@@ -53,6 +80,10 @@ class Actor(nn.Module):
             G_sigma = gl.transpose(-1, -2) @ (R_inv @ gl)
             scale = self.eta_a1 / torch.sqrt(1 + (omega * omega).sum(-1))
             rate = rate - (scale * delta)[..., None] * (G_sigma @ diff[..., None])[..., 0]
+        return self._project(weights, rate)
+
+    def _project(self, weights, rate):
+        """``proj``: the outward radial part of ``rate`` removed where ``||Wa|| >= bound``."""
         if not self.has_bound:
             return rate
         norm2 = (weights * weights).sum(-1)

@@ -26,6 +26,7 @@ from .actor import Actor
 from .critic import Critic
 from .dynamics import ControlAffine
 from .events import Event
+from .extrapolation import Extrapolation
 from .graph import Graph
 from .probe import Probe
 from .state import StateLayout
@@ -46,6 +47,16 @@ class Evaluation(NamedTuple):
     derivatives: dict  # d/dt of every state component
     policy_jacobian: torch.Tensor  # L_sigma (B, N, n, M)
     input_gain: torch.Tensor  # g(x) (B, N, n, m)
+
+
+class PointTerms(NamedTuple):
+    """Sections 1-4 at the extrapolation points (B, P, N, ...): :meth:`ClosedLoop.point_terms`."""
+
+    regressor: torch.Tensor  # omega (B, P, N, M)
+    instantaneous_cost: torch.Tensor  # r (B, P, N)
+    bellman_error: torch.Tensor  # delta (B, P, N)
+    policy_jacobian: torch.Tensor  # L_sigma (B, P, N, n, M)
+    input_gain: torch.Tensor  # g (B, P, N, n, m)
 
 
 class StiffData(NamedTuple):
@@ -78,12 +89,16 @@ class ClosedLoop(nn.Module):
     input_weights : tensor (N, m, m)
         ``R_i``.
     probe : Probe
+    extrapolation : Extrapolation, optional
+        Bellman-error extrapolation at hypothetical points (:mod:`aci.extrapolation`).
     """
 
     def __init__(self, graph: Graph, dynamics: ControlAffine, identifier: nn.Module,
                  critic: Critic, actor: Actor, state_weights: torch.Tensor,
-                 input_weights: torch.Tensor, probe: Probe):
+                 input_weights: torch.Tensor, probe: Probe,
+                 extrapolation: Extrapolation | None = None):
         super().__init__()
+        self.extrapolation = extrapolation
         self.graph = graph
         self.ops = graph.operators(state_weights.dtype)
         self.dynamics, self.identifier = dynamics, identifier
@@ -93,7 +108,8 @@ class ClosedLoop(nn.Module):
         self.register_buffer("input_weights_inv", torch.linalg.inv(input_weights))
         N, n, M = graph.n_agents, dynamics.n_states, critic.n_basis
         shapes = {"x": (n,), **identifier.state_shapes, "critic_weights": (M,),
-                  "critic_gain": (M, M), "actor_weights": (M,), "cost": ()}
+                  "critic_gain": (M, M), "actor_weights": (M,), "cost": (),
+                  **(extrapolation.state_shapes if extrapolation is not None else {})}
         self.layout = StateLayout(N, shapes)
         # The split integrator keeps the critic (the stiff part, adjacent in the layout) apart
         # from the rest: its Runge-Kutta stages then never copy or combine the critic's gain.
@@ -107,11 +123,15 @@ class ClosedLoop(nn.Module):
 
     # ------------------------------------------------------------------ initial state
     def initial_state(self, x0: torch.Tensor, *, critic_weights: torch.Tensor,
-                      actor_weights: torch.Tensor, generator: torch.Generator | None = None):
+                      actor_weights: torch.Tensor, generator: torch.Generator | None = None,
+                      scenario: int = 0):
         """The flat initial state (B, D).
 
         ``x0`` (B, N, n); ``critic_weights``/``actor_weights`` (N, M) padded with zeros (or
-        (B, N, M)); the identifier's weights are drawn from ``generator``.
+        (B, N, M)); the identifier's weights are drawn from ``generator``. ``scenario``: the
+        index of the first row in its batch, which keys the extrapolation points' draws. With
+        the ``evaluation`` update the critic weights are then those of the first evaluation, at
+        ``t = 0``.
         """
         B = x0.shape[0]
         parts = {"x": x0, **self.identifier.initial_state(x0, generator)}
@@ -120,6 +140,12 @@ class ClosedLoop(nn.Module):
         parts["actor_weights"] = expand(actor_weights * self.critic.mask)
         parts["critic_gain"] = self.critic.initial_gain_matrix(B)
         parts["cost"] = torch.zeros(B, self.n_agents, dtype=x0.dtype, device=x0.device)
+        ex = self.extrapolation
+        if ex is None:
+            return self.layout.pack(parts)
+        parts.update(ex.initial_state(B, scenario, device=x0.device))
+        if ex.evaluates:
+            parts["critic_weights"] = self.evaluate_at_points(parts)
         return self.layout.pack(parts)
 
     # ------------------------------------------------------------------ evaluation
@@ -136,6 +162,67 @@ class ClosedLoop(nn.Module):
         u = self.actor.policy(L_sigma, g, self.input_weights_inv, actor_weights)
         return E, sigma, jac, L_sigma, g, u
 
+    def bellman_terms(self, E, jac, u, F_hat, critic_weights):
+        """``omega``, ``r`` and ``delta`` from the policy's terms and a derivative estimate.
+
+        ``omega_i = sum_k (d sigma_i / d e_k) Upsilon_k(F_hat)``, ``r_i`` (SPEC section 2) and
+        ``delta_i = r_i + Wc_i' omega_i``: on the trajectory with the identifier's ``Fhat``, at
+        the extrapolation points with the model's. Shapes (B, N, M), (B, N), (B, N).
+        """
+        omega = self.critic.regressor(jac, self.ops.gather_neighbourhood(self.ops.upsilon(F_hat)))
+        r = torch.einsum("bnkd,nkde,bnke->bn", E, self.state_weights, E) \
+            + torch.einsum("bni,nij,bnj->bn", u, self.input_weights, u)
+        return omega, r, self.critic.bellman_error(r, omega, critic_weights)
+
+    def point_terms(self, parts: dict) -> PointTerms:
+        """Sections 1-4 at the scenario's extrapolation points, with the model (SPEC 9.1).
+
+        The same code as on the trajectory (:meth:`policy_terms`, :meth:`bellman_terms`), on the
+        batch of ``B * P`` network states ``X^k``, under every agent's current actor weights
+        and with the identifier's off-trajectory model ``F_hat_j(X) = f_hat_j(X_j) +
+        g_j(X_j) u_j(X)``.
+        """
+        ex = self.extrapolation
+        X = ex.points(parts["x"], parts["extrapolation_offsets"])  # (B, P, N, n)
+        B, P = X.shape[:2]
+        flat = X.reshape(B * P, *X.shape[2:])
+
+        def per_point(w):  # (B, ...) -> (B * P, ...), each scenario's weights at its points
+            return w[:, None].expand(B, P, *w.shape[1:]).reshape(B * P, *w.shape[1:])
+
+        E, _, jac, L_sigma, g, u = self.policy_terms(self.ops.upsilon(flat), flat,
+                                                     per_point(parts["actor_weights"]))
+        f_hat = self.identifier.drift_model(X, parts).reshape(flat.shape)
+        F_hat = f_hat + (g @ u[..., None])[..., 0]
+        omega, r, delta = self.bellman_terms(E, jac, u, F_hat,
+                                             per_point(parts["critic_weights"]))
+        unflat = lambda v: v.reshape(B, P, *v.shape[1:])  # noqa: E731
+        return PointTerms(unflat(omega), unflat(r), unflat(delta), unflat(L_sigma), unflat(g))
+
+    def evaluate_at_points(self, parts: dict) -> torch.Tensor:
+        """Policy evaluation at the points: the least-squares critic weights (B, N, M)."""
+        terms = self.point_terms(parts)
+        return self.extrapolation.least_squares(terms.regressor, terms.instantaneous_cost,
+                                                self.critic.mask)
+
+    def _extrapolated_rates(self, E, jac, L_sigma, g, u, omega, r, delta, parts, *,
+                            with_critic: bool):
+        """:meth:`learning_rates` with the extrapolated terms (the ``flow`` update, SPEC 9.3)."""
+        pts = self.point_terms(parts)
+        W, gain, Wa = parts["critic_weights"], parts["critic_gain"], parts["actor_weights"]
+        w_dot, gain_dot = self.critic.extrapolated_derivatives(W, gain, omega, delta,
+                                                               pts.regressor, pts.bellman_error)
+        nu = self.critic.nu
+        rho = 1 + nu * torch.einsum("bnm,bnml,bnl->bn", omega, gain, omega)
+        rho_pts = 1 + nu * torch.einsum("bpnm,bnml,bpnl->bpn", pts.regressor, gain, pts.regressor)
+        actor_dot = self.actor.extrapolated_derivative(
+            Wa, W, L_sigma=L_sigma, g=g, R_inv=self.input_weights_inv, omega=omega, rho=rho,
+            point_L_sigma=pts.policy_jacobian, point_g=pts.input_gain, point_omega=pts.regressor,
+            point_rho=rho_pts, eta_c=self.critic.eta_c, eta_c2=self.critic.eta_c2)
+        if not with_critic:
+            w_dot = gain_dot = None
+        return omega, r, delta, w_dot, gain_dot, actor_dot
+
     def learning_rates(self, E, jac, L_sigma, g, u, F_hat, parts, *, with_critic: bool = True):
         """``omega``, ``r``, ``delta`` and the rates of ``Wc``, ``gamma``, ``Wa`` (SPEC section 4).
 
@@ -143,10 +230,11 @@ class ClosedLoop(nn.Module):
         for ``k in {i} | N_i``, which needs ``Fhat`` of the in-neighbours of ``k``: two hops.
         With ``with_critic=False`` the critic's rates are not computed (returned as ``None``).
         """
-        omega = self.critic.regressor(jac, self.ops.gather_neighbourhood(self.ops.upsilon(F_hat)))
-        r = torch.einsum("bnkd,nkde,bnke->bn", E, self.state_weights, E) \
-            + torch.einsum("bni,nij,bnj->bn", u, self.input_weights, u)
-        delta = self.critic.bellman_error(r, omega, parts["critic_weights"])
+        omega, r, delta = self.bellman_terms(E, jac, u, F_hat, parts["critic_weights"])
+        ex = self.extrapolation
+        if ex is not None and ex.flows:
+            return self._extrapolated_rates(E, jac, L_sigma, g, u, omega, r, delta, parts,
+                                            with_critic=with_critic)
         if with_critic:
             w_dot, gain_dot = self.critic.derivatives(parts["critic_weights"],
                                                       parts["critic_gain"], omega, delta)
@@ -183,6 +271,8 @@ class ClosedLoop(nn.Module):
             E, jac, L_sigma, g, u, F_hat, p, with_critic=with_critic)
         d = {"x": self.dynamics.drift(x) + (g @ u_applied[..., None])[..., 0], **ident_dot,
              "actor_weights": actor_dot, "cost": r}
+        if self.extrapolation is not None:  # the points' offsets change only at redraws
+            d["extrapolation_offsets"] = torch.zeros_like(p["extrapolation_offsets"])
         if with_critic:
             d["critic_weights"], d["critic_gain"] = w_dot, gain_dot
         return Evaluation(p, e, sigma, u, u_applied, F_hat, omega, r, delta, d, L_sigma, g)
@@ -265,16 +355,37 @@ class ClosedLoop(nn.Module):
         ``critic.reset_every`` seconds per agent. It is state-triggered, so its interval is part
         of the algorithm: results depend on it, and on nothing that only records or logs.
         """
-        if not self.critic.has_reset:
-            return []
-        return [Event("gain_reset", tuple(float(v) for v in self.critic.reset_every),
-                      self.reset_gains, changes_rates=False)]
+        events = []
+        if self.critic.has_reset:
+            events.append(Event("gain_reset", tuple(float(v) for v in self.critic.reset_every),
+                                self.reset_gains, changes_rates=False))
+        ex = self.extrapolation
+        if ex is not None and (ex.evaluates or ex.points_kind == "around_state"):
+            # host-side draws keyed by the redraw index: not compiled
+            events.append(Event("extrapolation", (ex.redraw_every,) * self.n_agents,
+                                self.redraw_points, changes_rates=True, compile=False))
+        identifier_events = getattr(self.identifier, "events", None)
+        if identifier_events is not None:
+            events.extend(identifier_events())
+        return events
 
-    def reset_gains(self, y: torch.Tensor, due: torch.Tensor | None = None, k: int = 0):
+    def redraw_points(self, y: torch.Tensor, due: torch.Tensor | None = None, t: float = 0.0):
+        """The extrapolation event at time ``t``: new points (``around_state``; keyed by the
+        redraw index ``t / redraw_every``) and, with the ``evaluation`` update, the
+        least-squares critic."""
+        ex = self.extrapolation
+        p = self.layout.unpack(y)
+        index = round(t / ex.redraw_every)
+        p = dict(p, extrapolation_offsets=ex.redraw(p["extrapolation_offsets"], index))
+        if ex.evaluates:
+            p["critic_weights"] = self.evaluate_at_points(p)
+        return self.layout.pack(p), None
+
+    def reset_gains(self, y: torch.Tensor, due: torch.Tensor | None = None, t: float = 0.0):
         """The critic's gain reset applied to the flat state ``y`` (B, D).
 
-        ``due`` (N,) bool: the agents whose reset interval ends now (default all); ``k``, the
-        step index, is not used (the reset reads only the state). Returns the
+        ``due`` (N,) bool: the agents whose reset interval ends now (default all); the time
+        ``t`` is not used (the reset reads only the state). Returns the
         new state and ``lambda_min`` of every gain after the event (B, N), which the divergence
         check reuses. Branch-free (no host synchronisation): it runs inside the integration.
         """

@@ -126,6 +126,16 @@ class CriticConfig:
     ``solver.record_every``."""
     initial_weights: Any = 1.0
     """``Wc(0)``: a scalar for every entry, or a list of length ``M_i``."""
+    eta_c2: float = 0.0
+    """Extrapolation's ``flow`` update: gain of the points' term (the authors' ``eta_c2``)."""
+    gain_law: str = "seed"
+    """``seed`` (section 4's law, with the points' term when extrapolating) or
+    ``bounded_forgetting`` (the authors' law: rate ``beta``, frozen at ``||gamma|| >=
+    gamma_bar``; needs no reset). Only with extrapolation's ``flow`` update."""
+    beta: float = 0.0
+    """Bounded forgetting: the gain's growth rate, 1/s (not section 4's forgetting factor)."""
+    gamma_bar: float = math.inf
+    """Bounded forgetting: the gain freezes while its spectral norm is at least this."""
 
 
 @dataclass(frozen=True)
@@ -138,6 +148,8 @@ class ActorConfig:
     """Bhasin et al.'s optional extra term (0: off, as in the paper)."""
     bound: float = math.inf
     """Projection bound on ``||Wa||``."""
+    eta_a2: float = 0.0
+    """Extrapolation's ``flow`` update: leakage ``-eta_a2 Wa`` (the authors' ``eta_a2``)."""
     initial_weights: Any = 1.0
     """``Wa(0)``: a scalar for every entry, or a list of length ``M_i``."""
 
@@ -216,6 +228,34 @@ class LogConfig:
     """Log every this many records (global step = record index, ``t = step * record_every``)."""
 
 
+@dataclass(frozen=True)
+class ExtrapolationConfig:
+    """Bellman-error extrapolation at hypothetical network states (:mod:`aci.extrapolation`).
+
+    Off by default: the paper's method learns on the trajectory only, with the probe.
+    """
+
+    enabled: bool = False
+    """Evaluate the Bellman error at ``n_points`` hypothetical states per scenario too."""
+    points: str = "around_state"
+    """``around_state`` (``x(t) + box * xi``, redrawn every ``redraw_every``) or ``fixed``
+    (``box * xi``, drawn once); ``xi`` uniform in ``[-1, 1]`` per component."""
+    n_points: int = 50
+    """``P``, points per scenario, shared by its agents."""
+    box: float = 1.0
+    """``s``: half-width of the draws, in state units."""
+    redraw_every: float = 0.1
+    """Seconds between redraws and least-squares evaluations; a whole number of steps."""
+    update: str = "evaluation"
+    """``evaluation``: at every redraw each critic is the least-squares fit of the Bellman error
+    at the points (policy evaluation), and the actor follows; ``flow``: the authors' laws with
+    ``critic.eta_c2``, ``critic.gain_law`` and ``actor.eta_a2`` (an RK4 method)."""
+    seed: int = 0
+    """Keys the draws with the scenario and the redraw index."""
+    ridge: float = 1e-10
+    """Relative ridge of the least-squares fit (times ``trace / M_i``)."""
+
+
 SCENARIO_DRAWS = ("perturb", "uniform")
 
 
@@ -258,6 +298,7 @@ class ExperimentConfig:
     solver: SolverConfig = field(default_factory=SolverConfig)
     log: LogConfig = field(default_factory=LogConfig)
     scenarios: ScenariosConfig = field(default_factory=ScenariosConfig)
+    extrapolation: ExtrapolationConfig = field(default_factory=ExtrapolationConfig)
     agents: tuple = ()
     """One :class:`AgentConfig` per agent, in agent order."""
 
@@ -698,6 +739,7 @@ def validate(cfg: ExperimentConfig) -> None:
     _positive(p.decay, "probe.decay", allow_zero=True)
     _finite(p.shift, "probe.shift")
 
+    basis_sizes = []
     for i, agent in enumerate(cfg.agents):
         where = f"agents.{i + 1}"
         x0 = _array(agent.x0, f"{where}.x0", 1)
@@ -735,10 +777,12 @@ def validate(cfg: ExperimentConfig) -> None:
                 f"{where}.critic.reset_floor: must be below initial_gain ({c.initial_gain:g}), "
                 f"got {c.reset_floor:g}"
             )
+        _validate_extrapolation_gains(cfg, c, a, where)
         _positive(a.eta_a, f"{where}.actor.eta_a")
         _positive(a.eta_a1, f"{where}.actor.eta_a1", allow_zero=True)
         _positive(a.bound, f"{where}.actor.bound", allow_inf=True)
         n_basis = basis_size(agent.basis, len(graph.neighbourhood(i)), n, f"{where}.basis")
+        basis_sizes.append(n_basis)
         weights_vector(c.initial_weights, n_basis, f"{where}.critic.initial_weights")
         wa = weights_vector(a.initial_weights, n_basis, f"{where}.actor.initial_weights")
         if np.linalg.norm(wa) > a.bound:
@@ -746,6 +790,66 @@ def validate(cfg: ExperimentConfig) -> None:
                 f"{where}.actor.initial_weights: ||Wa(0)|| = {np.linalg.norm(wa):.4g} lies outside "
                 f"the projection ball ||Wa|| <= actor.bound = {a.bound:g}; start inside it"
             )
+    _validate_extrapolation(cfg, basis_sizes)
+
+
+GAIN_LAWS = ("seed", "bounded_forgetting")
+
+
+def _validate_extrapolation_gains(cfg: ExperimentConfig, c: CriticConfig, a: ActorConfig,
+                                  where: str) -> None:
+    _positive(c.eta_c2, f"{where}.critic.eta_c2", allow_zero=True)
+    _positive(c.beta, f"{where}.critic.beta", allow_zero=True)
+    _positive(c.gamma_bar, f"{where}.critic.gamma_bar", allow_inf=True)
+    _positive(a.eta_a2, f"{where}.actor.eta_a2", allow_zero=True)
+    if c.gain_law not in GAIN_LAWS:
+        raise ConfigError(f"{where}.critic.gain_law: must be one of {', '.join(GAIN_LAWS)}, got "
+                          f"{c.gain_law!r}")
+    flow = cfg.extrapolation.enabled and cfg.extrapolation.update == "flow"
+    if not flow:
+        for name, value, default in (("critic.eta_c2", c.eta_c2, 0.0),
+                                     ("critic.gain_law", c.gain_law, "seed"),
+                                     ("actor.eta_a2", a.eta_a2, 0.0)):
+            if value != default:
+                raise ConfigError(f"{where}.{name}: only used by extrapolation's flow update "
+                                  f"(extrapolation.enabled: true, extrapolation.update: flow); "
+                                  f"got {value!r}")
+    if c.gain_law == "bounded_forgetting" and c.reset_floor > 0:
+        raise ConfigError(f"{where}.critic.reset_floor: the bounded-forgetting gain law needs no "
+                          f"reset; set reset_floor: 0 (got {c.reset_floor:g})")
+
+
+def _validate_extrapolation(cfg: ExperimentConfig, basis_sizes: list[int]) -> None:
+    from .extrapolation import POINT_SETS, UPDATES
+
+    e = cfg.extrapolation
+    if not e.enabled:
+        return
+    if e.points not in POINT_SETS:
+        raise ConfigError(f"extrapolation.points: must be one of {', '.join(POINT_SETS)}, got "
+                          f"{e.points!r}")
+    if e.update not in UPDATES:
+        raise ConfigError(f"extrapolation.update: must be one of {', '.join(UPDATES)}, got "
+                          f"{e.update!r}")
+    if isinstance(e.n_points, bool) or not isinstance(e.n_points, int) or e.n_points < 1:
+        raise ConfigError(f"extrapolation.n_points: must be a positive integer, got {e.n_points!r}")
+    _positive(e.box, "extrapolation.box")
+    _positive(e.ridge, "extrapolation.ridge", allow_zero=True)
+    _positive(e.redraw_every, "extrapolation.redraw_every")
+    ratio = e.redraw_every / cfg.solver.step_size
+    if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+        raise ConfigError(f"extrapolation.redraw_every: must be a whole multiple of "
+                          f"solver.step_size ({cfg.solver.step_size:g}), got {e.redraw_every:g}")
+    if e.points == "fixed":
+        for i, size in enumerate(basis_sizes):
+            if e.n_points < size:
+                raise ConfigError(
+                    f"extrapolation.n_points: {e.n_points} fixed points can never satisfy the "
+                    f"rank condition of agent {i + 1}, which has {size} features; use at least "
+                    f"{max(basis_sizes)} points, or around_state points")
+    if e.update == "flow" and cfg.solver.method == "split_rk4":
+        raise ConfigError("solver.method: split_rk4 integrates one rank-one critic term exactly; "
+                          "extrapolation's flow update needs rk4_fused (or another RK4 method)")
 
 
 def _validate_run_fields(cfg: ExperimentConfig) -> None:

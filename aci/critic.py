@@ -45,7 +45,8 @@ class Critic(nn.Module):
     """
 
     def __init__(self, basis: NetworkBasis, *, eta_c, nu, forgetting=0.0, initial_gain=5000.0,
-                 reset_floor=0.0, reset_every=0.01, dtype=torch.float64):
+                 reset_floor=0.0, reset_every=0.01, eta_c2=0.0, gain_law="seed", beta=0.0,
+                 gamma_bar=float("inf"), flows=True, dtype=torch.float64):
         super().__init__()
         self.basis = basis
         n = len(basis.bases)
@@ -56,6 +57,16 @@ class Critic(nn.Module):
         self.register_buffer("mask", basis.mask.to(dtype))
         # seconds per agent; the integrator turns them into whole numbers of steps
         self.reset_every = tuple(float(v) for v in _per_agent(reset_every, n, dtype))
+        for name, value in dict(eta_c2=eta_c2, beta=beta, gamma_bar=gamma_bar).items():
+            self.register_buffer(name, _per_agent(value, n, dtype))
+        laws = [gain_law] * n if isinstance(gain_law, str) else list(gain_law)
+        # 1 where agent i's gain follows the bounded-forgetting law (SPEC 9.3), 0 for the seed's
+        self.register_buffer("bounded_forgetting",
+                             torch.tensor([law == "bounded_forgetting" for law in laws], dtype=dtype))
+        self.has_bounded_forgetting = bool(self.bounded_forgetting.any())
+        self.flows = bool(flows)
+        """False when the critic is set by least squares at events (extrapolation's
+        ``evaluation`` update): then it has no rate between them."""
         self.has_reset = bool((self.reset_floor > 0).any())
         self.has_forgetting = bool((self.forgetting > 0).any())
 
@@ -78,6 +89,8 @@ class Critic(nn.Module):
 
     def derivatives(self, weights, gain, omega, delta):
         """``(Wc', gamma')`` of the least-squares update with forgetting (paper eq. (Gammadot))."""
+        if not self.flows:
+            return torch.zeros_like(weights), torch.zeros_like(gain)
         g_omega = (gain @ omega[..., None])[..., 0]  # (B, N, M)
         normaliser = 1 + self.nu * (omega * g_omega).sum(-1)  # (B, N)
         eta = self.eta_c
@@ -87,12 +100,47 @@ class Critic(nn.Module):
             gain_dot = gain_dot + (eta * self.forgetting)[:, None, None] * gain
         return w_dot, gain_dot
 
+    def extrapolated_derivatives(self, weights, gain, omega, delta, point_omega, point_delta):
+        """``(Wc', gamma')`` with the extrapolated terms (SPEC 9.3, the authors' laws).
+
+        ``Wc' = -gamma [eta_c omega delta / rho + (eta_c2 / P) sum_k omega^k delta^k / rho^k]``;
+        the gain follows, per agent, the seed's law with the points' term added,
+        ``gamma' = eta_c lambda gamma - gamma [eta_c omega omega' / rho + (eta_c2 / P) sum_k
+        omega^k omega^k' / rho^k] gamma``, or bounded forgetting, ``gamma' = beta gamma -
+        gamma [eta_c omega omega' / rho^2 + (eta_c2 / P) sum_k omega^k omega^k' / (rho^k)^2]
+        gamma`` while ``||gamma|| < gamma_bar`` (spectral norm), else 0. ``omega`` (B, N, M),
+        ``delta`` (B, N); ``point_omega`` (B, P, N, M), ``point_delta`` (B, P, N).
+        """
+        P = point_omega.shape[1]
+        g_omega = (gain @ omega[..., None])[..., 0]
+        rho = 1 + self.nu * (omega * g_omega).sum(-1)  # (B, N)
+        g_pts = torch.einsum("bnml,bpnl->bpnm", gain, point_omega)
+        rho_pts = 1 + self.nu * (point_omega * g_pts).sum(-1)  # (B, P, N)
+        c, c2 = self.eta_c, self.eta_c2
+        w_dot = -(c * delta / rho)[..., None] * g_omega \
+            - torch.einsum("bpn,bpnm->bnm", c2 * point_delta / rho_pts, g_pts) / P
+        bf = self.bounded_forgetting
+        # the seed's law normalises by rho, bounded forgetting by rho^2
+        own = (c / rho) * (1 - bf) + (c / rho**2) * bf
+        pts = (c2 / rho_pts) * (1 - bf) + (c2 / rho_pts**2) * bf
+        collapse = own[..., None, None] * (g_omega[..., :, None] * g_omega[..., None, :]) \
+            + torch.einsum("bpn,bpnm,bpnl->bnml", pts, g_pts, g_pts) / P
+        growth = ((c * self.forgetting) * (1 - bf) + self.beta * bf)[:, None, None] * gain
+        gain_dot = growth - collapse
+        if self.has_bounded_forgetting:
+            norm = torch.linalg.matrix_norm(gain, ord=2)  # (B, N)
+            frozen = (bf > 0) & (norm >= self.gamma_bar)
+            gain_dot = torch.where(frozen[..., None, None], torch.zeros_like(gain_dot), gain_dot)
+        return w_dot, gain_dot
+
     def exact_flow(self, weights, gain, omega, r, h):
         """The flow of ``(Wc, gamma)`` over time ``h`` with ``omega`` and ``r`` held.
 
         With everything else frozen the critic subsystem has a closed form, derived in
         :mod:`aci.split`. Returns ``(weights, gain)`` after time ``h``.
         """
+        if not self.flows:
+            return weights, gain
         return critic_flow(weights, gain, omega, r, h, eta_c=self.eta_c, nu=self.nu,
                            forgetting=self.forgetting if self.has_forgetting else None)
 

@@ -19,12 +19,12 @@ import torch
 class Event:
     """A discrete event every ``interval[i]`` seconds for agent ``i``.
 
-    ``apply(y, due, k) -> (y, info)`` takes the flat state (B, D), a (N,) bool tensor of the
-    agents whose interval ends now and the global step index ``k`` after which it runs (for
-    draws keyed by the event's index, ``k // steps``), and returns the new state and a tensor
+    ``apply(y, due, t) -> (y, info)`` takes the flat state (B, D), a (N,) bool tensor of the
+    agents whose interval ends now and the time ``t`` (a float, the step grid's: draws keyed
+    by the event's index use ``round(t / interval)``), and returns the new state and a tensor
     (or ``None``) that the integrator keeps for the caller (the gain reset's ``lambda_min``).
     With ``compile`` it goes through ``torch.compile`` when the integrator compiles: it must then
-    be branch-free in the data (no host synchronisation), and it receives ``k = None``. ``changes_rates``: whether the right-hand side reads what the event changes,
+    be branch-free in the data (no host synchronisation), and it receives ``t = None``. ``changes_rates``: whether the right-hand side reads what the event changes,
     so that an evaluation made before the event cannot be reused after it.
     """
 

@@ -13,6 +13,7 @@ from .closed_loop import ClosedLoop
 from .config import ConfigError, ExperimentConfig, matrix, probe_amplitudes, weights_vector
 from .critic import Critic
 from .dynamics import LinearAgent, PaperAgent
+from .extrapolation import Extrapolation
 from .graph import Graph
 from .identifier import DynamicNeuralIdentifier, ExactIdentifier
 from .probe import Probe
@@ -99,9 +100,16 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
                     forgetting=col(lambda a: a.critic.forgetting),
                     initial_gain=col(lambda a: a.critic.initial_gain),
                     reset_floor=col(lambda a: a.critic.reset_floor),
-                    reset_every=col(lambda a: a.critic.reset_every), dtype=dtype)
+                    reset_every=col(lambda a: a.critic.reset_every),
+                    eta_c2=col(lambda a: a.critic.eta_c2),
+                    gain_law=[a.critic.gain_law for a in agents],
+                    beta=col(lambda a: a.critic.beta), gamma_bar=col(lambda a: a.critic.gamma_bar),
+                    flows=not (cfg.extrapolation.enabled
+                               and cfg.extrapolation.update == "evaluation"),
+                    dtype=dtype)
     actor = Actor(N, eta_a=col(lambda a: a.actor.eta_a), bound=col(lambda a: a.actor.bound),
-                  eta_a1=col(lambda a: a.actor.eta_a1), dtype=dtype)
+                  eta_a1=col(lambda a: a.actor.eta_a1), eta_a2=col(lambda a: a.actor.eta_a2),
+                  dtype=dtype)
 
     K, M = graph.max_neighbourhood, basis.n_basis
     state_weights = torch.zeros(N, K, n, n, dtype=dtype)
@@ -117,8 +125,12 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
     pc = cfg.probe
     probe = Probe(N, m, amplitude=probe_amplitudes(pc.amplitude, N), decay=pc.decay, off_after=pc.off_after,
                   shift=pc.shift, dtype=dtype)
+    xc = cfg.extrapolation
+    extrapolation = Extrapolation(N, n, n_points=xc.n_points, box=xc.box, points=xc.points,
+                                  update=xc.update, redraw_every=xc.redraw_every, seed=xc.seed,
+                                  ridge=xc.ridge, dtype=dtype) if xc.enabled else None
     loop = ClosedLoop(graph, dynamics, identifier, critic, actor, state_weights.to(dtype),
-                      input_weights, probe)
+                      input_weights, probe, extrapolation)
 
     def padded(kind):
         w = torch.zeros(N, M, dtype=dtype)
@@ -138,6 +150,7 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
     for b, seed in enumerate(seeds):
         gen = torch.Generator().manual_seed(int(seed))
         states.append(loop.initial_state(x0[b:b + 1], critic_weights=padded("critic"),
-                                         actor_weights=padded("actor"), generator=gen))
+                                         actor_weights=padded("actor"), generator=gen,
+                                         scenario=b))
     y0 = torch.cat(states)
     return Experiment(cfg, graph, loop.to(device), y0.to(device))

@@ -113,10 +113,10 @@ class Integrator:
 
     @staticmethod
     def _compiled_event(event):
-        # k is left out: an int argument would be a guard of the compiled graph, and every new
+        # t is left out: a float argument would be a guard of the compiled graph, and every new
         # value a recompile. A compiled event does not read it (Event's contract).
         fn = compiled(lambda y, due: event.apply(y, due, None))
-        return lambda y, due, k: fn(y, due)
+        return lambda y, due, t: fn(y, due)
 
     def steps_between(self, t0: float, t1: float) -> int:
         return max(1, round((t1 - t0) / self.step_size))
@@ -181,7 +181,7 @@ class Integrator:
         split = self.method == "split_rk4"
         y = self._stepper._merge_state(state) if split else state
         for event, due in self.schedule.due(k):
-            y, info = self._apply[event.name](y, due, k)
+            y, info = self._apply[event.name](y, due, k * self.step_size)
             if info is not None:
                 self.last_event_info = (k, info)
             if event.changes_rates:

@@ -1,0 +1,145 @@
+r"""Learning without a probe: the Bellman error extrapolated to hypothetical network states.
+
+The seed's critic learns only along the trajectory, so it needs persistence of excitation (the
+probe). Here each scenario carries ``P`` hypothetical network states ``X^k`` (every agent's
+``x``), and the Bellman error is evaluated there with a model, exactly as on the trajectory
+(:meth:`aci.closed_loop.ClosedLoop.point_terms`, the same code): ``e = Upsilon(X)``, ``E_i``,
+``sigma_i``, ``L_sigma_i``, every agent's current policy ``u_j(X)`` (its ``Wa_j``, no probe), the
+model ``F_hat_j(X) = f_hat_j(X_j) + g_j(X_j) u_j(X)`` (the identifier's off-trajectory model:
+the true drift, the DNN's network part, or the concurrent identifier's ``Y(X) theta_hat``),
+``omega_i(X)``, ``r_i(X)`` and ``delta_i(X) = r_i + Wc_i' omega_i``. A rank condition on the
+points replaces persistence of excitation (docs/method.md, "Extrapolation").
+
+Points (one set per scenario, shared by its agents: agent ``i`` reads only its upstream part;
+this project's choice, where the authors draw per agent):
+
+- ``fixed``: ``X^k = s xi^k``, drawn once, ``xi`` uniform in ``[-1, 1]`` per component;
+- ``around_state``: ``X^k = x(t) + s xi^k``, ``xi`` redrawn every ``redraw_every`` seconds on
+  the step grid (an event) and held across the steps in between.
+
+``xi`` is part of the ODE state (rate zero), drawn from a NumPy generator keyed by
+``(seed, scenario, redraw index)``: the right-hand side is a deterministic function of the
+state, a resumed run is bitwise equal, and no draw happens inside a compiled step.
+
+Two critic updates (``update``):
+
+- ``evaluation`` (default): at every redraw each agent's ``Wc_i`` is set to the least-squares
+  solution of ``min sum_k (r_i(X^k) + Wc_i' omega_i(X^k))^2`` (a tiny ridge), under every
+  agent's current actor weights: policy evaluation at the points. The critic does not flow in
+  between, and the actor follows slowly, ``Wa_i' = -eta_a (Wa_i - Wc_i)``: the timescale
+  separation of policy iteration (SPEC 9.5 saw the flowing laws diverge on the five-agent
+  network and this converge).
+- ``flow``: the authors' laws, every term normalised by ``rho = 1 + nu omega' gamma omega``
+  and the sums averaged over the points (:meth:`aci.critic.Critic.extrapolated_derivatives`,
+  :meth:`aci.actor.Actor.extrapolated_derivative`).
+
+Information structure: ``delta_i(X)`` depends on ``X`` over ``H_4(i)`` (the agents within four
+hops upstream of ``i``) and on the models and actor weights of ``H_2(i)``; with
+``around_state`` points ``X = x(t) + s xi``, so agent ``i``'s update reads ``x(t)`` over
+``H_4(i)``. tests/test_extrapolation.py checks it by autograd on random chains and trees.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+
+POINT_SETS = ("fixed", "around_state")
+UPDATES = ("evaluation", "flow")
+
+
+class Extrapolation(nn.Module):
+    """The hypothetical points of every scenario and what the critic does with them.
+
+    Parameters
+    ----------
+    n_agents, n_states : int
+    n_points : int
+        ``P``, points per scenario.
+    box : float
+        ``s``: half-width of the draws, in state units.
+    points : ``fixed`` or ``around_state``
+    update : ``evaluation`` or ``flow``
+    redraw_every : float
+        Seconds between redraws (``around_state``) and least-squares evaluations
+        (``evaluation``); a whole number of integration steps.
+    seed : int
+        Keys the draws with the scenario and the redraw index.
+    ridge : float
+        Relative ridge of the least-squares evaluation: ``ridge * trace(A) / M_i`` on the
+        diagonal of ``A = sum_k omega^k omega^k'``.
+    """
+
+    def __init__(self, n_agents: int, n_states: int, *, n_points: int = 25, box: float = 1.0,
+                 points: str = "around_state", update: str = "evaluation",
+                 redraw_every: float = 0.1, seed: int = 0, ridge: float = 1e-10,
+                 dtype=torch.float64):
+        super().__init__()
+        if points not in POINT_SETS:
+            raise ValueError(f"unknown point set {points!r}; valid: {', '.join(POINT_SETS)}")
+        if update not in UPDATES:
+            raise ValueError(f"unknown update {update!r}; valid: {', '.join(UPDATES)}")
+        self.n_agents, self.n_states, self.n_points = n_agents, n_states, n_points
+        self.box, self.points_kind, self.update = float(box), points, update
+        self.redraw_every, self.seed, self.ridge = float(redraw_every), int(seed), float(ridge)
+        self.dtype = dtype
+        self.state_shapes = {"extrapolation_offsets": (n_points, n_states)}
+
+    @property
+    def evaluates(self) -> bool:
+        """Whether the critic is set by least squares at the events (and does not flow)."""
+        return self.update == "evaluation"
+
+    @property
+    def flows(self) -> bool:
+        """Whether the extrapolated terms enter the critic's and actor's rates."""
+        return self.update == "flow"
+
+    def draw(self, scenario: int, index: int, device=None) -> torch.Tensor:
+        """``xi`` for one scenario: (N, P, n), uniform in ``[-1, 1]``, keyed by
+        ``(seed, scenario, index)`` (the same numbers on every machine and every resume)."""
+        rng = np.random.default_rng([self.seed, int(scenario), int(index)])
+        xi = rng.uniform(-1.0, 1.0, size=(self.n_points, self.n_agents, self.n_states))
+        return torch.as_tensor(xi.transpose(1, 0, 2).copy(), dtype=self.dtype, device=device)
+
+    def initial_state(self, batch: int, scenario: int = 0, device=None) -> dict:
+        """The offsets of scenarios ``scenario .. scenario + batch - 1`` at index 0."""
+        return {"extrapolation_offsets": torch.stack(
+            [self.draw(scenario + b, 0, device) for b in range(batch)])}
+
+    def points(self, x: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
+        """``X^k`` (B, P, N, n) from the state ``x`` (B, N, n) and the offsets (B, N, P, n)."""
+        X = self.box * offsets.transpose(1, 2)
+        return X + x[:, None] if self.points_kind == "around_state" else X
+
+    def redraw(self, offsets: torch.Tensor, index: int) -> torch.Tensor:
+        """New offsets for every scenario (``around_state``); ``fixed`` points stay."""
+        if self.points_kind == "fixed":
+            return offsets
+        return torch.stack([self.draw(b, index, offsets.device) for b in range(offsets.shape[0])])
+
+    def least_squares(self, omega: torch.Tensor, r: torch.Tensor, mask: torch.Tensor):
+        """``argmin_W sum_k (r^k + W' omega^k)^2`` per scenario and agent: (B, N, M).
+
+        ``omega`` (B, P, N, M), ``r`` (B, P, N); ``mask`` (N, M) marks the real features (the
+        padded ones get weight 0).
+        """
+        A = torch.einsum("bpnm,bpnl->bnml", omega, omega)
+        rhs = -torch.einsum("bpnm,bpn->bnm", omega, r)
+        size = mask.sum(-1).clamp_min(1.0)
+        scale = torch.diagonal(A, dim1=-2, dim2=-1).sum(-1) / size  # trace / M_i, (B, N)
+        diag = self.ridge * scale[..., None] * mask + (1 - mask)
+        A = A + torch.diag_embed(diag)
+        return torch.linalg.solve(A, rhs[..., None])[..., 0] * mask
+
+    @staticmethod
+    def rank_condition(omega: torch.Tensor, rho: torch.Tensor, mask: torch.Tensor):
+        """``lambda_min((1/P) sum_k omega^k omega^k' / rho^k)`` of each agent's real block (B, N).
+
+        ``omega`` (B, P, N, M), ``rho`` (B, P, N); padded rows are lifted out of the minimum.
+        """
+        A = torch.einsum("bpnm,bpnl,bpn->bnml", omega, omega, 1 / rho) / omega.shape[1]
+        lift = A.abs().sum(-1).amax(-1) + 1
+        A = A + torch.diag_embed((1 - mask) * lift[..., None])
+        return torch.linalg.eigvalsh(A)[..., 0]

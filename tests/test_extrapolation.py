@@ -1,0 +1,191 @@
+"""Bellman-error extrapolation (SPEC 9): known answers, the shared code path, locality, config."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from conftest import ROOT
+
+from aci.config import ConfigError, from_dict, load_config
+from aci.experiment import build
+
+SINGLE = str(ROOT / "configs" / "single_agent_extrapolation.yaml")
+W_STAR = torch.tensor([0.5, 1.0, 0.0], dtype=torch.float64)
+
+
+def _single(overrides=()):
+    return build(load_config(SINGLE, ["solver.compile=false", *overrides]))
+
+
+def test_policy_evaluation_at_the_optimum_returns_the_optimum():
+    """Alone, with the exact drift and the optimal policy Wa = W*, the Bellman error of W* is
+    zero at every point (SPEC 7), so the least-squares fit at 25 random points is W*. Without
+    the ridge (whose bias is ~ ridge * cond(A) |W|, 1e-8 here) it is W* to rounding (1e-11: the
+    normal equations square the condition number, ~1e2, of the 25 x 3 regressor)."""
+    ex = _single(["extrapolation.ridge=0"])
+    parts = ex.loop.layout.unpack(ex.initial_state)
+    parts["actor_weights"] = W_STAR.expand_as(parts["actor_weights"]).clone()
+    W = ex.loop.evaluate_at_points(parts)
+    assert (W[0, 0] - W_STAR).abs().max() < 1e-11, W
+
+
+def test_policy_evaluation_of_a_linear_policy_matches_the_lyapunov_solution():
+    """A linear agent x' = A x + B u with a linear policy u = -K x: the value of the policy is
+    x' P x with (A - BK)' P + P (A - BK) + Q + K' R K = 0 (scipy). The fit at the points equals
+    P's entries in aci's basis order [x1^2, x2^2, x1 x2] = [P11, P22, 2 P12] (to rounding:
+    1e-11, no ridge)."""
+    from scipy.linalg import solve_continuous_lyapunov
+
+    A = np.array([[0.0, 1.0], [-1.0, -0.5]])
+    B = np.array([[0.0], [1.0]])
+    raw = {"graph": {"adjacency": [[0]], "pinning": [1]},
+           "dynamics": {"kind": "linear", "A": A.tolist(), "B": B.tolist()},
+           "identifier": {"kind": "exact"}, "probe": {"amplitude": 0.0},
+           "solver": {"method": "split_rk4", "step_size": 1e-3, "duration": 0.1},
+           "extrapolation": {"enabled": True, "n_points": 10, "box": 2.0, "ridge": 0.0},
+           "agents": {1: {"x0": [1.0, -1.0], "basis": {"kind": "quadratic", "cross_terms": False},
+                          "actor": {"initial_weights": [0.7, 1.3, 0.4]}}}}
+    ex = build(from_dict(raw))
+    parts = ex.loop.layout.unpack(ex.initial_state)
+    wa = np.array([0.7, 1.3, 0.4])
+    # u = -1/2 R^-1 B' dV/dx with V = wa . [x1^2, x2^2, x1 x2]: dV/dx = [[2 wa0, wa2], [wa2, 2 wa1]] x
+    K = 0.5 * B.T @ np.array([[2 * wa[0], wa[2]], [wa[2], 2 * wa[1]]])
+    Acl = A - B @ K
+    P = solve_continuous_lyapunov(Acl.T, -(np.eye(2) + K.T @ K))
+    W = ex.loop.evaluate_at_points(parts)[0, 0].numpy()
+    np.testing.assert_allclose(W, [P[0, 0], P[1, 1], 2 * P[0, 1]], atol=1e-11)
+
+
+def test_point_terms_at_the_state_equal_the_trajectory_terms():
+    """The points use the trajectory's code: with the offsets at zero (X = x) and the exact
+    identifier, omega, r and delta at every point equal those on the trajectory, to rounding."""
+    ex = build(load_config(str(ROOT / "configs" / "five_agents.yaml"),
+                           ["solver.compile=false", "identifier.kind=exact", "probe.amplitude=0",
+                            "extrapolation.enabled=true", "extrapolation.update=flow",
+                            "solver.method=rk4_fused", "extrapolation.n_points=3"]))
+    loop = ex.loop
+    parts = loop.layout.unpack(ex.initial_state)
+    parts["extrapolation_offsets"] = torch.zeros_like(parts["extrapolation_offsets"])
+    pts = loop.point_terms(parts)
+    ev = loop.evaluate_parts(torch.tensor(0.0), parts)
+    for k in range(3):
+        torch.testing.assert_close(pts.regressor[:, k], ev.regressor, rtol=1e-13, atol=1e-13)
+        torch.testing.assert_close(pts.instantaneous_cost[:, k], ev.instantaneous_cost,
+                                   rtol=1e-13, atol=1e-13)
+        torch.testing.assert_close(pts.bellman_error[:, k], ev.bellman_error, rtol=1e-13,
+                                   atol=1e-13)
+
+
+def test_redraws_are_keyed_and_resumable():
+    """The draws depend on (seed, scenario, index) alone: the same key gives the same numbers,
+    another scenario or index other numbers."""
+    ex = _single()
+    ext = ex.loop.extrapolation
+    a, b = ext.draw(0, 3), ext.draw(0, 3)
+    assert torch.equal(a, b)
+    assert not torch.equal(a, ext.draw(1, 3)) and not torch.equal(a, ext.draw(0, 4))
+    assert a.abs().max() <= 1 and a.shape == (1, ext.n_points, 2)
+
+
+def _upstream(graph, i, hops):
+    """Agents within ``hops`` hops upstream of ``i`` (``i`` included)."""
+    out, frontier = {i}, {i}
+    for _ in range(hops):
+        frontier = {j for k in frontier for j in graph.in_neighbours(k)} - out
+        out |= frontier
+    return out
+
+
+def _chain_or_tree(kind, n, rng):
+    A = np.zeros((n, n))
+    for i in range(1, n):
+        parent = i - 1 if kind == "chain" else int(rng.integers(0, i))
+        A[i, parent] = float(rng.uniform(0.5, 1.5))
+    pin = np.zeros(n)
+    pin[0] = 1.0
+    return A, pin
+
+
+@pytest.mark.parametrize("kind, n, seed", [("chain", 6, 0), ("tree", 7, 1), ("tree", 8, 2)])
+@pytest.mark.parametrize("update", ["evaluation", "flow"])
+def test_extrapolated_updates_are_local(kind, n, seed, update):
+    """Agent i's extrapolated update (the least-squares critic of the evaluation update, or
+    Wc', gamma', Wa' of the flow update) depends on x only over H_4(i) and on the identifier's
+    and actor's weights only over H_2(i) (SPEC 9.1), and on something inside both. DNN
+    identifiers, around_state points; autograd through the whole computation."""
+    rng = np.random.default_rng(seed)
+    A, pin = _chain_or_tree(kind, n, rng)
+    agents = {i + 1: {"x0": rng.uniform(-1, 1, 2).tolist(),
+                      "Q_neighbours": {int(j) + 1: 0.3 for j in np.flatnonzero(A[i])}}
+              for i in range(n)}
+    method = "split_rk4" if update == "evaluation" else "rk4_fused"
+    cfg = from_dict({"graph": {"adjacency": A.tolist(), "pinning": pin.tolist()}, "seed": seed,
+                     "solver": {"method": method}, "probe": {"amplitude": 0.0},
+                     "extrapolation": {"enabled": True, "update": update, "n_points": 4},
+                     # the points' terms are scaled by eta_c2: nonzero, or the test sees none
+                     "agent_defaults": {"critic": {"eta_c2": 0.5}} if update == "flow" else {},
+                     "agents": agents})
+    ex = build(cfg)
+    loop, graph = ex.loop, ex.graph
+    lay = loop.layout
+    parts = lay.unpack(ex.initial_state)
+    mask = loop.critic.mask
+    parts["critic_weights"] = (torch.rand(parts["critic_weights"].shape) + 0.1) * mask
+    parts["actor_weights"] = (torch.rand(parts["actor_weights"].shape) + 0.1) * mask
+    y0 = lay.pack(parts)
+
+    def update_of(y):
+        p = lay.unpack(y)
+        if update == "evaluation":
+            return loop.evaluate_at_points(p)  # (1, N, M)
+        ev = loop.evaluate_parts(torch.tensor(0.3), p)
+        d = ev.derivatives
+        return torch.cat([d["critic_weights"], d["critic_gain"].flatten(2), d["actor_weights"]],
+                         dim=2)
+
+    J = torch.autograd.functional.jacobian(update_of, y0)[0, :, :, 0]  # (N, Q, D)
+    by_agent = {}
+    for name in ("x", "identifier_W", "identifier_V", "actor_weights"):
+        sl = lay.slices[name]
+        block = J[:, :, sl].reshape(n, J.shape[1], n, -1)
+        by_agent[name] = block.abs().sum(dim=(1, 3))  # (i, j)
+    for i in range(n):
+        h4, h2 = _upstream(graph, i, 4), _upstream(graph, i, 2)
+        outside4 = [j for j in range(n) if j not in h4]
+        outside2 = [j for j in range(n) if j not in h2]
+        assert torch.all(by_agent["x"][i, outside4] == 0), (i, outside4)
+        for name in ("identifier_W", "identifier_V", "actor_weights"):
+            assert torch.all(by_agent[name][i, outside2] == 0), (name, i, outside2)
+        assert by_agent["x"][i, sorted(h4)].sum() > 0
+    # deep enough that H_4 is not everything and H_2 != H_4 for some agent
+    assert any(len(_upstream(graph, i, 4)) < n for i in range(n)) or kind != "chain"
+    assert any(_upstream(graph, i, 4) != _upstream(graph, i, 2) for i in range(n))
+
+
+@pytest.mark.parametrize("change, fragment", [
+    ({"extrapolation": {"points": "fixed", "n_points": 2}}, "can never satisfy the rank condition"),
+    ({"extrapolation": {"box": -1.0}}, "extrapolation.box"),
+    ({"extrapolation": {"points": "grid"}}, "extrapolation.points"),
+    ({"extrapolation": {"redraw_every": 0.0105}}, "whole multiple of solver.step_size"),
+    ({"agents": {1: {"critic": {"eta_c2": 1.0}}}}, "only used by extrapolation's flow update"),
+    ({"extrapolation": {"update": "flow"}, "agents": {1: {"critic": {"eta_c2": -1.0}}}},
+     "critic.eta_c2"),
+    ({"extrapolation": {"update": "flow"}, "agents": {1: {"critic": {"beta": -1.0}}}},
+     "critic.beta"),
+    ({"extrapolation": {"update": "flow"}}, "split_rk4 integrates one rank-one critic term"),
+])
+def test_bad_extrapolation_settings_are_rejected(change, fragment):
+    import yaml
+
+    raw = yaml.safe_load(open(SINGLE))
+
+    def merge(a, b):
+        for k, v in b.items():
+            a[k] = merge(a.get(k, {}), v) if isinstance(v, dict) else v
+        return a
+
+    merge(raw, change)
+    with pytest.raises(ConfigError) as info:
+        from_dict(raw)
+    assert fragment in str(info.value), str(info.value)
