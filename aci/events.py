@@ -24,7 +24,8 @@ class Event:
     by the event's index use ``round(t / interval)``), and returns the new state and a tensor
     (or ``None``) that the integrator keeps for the caller (the gain reset's ``lambda_min``).
     With ``compile`` it goes through ``torch.compile`` when the integrator compiles: it must then
-    be branch-free in the data (no host synchronisation), and it receives ``t = None``. ``changes_rates``: whether the right-hand side reads what the event changes,
+    be branch-free in the data (no host synchronisation), and it receives ``t = None``.
+    ``changes_rates``: whether the right-hand side reads what the event changes,
     so that an evaluation made before the event cannot be reused after it.
     """
 
