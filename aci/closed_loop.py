@@ -24,6 +24,7 @@ from torch import nn
 
 from .actor import Actor
 from .critic import Critic
+from .compiling import compiled
 from .dynamics import ControlAffine
 from .events import Event
 from .extrapolation import Extrapolation
@@ -99,6 +100,7 @@ class ClosedLoop(nn.Module):
                  extrapolation: Extrapolation | None = None):
         super().__init__()
         self.extrapolation = extrapolation
+        self._point_evaluation = self.evaluate_at_points
         self.graph = graph
         self.ops = graph.operators(state_weights.dtype)
         self.dynamics, self.identifier = dynamics, identifier
@@ -378,8 +380,34 @@ class ClosedLoop(nn.Module):
         index = round(t / ex.redraw_every)
         p = dict(p, extrapolation_offsets=ex.redraw(p["extrapolation_offsets"], index))
         if ex.evaluates:
-            p["critic_weights"] = self.evaluate_at_points(p)
+            p["critic_weights"] = self._point_evaluation(p)
         return self.layout.pack(p), None
+
+    def extrapolation_diagnostics(self, y: torch.Tensor) -> dict:
+        """Per-agent quantities worth watching with extrapolation (B, N) each, from the state.
+
+        ``rank_condition``: ``lambda_min((1/P) sum_k omega^k omega^k' / rho^k)`` at the current
+        points (SPEC 9.4; it must stay away from 0 for the fit to be determined);
+        ``points_bellman_rms``: the RMS Bellman error at the points (what the fit leaves);
+        ``gain_norm``: ``||gamma_i||`` (spectral). Empty without extrapolation.
+        """
+        if self.extrapolation is None:
+            return {}
+        p = self.layout.unpack(y)
+        pts = self.point_terms(p)
+        gain = p["critic_gain"]
+        rho = 1 + self.critic.nu * torch.einsum("bpnm,bnml,bpnl->bpn", pts.regressor, gain,
+                                                pts.regressor)
+        return {"rank_condition": self.extrapolation.rank_condition(pts.regressor, rho,
+                                                                    self.critic.mask),
+                "points_bellman_rms": pts.bellman_error.pow(2).mean(1).sqrt(),
+                "gain_norm": torch.linalg.matrix_norm(gain, ord=2)}
+
+    def compile_events(self) -> None:
+        """Compile what the extrapolation event computes (its draws stay on the host): the
+        integrator calls this when it compiles."""
+        if self.extrapolation is not None and self._point_evaluation == self.evaluate_at_points:
+            self._point_evaluation = compiled(self.evaluate_at_points)
 
     def reset_gains(self, y: torch.Tensor, due: torch.Tensor | None = None, t: float = 0.0):
         """The critic's gain reset applied to the flat state ``y`` (B, D).

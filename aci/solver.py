@@ -106,6 +106,8 @@ class Integrator:
         else:
             self._rhs = compiled(loop) if compile else loop
         self.schedule = Schedule(loop.events() if events else [], step_size)
+        if compile and hasattr(loop, "compile_events"):
+            loop.compile_events()
         self._apply = {e.name: self._compiled_event(e) if compile and e.compile else e.apply
                        for e in self.schedule.events}
         self.last_event_info = None
@@ -142,17 +144,19 @@ class Integrator:
         fast = self.compile and key in self._warm
         if self.schedule.device != y.device:
             self.schedule = Schedule(self.schedule.events, self.step_size, device=y.device)
-        with steady_state() if fast else contextlib.nullcontext():
-            split = self.method == "split_rk4"
-            state = self._stepper._split_state(y) if split else y
-            while k < end:
-                event_at = self.schedule.next_after(k)
-                stop = end if event_at is None else min(end, event_at)
+        split = self.method == "split_rk4"
+        state = self._stepper._split_state(y) if split else y
+        while k < end:
+            event_at = self.schedule.next_after(k)
+            stop = end if event_at is None else min(end, event_at)
+            # Guards are skipped for the steps only: an event may compile its first version
+            # later in the run (the extrapolation's evaluation, at its first redraw).
+            with steady_state() if fast else contextlib.nullcontext():
                 state, cache = self._march(state, k, stop - k, cache)
-                k = stop
-                if k == event_at:
-                    state, cache = self._events(state, k, cache)
-            out = self._stepper._merge_state(state) if split else state
+            k = stop
+            if k == event_at:
+                state, cache = self._events(state, k, cache)
+        out = self._stepper._merge_state(state) if split else state
         self._warm.add(key)
         return out, cache
 
