@@ -12,6 +12,35 @@ from aci.experiment import build
 W_STAR = [0.5, 1.0, 0.0]  # V* = 0.5 x1^2 + x2^2 in the basis [e1^2, e2^2, e1 e2]
 
 
+# SPEC section 5 written out here, independently of aci.dynamics: the agent's drift f, input
+# gain g (as the scalar c = cos(2 x1) + 2 in g = [0, c]') and the optimal policy u*.
+def hand_drift(x1, x2):
+    c = torch.cos(2 * x1) + 2
+    return torch.stack([-x1 + x2, -0.5 * x1 - 0.5 * x2 * (1 - c**2)], dim=-1)
+
+
+def hand_gain(x1):
+    return torch.cos(2 * x1) + 2
+
+
+def hand_u_star(x1, x2):
+    return -(torch.cos(2 * x1) + 2) * x2
+
+
+def hand_closed_loop(x1, x2, u):
+    """``f(x) + g(x) u`` (B, 2) for a scalar input u (B,)."""
+    F = hand_drift(x1, x2)
+    return torch.stack([F[:, 0], F[:, 1] + hand_gain(x1) * u], dim=-1)
+
+
+def hand_bellman_error(x1, x2, u, critic_weights):
+    """``delta = r + Wc' omega`` with ``r = x'x + u^2`` (Q = I, R = 1, e = x) and
+    ``omega = d sigma / dx F`` for sigma = [x1^2, x2^2, x1 x2], F = f + g u, all by hand."""
+    F = hand_closed_loop(x1, x2, u)
+    omega = torch.stack([2 * x1 * F[:, 0], 2 * x2 * F[:, 1], x2 * F[:, 0] + x1 * F[:, 1]], dim=-1)
+    return x1**2 + x2**2 + u**2 + omega @ torch.as_tensor(critic_weights), omega
+
+
 def single_agent_loop():
     raw = apply_overrides(load_raw(ROOT / "configs" / "single_agent.yaml"),
                           ["identifier.kind=exact", "probe.amplitude=0"])
@@ -51,21 +80,51 @@ def test_bellman_error_vanishes_at_optimum(loop, x):
     torch.testing.assert_close(ev.applied_input, ev.policy, rtol=0, atol=0)
     # The agent is pinned with a_10 = 1 and no neighbours: e = x.
     torch.testing.assert_close(ev.error, x, rtol=0, atol=0)
-    # Exact identifier: Fhat is the true closed-loop derivative under u.
-    torch.testing.assert_close(ev.derivative_estimate, ev.derivatives["x"], rtol=0, atol=1e-13)
+    # Exact identifier: Fhat is f(x) + g(x) u* of SPEC section 5, written out by hand; products
+    # and sums of O(10) numbers, the same operations in another order: a few ulps.
+    torch.testing.assert_close(ev.derivative_estimate[:, 0], hand_closed_loop(x1, x2, u_star),
+                               rtol=0, atol=1e-12)
+    # and the Bellman error of the hand formula vanishes too, so delta = 0 above is not an
+    # artefact of the loop's own arithmetic.
+    assert hand_bellman_error(x1, x2, u_star, W_STAR)[0].abs().max() < 1e-10
 
 
 @pytest.mark.parametrize("critic_weights", [[0.6, 1.0, 0.0], [0.5, 0.9, 0.0], [0.5, 1.0, 0.05]])
 def test_perturbed_critic_gives_nonzero_bellman_error(loop, x, critic_weights):
     ev = loop.evaluate(torch.zeros(x.shape[0]), states(loop, x, critic_weights, W_STAR))
     delta = ev.bellman_error[:, 0]
-    # delta = (Wc - W*)' omega; it vanishes only on a measure-zero set of states.
+    # The loop's delta against r + Wc' omega computed by hand from SPEC 5 (u = u*, as Wa = W*):
+    # r and Wc' omega are O(10) and cancel to O(1); rounding ~1e-14.
+    x1, x2 = x[:, 0, 0], x[:, 0, 1]
+    hand, omega = hand_bellman_error(x1, x2, hand_u_star(x1, x2), critic_weights)
+    torch.testing.assert_close(delta, hand, rtol=0, atol=1e-10)
+    torch.testing.assert_close(ev.regressor[:, 0], omega, rtol=0, atol=1e-12)
+    # It vanishes only on a measure-zero set of states.
     assert delta.abs().max() > 1e-2
     assert (delta.abs() > 1e-8).float().mean() > 0.95
-    omega = ev.regressor[:, 0]
-    expected = ((torch.as_tensor(critic_weights) - torch.as_tensor(W_STAR)) * omega).sum(-1)
-    # Same cancellation as above, so the same rounding bound.
-    torch.testing.assert_close(delta, expected, rtol=0, atol=1e-10)
+    # The critic's update decreases delta^2 at every state: with x held, d delta / dt =
+    # omega' Wc' = -eta_c omega' gamma omega delta / (1 + nu omega' gamma omega), of sign -delta.
+    # (A flipped sign or a missing delta in the critic's law makes this fail.)
+    rate = (omega * ev.derivatives["critic_weights"][:, 0]).sum(-1) * delta
+    moving = delta.abs() > 1e-6
+    assert torch.all(rate[moving] < 0)
+
+
+def test_perturbed_critic_bellman_error_at_chosen_states(loop):
+    """delta at two states worked out by hand, for Wc = W* + 0.1 on one weight at a time.
+
+    x = (1, 0): u* = 0, F = f(1, 0) = (-1, -0.5), omega = (2 x1 F1, 2 x2 F2, x2 F1 + x1 F2)
+    = (-2, 0, -0.5), r = 1, and W*' omega = -1: delta = (Wc - W*)' omega.
+    x = (0, 1): c = 3, f = (1, 4), u* = -3, F = (1, -5), omega = (0, -10, 1), r = 1 + 9 = 10,
+    W*' omega = -10.
+    """
+    x = torch.tensor([[[1.0, 0.0]], [[0.0, 1.0]]])
+    expected = {(0.6, 1.0, 0.0): [-0.2, 0.0], (0.5, 1.1, 0.0): [0.0, -1.0],
+                (0.5, 1.0, 0.1): [-0.05, 0.1]}
+    for wc, delta in expected.items():
+        ev = loop.evaluate(torch.zeros(2), states(loop, x, list(wc), W_STAR))
+        # O(10) terms cancelling: rounding of a few ulps.
+        torch.testing.assert_close(ev.bellman_error[:, 0], torch.tensor(delta), rtol=0, atol=1e-13)
 
 
 def test_perturbed_actor_gives_hamiltonian_gap(loop, x):
@@ -108,11 +167,23 @@ def test_agent_two_of_the_five_agent_network_is_the_benchmark():
     assert ev.bellman_error[:, [0, 2, 3, 4]].abs().max() > 1e-1
 
 
-def test_optimal_value_helper_matches_weights():
+def test_optimal_value_helper_solves_the_hjb_equation():
+    """PaperAgent.optimal_value is V*: its HJB residual with SPEC 5's f and g (written out here),
+    V_x' f - 1/4 V_x' g g' V_x + x'x (Q = I, R = 1), vanishes; a wrong V* does not."""
     from aci.dynamics import PaperAgent
 
-    x = torch.randn(20, 2)
-    sigma = torch.stack([x[:, 0] ** 2, x[:, 1] ** 2, x[:, 0] * x[:, 1]], dim=-1)
-    # Same polynomial two ways.
-    torch.testing.assert_close(PaperAgent.optimal_value(x), sigma @ torch.tensor(W_STAR),
-                               rtol=0, atol=1e-14)
+    x = (4 * torch.rand(200, 2) - 2).requires_grad_(True)
+    (grad,) = torch.autograd.grad(PaperAgent.optimal_value(x).sum(), x)
+    x1, x2 = x.detach().unbind(-1)
+    gV = hand_gain(x1) * grad[:, 1]  # g' V_x
+    residual = (grad * hand_drift(x1, x2)).sum(-1) - 0.25 * gV**2 + x1**2 + x2**2
+    # Terms of O(100) on [-2, 2]^2 cancelling: rounding ~1e-13.
+    assert residual.abs().max() < 1e-11
+    # The known values at two points: V*(1, 2) = 0.5 + 4, V*(-2, 0.5) = 2 + 0.25.
+    torch.testing.assert_close(PaperAgent.optimal_value(torch.tensor([[1.0, 2.0], [-2.0, 0.5]])),
+                               torch.tensor([4.5, 2.25]), rtol=0, atol=0)
+    # and the residual can fail: V = x1^2 + x2^2 leaves one of order 1.
+    x = x.detach().requires_grad_(True)
+    (wrong,) = torch.autograd.grad((x**2).sum(), x)
+    gV = hand_gain(x1) * wrong[:, 1]
+    assert ((wrong * hand_drift(x1, x2)).sum(-1) - 0.25 * gV**2 + x1**2 + x2**2).abs().max() > 0.5

@@ -105,11 +105,16 @@ def test_weight_projection_is_tangent_on_the_boundary():
 
 
 def test_exact_identifier_is_the_true_closed_loop():
-    plant = PaperAgent()
-    x, u = torch.randn(5, 2, 2), torch.randn(5, 2, 1)
-    F_hat, d = ExactIdentifier(plant).derivatives(x, u, u + 1.0, {})
+    """Fhat = f(x) + g(x) u under the policy's u (not the applied u + probe), with SPEC 5's f and
+    g written out here: f = [-x1 + x2, -0.5 x1 - 0.5 x2 (1 - (cos 2x1 + 2)^2)], g = [0, cos 2x1 + 2]'."""
+    x, u = 2 * torch.randn(5, 2, 2), torch.randn(5, 2, 1)
+    F_hat, d = ExactIdentifier(PaperAgent()).derivatives(x, u, u + 1.0, {})
     assert d == {}
-    torch.testing.assert_close(F_hat, plant(x, u), rtol=0, atol=0)
+    x1, x2 = x[..., 0], x[..., 1]
+    c = torch.cos(2 * x1) + 2
+    hand = torch.stack([-x1 + x2, -0.5 * x1 - 0.5 * x2 * (1 - c**2) + c * u[..., 0]], dim=-1)
+    # The same operations on O(10) numbers, possibly in another order: a few ulps.
+    torch.testing.assert_close(F_hat, hand, rtol=0, atol=1e-12)
 
 
 def _weight_rates_by_hand(state, x, xhat_dot, gamma_wf, gamma_vf):
