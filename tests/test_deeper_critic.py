@@ -93,10 +93,12 @@ def test_mlp_hidden_layers_stay_fixed_during_a_run():
                             record_every=0.01, chunk=0.01)
     after = dict(ex.loop.critic.basis.named_buffers())
     assert before.keys() == after.keys() and all(torch.equal(before[k], after[k]) for k in before)
-    # ... while the critic weights, which are ODE states, did move
-    M = ex.n_basis_per_agent[0]
-    w = result.states[:, 0]  # (T, D)
-    assert not torch.equal(w[0], w[-1]) and M == 4
+    # ... while the critic weights, which are ODE states, did move: the critic's own slice of the
+    # state, not the whole flat state (whose x always moves). Over 0.02 s at eta_c = 2 and
+    # gamma(0) = 5000 I the weights move by O(1) (seen up to 4.9); 1e-3 is far above rounding.
+    assert ex.n_basis_per_agent[0] == 4  # the last hidden layer's width
+    critic = ex.loop.layout.unpack(result.states[:, 0])["critic_weights"][:, 0]  # (T, M)
+    assert (critic[-1] - critic[0]).abs().max() > 1e-3
 
 
 @pytest.mark.slow
