@@ -243,7 +243,27 @@ def test_every_basis_jacobian_matches_finite_differences(spec, five_agent_graph)
                 # = 1e-9; 1e-7 relative to max(1, |J|) leaves two orders of margin.
                 scale = max(1.0, J[:, agent].abs().max().item())
                 torch.testing.assert_close(fd, J[:, agent, :, slot, d], rtol=0, atol=1e-7 * scale)
-    assert net.n_basis_per_agent == [int(b) for b in net.n_basis_per_agent]
+    # Each agent's feature count, known from the spec alone (n = 2 states per block, k blocks),
+    # and zero padding beyond it.
+    widths = [_width(spec, int(k)) for k in sizes]
+    assert net.n_basis_per_agent == widths
+    for agent, m in enumerate(widths):
+        assert torch.all(sigma[:, agent, m:] == 0) and torch.all(J[:, agent, m:] == 0)
+        assert sigma[:, agent, :m].abs().amax(0).min() > 0  # no feature is padding
+
+
+def _width(spec, k):
+    """The number of features of ``spec`` for ``k`` blocks of 2 states, counted by hand."""
+    kind = spec["kind"]
+    if kind == "quadratic":  # 3 per block, 4 products per pair of blocks
+        return 3 * k + (4 * math.comb(k, 2) if spec["cross_terms"] else 0)
+    if kind == "polynomial":  # monomials of degree 2..d in 2k (or, per block, 2) variables
+        d, D = spec["degree"], 2 * k if spec.get("cross_terms", True) else 2
+        count = math.comb(D + d, d) - 1 - D
+        return count if spec.get("cross_terms", True) else k * count
+    if kind == "mlp":
+        return spec["hidden"][-1]
+    return {"user_basis:LogCosh": 6, "user_basis:GaussianBumps": 5}[kind]
 
 
 @pytest.mark.parametrize("spec", REGISTERED, ids=_name)
