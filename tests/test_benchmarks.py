@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -33,10 +35,35 @@ def test_gpu_check_skips_without_cuda(monkeypatch, capsys):
     assert "SKIP: no CUDA device" in capsys.readouterr().out
 
 
-def test_gpu_check_dry_run_on_cpu(capsys):
-    assert gpu_check.main(["--device", "cpu", "--horizon", "0.01", "--batch", "2"]) == 0
+@pytest.mark.parametrize("perturbation, status", [(3e-7, 0), (3e-6, 1), (math.nan, 1)])
+def test_gpu_check_dry_run_on_cpu(monkeypatch, capsys, perturbation, status):
+    """The dry run (CPU against CPU) with the compared run's final state perturbed by a known
+    relative amount: the script reports that amount and fails above its tolerance 1e-6.
+
+    The entry perturbed is the largest (|y| >> 1), so the scale max(1, |y|) is exercised; the
+    printed difference (3 digits) is the perturbation up to rounding of y + dy - y.
+    """
+    real_run, calls = gpu_check.run, []
+
+    def run(device, **kwargs):
+        y, wall, ex, integrator = real_run(device, **kwargs)
+        calls.append(device)
+        if len(calls) == 2:  # the compared device's single-scenario run
+            k = int(y[0].abs().argmax())
+            assert y[0, k].abs() > 10
+            y = y.clone()
+            y[0, k] += perturbation * y[0, k].abs()
+        return y, wall, ex, integrator
+
+    monkeypatch.setattr(gpu_check, "run", run)
+    assert gpu_check.main(["--device", "cpu", "--horizon", "0.01", "--batch", "2"]) == status
     out = capsys.readouterr().out
-    assert "max relative difference 0.00e+00" in out and "pass" in out
+    assert calls == ["cpu"] * 4
+    line = next(line for line in out.splitlines() if line.startswith("1. final state"))
+    expected = "nan" if math.isnan(perturbation) else f"{perturbation:.2e}"
+    assert f"max relative difference {expected} " in line, line
+    assert line.endswith("pass" if status == 0 else "FAIL"), line
+    assert ("FAILED: cpu and cpu results differ" in out) == (status == 1)
 
 
 def test_benchmark_writes_its_tables(tmp_path):
