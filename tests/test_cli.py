@@ -66,8 +66,24 @@ def test_summary_keys(run_dir):
     assert len(agent["critic_weights"]) == 3 and len(agent["actor_weights"]) == 3
     assert len(agent["final_state"]) == 2
     assert np.all(np.isfinite(agent["final_state"]))
-    # The cost is the integral of r_i >= 0; near x0 = [3, -1], r ~ 10 + u^2, over 0.05 s.
-    assert 0.1 < agent["cost"] < 10
+    # The cost is the integral of r = e'Qe + u'Ru (SPEC section 2; Q = I, R = 1, e = x: pinned,
+    # no neighbours) over the run, checked against the trapezoid rule over the recorded
+    # trajectory, with u = -1/2 g' dsigma' Wa written out for sigma = [x1^2, x2^2, x1 x2].
+    with np.load(run_dir / "trajectory.npz") as data:
+        times, x, wa = data["times"], data["x"][:, 0, 0], data["actor_weights"][:, 0, 0]
+        policy = data["policy"][:, 0, 0, 0]
+    x1, x2 = x[:, 0], x[:, 1]
+    u = -0.5 * (np.cos(2 * x1) + 2) * (2 * wa[:, 1] * x2 + wa[:, 2] * x1)
+    np.testing.assert_allclose(policy, u, rtol=0, atol=1e-12)  # O(10) products: rounding
+    r = x1**2 + x2**2 + u**2
+    trapezoid = float(np.sum(np.diff(times) * (r[1:] + r[:-1]) / 2))
+    # Trapezoid error T h^2 |r''| / 12, with h^2 r'' from the records' second differences
+    # (~0.3 here: 1.3e-3 before the factor 1.5 for r'' between the records; seen 9.6e-4). A
+    # spurious 1/2 (0.26 off) or a missing u'Ru (its integral, checked below) would fail.
+    tolerance = 1.5 * (times[-1] - times[0]) / 12 * np.abs(np.diff(r, 2)).max()
+    assert abs(agent["cost"] - trapezoid) <= tolerance, (agent["cost"], trapezoid, tolerance)
+    assert tolerance < 0.01 * trapezoid
+    assert np.sum(np.diff(times) * (u[1:] ** 2 + u[:-1] ** 2) / 2) > 10 * tolerance
     # Learning moved the weights away from their initial value 1 (eta_c = 2, a large gain).
     assert not np.allclose(agent["critic_weights"], 1.0)
 
