@@ -49,14 +49,54 @@ HAND_MADE = {
 }
 
 
-@pytest.mark.parametrize("name", [k for k, v in HAND_MADE.items() if not v[2]])
-def test_laplacian_rows_sum_to_zero(name):
-    A, a0, _ = HAND_MADE[name]
-    L = Graph(A, a0).laplacian
-    # Row sums of small integer-ish weights: exact up to a few roundings.
-    np.testing.assert_allclose(L.sum(axis=1), 0.0, atol=1e-12)
-    # L = D - A: off-diagonal entries are -a_ij, the diagonal is d_i.
-    np.testing.assert_array_equal(L - np.diag(np.diag(L)), -np.asarray(A, dtype=float))
+# L of the paper's five-agent graph (SPEC section 6), listed by hand: row i has d_i on the
+# diagonal and -a_ij where agent i hears j (N_1 = {3}, N_2 = {}, N_3 = {1}, N_4 = {1}, N_5 = {2}).
+FIVE_AGENT_LAPLACIAN = np.array([
+    [1, 0, -1, 0, 0],
+    [0, 0, 0, 0, 0],
+    [-1, 0, 1, 0, 0],
+    [-1, 0, 0, 1, 0],
+    [0, -1, 0, 0, 1],
+], dtype=float)
+
+
+def laplacian_from_edges(n_agents, edges):
+    """``L`` built edge by edge: an edge j -> i of weight w adds w to L_ii and -w to L_ij."""
+    L = np.zeros((n_agents, n_agents))
+    for j, i, w in edges:
+        L[i, i] += w
+        L[i, j] -= w
+    return L
+
+
+def test_laplacian_rows_sum_to_zero():
+    L = Graph(FIVE_AGENT_ADJACENCY, FIVE_AGENT_PINNING).laplacian
+    np.testing.assert_array_equal(L, FIVE_AGENT_LAPLACIAN)
+    np.testing.assert_array_equal(L.sum(axis=1), 0.0)  # integers: exact
+
+
+def test_laplacian_rows_sum_to_zero_from_edge_lists(rng):
+    """Random graphs given as edge lists (a spanning tree from the leader, plus extra edges);
+    the adjacency handed to Graph is filled from the same list, L is built edge by edge."""
+    for n_agents in (2, 4, 7, 12):
+        order = rng.permutation(n_agents)  # order[0] is pinned; each later agent hears an earlier one
+        edges = [(int(order[rng.integers(0, k)]), int(order[k]), float(rng.uniform(0.2, 3.0)))
+                 for k in range(1, n_agents)]
+        for _ in range(n_agents):
+            j, i = rng.choice(n_agents, 2, replace=False)
+            if all((a, b) != (int(j), int(i)) for a, b, _ in edges):
+                edges.append((int(j), int(i), float(rng.uniform(0.2, 3.0))))
+        A = np.zeros((n_agents, n_agents))
+        for j, i, w in edges:
+            A[i, j] = w  # a_ij > 0: agent i hears j
+        pinning = np.zeros(n_agents)
+        pinning[order[0]] = 1.0
+        L = Graph(A, pinning).laplacian
+        # Sums of at most 12 weights of order 1, in another order: a few ulps.
+        np.testing.assert_allclose(L, laplacian_from_edges(n_agents, edges), rtol=0, atol=1e-13)
+        np.testing.assert_allclose(L.sum(axis=1), 0.0, rtol=0, atol=1e-12)
+        # and the columns need not sum to zero: L is not symmetric for a digraph.
+        assert np.abs(L.sum(axis=0)).max() > 0.1
 
 
 def test_laplacian_rows_sum_to_zero_random(rng):
