@@ -111,18 +111,37 @@ def test_quadratic_basis_equals_its_quadratic_form():
 
 
 def test_split_state_is_the_flat_state_rearranged():
+    """Against the layout of aci/state.py counted by hand for five agents (n = 2, M_f = 5 hidden
+    units, M = 10 padded features): x 0:10 | xhat 10:20 | W_f 20:80 (5 x 6 x 2) | V_f 80:130
+    (5 x 2 x 5) | rise_v 130:140 | xtilde0 140:150 | Wc 150:200 | gamma 200:700 (5 x 10 x 10) |
+    Wa 700:750 | cost 750:755. The critic is (Wc, gamma) = columns 150:700, the rest the others."""
     cfg = load_config(FIVE, ["solver.compile=false"])
     x0, seeds = _scenarios(cfg, 3)
     ex = build(cfg, batch_x0=x0, seeds=seeds)
-    loop, y = ex.loop, ex.initial_state + 0.01
-    state = loop.split_state(y)
-    torch.testing.assert_close(loop.merge_state(state), y, rtol=0, atol=0)
+    loop = ex.loop
+    assert loop.layout.size == 755
+    rest_columns = list(range(0, 150)) + list(range(700, 755))
+    # Entries that name their column (and scenario), so that any other arrangement shows.
+    labels = torch.arange(755.0) + 1000 * torch.arange(3.0)[:, None]
+    rest, critic = loop.split_state(labels)
+    torch.testing.assert_close(rest, labels[:, rest_columns], rtol=0, atol=0)
+    torch.testing.assert_close(critic, labels[:, 150:700], rtol=0, atol=0)
+    torch.testing.assert_close(loop.merge_state((rest, critic)), labels, rtol=0, atol=0)
+    # The split layouts' components sit where the hand count puts them.
+    parts = {**loop.nonstiff_layout.unpack(rest), **loop.critic_layout.unpack(critic)}
+    hand = {"x": (0, 10), "xhat": (10, 20), "identifier_W": (20, 80), "identifier_V": (80, 130),
+            "rise_v": (130, 140), "xtilde0": (140, 150), "critic_weights": (150, 200),
+            "critic_gain": (200, 700), "actor_weights": (700, 750), "cost": (750, 755)}
+    assert set(parts) == set(hand)
+    for name, (a, b) in hand.items():
+        torch.testing.assert_close(parts[name].reshape(3, -1), labels[:, a:b], rtol=0, atol=0)
+    # The non-stiff rate is the full right-hand side's, at the rest's columns.
+    y = ex.initial_state + 0.01
     t = torch.tensor(0.3)
     with torch.no_grad():
-        rate, ev = loop.nonstiff(t, state)
-        full = loop.layout.unpack(loop.layout.pack(loop.evaluate(t, y, with_critic=False).derivatives))
-    expected = loop.nonstiff_layout.pack(full)
-    torch.testing.assert_close(rate, expected, rtol=0, atol=0)
+        rate, ev = loop.nonstiff(t, loop.split_state(y))
+        full = loop(t, y)
+    torch.testing.assert_close(rate, full[:, rest_columns], rtol=0, atol=0)
     torch.testing.assert_close(ev.regressor, loop.evaluate(t, y).regressor, rtol=0, atol=0)
 
 
