@@ -23,8 +23,8 @@ import torch
 from torch import nn
 
 from .actor import Actor
-from .critic import Critic
 from .compiling import compiled
+from .critic import Critic
 from .dynamics import ControlAffine
 from .events import Event
 from .extrapolation import Extrapolation
