@@ -12,9 +12,11 @@ valid config.
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import dataclasses
 import math
+import re
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +27,41 @@ import yaml
 
 
 class ConfigError(ValueError):
-    """An invalid configuration. The message names the field and what is wrong."""
+    """An invalid configuration. Each message names the field and what is wrong.
+
+    One error carries one message; a config with several independent errors raises one
+    ``ConfigError`` whose ``messages`` lists them all (its text is one message per line), so that
+    a user fixes them in one round, not one per run.
+    """
+
+    def __init__(self, *messages: str):
+        self.messages = [m for msg in messages for m in str(msg).split("\n") if m]
+        super().__init__("\n".join(self.messages))
+
+
+class _Errors:
+    """Collects the :class:`ConfigError` messages of independent checks.
+
+    ``with errors.check(): ...`` runs one check and keeps its messages; later checks still run.
+    ``raise_any()`` raises them all as one :class:`ConfigError`.
+    """
+
+    def __init__(self):
+        self.messages: list[str] = []
+
+    @contextlib.contextmanager
+    def check(self):
+        try:
+            yield
+        except ConfigError as err:
+            self.messages.extend(m for m in err.messages if m not in self.messages)
+
+    def __bool__(self) -> bool:
+        return bool(self.messages)
+
+    def raise_any(self) -> None:
+        if self.messages:
+            raise ConfigError(*self.messages)
 
 
 MAX_SCENARIOS = 1_000_000
@@ -323,30 +359,55 @@ def _coerce(value, tp, where):
     return value
 
 
-def _build(cls, data, where):
+def _build(cls, data, where, errors: _Errors | None = None):
+    """``cls`` from a mapping, each value coerced to its field's type.
+
+    With ``errors``, the messages go there and the result keeps the defaults of the fields in
+    error (so that the rest can still be validated); without, they are raised together.
+    """
     if data is None:
         data = {}
     if not isinstance(data, dict):
-        raise ConfigError(f"{where or 'config'}: expected a mapping, got {data!r}")
+        message = f"{where or 'config'}: expected a mapping, got {data!r}"
+        if errors is None:
+            raise ConfigError(message)
+        errors.messages.append(message)
+        return cls()
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = [k for k in data if k not in fields]
-    if unknown:
-        raise ConfigError(
-            f"unknown key {unknown[0]!r} in {where or 'the config'}; valid keys: "
-            f"{', '.join(fields)}"
-        )
+    collect = errors is not None
+    errors = _Errors() if errors is None else errors
+    errors.messages += [f"unknown key {k!r} in {where or 'the config'}; valid keys: "
+                        f"{', '.join(fields)}" for k in data if k not in fields]
     hints = typing.get_type_hints(cls)
     kwargs = {}
     for name, value in data.items():
+        if name not in fields:
+            continue
         tp = hints[name]
         sub = f"{where}.{name}" if where else name
-        if _is_dataclass_type(tp):
-            kwargs[name] = _build(tp, value, sub)
-        elif tp in (bool, int, float, str):
-            kwargs[name] = _coerce(value, tp, sub)
-        else:
-            kwargs[name] = copy.deepcopy(value)
+        optional = _optional_dataclass(tp)
+        with errors.check():
+            if _is_dataclass_type(tp):
+                kwargs[name] = _build(tp, value, sub, errors if collect else None)
+            elif optional is not None and value is not None:
+                kwargs[name] = _build(optional, value, sub, errors if collect else None)
+            elif tp in (bool, int, float, str):
+                kwargs[name] = _coerce(value, tp, sub)
+            else:
+                kwargs[name] = copy.deepcopy(value)
+    if not collect:
+        errors.raise_any()
     return cls(**kwargs)
+
+
+def _optional_dataclass(tp):
+    """``D`` for a field typed ``D | None`` with ``D`` a dataclass, else None."""
+    args = typing.get_args(tp)
+    if len(args) == 2 and type(None) in args:
+        inner = next(a for a in args if a is not type(None))
+        if _is_dataclass_type(inner):
+            return inner
+    return None
 
 
 def _merge(base: dict, over: dict) -> dict:
@@ -360,27 +421,89 @@ def _merge(base: dict, over: dict) -> dict:
 
 
 def from_dict(data: dict) -> ExperimentConfig:
-    """Build and validate an :class:`ExperimentConfig` from plain data."""
+    """Build and validate an :class:`ExperimentConfig` from plain data.
+
+    Independent errors are reported together (one :class:`ConfigError`, one message each). A
+    value that an agent inherits from ``agent_defaults`` is reported there, with the agents
+    that use it, not as a key of an agent that does not set it.
+    """
     if not isinstance(data, dict):
         raise ConfigError(f"the config must be a mapping, got {type(data).__name__}")
     data = copy.deepcopy(data)
+    errors = _Errors()
     defaults = data.pop("agent_defaults", None) or {}
-    if not isinstance(defaults, dict):
-        raise ConfigError(f"agent_defaults: expected a mapping, got {defaults!r}")
     agents_raw = data.pop("agents", None)
-    cfg = _build(ExperimentConfig, data, "")
-    # The graph fixes N, so its shapes are checked before the agents are matched against it.
-    n = graph_arrays(cfg.graph)[0].shape[0]
-    agents = _agent_entries(agents_raw, n)
+    if not isinstance(defaults, dict):
+        errors.messages.append(f"agent_defaults: expected a mapping, got {defaults!r}")
+        defaults = {}
+    _build(AgentConfig, defaults, "agent_defaults", errors)
+    cfg = _build(ExperimentConfig, data, "", errors)
+    n = None
+    with errors.check():
+        # The graph fixes N, so its shapes are checked before the agents are matched against it.
+        n = graph_arrays(cfg.graph)[0].shape[0]
+    agents = None
+    if n is not None:
+        with errors.check():
+            agents = _agent_entries(agents_raw, n)
     built = []
-    for i, raw in enumerate(agents):
+    for i, raw in enumerate(agents or []):
         if not isinstance(raw, dict):
-            raise ConfigError(f"agents.{i + 1}: expected a mapping of settings (x0, Q, ...), "
-                              f"got {raw!r}")
-        built.append(_build(AgentConfig, _merge(defaults, raw), f"agents.{i + 1}"))
+            errors.messages.append(f"agents.{i + 1}: expected a mapping of settings (x0, Q, ...), "
+                                   f"got {raw!r}")
+            agents = None  # nothing to validate the others against
+            continue
+        _build(AgentConfig, raw, f"agents.{i + 1}", errors)  # the agent's own keys, as its own
+        # The merged entry's errors are those above or agent_defaults' (reported as such).
+        built.append(_build(AgentConfig, _merge(defaults, raw), f"agents.{i + 1}", _Errors()))
+    if agents is None:
+        errors.raise_any()
     cfg = dataclasses.replace(cfg, agents=tuple(built))
-    validate(cfg)
+    try:
+        validate(cfg)
+    except ConfigError as err:
+        errors.messages += [m for m in _attribute_to_defaults(err.messages, agents, defaults)
+                            if m not in errors.messages]
+    errors.raise_any()
     return cfg
+
+
+_AGENT_FIELD = re.compile(r"^agents\.(\d+)\.([\w.]+)(:.*)$", re.S)
+
+
+def _set_in(raw, parts) -> bool:
+    """Whether the dotted path ``parts`` (or a leaf on its way) is set in the raw mapping."""
+    node = raw
+    for p in parts:
+        if not isinstance(node, dict):
+            return True  # a leaf value on the way: the path's value comes from here
+        key = _key(node, p)
+        if key not in node:
+            return False
+        node = node[key]
+    return True
+
+
+def _attribute_to_defaults(messages, agents, defaults) -> list[str]:
+    """Messages about ``agents.i.path`` whose value agent i inherits from ``agent_defaults``,
+    rewritten as ``agent_defaults.path (used by agents ...)``, once for all those agents."""
+    out: dict[str, list[int]] = {}
+    for msg in messages:
+        match = _AGENT_FIELD.match(msg)
+        if match and agents is not None:
+            i, path, rest = int(match[1]), match[2], match[3]
+            parts = path.split(".")
+            if not _set_in(agents[i - 1], parts) and _set_in(defaults, parts):
+                out.setdefault(f"agent_defaults.{path}{{used}}{rest}", []).append(i)
+                continue
+        out.setdefault(msg, [])
+    lines = []
+    for msg, users in out.items():
+        if "{used}" in msg:
+            listed = ", ".join(map(str, users))
+            msg = msg.replace("{used}", f" (used by agent{'s' if len(users) > 1 else ''} {listed})")
+        lines.append(msg)
+    return lines
 
 
 def _agent_entries(raw, n):
@@ -406,30 +529,74 @@ def _agent_entries(raw, n):
 
 
 def apply_overrides(data: dict, overrides: list[str]) -> dict:
-    """Apply ``a.b.c=value`` overrides (value parsed as YAML) to raw config data."""
-    data = copy.deepcopy(data)
+    """Apply ``a.b.c=value`` overrides (value parsed as YAML) to raw config data.
+
+    Every malformed override is reported, together, as a :class:`ConfigError`.
+    """
+    errors = _Errors()
+    settings = []
     for item in overrides:
-        if "=" not in item:
-            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. solver.step_size=1e-3")
-        key, text = item.split("=", 1)
-        value = yaml.safe_load(text)
-        node = data
-        parts = key.strip().split(".")
-        for part in parts[:-1]:
-            k = _key(node, part)
-            if node.get(k) is None:
-                node[k] = {}
-            node = node[k]
-            if not isinstance(node, dict):
-                raise ConfigError(f"--set {key}: {part!r} is not a section")
-        node[_key(node, parts[-1])] = value
+        with errors.check():
+            if "=" not in item:
+                raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. solver.step_size=1e-3")
+            key, text = item.split("=", 1)
+            try:
+                value = yaml.safe_load(text)
+            except yaml.YAMLError as err:
+                raise ConfigError(f"--set {item!r}: the value {text!r} is not valid YAML "
+                                  f"({_yaml_problem(err)}); quote a string, close brackets: "
+                                  f"e.g. [1, 2]") from None
+            settings.append((key, value))
+    errors.raise_any()
+    return apply_settings(data, settings)
+
+
+def apply_settings(data: dict, settings) -> dict:
+    """Set dotted keys to values (``{"solver.duration": 2.0}`` or pairs) in raw config data.
+
+    The Python form of ``--set``: values are Python objects, not YAML text. A new key that is a
+    number (``agents.5.Q_neighbours.2``) is the integer, as YAML would read it in a file.
+    """
+    data = copy.deepcopy(data)
+    items = settings.items() if isinstance(settings, dict) else settings
+    errors = _Errors()
+    for key, value in items:
+        with errors.check():
+            if not isinstance(key, str) or not key.strip():
+                raise ConfigError(f"override {key!r}: expected a dotted key such as solver.step_size")
+            node = data
+            parts = key.strip().split(".")
+            for part in parts[:-1]:
+                k = _key(node, part)
+                if node.get(k) is None:
+                    node[k] = {}
+                node = node[k]
+                if not isinstance(node, dict):
+                    raise ConfigError(f"--set {key}: {part!r} is not a section")
+            node[_key(node, parts[-1])] = copy.deepcopy(value)
+    errors.raise_any()
     return data
 
 
 def _key(node, part):
-    if part not in node and part.isdigit() and int(part) in node:
+    """The key of ``node`` that the dotted-path part ``part`` names: an existing key as written,
+    else a whole number as an int (YAML reads the key ``2:`` of a file as the integer 2)."""
+    if part in node:
+        return part
+    if part.isdigit():
         return int(part)
     return part
+
+
+def _yaml_problem(err: yaml.YAMLError) -> str:
+    """PyYAML's error without its ``"<unicode string>"`` source lines: the problem and where."""
+    mark = getattr(err, "problem_mark", None)
+    problem = getattr(err, "problem", None) or str(err).splitlines()[0]
+    context = getattr(err, "context", None)
+    text = f"{context}, {problem}" if context else problem
+    if mark is not None:
+        text += f" at line {mark.line + 1}, column {mark.column + 1}"
+    return text
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):
@@ -467,7 +634,9 @@ def load_raw(path) -> dict:
     except ConfigError as err:
         raise ConfigError(f"{path}: {err}") from None
     except yaml.YAMLError as err:
-        raise ConfigError(f"{path}: not valid YAML: {err}") from None
+        mark = getattr(err, "problem_mark", None)
+        at = f":{mark.line + 1}:{mark.column + 1}" if mark is not None else ""
+        raise ConfigError(f"{path}{at}: not valid YAML: {_yaml_problem(err)}") from None
     return data or {}
 
 
@@ -608,51 +777,102 @@ def graph_arrays(g: GraphConfig) -> tuple[np.ndarray, np.ndarray]:
 
 
 def validate(cfg: ExperimentConfig) -> None:
-    """Every check of a config; raises :class:`ConfigError`."""
+    """Every check of a config; raises one :class:`ConfigError` with every independent error.
+
+    Checks that need the graph (N) or the dynamics (n, m) are skipped when those are invalid:
+    their errors would only repeat the first one.
+    """
     from .graph import Graph, GraphError
 
-    n, m = dynamics_dimensions(cfg.dynamics)
-    adjacency, pinning = graph_arrays(cfg.graph)
-    try:
-        graph = Graph(adjacency, pinning)
-    except GraphError as err:
-        raise ConfigError(f"graph: {err}") from None
-    if cfg.dtype not in ("float64", "float32"):
-        raise ConfigError(f"dtype: must be float64 or float32, got {cfg.dtype!r}")
-    _validate_run_fields(cfg)
+    errors = _Errors()
+    n = m = graph = None
+    with errors.check():
+        n, m = dynamics_dimensions(cfg.dynamics)
+    with errors.check():
+        adjacency, pinning = graph_arrays(cfg.graph)
+        try:
+            graph = Graph(adjacency, pinning)
+        except GraphError as err:
+            raise ConfigError(f"graph: {err}") from None
+    with errors.check():
+        if cfg.dtype not in ("float64", "float32"):
+            raise ConfigError(f"dtype: must be float64 or float32, got {cfg.dtype!r}")
+    with errors.check():
+        _validate_run_fields(cfg)
+    with errors.check():
+        _validate_solver(cfg.solver)
+    with errors.check():
+        _validate_scenarios(cfg)
+    with errors.check():
+        _validate_identifier(cfg.identifier, n)
+    if graph is not None:
+        with errors.check():
+            p = cfg.probe
+            amplitudes = probe_amplitudes(p.amplitude, graph.n_agents)
+            if (amplitudes < 0).any():
+                raise ConfigError(f"probe.amplitude: must be non-negative, got {p.amplitude!r}")
+    with errors.check():
+        _positive(cfg.probe.decay, "probe.decay", allow_zero=True)
+    with errors.check():
+        _finite(cfg.probe.shift, "probe.shift")
+    if graph is None or n is None:
+        errors.raise_any()
+        return
+    for i, agent in enumerate(cfg.agents):
+        _validate_agent(cfg, i, agent, graph, n, m, errors)
+    errors.raise_any()
 
-    s = cfg.solver
-    _positive(s.step_size, "solver.step_size")
-    _positive(s.duration, "solver.duration")
-    _positive(s.record_every, "solver.record_every")
-    _positive(s.chunk, "solver.chunk")
-    _positive(s.divergence_bound, "solver.divergence_bound", allow_inf=True)
+
+def _validate_solver(s: SolverConfig) -> None:
+    errors = _Errors()
+    for name, allow_inf in (("step_size", False), ("duration", False), ("record_every", False),
+                            ("chunk", False), ("divergence_bound", True)):
+        with errors.check():
+            _positive(getattr(s, name), f"solver.{name}", allow_inf=allow_inf)
+    errors.raise_any()
     for name, value, unit in (("record_every", s.record_every, s.step_size),
                               ("chunk", s.chunk, s.record_every),
                               ("duration", s.duration, s.record_every)):
         ratio = value / unit
-        if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+        with errors.check():
+            if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+                raise ConfigError(
+                    f"solver.{name}: must be a whole multiple of "
+                    f"{'step_size' if name == 'record_every' else 'record_every'} ({unit:g}), "
+                    f"got {value:g}"
+                )
+    with errors.check():
+        _positive(s.startup_duration, "solver.startup_duration", allow_zero=True)
+        if s.startup_duration > s.duration:
+            raise ConfigError(f"solver.startup_duration: must not exceed duration ({s.duration:g}), "
+                              f"got {s.startup_duration:g}")
+        ratio = s.startup_duration / s.record_every
+        if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
+            raise ConfigError(f"solver.startup_duration: must be a whole multiple of record_every "
+                              f"({s.record_every:g}), got {s.startup_duration:g}")
+    with errors.check():
+        if not 1 <= s.startup_substeps <= 1_000_000:
+            raise ConfigError(f"solver.startup_substeps: must be an integer in [1, 1e6] (1: the "
+                              f"normal step), got {s.startup_substeps}")
+    with errors.check():
+        if s.checkpoint_every < 0:
             raise ConfigError(
-                f"solver.{name}: must be a whole multiple of "
-                f"{'step_size' if name == 'record_every' else 'record_every'} ({unit:g}), "
-                f"got {value:g}"
+                f"solver.checkpoint_every: must be a number of chunks >= 0 (0: only at the end), "
+                f"got {s.checkpoint_every}"
             )
-    _positive(s.startup_duration, "solver.startup_duration", allow_zero=True)
-    if s.startup_duration > s.duration:
-        raise ConfigError(f"solver.startup_duration: must not exceed duration ({s.duration:g}), "
-                          f"got {s.startup_duration:g}")
-    ratio = s.startup_duration / s.record_every
-    if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
-        raise ConfigError(f"solver.startup_duration: must be a whole multiple of record_every "
-                          f"({s.record_every:g}), got {s.startup_duration:g}")
-    if not 1 <= s.startup_substeps <= 1_000_000:
-        raise ConfigError(f"solver.startup_substeps: must be an integer in [1, 1e6] (1: the normal "
-                          f"step), got {s.startup_substeps}")
-    if s.checkpoint_every < 0:
-        raise ConfigError(
-            f"solver.checkpoint_every: must be a number of chunks >= 0 (0: only at the end), "
-            f"got {s.checkpoint_every}"
-        )
+    with errors.check():
+        if not (s.compile is True or s.compile is False or s.compile == "auto"):
+            raise ConfigError(f"solver.compile: must be true, false or auto (compile when the run "
+                              f"is long enough to repay it), got {s.compile!r}")
+    with errors.check():
+        from .solver import METHODS
+
+        if s.method not in METHODS:
+            raise ConfigError(f"solver.method: unknown {s.method!r}; valid: {', '.join(METHODS)}")
+    errors.raise_any()
+
+
+def _validate_scenarios(cfg: ExperimentConfig) -> None:
     if cfg.log.every < 1:
         raise ConfigError(f"log.every: must be a number of records >= 1, got {cfg.log.every}")
     sc = cfg.scenarios
@@ -669,12 +889,19 @@ def validate(cfg: ExperimentConfig) -> None:
         raise ConfigError(f"scenarios.count: the identifier seeds seed + b of scenarios "
                           f"b < {sc.count} must stay below 2**64; lower seed ({cfg.seed})")
     _positive(sc.consensus_tolerance, "scenarios.consensus_tolerance")
-    from .solver import METHODS
 
-    if s.method not in METHODS:
-        raise ConfigError(f"solver.method: unknown {s.method!r}; valid: {', '.join(METHODS)}")
 
-    ident = cfg.identifier
+def identifier_initial_norm(ident: IdentifierConfig, n: int) -> float:
+    """The largest Frobenius norm an initial identifier weight matrix can have.
+
+    ``What_f`` is (M_f + 1) x n and ``Vhat_f`` is n x M_f, entries uniform in
+    ``[-init_range, init_range]``: the worst draw, every entry at +-init_range, has norm
+    ``sqrt((M_f + 1) n) init_range`` (``What_f``, the larger).
+    """
+    return math.sqrt((ident.n_hidden + 1) * n) * ident.init_range
+
+
+def _validate_identifier(ident: IdentifierConfig, n: int | None) -> None:
     if ident.kind not in ("dnn", "exact"):
         raise ConfigError(f"identifier.kind: must be dnn or exact, got {ident.kind!r}")
     if not 1 <= ident.n_hidden <= MAX_HIDDEN:
@@ -684,49 +911,69 @@ def validate(cfg: ExperimentConfig) -> None:
         _positive(getattr(ident, name), f"identifier.{name}")
     _positive(ident.weight_bound, "identifier.weight_bound", allow_inf=True)
     _positive(ident.init_range, "identifier.init_range", allow_zero=True)
+    if ident.kind == "dnn" and n is not None:
+        # The projection keeps ||W||_F <= bound only from inside the ball: a draw that starts
+        # outside it is never brought back (its outward rate is removed, the rest is not).
+        worst = identifier_initial_norm(ident, n)
+        if ident.weight_bound < worst:
+            raise ConfigError(
+                f"identifier.weight_bound: {ident.weight_bound:g} is below the largest Frobenius "
+                f"norm of an initial weight matrix, sqrt((n_hidden + 1) n) init_range = "
+                f"sqrt({ident.n_hidden + 1} * {n}) * {ident.init_range:g} = {worst:.4g}; the "
+                f"projection would start outside its ball. Raise weight_bound to >= {worst:.4g} "
+                f"or lower init_range"
+            )
 
-    p = cfg.probe
-    amplitudes = probe_amplitudes(p.amplitude, graph.n_agents)
-    if (amplitudes < 0).any():
-        raise ConfigError(f"probe.amplitude: must be non-negative, got {p.amplitude!r}")
-    _positive(p.decay, "probe.decay", allow_zero=True)
-    _finite(p.shift, "probe.shift")
 
-    for i, agent in enumerate(cfg.agents):
-        where = f"agents.{i + 1}"
+def _validate_agent(cfg, i, agent, graph, n, m, errors: _Errors) -> None:
+    where = f"agents.{i + 1}"
+    with errors.check():
         x0 = _array(agent.x0, f"{where}.x0", 1)
         if x0.shape != (n,):
             raise ConfigError(f"{where}.x0: expected {n} entries (the state size), got {x0.size}")
+    with errors.check():
         spd_matrix(agent.Q, n, f"{where}.Q")
+    with errors.check():
         spd_matrix(agent.R, m, f"{where}.R")
+    with errors.check():
         if not isinstance(agent.Q_neighbours, dict):
             raise ConfigError(f"{where}.Q_neighbours: expected a mapping agent -> matrix, got "
                               f"{agent.Q_neighbours!r}")
         hood = [j + 1 for j in graph.in_neighbours(i)]
         for j, q in agent.Q_neighbours.items():
-            if isinstance(j, bool) or not isinstance(j, int) or j not in hood:
-                raise ConfigError(
-                    f"{where}.Q_neighbours: key {j!r} is not an in-neighbour of agent {i + 1}; "
-                    f"its in-neighbours are {hood}"
-                )
-            spd_matrix(q, n, f"{where}.Q_neighbours.{j}")
-        c, a = agent.critic, agent.actor
-        _positive(c.eta_c, f"{where}.critic.eta_c")
-        _positive(c.nu, f"{where}.critic.nu")
-        _positive(c.initial_gain, f"{where}.critic.initial_gain")
-        _positive(c.reset_floor, f"{where}.critic.reset_floor", allow_zero=True)
+            with errors.check():
+                if isinstance(j, bool) or not isinstance(j, int) or j not in hood:
+                    raise ConfigError(
+                        f"{where}.Q_neighbours: key {j!r} is not an in-neighbour of agent "
+                        f"{i + 1}; its in-neighbours are {hood}"
+                    )
+                spd_matrix(q, n, f"{where}.Q_neighbours.{j}")
+    c, a = agent.critic, agent.actor
+    for value, name, kw in ((c.eta_c, "critic.eta_c", {}), (c.nu, "critic.nu", {}),
+                            (c.initial_gain, "critic.initial_gain", {}),
+                            (c.reset_floor, "critic.reset_floor", {"allow_zero": True}),
+                            (a.eta_a, "actor.eta_a", {}),
+                            (a.eta_a1, "actor.eta_a1", {"allow_zero": True}),
+                            (a.bound, "actor.bound", {"allow_inf": True})):
+        with errors.check():
+            _positive(value, f"{where}.{name}", **kw)
+    with errors.check():
         if not 0 <= c.forgetting < 1:
             raise ConfigError(f"{where}.critic.forgetting: must lie in [0, 1), got {c.forgetting}")
+    with errors.check():
         if c.reset_floor >= c.initial_gain:
             raise ConfigError(
                 f"{where}.critic.reset_floor: must be below initial_gain ({c.initial_gain:g}), "
                 f"got {c.reset_floor:g}"
             )
-        _positive(a.eta_a, f"{where}.actor.eta_a")
-        _positive(a.eta_a1, f"{where}.actor.eta_a1", allow_zero=True)
-        _positive(a.bound, f"{where}.actor.bound", allow_inf=True)
+    n_basis = None
+    with errors.check():
         n_basis = basis_size(agent.basis, len(graph.neighbourhood(i)), n, f"{where}.basis")
+    if n_basis is None:
+        return
+    with errors.check():
         weights_vector(c.initial_weights, n_basis, f"{where}.critic.initial_weights")
+    with errors.check():
         wa = weights_vector(a.initial_weights, n_basis, f"{where}.actor.initial_weights")
         if np.linalg.norm(wa) > a.bound:
             raise ConfigError(

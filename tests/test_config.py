@@ -71,7 +71,9 @@ def test_unknown_keys_are_named_with_the_valid_ones(raw, path, key, valid):
 def test_unknown_agent_default_key(raw):
     raw["agent_defaults"] = {"critic": {"eta": 1.0}}
     msg = error_of(raw)
-    assert "'eta'" in msg and "agents.1.critic" in msg and "eta_c" in msg
+    # Named where it is written (issue 13 item 7): agent 1's block does not contain it.
+    assert "'eta'" in msg and "agent_defaults.critic" in msg and "eta_c" in msg
+    assert "agents.1" not in msg
 
 
 @pytest.mark.parametrize("field, value, fragment", [
@@ -543,3 +545,85 @@ def test_basis_kinds_load_and_round_trip(raw, basis, size):
     assert build(cfg).n_basis_per_agent == [size]
     again = from_dict(yaml.safe_load(cfg.to_yaml()))
     assert again == cfg
+
+
+# ----------------------------------------------------------------------------- issue 13 (3, 4, 7)
+FIVE = ROOT / "configs" / "five_agents.yaml"
+
+
+def test_a_neighbour_key_added_by_override_is_the_agent_number():
+    """``--set agents.5.Q_neighbours.2=0.1`` where agent 5's file has no Q_neighbours: the new
+    key is the agent number 2 (as ``2:`` in a file), not the string '2'."""
+    raw = load_raw(FIVE)
+    del raw["agents"][5]["Q_neighbours"]
+    cfg = from_dict(apply_overrides(raw, ["agents.5.Q_neighbours.2=0.1"]))
+    assert cfg.agents[4].Q_neighbours == {2: 0.1}
+
+
+@pytest.mark.parametrize("bound, valid", [(0.5, False), (math.sqrt(12) - 1e-9, False),
+                                          (math.sqrt(12), True), (math.inf, True)])
+def test_identifier_weight_bound_must_contain_every_initial_draw(raw, bound, valid):
+    """Uniform entries in [-1, 1] give ||What_f||_F up to sqrt((M_f + 1) n) = sqrt(12) for
+    M_f = 5, n = 2: a smaller bound could start the projection outside its ball."""
+    raw["identifier"].update(weight_bound=bound, init_range=1.0, n_hidden=5)
+    if valid:
+        from_dict(raw)
+    else:
+        msg = error_of(raw)
+        assert msg.startswith("identifier.weight_bound") and "sqrt(6 * 2)" in msg
+        assert "3.464" in msg
+
+
+def test_malformed_yaml_in_an_override_is_a_config_error():
+    with pytest.raises(ConfigError) as info:
+        load_config(SINGLE, ["solver.duration=[1,2"])
+    msg = str(info.value)
+    assert "--set 'solver.duration=[1,2'" in msg and "not valid YAML" in msg
+    assert "<unicode string>" not in msg
+
+
+def test_cli_malformed_override_exits_2_without_traceback(tmp_path, capsys):
+    from aci.train import main
+
+    assert main(["--config", str(SINGLE), "--set", "solver.duration=[1,2", "--out",
+                 str(tmp_path / "x"), "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert "solver.duration" in err and "Traceback" not in err
+
+
+def test_a_yaml_error_in_a_file_names_the_file_and_line(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("name: x\nsolver:\n  duration: [1, 2\n  step_size: 1\n")
+    with pytest.raises(ConfigError) as info:
+        load_config(bad)
+    msg = str(info.value)
+    assert "<unicode string>" not in msg
+    assert msg.startswith(f"{bad}:")
+    line = int(msg[len(str(bad)) + 1:].split(":")[0])
+    assert line in (3, 4)  # PyYAML marks where it noticed the unclosed bracket
+
+
+def test_a_bad_agent_default_is_reported_under_agent_defaults():
+    raw = load_raw(FIVE)
+    raw["agent_defaults"]["critic"]["nu"] = -1.0  # agents 1 and 5 set their own nu
+    msg = error_of(raw)
+    assert "agent_defaults.critic.nu (used by agents 2, 3, 4): must be positive" in msg
+    assert "agents.2.critic.nu" not in msg
+    assert len(msg.splitlines()) == 1
+
+
+def test_independent_errors_are_reported_together():
+    raw = load_raw(FIVE)
+    raw["solver"]["step_size"] = -1.0
+    raw["identifier"]["k_f"] = -600
+    raw["agents"][1]["x0"] = [1.0, 2.0, 3.0]
+    raw["agents"][3]["Q_neighbours"] = {2: 0.5}
+    raw["agents"][4]["critic"]["initial_weights"] = [1.0, 2.0]
+    raw["agents"][5]["critic"]["etac"] = 1.0
+    with pytest.raises(ConfigError) as info:
+        from_dict(raw)
+    messages = info.value.messages
+    for fragment in ("solver.step_size", "identifier.k_f", "agents.1.x0",
+                     "agents.3.Q_neighbours: key 2", "agents.4.critic.initial_weights", "'etac'"):
+        assert sum(fragment in m for m in messages) == 1, (fragment, messages)
+    assert str(info.value) == "\n".join(messages)
