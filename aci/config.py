@@ -84,14 +84,22 @@ class GraphConfig:
 
 @dataclass(frozen=True)
 class DynamicsConfig:
-    """The agents' true dynamics (the plant)."""
+    """The agents' true dynamics (the plant), :mod:`aci.dynamics`.
+
+    The network's model; an agent's own ``dynamics`` block overrides it for that agent (same n
+    and m). Checked at load time: the class, the shapes of ``drift`` and ``input_gain``, their
+    finiteness and ``drift(0) = 0`` (:func:`aci.dynamics.check_dynamics`).
+    """
 
     kind: str = "paper"
-    """``paper`` (SPEC section 5) or ``linear``."""
+    """``paper`` (SPEC section 5), ``linear``, another key of :data:`aci.dynamics.DYNAMICS`, or
+    a user class ``"module:Class"`` (a :class:`aci.dynamics.ControlAffine` subclass)."""
     A: Any = None
-    """``linear`` only: ``A`` (n x n), shared by all agents."""
+    """``linear`` only: ``A`` (n x n)."""
     B: Any = None
-    """``linear`` only: ``B`` (n x m), shared by all agents."""
+    """``linear`` only: ``B`` (n x m)."""
+    options: dict | None = None
+    """Keyword arguments of the model's class, ``Class(**options)``."""
 
 
 @dataclass(frozen=True)
@@ -188,6 +196,9 @@ class AgentConfig:
     basis: BasisConfig = field(default_factory=BasisConfig)
     critic: CriticConfig = field(default_factory=CriticConfig)
     actor: ActorConfig = field(default_factory=ActorConfig)
+    dynamics: DynamicsConfig | None = None
+    """This agent's model, if not the network's ``dynamics``. A block without ``kind`` is the
+    network's model with these fields changed (e.g. other ``options``)."""
 
 
 @dataclass(frozen=True)
@@ -454,8 +465,14 @@ def from_dict(data: dict) -> ExperimentConfig:
             agents = None  # nothing to validate the others against
             continue
         _build(AgentConfig, raw, f"agents.{i + 1}", errors)  # the agent's own keys, as its own
+        merged = _merge(defaults, raw)
+        own_model = merged.get("dynamics")
+        if isinstance(own_model, dict) and "kind" not in own_model:
+            network_model = data.get("dynamics") or {}
+            merged["dynamics"] = _merge(network_model if isinstance(network_model, dict) else {},
+                                        own_model)
         # The merged entry's errors are those above or agent_defaults' (reported as such).
-        built.append(_build(AgentConfig, _merge(defaults, raw), f"agents.{i + 1}", _Errors()))
+        built.append(_build(AgentConfig, merged, f"agents.{i + 1}", _Errors()))
     if agents is None:
         errors.raise_any()
     cfg = dataclasses.replace(cfg, agents=tuple(built))
@@ -646,25 +663,32 @@ def load_config(path, overrides: list[str] | None = None) -> ExperimentConfig:
 
 
 # ---------------------------------------------------------------------------- validation
-def dynamics_dimensions(d: DynamicsConfig) -> tuple[int, int]:
-    """``(n, m)`` of the configured dynamics."""
-    from .dynamics import DYNAMICS
+def dynamics_dimensions(d: DynamicsConfig, where: str = "dynamics") -> tuple[int, int]:
+    """``(n, m)`` of the configured model, after building and checking it
+    (:func:`aci.dynamics.build_dynamics`, :func:`aci.dynamics.check_dynamics`)."""
+    from .dynamics import DynamicsError, build_dynamics, check_dynamics
 
-    if d.kind not in DYNAMICS:
-        raise ConfigError(f"dynamics.kind: unknown {d.kind!r}; valid: {', '.join(DYNAMICS)}")
-    if d.kind == "paper":
-        if d.A is not None or d.B is not None:
-            raise ConfigError("dynamics: A and B are only for kind: linear")
-        return 2, 1
-    A = _array(d.A, "dynamics.A", ndim=2)
-    B = _array(d.B, "dynamics.B", ndim=2)
-    if A.shape[0] != A.shape[1] or A.shape[0] == 0:
-        raise ConfigError(f"dynamics.A: must be square n x n with n >= 1, got shape {A.shape}")
-    if B.shape[0] != A.shape[0]:
-        raise ConfigError(f"dynamics.B: must have {A.shape[0]} rows (n, as A), got {B.shape}")
-    if B.shape[1] == 0:
-        raise ConfigError(f"dynamics.B: needs at least one column (one input), got {B.shape}")
-    return A.shape[0], B.shape[1]
+    if d.kind == "linear":
+        A = _array(d.A, f"{where}.A", ndim=2)
+        B = _array(d.B, f"{where}.B", ndim=2)
+        if A.shape[0] != A.shape[1] or A.shape[0] == 0:
+            raise ConfigError(f"{where}.A: must be square n x n with n >= 1, got shape {A.shape}")
+        if B.shape[0] != A.shape[0]:
+            raise ConfigError(f"{where}.B: must have {A.shape[0]} rows (n, as A), got {B.shape}")
+        if B.shape[1] == 0:
+            raise ConfigError(f"{where}.B: needs at least one column (one input), got {B.shape}")
+    elif d.A is not None or d.B is not None:
+        raise ConfigError(f"{where}: A and B are only for kind: linear; give the parameters of "
+                          f"{d.kind!r} under options")
+    try:
+        return check_dynamics(build_dynamics(d), d.kind)
+    except DynamicsError as err:
+        raise ConfigError(f"{where}.{err.field}: {err}") from None
+
+
+def agent_dynamics(cfg: ExperimentConfig) -> list[DynamicsConfig]:
+    """Each agent's model: its own ``dynamics`` block, else the network's."""
+    return [a.dynamics if a.dynamics is not None else cfg.dynamics for a in cfg.agents]
 
 
 def _array(value, where, ndim):
@@ -818,6 +842,23 @@ def validate(cfg: ExperimentConfig) -> None:
     if graph is None or n is None:
         errors.raise_any()
         return
+    checked, before = {}, len(errors.messages)
+    for i, agent in enumerate(cfg.agents):
+        if agent.dynamics is None:
+            continue
+        with errors.check():
+            key = repr(agent.dynamics)
+            if key not in checked:
+                checked[key] = dynamics_dimensions(agent.dynamics, f"agents.{i + 1}.dynamics")
+            if checked[key] != (n, m):
+                raise ConfigError(
+                    f"agents.{i + 1}.dynamics: {agent.dynamics.kind!r} has n = {checked[key][0]} "
+                    f"states and m = {checked[key][1]} inputs, the network's model "
+                    f"{cfg.dynamics.kind!r} n = {n}, m = {m}; every agent of a network needs the "
+                    f"same n and m"
+                )
+    if len(errors.messages) > before:  # the agents' other checks assume one n and m
+        errors.raise_any()
     for i, agent in enumerate(cfg.agents):
         _validate_agent(cfg, i, agent, graph, n, m, errors)
     errors.raise_any()

@@ -1,18 +1,44 @@
 """Agent dynamics ``x_i' = f_i(x_i) + g_i(x_i) u_i`` (paper Sec. III).
 
 Every model acts on all agents at once: ``x`` has shape (..., N, n), ``drift(x)`` returns
-(..., N, n) and ``input_gain(x)`` returns (..., N, n, m). Per-agent parameters carry the agent axis
-first, so heterogeneous networks of one model family stay vectorised.
+(..., N, n) and ``input_gain(x)`` returns (..., N, n, m), for any number N of agents (a network
+of several models evaluates each on its own agents, :class:`GroupedDynamics`). Per-agent
+parameters carry the agent axis first, so heterogeneous networks of one model family stay
+vectorised.
+
+A config names a model by ``dynamics.kind``: a key of :data:`DYNAMICS` or a user class
+``"module:Class"``, built as ``Class(**options)`` (:func:`build_dynamics`) and checked at load
+time (:func:`check_dynamics`). docs/extending.md shows a complete user model (a pendulum).
+
+A model may also offer a regressor: ``regressor(x)`` (..., N, n, p) and ``theta`` (p,), the true
+parameters, with ``drift(x) = regressor(x) @ theta`` (SPEC 9.4; the extrapolation's
+``concurrent`` identifier learns ``theta``).
 """
 
 from __future__ import annotations
+
+import importlib
 
 import torch
 from torch import nn
 
 
+class DynamicsError(ValueError):
+    """An invalid model in a config; ``field`` names the config field (``kind``, ``options``)."""
+
+    def __init__(self, field: str, message: str):
+        super().__init__(message)
+        self.field = field
+
+
 class ControlAffine(nn.Module):
-    """Base class: control-affine dynamics with ``drift`` (f) and ``input_gain`` (g)."""
+    """Base class: control-affine dynamics with ``drift`` (f) and ``input_gain`` (g).
+
+    A subclass sets ``n_states`` (n) and ``n_inputs`` (m) and implements ``drift`` and
+    ``input_gain`` on the last axes, row by row, for any leading shape (..., N, n). Both must be
+    differentiable by autograd (``initial_weights: lqr`` linearises them at the origin) and
+    ``drift(0) = 0``: the leader sits at the origin, which must be an equilibrium.
+    """
 
     n_states: int
     n_inputs: int
@@ -33,11 +59,16 @@ class PaperAgent(ControlAffine):
 
     ``f(x) = [-x1 + x2, -0.5 x1 - 0.5 x2 (1 - (cos(2 x1) + 2)^2)]``, ``g(x) = [0, cos(2 x1) + 2]'``.
     Alone with ``Q = I, R = 1`` its optimal value is ``V* = 0.5 x1^2 + x2^2`` and
-    ``u* = -(cos(2 x1) + 2) x2``.
+    ``u* = -(cos(2 x1) + 2) x2``. Regressor (SPEC 9.4): ``Y(x) = [[x1, x2, 0, 0], [0, 0, x1,
+    x2 (1 - (cos(2 x1) + 2)^2)]]``, ``theta* = [-1, 1, -0.5, -0.5]``.
     """
 
     n_states = 2
     n_inputs = 1
+
+    def __init__(self):
+        super().__init__()
+        self.register_buffer("theta", torch.tensor([-1.0, 1.0, -0.5, -0.5], dtype=torch.float64))
 
     def drift(self, x):
         x1, x2 = x[..., 0], x[..., 1]
@@ -48,6 +79,14 @@ class PaperAgent(ControlAffine):
         c = torch.cos(2 * x[..., 0]) + 2
         return torch.stack([torch.zeros_like(c), c], dim=-1)[..., None]
 
+    def regressor(self, x):
+        """``Y(x)`` (..., 2, 4) with ``drift(x) = Y(x) theta*``."""
+        x1, x2 = x[..., 0], x[..., 1]
+        c = torch.cos(2 * x1) + 2
+        zero = torch.zeros_like(x1)
+        return torch.stack([torch.stack([x1, x2, zero, zero], dim=-1),
+                            torch.stack([zero, zero, x1, x2 * (1 - c**2)], dim=-1)], dim=-2)
+
     @staticmethod
     def optimal_value(x):
         """``V*(x) = 0.5 x1^2 + x2^2`` of the agent alone with ``Q = I, R = 1``."""
@@ -55,7 +94,10 @@ class PaperAgent(ControlAffine):
 
 
 class LinearAgent(ControlAffine):
-    """``x' = A x + B u``; ``A`` (n, n) or (N, n, n), ``B`` (n, m) or (N, n, m)."""
+    """``x' = A x + B u``; ``A`` (n, n) or (N, n, n), ``B`` (n, m) or (N, n, m).
+
+    Regressor (SPEC 9.4): ``Y(x) = kron(I_n, x')`` (n, n^2), ``theta = vec(A)`` row by row.
+    """
 
     def __init__(self, A, B, dtype=torch.float64):
         super().__init__()
@@ -66,11 +108,195 @@ class LinearAgent(ControlAffine):
         self.n_states = A.shape[-1]
         self.n_inputs = B.shape[-1]
 
+    @property
+    def theta(self) -> torch.Tensor:
+        """``vec(A)`` row-major: (n^2,), or (N, n^2) for per-agent ``A``."""
+        return self.A.flatten(-2)
+
     def drift(self, x):
         return (self.A @ x[..., None])[..., 0]
 
     def input_gain(self, x):
         return self.B.expand(*x.shape[:-1], self.n_states, self.n_inputs)
 
+    def regressor(self, x):
+        """``kron(I_n, x')``: (..., n, n^2); row ``k`` holds ``x'`` in columns ``k n .. k n + n``."""
+        n = self.n_states
+        eye = torch.eye(n, dtype=x.dtype, device=x.device)
+        return (eye[:, :, None] * x[..., None, None, :]).flatten(-2)
+
 
 DYNAMICS = {"paper": PaperAgent, "linear": LinearAgent}
+"""Registered models: ``name -> class``, built as ``Class(**options)`` (``linear``: from the
+config's ``A`` and ``B``). A ``kind`` containing ``:`` is a user class ``"module:Class"``."""
+
+
+def _import_class(kind: str):
+    module_name, _, class_name = kind.partition(":")
+    if not module_name or not class_name:
+        raise DynamicsError("kind", f"{kind!r}: a user model is given as 'module:Class', e.g. "
+                                    f"'mypkg.models:Pendulum'")
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as err:  # any failure while importing user code is the config's problem
+        raise DynamicsError("kind", f"cannot import module {module_name!r} for the model {kind!r}: "
+                                    f"{type(err).__name__}: {err} (is it on PYTHONPATH?)") from None
+    cls = getattr(module, class_name, None)
+    if cls is None:
+        raise DynamicsError("kind", f"module {module_name!r} has no attribute {class_name!r}")
+    return cls
+
+
+def build_dynamics(cfg, dtype=torch.float64) -> ControlAffine:
+    """The model of a :class:`~aci.config.DynamicsConfig` (kind, A, B, options), cast to
+    ``dtype``. Raises :class:`DynamicsError` naming the field."""
+    kind = cfg.kind
+    if not isinstance(kind, str):
+        raise DynamicsError("kind", f"expected a model name or 'module:Class', got {kind!r}")
+    options = {} if cfg.options is None else cfg.options
+    if not isinstance(options, dict) or not all(isinstance(k, str) for k in options):
+        raise DynamicsError("options", f"must be a mapping of keyword arguments for {kind}, got "
+                                       f"{options!r}")
+    if kind == "linear":
+        if cfg.A is None or cfg.B is None:
+            raise DynamicsError("A" if cfg.A is None else "B", "missing (kind linear needs A and B)")
+        options = {"A": cfg.A, "B": cfg.B, **options}
+        cls = LinearAgent
+    else:
+        if cfg.A is not None or cfg.B is not None:
+            raise DynamicsError("A", f"A and B are only for kind: linear (this is {kind!r}); give a "
+                                     f"model's parameters under options")
+        if ":" in kind:
+            cls = _import_class(kind)
+        elif kind in DYNAMICS:
+            cls = DYNAMICS[kind]
+        else:
+            raise DynamicsError("kind", f"unknown {kind!r}; valid: {', '.join(DYNAMICS)}, or a user "
+                                        f"class 'module:Class'")
+    if not (isinstance(cls, type) and issubclass(cls, ControlAffine)):
+        raise DynamicsError("kind", f"{kind!r} is not a subclass of aci.dynamics.ControlAffine (got "
+                                    f"{cls!r}); a model is control-affine: it implements drift(x) "
+                                    f"and input_gain(x) (docs/extending.md)")
+    try:
+        model = cls(**options)
+    except Exception as err:
+        name = getattr(cls, "__name__", kind)
+        raise DynamicsError("options", f"{name}(**{options!r}) failed: {type(err).__name__}: "
+                                       f"{err}") from None
+    return model.to(dtype)
+
+
+def check_dynamics(model: ControlAffine, kind: str, dtype=torch.float64) -> tuple[int, int]:
+    """``(n, m)`` of ``model`` after checking it at random states: shapes, finiteness, the
+    origin an equilibrium, and the same result for a row alone as in a batch.
+
+    The states are drawn from a fixed generator (deterministic; the global RNG is untouched).
+    """
+    n, m = getattr(model, "n_states", None), getattr(model, "n_inputs", None)
+    for name, value in (("n_states", n), ("n_inputs", m)):
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise DynamicsError("kind", f"{kind!r}: {name} must be a positive integer (set it in the "
+                                        f"class or in __init__), got {value!r}")
+    gen = torch.Generator().manual_seed(0)
+    x = torch.randn(3, 2, n, generator=gen, dtype=dtype)  # 3 scenarios, 2 agents
+    with torch.no_grad():
+        try:
+            f, g = model.drift(x), model.input_gain(x)
+            f0 = model.drift(torch.zeros(1, 1, n, dtype=dtype))
+            f_row, g_row = model.drift(x[1, 1]), model.input_gain(x[1, 1])
+        except Exception as err:
+            raise DynamicsError("kind", f"{kind!r} fails on states of shape (3, 2, {n}) (scenarios, "
+                                        f"agents, n): {type(err).__name__}: {err}") from None
+    for name, value, shape in (("drift", f, (3, 2, n)), ("input_gain", g, (3, 2, n, m))):
+        if not isinstance(value, torch.Tensor) or tuple(value.shape) != shape:
+            got = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+            raise DynamicsError("kind", f"{kind!r}: {name}(x) for x of shape (3, 2, {n}) must have "
+                                        f"shape {shape} (..., N, n{', m' if name == 'input_gain' else ''}), "
+                                        f"got {got}")
+        if not bool(torch.isfinite(value).all()):
+            raise DynamicsError("kind", f"{kind!r}: {name}(x) is not finite at x ~ N(0, I)")
+    if not (torch.allclose(f_row, f[1, 1], rtol=1e-10, atol=1e-12)
+            and torch.allclose(g_row, g[1, 1], rtol=1e-10, atol=1e-12)):
+        raise DynamicsError("kind", f"{kind!r} must act on the last axis, row by row: drift and "
+                                    f"input_gain of one state (n,) must equal that row of a batch")
+    # The leader sits at the origin; consensus to it needs the origin to be an equilibrium.
+    if float(f0.abs().max()) > 1e-12:
+        raise DynamicsError("kind", f"{kind!r}: drift(0) = {f0.flatten().tolist()} is not zero; the "
+                                    f"leader sits at the origin, which must be an equilibrium "
+                                    f"(shift the state so that it is)")
+    return n, m
+
+
+def linearisation(model: ControlAffine, dtype=torch.float64) -> tuple[torch.Tensor, torch.Tensor]:
+    """``A = df/dx (0)`` (n, n) and ``B = g(0)`` (n, m): the model linearised at the origin.
+
+    ``x' = f(x) + g(x) u`` at ``(x, u) = (0, 0)`` with ``f(0) = 0``: the jacobian in ``u`` is
+    ``g(0)`` and the one in ``x`` is ``df/dx(0)`` (the term ``dg/dx u`` vanishes at ``u = 0``).
+    By autograd (``torch.func.jacrev``) on one agent.
+    """
+    n = model.n_states
+    zero = torch.zeros(1, 1, n, dtype=dtype)  # one scenario, one agent
+    A = torch.func.jacrev(lambda x: model.drift(x[None, None])[0, 0])(zero[0, 0])
+    B = model.input_gain(zero)[0, 0]
+    return A.detach(), B.detach()
+
+
+class GroupedDynamics(ControlAffine):
+    """A network of several models: ``models[k]`` drives the agents ``groups[k]`` (0-based).
+
+    Each model is evaluated once on its own agents, (..., N_k, n), and the results are put back
+    in agent order: one call per model, as the bases are grouped (:class:`aci.basis.NetworkBasis`).
+    Every model has the same ``n`` and ``m``.
+    """
+
+    def __init__(self, models, groups, n_agents: int):
+        super().__init__()
+        self.models = nn.ModuleList(models)
+        self.n_states = models[0].n_states
+        self.n_inputs = models[0].n_inputs
+        if any((mdl.n_states, mdl.n_inputs) != (self.n_states, self.n_inputs) for mdl in models):
+            raise ValueError("every model of a network needs the same n_states and n_inputs")
+        flat = [i for g in groups for i in g]
+        if sorted(flat) != list(range(n_agents)):
+            raise ValueError(f"groups must cover agents 0..{n_agents - 1} once each, got {groups}")
+        self.groups = [list(g) for g in groups]
+        for k, g in enumerate(groups):
+            self.register_buffer(f"agents_{k}", torch.tensor(g, dtype=torch.long))
+        # position of agent i in the concatenation of the groups
+        self.register_buffer("order", torch.argsort(torch.tensor(flat, dtype=torch.long)))
+
+    def _agents(self, k):
+        return getattr(self, f"agents_{k}")
+
+    def _each(self, name, x, axis):
+        parts = [getattr(mdl, name)(x.index_select(-2, self._agents(k)))
+                 for k, mdl in enumerate(self.models)]
+        return torch.cat(parts, dim=axis).index_select(axis % parts[0].ndim, self.order)
+
+    def drift(self, x):
+        return self._each("drift", x, -2)
+
+    def input_gain(self, x):
+        return self._each("input_gain", x, -3)
+
+    @property
+    def has_regressor(self) -> bool:
+        sizes = {mdl.theta.shape[-1] for mdl in self.models if hasattr(mdl, "regressor")}
+        return all(hasattr(mdl, "regressor") for mdl in self.models) and len(sizes) == 1
+
+    def regressor(self, x):
+        """The agents' regressors, (..., N, n, p), where every model has one of the same ``p``."""
+        if not self.has_regressor:
+            raise NotImplementedError("not every model of this network has a regressor of one size")
+        return self._each("regressor", x, -3)
+
+    @property
+    def theta(self) -> torch.Tensor:
+        """Per-agent true parameters (N, p)."""
+        if not self.has_regressor:
+            raise NotImplementedError("not every model of this network has a regressor of one size")
+        rows = [None] * sum(len(g) for g in self.groups)
+        for mdl, g in zip(self.models, self.groups, strict=True):
+            for pos, i in enumerate(g):
+                rows[i] = mdl.theta if mdl.theta.ndim == 1 else mdl.theta[pos]
+        return torch.stack(rows)

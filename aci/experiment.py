@@ -10,9 +10,16 @@ import torch
 from .actor import Actor
 from .basis import NetworkBasis, build_basis
 from .closed_loop import ClosedLoop
-from .config import ConfigError, ExperimentConfig, matrix, probe_amplitudes, weights_vector
+from .config import (
+    ConfigError,
+    ExperimentConfig,
+    agent_dynamics,
+    matrix,
+    probe_amplitudes,
+    weights_vector,
+)
 from .critic import Critic
-from .dynamics import LinearAgent, PaperAgent
+from .dynamics import ControlAffine, GroupedDynamics, build_dynamics
 from .graph import Graph
 from .identifier import DynamicNeuralIdentifier, ExactIdentifier
 from .probe import Probe
@@ -63,6 +70,22 @@ def scenario_initial_states(cfg: ExperimentConfig) -> tuple[np.ndarray, list[int
     return x0, [cfg.seed + b for b in range(sc.count)]
 
 
+def network_dynamics(cfg: ExperimentConfig, dtype=torch.float64) -> ControlAffine:
+    """The network's plant: one model, or a :class:`~aci.dynamics.GroupedDynamics` of the
+    distinct models of the agents' ``dynamics`` blocks (agents with equal blocks share one)."""
+    models, groups, index = [], [], {}
+    for i, d in enumerate(agent_dynamics(cfg)):
+        key = repr(d)
+        if key not in index:
+            index[key] = len(models)
+            models.append(build_dynamics(d, dtype))
+            groups.append([])
+        groups[index[key]].append(i)
+    if len(models) == 1:
+        return models[0]
+    return GroupedDynamics(models, groups, cfg.n_agents)
+
+
 def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
           seeds: list[int] | None = None) -> Experiment:
     """Build the experiment of ``cfg``.
@@ -75,10 +98,7 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
     dtype = getattr(torch, cfg.dtype)
     graph = Graph(cfg.graph.adjacency, cfg.graph.pinning)
     N = graph.n_agents
-    if cfg.dynamics.kind == "paper":
-        dynamics = PaperAgent()
-    else:
-        dynamics = LinearAgent(cfg.dynamics.A, cfg.dynamics.B, dtype=dtype)
+    dynamics = network_dynamics(cfg, dtype)
     n, m = dynamics.n_states, dynamics.n_inputs
 
     ic = cfg.identifier
