@@ -39,6 +39,14 @@ class ConfigError(ValueError):
         super().__init__("\n".join(self.messages))
 
 
+def format_config_error(err: ConfigError, prog: str) -> str:
+    """``prog: invalid config: ...``, one line per independent error."""
+    if len(err.messages) == 1:
+        return f"{prog}: invalid config: {err.messages[0]}"
+    return f"{prog}: invalid config ({len(err.messages)} errors):\n" + "\n".join(
+        f"  {m}" for m in err.messages)
+
+
 class _Errors:
     """Collects the :class:`ConfigError` messages of independent checks.
 
@@ -164,7 +172,9 @@ class CriticConfig:
     reset_floor: float = 0.0
     """Gain reset: ``gamma <- gamma(0)`` when ``lambda_min(gamma) < reset_floor`` (0: off)."""
     initial_weights: Any = 1.0
-    """``Wc(0)``: a scalar for every entry, or a list of length ``M_i``."""
+    """``Wc(0)``: a scalar for every entry, a list of length ``M_i``, ``lqr`` (the value of the
+    agent's LQR problem at the origin, a deviation from the paper) or ``{own: [...]}`` (the
+    own-error block's quadratic weights, the rest 0): :mod:`aci.admissible`."""
 
 
 @dataclass(frozen=True)
@@ -178,7 +188,7 @@ class ActorConfig:
     bound: float = math.inf
     """Projection bound on ``||Wa||``."""
     initial_weights: Any = 1.0
-    """``Wa(0)``: a scalar for every entry, or a list of length ``M_i``."""
+    """``Wa(0)``: as ``critic.initial_weights``."""
 
 
 @dataclass(frozen=True)
@@ -229,8 +239,10 @@ class SolverConfig:
     """Interval of the saved trajectory; a multiple of ``step_size``. Gain resets happen here."""
     chunk: float = 1.0
     """Interval between progress updates, logs and checkpoints; a multiple of ``record_every``."""
-    compile: bool = False
-    """``torch.compile`` the right-hand side (about 40 s to compile; then ~15x faster on CPU)."""
+    compile: bool | str = "auto"
+    """``torch.compile`` the right-hand side or split step: ``true``, ``false`` or ``auto``
+    (compile when the run has more steps than :data:`aci.experiment.COMPILE_THRESHOLD_STEPS`,
+    where the compile pays for itself; the choice and its reason are logged)."""
     divergence_bound: float = 1e6
     """A scenario whose ``|x|`` exceeds this, whose state is non-finite or whose critic gain
     ``gamma_i`` is no longer positive definite, has diverged."""
@@ -1012,10 +1024,12 @@ def _validate_agent(cfg, i, agent, graph, n, m, errors: _Errors) -> None:
         n_basis = basis_size(agent.basis, len(graph.neighbourhood(i)), n, f"{where}.basis")
     if n_basis is None:
         return
+    from .admissible import agent_initial_weights
+
     with errors.check():
-        weights_vector(c.initial_weights, n_basis, f"{where}.critic.initial_weights")
+        agent_initial_weights(cfg, graph, i, "critic")
     with errors.check():
-        wa = weights_vector(a.initial_weights, n_basis, f"{where}.actor.initial_weights")
+        wa = agent_initial_weights(cfg, graph, i, "actor").weights
         if np.linalg.norm(wa) > a.bound:
             raise ConfigError(
                 f"{where}.actor.initial_weights: ||Wa(0)|| = {np.linalg.norm(wa):.4g} lies outside "

@@ -8,6 +8,7 @@ import numpy as np
 import torch
 
 from .actor import Actor
+from .admissible import agent_initial_weights
 from .basis import NetworkBasis, build_basis
 from .closed_loop import ClosedLoop
 from .config import (
@@ -16,13 +17,42 @@ from .config import (
     agent_dynamics,
     matrix,
     probe_amplitudes,
-    weights_vector,
 )
 from .critic import Critic
 from .dynamics import ControlAffine, GroupedDynamics, build_dynamics
 from .graph import Graph
 from .identifier import DynamicNeuralIdentifier, ExactIdentifier
 from .probe import Probe
+from .solver import SimulationResult, run_simulation
+
+COMPILE_THRESHOLD_STEPS = 20_000
+"""``solver.compile: auto`` compiles a run of more steps than this (after the eager startup
+layer). Measured by benchmarks/compile_threshold.py on the default five-agent config (split_rk4,
+dt = 5e-4, one CPU thread): compile cost / (eager - compiled time per step); docs/extending.md
+gives the numbers. Other configs differ (bigger networks save more per step, and so pass the
+threshold sooner), so this errs towards eager for small runs, where compiling hurts most."""
+
+
+def compile_choice(cfg: ExperimentConfig) -> tuple[bool, str]:
+    """Whether the run of ``cfg`` compiles, and why (for the log).
+
+    ``solver.compile`` true or false decides; ``auto`` compiles when the steps after the
+    startup layer (integrated eagerly in any case) exceed :data:`COMPILE_THRESHOLD_STEPS`.
+    """
+    s = cfg.solver
+    steps = round((s.duration - s.startup_duration) / s.step_size)
+    pays = steps > COMPILE_THRESHOLD_STEPS
+    if s.compile is True:
+        return True, "solver.compile: true"
+    if s.compile is False:
+        why = (f"; with {steps} steps (> {COMPILE_THRESHOLD_STEPS}) compiling would pay for itself"
+               if pays else "")
+        return False, f"solver.compile: false{why}"
+    if pays:
+        return True, (f"solver.compile: auto, {steps} steps > {COMPILE_THRESHOLD_STEPS}, where the "
+                      f"compile pays for itself (benchmarks/compile_threshold.py)")
+    return False, (f"solver.compile: auto, {steps} steps <= {COMPILE_THRESHOLD_STEPS}: compiling "
+                   f"would cost more than it saves (benchmarks/compile_threshold.py)")
 
 
 @dataclass
@@ -37,6 +67,27 @@ class Experiment:
     @property
     def n_basis_per_agent(self) -> list[int]:
         return self.loop.critic.basis.n_basis_per_agent
+
+    def simulate(self, *, duration: float | None = None, **kwargs) -> SimulationResult:
+        """Integrate from the initial state with ``cfg.solver``'s settings (method, step,
+        recording, startup layer, divergence bound, compile choice), as ``python -m aci.train``
+        does, without writing anything.
+
+        ``duration`` (s) replaces ``solver.duration``; other keyword arguments go to
+        :func:`aci.solver.run_simulation` (e.g. ``on_chunk``). Returns its
+        :class:`~aci.solver.SimulationResult` (``times`` (T,), ``states`` (T, B, D), divergence);
+        ``aci.trajectory.Trajectory.from_states(self.loop, r.times, r.states)`` splits the states.
+        """
+        s = self.config.solver
+        settings = dict(duration=s.duration if duration is None else duration, method=s.method,
+                        step_size=s.step_size, record_every=s.record_every, chunk=s.chunk,
+                        compile=compile_choice(self.config)[0],
+                        divergence_bound=s.divergence_bound,
+                        startup_duration=min(s.startup_duration,
+                                             s.duration if duration is None else duration),
+                        startup_substeps=s.startup_substeps)
+        settings.update(kwargs)
+        return run_simulation(self.loop, self.initial_state, **settings)
 
 
 def _available_device(name: str) -> torch.device:
@@ -141,10 +192,9 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
 
     def padded(kind):
         w = torch.zeros(N, M, dtype=dtype)
-        for i, a in enumerate(agents):
+        for i in range(N):
             size = basis.n_basis_per_agent[i]
-            value = getattr(a, kind).initial_weights
-            w[i, :size] = torch.as_tensor(weights_vector(value, size, kind))
+            w[i, :size] = torch.as_tensor(agent_initial_weights(cfg, graph, i, kind).weights)
         return w
 
     if batch_x0 is None:

@@ -32,8 +32,8 @@ import torch
 import yaml
 
 from .checkpoint import CHECKPOINT, Checkpoint, CheckpointError
-from .config import ConfigError, from_dict, load_config
-from .experiment import build, scenario_initial_states
+from .config import ConfigError, format_config_error, from_dict, load_config
+from .experiment import build, compile_choice, scenario_initial_states
 from .solver import run_simulation
 from .trajectory import Trajectory, atomic_write, scenario_statistics, summarize, write_json
 
@@ -161,6 +161,13 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
     experiment = build(cfg)
     loop, s = experiment.loop, cfg.solver
     out_dir.mkdir(parents=True, exist_ok=True)
+    compiling, compile_reason = compile_choice(cfg)
+    notes = start_notes(cfg, compile_reason)
+    if not quiet:
+        # First, so that TensorBoard can be pointed at the directory while the run goes on.
+        print(f"run directory: {out_dir}  (tensorboard --logdir {out_dir})", flush=True)
+        for line in notes:
+            print(line, flush=True)
     if checkpoint is None:
         atomic_write(out_dir / "config.yaml", lambda f: f.write(cfg.to_yaml()))
         times, states = [0.0], [experiment.initial_state.detach().clone()]
@@ -184,6 +191,7 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
                                    tolerance=cfg.scenarios.consensus_tolerance)
         if checkpoint is None:
             logger.log_hyperparameters(cfg)
+            logger.writer.add_text("run/notes", "\n\n".join(notes))
             logger.log_records(times, states)  # record 0, the initial state
 
     per_chunk = max(1, round(s.chunk / s.record_every))
@@ -216,7 +224,7 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
             try:
                 result = run_simulation(
                     loop, states[-1], duration=s.duration, method=s.method, step_size=s.step_size,
-                    record_every=s.record_every, chunk=s.chunk, compile=s.compile,
+                    record_every=s.record_every, chunk=s.chunk, compile=compiling,
                     startup_duration=s.startup_duration, startup_substeps=s.startup_substeps,
                     divergence_bound=s.divergence_bound, on_chunk=on_chunk, start_index=start,
                     times=times, states=states, diverged_at=diverged_at, divergence=divergence,
@@ -243,6 +251,7 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
                                 status=status, diverged=result.any_diverged,
                                 divergence=[divergence[b] for b in sorted(divergence)],
                                 interrupted=status == "interrupted", signal=request.name)
+            summary["compile"] = {"compiled": compiling, "reason": compile_reason}
             if batch:
                 summary["scenarios"] = scenario_statistics(
                     traj, diverged_at.numpy(), tolerance=cfg.scenarios.consensus_tolerance,
@@ -264,6 +273,31 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
         if logger is not None:
             logger.close()
     return summary
+
+
+def start_notes(cfg, compile_reason: str) -> list[str]:
+    """The lines logged at the start of a run: the compile choice and its reason, and the
+    deviations from the paper that the config asks for (``initial_weights: lqr``)."""
+    notes = [f"compile: {compile_reason}"]
+    lqr = [i + 1 for i, a in enumerate(cfg.agents)
+           if any(isinstance(w, str) and w.strip().lower() == "lqr"
+                  for w in (a.critic.initial_weights, a.actor.initial_weights))]
+    if lqr:
+        notes.append(f"initial weights: lqr for agents {lqr}, a deviation from the paper (weights "
+                     f"at 1): each agent's LQR value at the origin, neighbours treated as at "
+                     f"consensus (python -m aci.check CONFIG shows them)")
+    return notes
+
+
+def verdict(summary: dict, tolerance: float) -> str:
+    """One line: consensus yes or no, and per agent whether ``||x_i(T)|| < tolerance``."""
+    agents = summary["agents"]
+    reached = [a["final_state_norm"] < tolerance for a in agents]
+    ok = all(reached) and not summary.get("diverged")
+    per_agent = ", ".join(f"{a['agent']} {'yes' if r else 'no'}"
+                          for a, r in zip(agents, reached, strict=True))
+    return (f"consensus: {'yes' if ok else 'no'} (||x_i(T)|| < {tolerance:g}; agents: "
+            f"{per_agent})")
 
 
 def batch_report(stats: dict) -> str:
@@ -295,7 +329,7 @@ def main(argv=None) -> int:
         try:
             cfg = load_config(out / "config.yaml")
         except ConfigError as err:
-            print(f"aci.train: cannot resume {out}: {err}", file=sys.stderr)
+            print(format_config_error(err, f"aci.train: cannot resume {out}"), file=sys.stderr)
             return 2
     else:
         overrides = list(args.overrides)
@@ -304,7 +338,7 @@ def main(argv=None) -> int:
         try:
             cfg = load_config(args.config, overrides)
         except ConfigError as err:
-            print(f"aci.train: invalid config: {err}", file=sys.stderr)
+            print(format_config_error(err, "aci.train"), file=sys.stderr)
             return 2
         if args.out:
             out = Path(args.out)
@@ -315,7 +349,7 @@ def main(argv=None) -> int:
         summary = run(cfg, out, quiet=args.quiet, figures=not args.no_figures,
                       resume=bool(args.resume))
     except ConfigError as err:
-        print(f"aci.train: invalid config: {err}", file=sys.stderr)
+        print(format_config_error(err, "aci.train"), file=sys.stderr)
         return 2
     except CheckpointError as err:
         print(f"aci.train: cannot resume: {err}", file=sys.stderr)
@@ -335,7 +369,6 @@ def main(argv=None) -> int:
               f"python -m aci.train --resume {out}", file=sys.stderr)
         return 128 + signal.Signals[summary["signal"]].value if summary["signal"] else 1
     if not args.quiet:
-        print(f"run directory: {out}")
         if "scenarios" in summary:
             print("scenario 0 (the configured one):")
         for a in summary["agents"]:
@@ -345,7 +378,9 @@ def main(argv=None) -> int:
         if "scenarios" in summary:
             print(batch_report(summary["scenarios"]))
         print(f"wall time {summary['wall_time_s']:.1f} s, {summary['n_steps']} steps of "
-              f"{summary['step_size']:g} s ({summary['method']})")
+              f"{summary['step_size']:g} s ({summary['method']}); run directory: {out}")
+        print(verdict(summary, cfg.scenarios.consensus_tolerance)
+              + (" [scenario 0]" if "scenarios" in summary else ""))
     return 0
 
 
