@@ -119,8 +119,10 @@ def warnings_of(cfg: ExperimentConfig, graph: Graph, fit_errors: dict) -> list[s
     return out
 
 
-def report(cfg: ExperimentConfig, out=sys.stdout) -> bool:
-    """Print the check of ``cfg``; returns whether the start is locally admissible."""
+def report(cfg: ExperimentConfig, out=None) -> bool:
+    """Print the check of ``cfg`` (to ``out``, default stdout); returns whether the start is
+    locally admissible."""
+    out = sys.stdout if out is None else out
     graph = Graph(cfg.graph.adjacency, cfg.graph.pinning)
     models = agent_dynamics(cfg)
     write = lambda text="": print(text, file=out)  # noqa: E731
