@@ -25,12 +25,14 @@ from .identifier import DynamicNeuralIdentifier, ExactIdentifier
 from .probe import Probe
 from .solver import SimulationResult, run_simulation
 
-COMPILE_THRESHOLD_STEPS = 20_000
+COMPILE_THRESHOLD_STEPS = 2_500
 """``solver.compile: auto`` compiles a run of more steps than this (after the eager startup
-layer). Measured by benchmarks/compile_threshold.py on the default five-agent config (split_rk4,
-dt = 5e-4, one CPU thread): compile cost / (eager - compiled time per step); docs/extending.md
-gives the numbers. Other configs differ (bigger networks save more per step, and so pass the
-threshold sooner), so this errs towards eager for small runs, where compiling hurts most."""
+layer): there the compile pays for itself. Measured by benchmarks/compile_threshold.py on the
+default five-agent config (split_rk4, dt = 5e-4, one thread, eager and compiled intervals timed
+in turn in one process) on the 2-core development machine under load from other jobs: compile
+cost / (eager - compiled time per step) = 206 s / 98 ms = 2103 steps and 169 s / 58 ms = 2935
+steps in two runs (docs/extending.md). Load slows the compile and the eager step alike, so the
+ratio moved far less than either. A run near the threshold loses little either way."""
 
 
 def compile_choice(cfg: ExperimentConfig) -> tuple[bool, str]:

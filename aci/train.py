@@ -21,7 +21,6 @@ interrupted (130 for Ctrl-C, 143 for SIGTERM).
 from __future__ import annotations
 
 import argparse
-import datetime as dt
 import signal
 import sys
 import threading
@@ -31,6 +30,7 @@ from pathlib import Path
 import torch
 import yaml
 
+from .api import default_run_dir
 from .checkpoint import CHECKPOINT, Checkpoint, CheckpointError
 from .config import ConfigError, format_config_error, from_dict, load_config
 from .experiment import build, compile_choice, scenario_initial_states
@@ -340,11 +340,7 @@ def main(argv=None) -> int:
         except ConfigError as err:
             print(format_config_error(err, "aci.train"), file=sys.stderr)
             return 2
-        if args.out:
-            out = Path(args.out)
-        else:
-            stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-            out = Path("runs") / f"{cfg.name}__{cfg.seed}__{stamp}"
+        out = Path(args.out) if args.out else default_run_dir(cfg)
     try:
         summary = run(cfg, out, quiet=args.quiet, figures=not args.no_figures,
                       resume=bool(args.resume))
