@@ -28,7 +28,7 @@ bench: venv          ## benchmarks against the NumPy baseline (benchmarks/result
 	$(PY) -m benchmarks.run $(if $(QUICK),--quick)
 
 lint: venv
-	$(VENV)/bin/ruff check aci tests experiments benchmarks
+	$(VENV)/bin/ruff check aci tests experiments benchmarks examples
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache
