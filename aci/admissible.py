@@ -176,6 +176,12 @@ def resolve(value, *, where: str, size: int, basis_cfg, basis_module, n_blocks: 
             solution = lqr_solution()
         except InitialWeightsError as err:
             raise ConfigError(f"{where}: lqr: {err}") from None
+        except ConfigError:
+            raise
+        except Exception as err:  # user model code that autograd cannot linearise
+            raise ConfigError(f"{where}: lqr: linearising the model at the origin by autograd "
+                              f"failed: {type(err).__name__}: {err}; use torch operations in "
+                              f"drift and input_gain, or give the weights by hand") from None
         pairs = quadratic_monomials(basis_cfg, n_blocks, n)
         if pairs is not None:
             return InitialWeights(value_weights(solution.P, pairs, slot, n, size), "lqr", solution)
