@@ -56,7 +56,8 @@ class Critic(nn.Module):
             self.register_buffer(name, _per_agent(value, n, dtype))
         self.register_buffer("mask", basis.mask.to(dtype))
         # seconds per agent; the integrator turns them into whole numbers of steps
-        self.reset_every = tuple(float(v) for v in _per_agent(reset_every, n, dtype))
+        # Python floats, not ``dtype``: in float32 0.01 s would no longer be 20 steps of 5e-4
+        self.reset_every = tuple(float(v) for v in _per_agent(reset_every, n, torch.float64))
         for name, value in dict(eta_c2=eta_c2, beta=beta, gamma_bar=gamma_bar).items():
             self.register_buffer(name, _per_agent(value, n, dtype))
         laws = [gain_law] * n if isinstance(gain_law, str) else list(gain_law)

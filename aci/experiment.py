@@ -8,15 +8,54 @@ import numpy as np
 import torch
 
 from .actor import Actor
+from .admissible import agent_initial_weights
 from .basis import NetworkBasis, build_basis
 from .closed_loop import ClosedLoop
-from .config import ConfigError, ExperimentConfig, matrix, probe_amplitudes, weights_vector
+from .config import (
+    ConfigError,
+    ExperimentConfig,
+    agent_dynamics,
+    matrix,
+    probe_amplitudes,
+)
 from .critic import Critic
-from .dynamics import LinearAgent, PaperAgent
+from .dynamics import ControlAffine, GroupedDynamics, build_dynamics
 from .extrapolation import Extrapolation
 from .graph import Graph
 from .identifier import DynamicNeuralIdentifier, ExactIdentifier
 from .probe import Probe
+from .solver import SimulationResult, run_simulation
+
+COMPILE_THRESHOLD_STEPS = 2_500
+"""``solver.compile: auto`` compiles a run of more steps than this (after the eager startup
+layer): there the compile pays for itself. Measured by benchmarks/compile_threshold.py on the
+default five-agent config (split_rk4, dt = 5e-4, one thread, eager and compiled intervals timed
+in turn in one process) on the 2-core development machine under load from other jobs: compile
+cost / (eager - compiled time per step) = 206 s / 98 ms = 2103 steps and 169 s / 58 ms = 2935
+steps in two runs (docs/extending.md). Load slows the compile and the eager step alike, so the
+ratio moved far less than either. A run near the threshold loses little either way."""
+
+
+def compile_choice(cfg: ExperimentConfig) -> tuple[bool, str]:
+    """Whether the run of ``cfg`` compiles, and why (for the log).
+
+    ``solver.compile`` true or false decides; ``auto`` compiles when the steps after the
+    startup layer (integrated eagerly in any case) exceed :data:`COMPILE_THRESHOLD_STEPS`.
+    """
+    s = cfg.solver
+    steps = round((s.duration - s.startup_duration) / s.step_size)
+    pays = steps > COMPILE_THRESHOLD_STEPS
+    if s.compile is True:
+        return True, "solver.compile: true"
+    if s.compile is False:
+        why = (f"; with {steps} steps (> {COMPILE_THRESHOLD_STEPS}) compiling would pay for itself"
+               if pays else "")
+        return False, f"solver.compile: false{why}"
+    if pays:
+        return True, (f"solver.compile: auto, {steps} steps > {COMPILE_THRESHOLD_STEPS}, where the "
+                      f"compile pays for itself (benchmarks/compile_threshold.py)")
+    return False, (f"solver.compile: auto, {steps} steps <= {COMPILE_THRESHOLD_STEPS}: compiling "
+                   f"would cost more than it saves (benchmarks/compile_threshold.py)")
 
 
 @dataclass
@@ -31,6 +70,27 @@ class Experiment:
     @property
     def n_basis_per_agent(self) -> list[int]:
         return self.loop.critic.basis.n_basis_per_agent
+
+    def simulate(self, *, duration: float | None = None, **kwargs) -> SimulationResult:
+        """Integrate from the initial state with ``cfg.solver``'s settings (method, step,
+        recording, startup layer, divergence bound, compile choice), as ``python -m aci.train``
+        does, without writing anything.
+
+        ``duration`` (s) replaces ``solver.duration``; other keyword arguments go to
+        :func:`aci.solver.run_simulation` (e.g. ``on_chunk``). Returns its
+        :class:`~aci.solver.SimulationResult` (``times`` (T,), ``states`` (T, B, D), divergence);
+        ``aci.trajectory.Trajectory.from_states(self.loop, r.times, r.states)`` splits the states.
+        """
+        s = self.config.solver
+        settings = dict(duration=s.duration if duration is None else duration, method=s.method,
+                        step_size=s.step_size, record_every=s.record_every, chunk=s.chunk,
+                        compile=compile_choice(self.config)[0],
+                        divergence_bound=s.divergence_bound,
+                        startup_duration=min(s.startup_duration,
+                                             s.duration if duration is None else duration),
+                        startup_substeps=s.startup_substeps)
+        settings.update(kwargs)
+        return run_simulation(self.loop, self.initial_state, **settings)
 
 
 def _available_device(name: str) -> torch.device:
@@ -64,6 +124,22 @@ def scenario_initial_states(cfg: ExperimentConfig) -> tuple[np.ndarray, list[int
     return x0, [cfg.seed + b for b in range(sc.count)]
 
 
+def network_dynamics(cfg: ExperimentConfig, dtype=torch.float64) -> ControlAffine:
+    """The network's plant: one model, or a :class:`~aci.dynamics.GroupedDynamics` of the
+    distinct models of the agents' ``dynamics`` blocks (agents with equal blocks share one)."""
+    models, groups, index = [], [], {}
+    for i, d in enumerate(agent_dynamics(cfg)):
+        key = repr(d)
+        if key not in index:
+            index[key] = len(models)
+            models.append(build_dynamics(d, dtype))
+            groups.append([])
+        groups[index[key]].append(i)
+    if len(models) == 1:
+        return models[0]
+    return GroupedDynamics(models, groups, cfg.n_agents)
+
+
 def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
           seeds: list[int] | None = None) -> Experiment:
     """Build the experiment of ``cfg``.
@@ -76,10 +152,7 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
     dtype = getattr(torch, cfg.dtype)
     graph = Graph(cfg.graph.adjacency, cfg.graph.pinning)
     N = graph.n_agents
-    if cfg.dynamics.kind == "paper":
-        dynamics = PaperAgent()
-    else:
-        dynamics = LinearAgent(cfg.dynamics.A, cfg.dynamics.B, dtype=dtype)
+    dynamics = network_dynamics(cfg, dtype)
     n, m = dynamics.n_states, dynamics.n_inputs
 
     ic = cfg.identifier
@@ -100,7 +173,7 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
                     forgetting=col(lambda a: a.critic.forgetting),
                     initial_gain=col(lambda a: a.critic.initial_gain),
                     reset_floor=col(lambda a: a.critic.reset_floor),
-                    reset_every=col(lambda a: a.critic.reset_every),
+                    reset_every=[float(a.critic.reset_every) for a in agents],
                     eta_c2=col(lambda a: a.critic.eta_c2),
                     gain_law=[a.critic.gain_law for a in agents],
                     beta=col(lambda a: a.critic.beta), gamma_bar=col(lambda a: a.critic.gamma_bar),
@@ -134,10 +207,9 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
 
     def padded(kind):
         w = torch.zeros(N, M, dtype=dtype)
-        for i, a in enumerate(agents):
+        for i in range(N):
             size = basis.n_basis_per_agent[i]
-            value = getattr(a, kind).initial_weights
-            w[i, :size] = torch.as_tensor(weights_vector(value, size, kind))
+            w[i, :size] = torch.as_tensor(agent_initial_weights(cfg, graph, i, kind).weights)
         return w
 
     if batch_x0 is None:

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from aci.config import load_config
-from aci.experiment import build
+from aci.experiment import build, compile_choice
 from aci.solver import run_simulation
 from aci.trajectory import Trajectory
 
@@ -24,7 +24,7 @@ def run_config(cfg, *, batch_x0=None, seeds=None):
     start = time.perf_counter()
     result = run_simulation(ex.loop, ex.initial_state, duration=s.duration, method=s.method,
                             step_size=s.step_size, record_every=s.record_every, chunk=s.chunk,
-                            compile=s.compile, divergence_bound=s.divergence_bound,
+                            compile=compile_choice(cfg)[0], divergence_bound=s.divergence_bound,
                             startup_duration=s.startup_duration,
                             startup_substeps=s.startup_substeps,
                             stop_when_all_diverged=True)

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from aci.config import apply_overrides, from_dict, load_raw
-from aci.experiment import build
+from aci.experiment import build, compile_choice
 from aci.solver import Integrator
 
 
@@ -137,7 +137,8 @@ def main(argv=None):
     n = len(raw["graph"]["pinning"])
     ex.loop.probe.shifts.copy_(ex.loop.probe.shifts[:n].repeat(len(variants)))
     s = cfg.solver
-    integ = Integrator(ex.loop, method=s.method, step_size=s.step_size, compile=s.compile)
+    integ = Integrator(ex.loop, method=s.method, step_size=s.step_size,
+                       compile=compile_choice(cfg)[0])
     lay = ex.loop.layout
     y = ex.initial_state
     V = len(variants)
