@@ -264,11 +264,13 @@ class ClosedLoop(nn.Module):
         The critic's gain reset (where some agent has a reset floor), every
         ``critic.reset_every`` seconds per agent. It is state-triggered, so its interval is part
         of the algorithm: results depend on it, and on nothing that only records or logs.
+        Then the identifier's events (the concurrent identifier's stack update), if it has any.
         """
-        if not self.critic.has_reset:
-            return []
-        return [Event("gain_reset", tuple(float(v) for v in self.critic.reset_every),
-                      self.reset_gains, changes_rates=False)]
+        events = [Event("gain_reset", tuple(float(v) for v in self.critic.reset_every),
+                        self.reset_gains, changes_rates=False)] if self.critic.has_reset else []
+        if hasattr(self.identifier, "events"):
+            events += self.identifier.events(self.layout)
+        return events
 
     def reset_gains(self, y: torch.Tensor, due: torch.Tensor | None = None, k: int = 0):
         """The critic's gain reset applied to the flat state ``y`` (B, D).

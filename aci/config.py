@@ -63,7 +63,8 @@ class IdentifierConfig:
     """The DNN state-derivative estimator with RISE feedback (SPEC section 3)."""
 
     kind: str = "dnn"
-    """``dnn`` (the paper's identifier) or ``exact`` (true drift; for ablations and tests)."""
+    """``dnn`` (the paper's identifier), ``exact`` (true drift; for ablations and tests) or
+    ``concurrent`` (``Y(x) theta_hat`` learnt from a history stack; SPEC 9.4)."""
     n_hidden: int = 5
     """``M_f``, hidden units."""
     k_f: float = 600.0
@@ -78,6 +79,20 @@ class IdentifierConfig:
     """Projection bound on the Frobenius norm of each identifier weight matrix."""
     init_range: float = 1.0
     """Initial identifier weights uniform in ``[-init_range, init_range]``."""
+    gain: float = 10.0
+    """``concurrent``: ``k``, the feedback gain on ``xtilde``."""
+    gamma_theta: float = 20.0
+    """``concurrent``: ``Gamma_theta = gamma_theta I``."""
+    k_theta: float = 30.0
+    """``concurrent``: the weight of the history stack's term."""
+    stack_size: int = 30
+    """``concurrent``: ``M``, entries in the history stack."""
+    window: float = 0.1
+    """``concurrent``: ``Delta`` (s), the integration window of each stack entry; a whole
+    multiple of ``solver.step_size``."""
+    initial_parameters: Any = 0.0
+    """``concurrent``: ``theta_hat(0)``, a scalar or a list of ``p`` numbers (paper: 4, linear:
+    n^2, the rows of A)."""
 
 
 @dataclass(frozen=True)
@@ -613,6 +628,30 @@ def graph_arrays(g: GraphConfig) -> tuple[np.ndarray, np.ndarray]:
     return A, a0
 
 
+def _validate_concurrent(ident: IdentifierConfig, dynamics_kind: str, n: int,
+                         step_size: float) -> None:
+    """The ``concurrent`` identifier's fields (SPEC 9.4)."""
+    if dynamics_kind not in ("paper", "linear"):
+        raise ConfigError(f"identifier.kind: concurrent needs a dynamics with a regressor Y(x) "
+                          f"(paper or linear), got dynamics.kind {dynamics_kind!r}")
+    for name in ("gain", "gamma_theta", "k_theta", "window"):
+        _positive(getattr(ident, name), f"identifier.{name}")
+    if ident.stack_size < 1:
+        raise ConfigError(f"identifier.stack_size: must be an integer >= 1, got "
+                          f"{ident.stack_size}")
+    ratio = ident.window / step_size
+    if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+        raise ConfigError(f"identifier.window: must be a whole multiple of solver.step_size "
+                          f"({step_size:g}), got {ident.window:g}")
+    p = 4 if dynamics_kind == "paper" else n * n
+    theta0 = _array(ident.initial_parameters, "identifier.initial_parameters", 1) \
+        if isinstance(ident.initial_parameters, (list, tuple)) \
+        else _array(ident.initial_parameters, "identifier.initial_parameters", 0)
+    if theta0.ndim == 1 and theta0.size != p:
+        raise ConfigError(f"identifier.initial_parameters: expected a scalar or {p} numbers (the "
+                          f"parameters of Y(x) for dynamics {dynamics_kind}), got {theta0.size}")
+
+
 def validate(cfg: ExperimentConfig) -> None:
     """Every check of a config; raises :class:`ConfigError`."""
     from .graph import Graph, GraphError
@@ -681,8 +720,10 @@ def validate(cfg: ExperimentConfig) -> None:
         raise ConfigError(f"solver.method: unknown {s.method!r}; valid: {', '.join(METHODS)}")
 
     ident = cfg.identifier
-    if ident.kind not in ("dnn", "exact"):
-        raise ConfigError(f"identifier.kind: must be dnn or exact, got {ident.kind!r}")
+    if ident.kind not in ("dnn", "exact", "concurrent"):
+        raise ConfigError(f"identifier.kind: must be dnn, exact or concurrent, got {ident.kind!r}")
+    if ident.kind == "concurrent":
+        _validate_concurrent(ident, cfg.dynamics.kind, n, s.step_size)
     if not 1 <= ident.n_hidden <= MAX_HIDDEN:
         raise ConfigError(f"identifier.n_hidden: must lie in [1, {MAX_HIDDEN}], got "
                           f"{ident.n_hidden}")

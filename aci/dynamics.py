@@ -23,6 +23,19 @@ class ControlAffine(nn.Module):
     def input_gain(self, x: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def regressor(self, x: torch.Tensor) -> torch.Tensor:
+        """``Y(x)`` (..., N, n, p) with ``f(x) = Y(x) theta*`` (SPEC 9.4): the drift, linear in
+        its ``p`` unknown parameters. A model that has none raises ``NotImplementedError``."""
+        raise NotImplementedError(
+            f"{type(self).__name__} offers no regressor; the concurrent identifier and "
+            f"extrapolation with it need one")
+
+    def true_parameters(self) -> torch.Tensor:
+        """``theta*`` (p,), or (N, p) for per-agent parameters: ``drift(x) == Y(x) @ theta*``."""
+        raise NotImplementedError(
+            f"{type(self).__name__} offers no regressor; the concurrent identifier and "
+            f"extrapolation with it need one")
+
     def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
         """``f(x) + g(x) u`` with ``u`` of shape (..., N, m)."""
         return self.drift(x) + (self.input_gain(x) @ u[..., None])[..., 0]
@@ -48,6 +61,20 @@ class PaperAgent(ControlAffine):
         c = torch.cos(2 * x[..., 0]) + 2
         return torch.stack([torch.zeros_like(c), c], dim=-1)[..., None]
 
+    n_parameters = 4
+
+    def regressor(self, x):
+        """``Y(x) = [[x1, x2, 0, 0], [0, 0, x1, x2 (1 - (cos(2 x1) + 2)^2)]]`` (..., 2, 4)."""
+        x1, x2 = x[..., 0], x[..., 1]
+        c = torch.cos(2 * x1) + 2
+        zero = torch.zeros_like(x1)
+        return torch.stack([torch.stack([x1, x2, zero, zero], dim=-1),
+                            torch.stack([zero, zero, x1, x2 * (1 - c**2)], dim=-1)], dim=-2)
+
+    def true_parameters(self):
+        """``theta* = [-1, 1, -0.5, -0.5]`` (float64; cast it to the data's dtype)."""
+        return torch.tensor([-1.0, 1.0, -0.5, -0.5], dtype=torch.float64)
+
     @staticmethod
     def optimal_value(x):
         """``V*(x) = 0.5 x1^2 + x2^2`` of the agent alone with ``Q = I, R = 1``."""
@@ -71,6 +98,21 @@ class LinearAgent(ControlAffine):
 
     def input_gain(self, x):
         return self.B.expand(*x.shape[:-1], self.n_states, self.n_inputs)
+
+    @property
+    def n_parameters(self) -> int:
+        return self.n_states * self.n_states
+
+    def regressor(self, x):
+        """``Y(x) = kron(I_n, x')`` (..., n, n^2): row ``r`` holds ``x'`` in columns
+        ``r n .. r n + n - 1``, so ``Y(x) theta = A x`` for ``theta`` = the rows of ``A``."""
+        n = self.n_states
+        eye = torch.eye(n, dtype=x.dtype, device=x.device)
+        return (eye[:, :, None] * x[..., None, None, :]).flatten(-2)
+
+    def true_parameters(self):
+        """``theta*`` = the rows of ``A`` concatenated: (n^2,), or (N, n^2) for per-agent ``A``."""
+        return self.A.flatten(-2)
 
 
 DYNAMICS = {"paper": PaperAgent, "linear": LinearAgent}

@@ -14,7 +14,7 @@ from .config import ConfigError, ExperimentConfig, matrix, probe_amplitudes, wei
 from .critic import Critic
 from .dynamics import LinearAgent, PaperAgent
 from .graph import Graph
-from .identifier import DynamicNeuralIdentifier, ExactIdentifier
+from .identifier import ConcurrentIdentifier, DynamicNeuralIdentifier, ExactIdentifier
 from .probe import Probe
 
 
@@ -84,6 +84,11 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
     ic = cfg.identifier
     if ic.kind == "exact":
         identifier = ExactIdentifier(dynamics)
+    elif ic.kind == "concurrent":
+        identifier = ConcurrentIdentifier(
+            dynamics, N, gain=ic.gain, gamma_theta=ic.gamma_theta, k_theta=ic.k_theta,
+            stack_size=ic.stack_size, window=ic.window,
+            initial_parameters=ic.initial_parameters, dtype=dtype)
     else:
         identifier = DynamicNeuralIdentifier(
             dynamics, N, n_hidden=ic.n_hidden, k_f=ic.k_f, alpha_f=ic.alpha_f,

@@ -11,11 +11,14 @@ whose keys are ODE state components; empty for the exact identifier).
 
 from __future__ import annotations
 
+import math
+
 import torch
 from torch import nn
 
 from .autodiff import value_and_derivative, value_and_jacobian
 from .dynamics import ControlAffine
+from .events import Event
 
 ELEMENTWISE_ACTIVATIONS = (nn.Sigmoid, nn.Tanh, nn.ReLU, nn.LeakyReLU, nn.ELU, nn.SiLU, nn.GELU,
                            nn.Softplus, nn.Identity)
@@ -42,6 +45,10 @@ class ExactIdentifier(nn.Module):
     def derivatives(self, x, u, u_applied, state, g=None):
         g = self.dynamics.input_gain(x) if g is None else g
         return self.dynamics.drift(x) + (g @ u[..., None])[..., 0], {}
+
+    def drift_model(self, X, state):
+        """The off-trajectory model: the true drift ``f(X)`` (B, P, N, n) at ``X`` (B, P, N, n)."""
+        return self.dynamics.drift(X)
 
 
 class DynamicNeuralIdentifier(nn.Module):
@@ -161,3 +168,192 @@ class DynamicNeuralIdentifier(nn.Module):
             V_dot = self._project(V, V_dot, self.weight_bound)
         return F_hat, {"xhat": xhat_dot, "identifier_W": W_dot, "identifier_V": V_dot,
                        "rise_v": v_dot, "xtilde0": torch.zeros_like(xtilde)}
+
+    def drift_model(self, X, state):
+        """The off-trajectory model ``Wf' s(Vf' X)`` (B, P, N, n) at ``X`` (B, P, N, n): the
+        network part only, as the RISE term lives on the trajectory (SPEC 9.4). The weights
+        (B, N, ...) are shared by the ``P`` points."""
+        W, V = state["identifier_W"][:, None], state["identifier_V"][:, None]
+        z = (V.transpose(-1, -2) @ X[..., None])[..., 0]  # (B, P, N, M_f)
+        a = self.activation(z)
+        s = torch.cat([a, torch.ones_like(a[..., :1])], dim=-1)
+        return (W.transpose(-1, -2) @ s[..., None])[..., 0]
+
+
+class ConcurrentIdentifier(nn.Module):
+    """Concurrent learning of a model linear in its parameters (SPEC 9.4, kind ``concurrent``).
+
+    ``f_hat(x) = Y(x) theta_hat`` with the known regressor ``Y`` of the dynamics
+    (:meth:`~aci.dynamics.ControlAffine.regressor`, (..., n, p)), and
+
+    ``xhat' = Y(x) theta_hat + g(x) u_applied + k xtilde``, ``xtilde = x - xhat``,
+    ``theta_hat' = Gamma_theta Y(x)' xtilde
+    + k_theta Gamma_theta (1/M) sum_j Yint_j' (dint_j - Yint_j theta_hat)``,
+
+    with ``Gamma_theta = gamma_theta I`` and the sum over the filled entries of a history stack of
+    ``M`` entries. The stack's data come from integral concurrent learning (ICL): over a window
+    ``[t - Delta, t]``, ``x(t) - x(t - Delta) - int g u_applied = (int Y) theta*`` exactly, so an
+    entry is ``Yint = int Y`` (n, p) and ``dint = x(t) - x(t - Delta) - int g u_applied`` (n),
+    and no derivative of ``x`` is estimated. The integrals are ODE states (``icl_regressor``,
+    ``icl_input``, with ``icl_start = x(t - Delta)``), integrated with the rest of the state, so
+    an entry's error is the integrator's. At each window end, an :class:`~aci.events.Event` every
+    ``Delta`` seconds on the step grid (:meth:`events`), the entry is offered to the stack
+    (:meth:`offer`) and the accumulators restart.
+
+    The stack fills with the first ``M`` entries; after that a new entry replaces the one whose
+    replacement most increases ``lambda_min(sum_j Yint_j' Yint_j)``, or is dropped if none does.
+
+    State components per scenario ``B`` and agent ``N``: ``xhat`` (B, N, n), ``theta_hat``
+    (B, N, p), ``icl_regressor`` (B, N, n, p), ``icl_input`` (B, N, n), ``icl_start`` (B, N, n),
+    ``stack_regressor`` (B, N, M, n, p), ``stack_data`` (B, N, M, n) and ``stack_count`` (B, N),
+    the number of filled entries (a float). Only ``xhat``, ``theta_hat`` and the accumulators
+    move between events; the stack is constant there and is part of the checkpoint like any
+    state. With per-agent stack sizes, ``M`` is the largest and agent ``i`` uses its first
+    ``M_i`` slots.
+
+    Gains (scalars or per-agent (N,)): ``gain`` (k), ``gamma_theta``, ``k_theta``,
+    ``stack_size`` (M, integers), ``window`` (Delta in seconds: a whole number of steps, checked
+    when the integrator schedules the event). ``initial_parameters``: ``theta_hat(0)``, a scalar,
+    (p,) or (N, p). Authors' gains (SPEC 9.4): k = 10, Gamma_theta = 20 I, k_theta = 30, M = 30.
+    """
+
+    def __init__(self, dynamics: ControlAffine, n_agents: int, *, gain=10.0, gamma_theta=20.0,
+                 k_theta=30.0, stack_size=30, window=0.1, initial_parameters=0.0,
+                 dtype=torch.float64):
+        super().__init__()
+        self.dynamics = dynamics
+        self.n_agents = n_agents
+        n = dynamics.n_states
+        p = dynamics.regressor(torch.zeros(1, n_agents, n, dtype=dtype)).shape[-1]
+        self.n_states, self.n_parameters = n, p
+        for name, value in dict(gain=gain, gamma_theta=gamma_theta, k_theta=k_theta).items():
+            self.register_buffer(name, _per_agent(value, n_agents, dtype))
+        sizes = torch.as_tensor(stack_size, dtype=torch.int64).expand(n_agents)
+        self.stack_sizes = tuple(int(v) for v in sizes)
+        M = max(self.stack_sizes)
+        self.register_buffer("stack_slots", torch.arange(M)[None, :] < sizes[:, None])  # (N, M)
+        self.register_buffer("stack_capacity", sizes.to(dtype))
+        self.window = tuple(float(v) for v in _per_agent(window, n_agents, torch.float64))
+        theta0 = torch.as_tensor(initial_parameters, dtype=dtype)
+        self.register_buffer("initial_parameters", theta0.expand(n_agents, p).clone())
+        self.state_shapes = {"xhat": (n,), "theta_hat": (p,), "icl_regressor": (n, p),
+                             "icl_input": (n,), "icl_start": (n,),
+                             "stack_regressor": (M, n, p), "stack_data": (M, n),
+                             "stack_count": ()}
+
+    def initial_state(self, x0: torch.Tensor, generator: torch.Generator | None = None):
+        """``xhat(0) = x(0)``, ``theta_hat(0) = initial_parameters``, empty accumulators (the
+        first window starts at ``t = 0``) and an empty stack; nothing is drawn."""
+        B, N, n = x0.shape
+        M, p = self.stack_slots.shape[1], self.n_parameters
+        zeros = lambda *shape: x0.new_zeros(B, N, *shape)  # noqa: E731
+        theta = self.initial_parameters.to(x0).expand(B, N, p).clone()
+        return {"xhat": x0.clone(), "theta_hat": theta, "icl_regressor": zeros(n, p),
+                "icl_input": zeros(n), "icl_start": x0.clone(),
+                "stack_regressor": zeros(M, n, p), "stack_data": zeros(M, n),
+                "stack_count": zeros()}
+
+    def derivatives(self, x, u, u_applied, state, g=None):
+        """``Fhat`` (B, N, n) and the identifier's state derivatives.
+
+        ``Fhat = Y(x) theta_hat + g(x) u + k xtilde`` is the estimate under the policy's input
+        ``u``, without the probe (SPEC section 3's definition); ``xhat`` and the ICL input
+        integral are driven by the applied input ``u_applied = u + probe``.
+        """
+        g = self.dynamics.input_gain(x) if g is None else g
+        Y = self.dynamics.regressor(x)  # (B, N, n, p)
+        theta = state["theta_hat"]
+        fhat = (Y @ theta[..., None])[..., 0]
+        xtilde = x - state["xhat"]
+        feedback = self.gain[:, None] * xtilde
+        g_u = (g @ u[..., None])[..., 0]
+        g_u_applied = (g @ u_applied[..., None])[..., 0]
+        Ys, ds = state["stack_regressor"], state["stack_data"]
+        residual = ds - (Ys @ theta[:, :, None, :, None])[..., 0]  # (B, N, M, n)
+        filled = self._filled(state["stack_count"])  # (B, N, M)
+        stack_term = torch.einsum("bnjdp,bnjd->bnp", Ys, residual * filled[..., None])
+        concurrent = (self.k_theta / self.stack_capacity)[:, None] * stack_term
+        theta_dot = self.gamma_theta[:, None] * (
+            (Y.transpose(-1, -2) @ xtilde[..., None])[..., 0] + concurrent)
+        zero = torch.zeros_like
+        return fhat + g_u + feedback, {
+            "xhat": fhat + g_u_applied + feedback, "theta_hat": theta_dot,
+            "icl_regressor": Y, "icl_input": g_u_applied, "icl_start": zero(x),
+            "stack_regressor": zero(Ys), "stack_data": zero(ds),
+            "stack_count": zero(state["stack_count"])}
+
+    def drift_model(self, X, state):
+        """The off-trajectory model ``Y(X) theta_hat`` (B, P, N, n) at ``X`` (B, P, N, n), with
+        ``theta_hat`` (B, N, p) shared by the ``P`` points."""
+        return (self.dynamics.regressor(X) @ state["theta_hat"][:, None, :, :, None])[..., 0]
+
+    def _filled(self, count):
+        """(B, N, M) float: 1 at the filled slots ``j < count``."""
+        slots = torch.arange(self.stack_slots.shape[1], device=count.device, dtype=count.dtype)
+        return (slots < count[..., None]).to(count.dtype)
+
+    @staticmethod
+    def stack_information(stack_regressor):
+        """``sum_j Yint_j' Yint_j`` (B, N, p, p); empty slots hold zeros and add nothing."""
+        return torch.einsum("bnjdp,bnjdq->bnpq", stack_regressor, stack_regressor)
+
+    def stack_eigenvalue(self, state):
+        """``lambda_min(sum_j Yint_j' Yint_j)`` (B, N): the rank condition to log (SPEC 9.4)."""
+        return torch.linalg.eigvalsh(self.stack_information(state["stack_regressor"]))[..., 0]
+
+    def offer(self, stack_regressor, stack_data, stack_count, new_regressor, new_data):
+        """The stack after offering every agent the entry ``(new_regressor (B, N, n, p),
+        new_data (B, N, n))``: ``(stack_regressor, stack_data, stack_count)``.
+
+        While ``count < M_i`` the entry fills slot ``count``. A full stack evaluates all ``M``
+        replacements at once, with ``lambda_min`` of the current sum: ``eigvalsh`` of
+        ``M + 1`` matrices p x p per agent. The one that gives the largest ``lambda_min``
+        (the first, on a tie) replaces its slot if that is larger than now; otherwise the entry
+        is dropped. Branch-free: it runs inside a compiled event.
+        """
+        valid = self.stack_slots  # (N, M)
+        M = valid.shape[1]
+        slots = torch.arange(M, device=stack_count.device, dtype=stack_count.dtype)
+        filling = stack_count < self.stack_capacity  # (B, N)
+        fill_slot = slots == stack_count[..., None]  # (B, N, M)
+        per_entry = torch.einsum("bnjdp,bnjdq->bnjpq", stack_regressor, stack_regressor)
+        total = per_entry.sum(dim=2)  # (B, N, p, p)
+        new = new_regressor.transpose(-1, -2) @ new_regressor
+        candidates = total[:, :, None] - per_entry + new[:, :, None]  # (B, N, M, p, p)
+        smallest = torch.linalg.eigvalsh(torch.cat([total[:, :, None], candidates], dim=2))[..., 0]
+        now = smallest[..., 0]
+        after = torch.where(valid, smallest[..., 1:], torch.full_like(smallest[..., 1:], -math.inf))
+        best_value, best = after.max(dim=-1)
+        replace_slot = (slots == best[..., None].to(slots.dtype)) & (best_value > now)[..., None]
+        write = torch.where(filling[..., None], fill_slot, replace_slot)  # (B, N, M)
+        stack_regressor = torch.where(write[..., None, None], new_regressor[:, :, None],
+                                      stack_regressor)
+        stack_data = torch.where(write[..., None], new_data[:, :, None], stack_data)
+        return stack_regressor, stack_data, stack_count + filling.to(stack_count.dtype)
+
+    def update_stack(self, layout, y, due=None):
+        """The window end for the agents ``due`` (N,) bool (default all), on the flat state
+        ``y`` (B, D) laid out by ``layout``: offer the window's ICL entry to the stack and
+        restart the accumulators at the current ``x``. Returns ``(y, None)``."""
+        p = layout.unpack(y)
+        x = p["x"]
+        entry = (p["icl_regressor"], x - p["icl_start"] - p["icl_input"])
+        Ys, ds, count = self.offer(p["stack_regressor"], p["stack_data"], p["stack_count"], *entry)
+        if due is None:
+            due = torch.ones(self.n_agents, dtype=torch.bool, device=y.device)
+        at = lambda t: due.reshape(1, -1, *([1] * (t.ndim - 2)))  # noqa: E731
+        keep = lambda new, old: torch.where(at(old), new, old)  # noqa: E731
+        icl_regressor = p["icl_regressor"]
+        new = dict(p, stack_regressor=keep(Ys, p["stack_regressor"]),
+                   stack_data=keep(ds, p["stack_data"]),
+                   stack_count=keep(count, p["stack_count"]),
+                   icl_regressor=keep(torch.zeros_like(icl_regressor), icl_regressor),
+                   icl_input=keep(torch.zeros_like(x), p["icl_input"]),
+                   icl_start=keep(x, p["icl_start"]))
+        return layout.pack(new), None
+
+    def events(self, layout) -> list[Event]:
+        """The stack update every ``window`` seconds per agent, on the flat state laid out by
+        ``layout`` (the closed loop's). It changes the rate of ``theta_hat``."""
+        return [Event("concurrent_stack", self.window,
+                      lambda y, due, k: self.update_stack(layout, y, due))]
