@@ -3,10 +3,15 @@
 :class:`DynamicNeuralIdentifier` is the dynamic neural network with RISE feedback of Bhasin et al.
 (2013), one per agent, all agents vectorised. :class:`ExactIdentifier` returns the true closed-loop
 derivative instead; it is for ablations and for tests against known answers.
+:class:`ConcurrentIdentifier` learns a model linear in its parameters from a history stack
+(SPEC 9.4).
 
-Both expose ``initial_state(x0, generator)`` and ``derivatives(x, u, u_applied, state)``, which
+All expose ``initial_state(x0, generator)`` and ``derivatives(x, u, u_applied, state)``, which
 returns ``Fhat`` (B, N, n) and the time derivative of the identifier's own state (a dict of tensors
-whose keys are ODE state components; empty for the exact identifier).
+whose keys are ODE state components; empty for the exact identifier), and
+``drift_model(X, state)``, the off-trajectory model of the drift at points ``X`` (B, P, N, n) for
+Bellman-error extrapolation (SPEC 9.1). The concurrent identifier also has ``events(layout)``:
+its stack update, a discrete event on the step grid.
 """
 
 from __future__ import annotations

@@ -289,3 +289,33 @@ def test_config_builds_the_concurrent_identifier():
         validate(load_config(SINGLE, [*CONCURRENT, "dynamics.kind=linear",
                                       "dynamics.A=[[0, 1], [-1, -1]]", "dynamics.B=[[0], [1]]",
                                       "identifier.initial_parameters=[0, 1, -1]"]))
+
+
+def test_drift_models_off_the_trajectory():
+    """``drift_model(X, state)`` (B, P, N, n): the true drift, ``Y(X) theta_hat`` and the DNN's
+    network part, each against its formula evaluated point by point."""
+    from aci.identifier import DynamicNeuralIdentifier, ExactIdentifier
+
+    dyn = PaperAgent()
+    gen = torch.Generator().manual_seed(11)
+    B, P, N = 2, 5, 3
+    X = torch.randn(B, P, N, 2, generator=gen, dtype=torch.float64)
+    x0 = torch.randn(B, N, 2, generator=gen, dtype=torch.float64)
+    torch.testing.assert_close(ExactIdentifier(dyn).drift_model(X, {}), dyn.drift(X),
+                               rtol=0, atol=0)
+    ident = ConcurrentIdentifier(dyn, N)
+    state = ident.initial_state(x0)
+    state["theta_hat"] = torch.randn(B, N, 4, generator=gen, dtype=torch.float64)
+    dnn = DynamicNeuralIdentifier(dyn, N)
+    dnn_state = dnn.initial_state(x0, gen)
+    got, got_dnn = ident.drift_model(X, state), dnn.drift_model(X, dnn_state)
+    assert got.shape == got_dnn.shape == (B, P, N, 2)
+    for b, k, i in np.ndindex(B, P, N):
+        x = X[b, k, i]
+        torch.testing.assert_close(got[b, k, i], dyn.regressor(x) @ state["theta_hat"][b, i])
+        W, V = dnn_state["identifier_W"][b, i], dnn_state["identifier_V"][b, i]
+        s = torch.cat([torch.sigmoid(V.T @ x), torch.ones(1, dtype=torch.float64)])
+        torch.testing.assert_close(got_dnn[b, k, i], W.T @ s)
+    with_theta_star = dict(state, theta_hat=dyn.true_parameters().expand(B, N, 4))
+    torch.testing.assert_close(ident.drift_model(X, with_theta_star), dyn.drift(X),
+                               rtol=0, atol=1e-14)
