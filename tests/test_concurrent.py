@@ -319,3 +319,19 @@ def test_drift_models_off_the_trajectory():
     with_theta_star = dict(state, theta_hat=dyn.true_parameters().expand(B, N, 4))
     torch.testing.assert_close(ident.drift_model(X, with_theta_star), dyn.drift(X),
                                rtol=0, atol=1e-14)
+
+
+@pytest.mark.slow
+def test_compiled_stack_event_equals_eager():
+    """The stack update runs compiled (``Event(compile=True)``, ``k = None``): with windows of
+    0.01 s and a stack of 3 it fills and replaces within 0.1 s; the compiled step and events give
+    the eager numbers bit for bit (measured: max difference 0.0; the compile takes minutes)."""
+    from aci.solver import Integrator
+
+    cfg = load_config(SINGLE, [*CONCURRENT, "identifier.window=0.01", "identifier.stack_size=3",
+                               "solver.step_size=1e-3"])
+    exp = build(cfg)
+    out = [Integrator(exp.loop, method="rk4_fused", step_size=1e-3, compile=c)(
+        exp.initial_state, 0.0, 0.1) for c in (False, True)]
+    assert float(exp.loop.layout.unpack(out[1])["stack_count"][0, 0]) == 3
+    assert torch.equal(out[0], out[1])
