@@ -356,6 +356,7 @@ class ClosedLoop(nn.Module):
         The critic's gain reset (where some agent has a reset floor), every
         ``critic.reset_every`` seconds per agent. It is state-triggered, so its interval is part
         of the algorithm: results depend on it, and on nothing that only records or logs.
+        Then the identifier's events (the concurrent identifier's stack update), if it has any.
         """
         events = []
         if self.critic.has_reset:
@@ -366,9 +367,8 @@ class ClosedLoop(nn.Module):
             # host-side draws keyed by the redraw index: not compiled
             events.append(Event("extrapolation", (ex.redraw_every,) * self.n_agents,
                                 self.redraw_points, changes_rates=True, compile=False))
-        identifier_events = getattr(self.identifier, "events", None)
-        if identifier_events is not None:
-            events.extend(identifier_events())
+        if hasattr(self.identifier, "events"):
+            events += self.identifier.events(self.layout)
         return events
 
     def redraw_points(self, y: torch.Tensor, due: torch.Tensor | None = None, t: float = 0.0):
