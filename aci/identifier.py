@@ -151,15 +151,6 @@ class DynamicNeuralIdentifier(nn.Module):
         radial = torch.where(active, outward / norm2.clamp_min(1e-300), torch.zeros_like(norm2))
         return rate - radial[..., None, None] * weights
 
-    def drift_model(self, X, state):
-        """The off-trajectory model of the drift at points ``X`` (B, P, N, n): the network part
-        ``Wf' s(Vf' X)`` alone, with each scenario's weights (SPEC 9.4); the RISE term ``mu``
-        lives on the trajectory and has no value elsewhere."""
-        W, V = state["identifier_W"][:, None], state["identifier_V"][:, None]  # (B, 1, N, ., .)
-        z = (V.transpose(-1, -2) @ X[..., None])[..., 0]
-        s, _ = self._features(z)
-        return (W.transpose(-1, -2) @ s[..., None])[..., 0]
-
     def derivatives(self, x, u, u_applied, state, g=None):
         """``Fhat`` (B, N, n) and the identifier's state derivatives (SPEC section 3)."""
         g = self.dynamics.input_gain(x) if g is None else g
