@@ -1,9 +1,12 @@
 """TensorBoard logging of a run (``torch.utils.tensorboard``), written between chunks.
 
 Everything is computed from the recorded states with :meth:`Trajectory.from_states`, which
-evaluates the closed loop at the records; nothing is logged from inside the right-hand side. The
-global step is the record index ``k``: simulated time ``t = k * solver.record_every`` (the tag
-``time/simulated_s`` holds ``t`` itself). Tags, per agent ``i`` numbered from 1 (scenario 0):
+evaluates the closed loop at the records; nothing is logged from inside the right-hand side.
+
+**The global step is simulated time in milliseconds** (microseconds when ``solver.record_every``
+is not a whole number of milliseconds; the tag ``time/simulated_s`` holds ``t`` in seconds
+either way), so runs with different ``record_every`` or ``log.every`` line up on one axis.
+Tags, per agent ``i`` numbered from 1 (scenario 0):
 
 ==================================== ==========================================================
 ``consensus/error_norm/agent_i``      ``||e_i||``, the local consensus error ``Upsilon_i(x)``
@@ -15,7 +18,7 @@ global step is the record index ``k``: simulated time ``t = k * solver.record_ev
 ``critic/gain_min_eigenvalue/agent_i`` ``lambda_min(gamma_i)`` of the real block (reset floor)
 ``actor/weight_gap/agent_i``          ``||Wa_i - Wc_i||``
 ``actor/policy/agent_i[/uJ]``         ``u_i`` (without the probe); ``/uJ`` when ``m > 1``
-``cost/accumulated/agent_i``          ``integral of r_i`` so far (SPEC section 2)
+``cost/accumulated/agent_i``          ``integral of r_i`` so far (docs/method.md#cost)
 ``time/simulated_s``                  ``t`` of the step
 ``perf/sim_seconds_per_wall_second``  speed over the last chunk (at the chunk's last step)
 ==================================== ==========================================================
@@ -25,22 +28,151 @@ scenarios whose every ``||x_i||`` is below ``scenarios.consensus_tolerance``; a 
 is frozen at its last good state) and ``scenarios/critic_weight_spread/agent_i`` (the largest
 standard deviation across scenarios of an entry of ``Wc_i``).
 
-At the start: the resolved config as a markdown table (``add_text("hyperparameters")``). At the
-end: ``add_hparams`` with the final metrics (``final/...``) and the figures of
-:mod:`aci.figures` (``add_figure``, tags ``figures/<name>``).
+At the start: the resolved config as a markdown table (``add_text("hyperparameters")``) and a
+custom-scalars layout (:func:`custom_scalars_layout`: the CUSTOM SCALARS tab shows one chart per
+quantity with every agent on it). At the end: the hparams summaries with the final metrics
+(``final/...``) and the figures of :mod:`aci.figures` (``add_figure``, tags ``figures/<name>``).
 
-A resumed run opens the same directory with ``purge_step`` at its first new record, so records
-that a killed run logged after its last checkpoint are hidden instead of doubled.
+**One event file per run.** The hparams summaries go into the run's own file (torch's
+``add_hparams`` would open a second one), and a resumed run appends to the file it finds, after
+cutting off a record that a killed run left half-written; it then writes TensorBoard's purge
+marker (``purge_step``) at its first new step, so that records a killed run logged after its last
+checkpoint are hidden instead of doubled.
 """
 
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 
 import numpy as np
 import torch
+from torch.utils.tensorboard import SummaryWriter
 
 from .trajectory import Trajectory
+
+EVENT_FILES = "events.out.tfevents.*"
+
+
+def step_unit(record_every: float) -> float:
+    """Seconds per global step: 1e-3 (milliseconds) when ``record_every`` is a whole number of
+    milliseconds, else 1e-6."""
+    ms = record_every * 1e3
+    return 1e-3 if abs(ms - round(ms)) <= 1e-9 * max(ms, 1.0) and round(ms) >= 1 else 1e-6
+
+
+def custom_scalars_layout(n_agents: int) -> dict:
+    """TensorBoard's custom-scalars layout: one chart per quantity, every agent overlaid.
+
+    ``{category: {chart title: ["Multiline", [tag regex, ...]]}}``; the weights get one chart
+    per agent (its basis functions overlaid), since agents' weights are different functions.
+    """
+    every = r"agent_\d+"
+    per_quantity = {
+        "consensus": {
+            "||e_i||, local consensus error": ["Multiline", [rf"consensus/error_norm/{every}$"]],
+            "||x_i||, distance to the leader": ["Multiline", [rf"consensus/state_norm/{every}$"]],
+        },
+        "critic": {
+            "delta_i, Bellman error": ["Multiline", [rf"critic/bellman_error/{every}$"]],
+            "trace(gamma_i)": ["Multiline", [rf"critic/gain_trace/{every}$"]],
+            "lambda_min(gamma_i)": ["Multiline", [rf"critic/gain_min_eigenvalue/{every}$"]],
+        },
+        "identifier": {
+            "||x_i - xhat_i||, identifier error": ["Multiline",
+                                                   [rf"identifier/error_norm/{every}$"]],
+        },
+        "actor": {
+            "||Wa_i - Wc_i||": ["Multiline", [rf"actor/weight_gap/{every}$"]],
+            "u_i, policy (no probe)": ["Multiline", [rf"actor/policy/{every}(/u\d+)?$"]],
+        },
+        "cost": {
+            "integral of r_i": ["Multiline", [rf"cost/accumulated/{every}$"]],
+        },
+        "critic weights": {
+            f"Wc_{i + 1} (agent {i + 1})": ["Multiline",
+                                            [rf"critic/weights/agent_{i + 1}/w\d+$"]]
+            for i in range(n_agents)
+        },
+    }
+    return per_quantity
+
+
+# ---------------------------------------------------------------------------- the event file
+def _masked_crc(data: bytes) -> int:
+    from tensorboard.compat.tensorflow_stub.pywrap_tensorflow import masked_crc32c
+
+    return masked_crc32c(data)
+
+
+def whole_records_end(path: Path) -> int:
+    """Bytes of ``path`` (a TFRecord event file) up to its last whole record.
+
+    A record is a little-endian ``uint64`` length, the masked CRC of those 8 bytes, the data and
+    its masked CRC. The headers are checked record by record and the last record's data too: a
+    killed writer leaves at most one record cut short.
+    """
+    data = Path(path).read_bytes()
+    pos = last = 0
+    while pos + 12 <= len(data):
+        header = data[pos:pos + 8]
+        if struct.unpack("<I", data[pos + 8:pos + 12])[0] != _masked_crc(header):
+            break
+        (length,) = struct.unpack("<Q", header)
+        end = pos + 12 + length + 4
+        if end > len(data):
+            break
+        last, pos = pos, end
+    if pos > 0:
+        (length,) = struct.unpack("<Q", data[last:last + 8])
+        body = data[last + 12:last + 12 + length]
+        if struct.unpack("<I", data[last + 12 + length:pos])[0] != _masked_crc(body):
+            pos = last
+    return pos
+
+
+def _appending_file_writer(path: Path):
+    """torch's ``FileWriter`` on an existing event file, opened for appending."""
+    from tensorboard.summary.writer.event_file_writer import EventFileWriter, _AsyncWriter
+    from tensorboard.summary.writer.record_writer import RecordWriter
+    from torch.utils.tensorboard.writer import FileWriter
+
+    end = whole_records_end(path)
+    with open(path, "r+b") as f:
+        f.truncate(end)
+    events = EventFileWriter.__new__(EventFileWriter)  # its __init__ would create a new file
+    events._logdir, events._file_name = str(path.parent), str(path)
+    events._general_file_writer = open(path, "ab")  # noqa: SIM115 - closed by close()
+    events._async_writer = _AsyncWriter(RecordWriter(events._general_file_writer), 10, 120)
+    writer = FileWriter.__new__(FileWriter)
+    writer.event_writer = events
+    return writer
+
+
+class _RunWriter(SummaryWriter):
+    """A ``SummaryWriter`` that, resuming, appends to the run's event file instead of opening a
+    second one; ``purge_step`` then hides what a killed run logged from that step on."""
+
+    def __init__(self, log_dir: Path, *, resume_step: int | None = None):
+        self._resume_step = resume_step
+        super().__init__(log_dir=str(log_dir))
+
+    def _get_file_writer(self):
+        if self.all_writers is None or self.file_writer is None:
+            existing = sorted(Path(self.log_dir).glob(EVENT_FILES))
+            if self._resume_step is not None and existing:
+                self.file_writer = _appending_file_writer(existing[-1])
+            else:
+                self.file_writer = super()._get_file_writer()
+            self.all_writers = {self.file_writer.get_logdir(): self.file_writer}
+            if self._resume_step is not None:
+                from tensorboard.compat.proto.event_pb2 import Event, SessionLog
+
+                self.file_writer.add_event(Event(step=self._resume_step,
+                                                 file_version="brain.Event:2"))
+                self.file_writer.add_event(Event(step=self._resume_step,
+                                                 session_log=SessionLog(status=SessionLog.START)))
+        return self.file_writer
 
 
 def flatten(data, prefix: str = "") -> dict:
@@ -76,8 +208,12 @@ class TensorBoardLogger:
         Evaluated at the recorded states.
     every : int
         Log records whose index is a multiple of ``every``.
+    record_every : float
+        Seconds between records (``solver.record_every``): record ``k`` is logged at step
+        ``round(k * record_every / step_unit(record_every))``.
     first_record : int
-        Records before this index are already logged (a resumed run); also the ``purge_step``.
+        Records before this index are already logged (a resumed run): the event file in
+        ``log_dir`` is appended to, with the purge marker at this record's step.
     scenario : int
         Which scenario of the batch is logged.
     tolerance : float
@@ -85,12 +221,11 @@ class TensorBoardLogger:
         ``||x_i||`` is below this.
     """
 
-    def __init__(self, log_dir: Path, loop, *, every: int = 1, first_record: int = 0,
-                 scenario: int = 0, tolerance: float = 0.01):
-        from torch.utils.tensorboard import SummaryWriter
-
-        self.writer = SummaryWriter(log_dir=str(log_dir),
-                                    purge_step=first_record if first_record > 0 else None)
+    def __init__(self, log_dir: Path, loop, *, every: int = 1, record_every: float = 0.01,
+                 first_record: int = 0, scenario: int = 0, tolerance: float = 0.01):
+        self.steps_per_record = record_every / step_unit(record_every)
+        self.writer = _RunWriter(log_dir, resume_step=self.step(first_record)
+                                 if first_record > 0 else None)
         self.loop, self.every, self.scenario = loop, every, scenario
         self.tolerance = tolerance
         self.logged = first_record
@@ -117,9 +252,15 @@ class TensorBoardLogger:
             "cost": per_agent("cost/accumulated"),
         }
 
+    def step(self, record: int) -> int:
+        """The global step of record ``record``: its simulated time in the step unit."""
+        return round(record * self.steps_per_record)
+
     # ------------------------------------------------------------------ start and chunks
     def log_hyperparameters(self, cfg) -> None:
+        """The config table and the custom-scalars layout (once, at the start of a run)."""
         self.writer.add_text("hyperparameters", hyperparameter_table(cfg))
+        self.writer.add_custom_scalars(custom_scalars_layout(self.loop.n_agents))
 
     def scalars(self, times: torch.Tensor, states: torch.Tensor) -> list[tuple[str, np.ndarray]]:
         """``(tag, values (T,))`` of every tag at the records ``states`` (T, B, D)."""
@@ -153,17 +294,18 @@ class TensorBoardLogger:
         out.append(("time/simulated_s", traj.times))
         return out
 
-    def log_records(self, times: list, states: list) -> int:
-        """Log the records not logged yet (indices ``logged..len(states)-1``); returns how many."""
-        end = min(len(times), len(states))
+    def log_records(self, times: list, states: list, *, offset: int = 0) -> int:
+        """Log the records not logged yet; returns how many. ``times`` holds every record's
+        time, ``states[j]`` the state of record ``offset + j``."""
+        end = min(len(times), offset + len(states))
         index = [k for k in range(self.logged, end) if k % self.every == 0]
         self.logged = max(self.logged, end)
         if not index:
             return 0
         t = torch.tensor([times[k] for k in index], dtype=torch.float64)
-        y = torch.stack([states[k] for k in index])
+        y = torch.stack([states[k - offset] for k in index])
         series = self.scalars(t, y)
-        self._write(index, series)
+        self._write([self.step(k) for k in index], series)
         self.writer.flush()
         return len(index)
 
@@ -179,13 +321,16 @@ class TensorBoardLogger:
             values = [Summary.Value(tag=tag, simple_value=float(v[j])) for tag, v in series]
             file_writer.add_summary(Summary(value=values), global_step=step)
 
-    def log_speed(self, step: int, sim_seconds_per_wall_second: float) -> None:
+    def log_speed(self, record: int, sim_seconds_per_wall_second: float) -> None:
         self.writer.add_scalar("perf/sim_seconds_per_wall_second", sim_seconds_per_wall_second,
-                               step)
+                               self.step(record))
 
     # ------------------------------------------------------------------ end
-    def log_final(self, cfg, summary: dict, *, step: int, figures: dict | None = None) -> None:
-        """``add_hparams`` with the final metrics, and the run's figures (``{name: Figure}``)."""
+    def log_final(self, cfg, summary: dict, *, record: int, figures: dict | None = None) -> None:
+        """The hparams summaries with the final metrics, and the run's figures
+        (``{name: Figure}``), at the step of record ``record``."""
+        from torch.utils.tensorboard.summary import hparams as hparams_summaries
+
         hparams = {k: _hparam_value(v) for k, v in flatten(cfg.to_dict()).items()}
         metrics = {}
         for a in summary["agents"]:
@@ -202,8 +347,14 @@ class TensorBoardLogger:
                 if a["critic_weights"] is not None:  # None: every scenario diverged
                     metrics[f"scenarios/critic_weight_std_max/agent_{a['agent']}"] = max(
                         a["critic_weights"]["std"])
-        # run_name "." keeps the hparams session in the run's own directory, beside its scalars.
-        self.writer.add_hparams(hparams, metrics, run_name=".", global_step=step)
+        # What add_hparams writes, but into this run's event file: add_hparams opens a second
+        # writer, hence a second file.
+        step = self.step(record)
+        file_writer = self.writer._get_file_writer()
+        for summary_proto in hparams_summaries(hparams, metrics):
+            file_writer.add_summary(summary_proto, step)
+        for tag, value in metrics.items():
+            self.writer.add_scalar(tag, value, step)
         for name, fig in (figures or {}).items():
             self.writer.add_figure(f"figures/{name}", fig, global_step=step, close=True)
 

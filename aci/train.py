@@ -35,7 +35,7 @@ from .checkpoint import CHECKPOINT, Checkpoint, CheckpointError
 from .config import ConfigError, from_dict, load_config
 from .experiment import build, scenario_initial_states
 from .solver import run_simulation
-from .trajectory import Trajectory, atomic_write, scenario_statistics, summarize, write_json
+from .trajectory import Recording, Trajectory, atomic_write, scenario_statistics, summarize, write_json
 
 
 def parse_args(argv=None):
@@ -148,6 +148,24 @@ def resumable_checkpoint(cfg, out_dir: Path) -> Checkpoint:
     return checkpoint
 
 
+def recorded_so_far(loop, checkpoint: Checkpoint, out_dir: Path) -> Recording:
+    """The records before the checkpoint's first state, from ``trajectory.npz``."""
+    path = out_dir / "trajectory.npz"
+    done = None
+    if checkpoint.first_record > 0:
+        try:
+            done = Trajectory.load(path).head(checkpoint.first_record)
+        except (OSError, ValueError, KeyError) as err:
+            raise CheckpointError(f"cannot read the records before t = "
+                                  f"{float(checkpoint.times[checkpoint.first_record]):g} s from "
+                                  f"{str(path)!r}: {err}") from None
+        if len(done) < checkpoint.first_record or not (
+                done.times == checkpoint.times[:checkpoint.first_record].numpy()).all():
+            raise CheckpointError(f"{str(path)!r} does not hold the {checkpoint.first_record} "
+                                  f"records the checkpoint continues; resuming would lose them")
+    return Recording(loop, checkpoint.states.shape[1], done=done)
+
+
 def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume: bool = False,
         stop=None) -> dict:
     """Run ``cfg`` (or continue it from ``out_dir``'s checkpoint) and write its run directory.
@@ -163,52 +181,64 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
     out_dir.mkdir(parents=True, exist_ok=True)
     if checkpoint is None:
         atomic_write(out_dir / "config.yaml", lambda f: f.write(cfg.to_yaml()))
-        times, states = [0.0], [experiment.initial_state.detach().clone()]
+        times, states, offset = [0.0], [experiment.initial_state.detach().clone()], 0
+        recording = Recording(loop, len(experiment.initial_state))
         diverged_at = torch.full((len(experiment.initial_state),), float("nan"),
                                  dtype=torch.float64)
         divergence, wall_before = {}, 0.0
     else:
         device = experiment.initial_state.device
         times = checkpoint.times.tolist()
-        states = [y.to(device) for y in checkpoint.states]
+        # states[j] is record offset + j: the records before offset are in trajectory.npz.
+        states, offset = [y.to(device) for y in checkpoint.states], checkpoint.first_record
+        recording = recorded_so_far(loop, checkpoint, out_dir)
         diverged_at, divergence = checkpoint.diverged_at, dict(checkpoint.divergence)
         wall_before = checkpoint.wall_time_s
-    start = len(states) - 1
+    start = len(times) - 1
 
     logger = None
     if cfg.log.tensorboard:
         from .logger import TensorBoardLogger
 
-        logger = TensorBoardLogger(out_dir, loop, every=cfg.log.every,
+        logger = TensorBoardLogger(out_dir, loop, every=cfg.log.every, record_every=s.record_every,
                                    first_record=0 if checkpoint is None else start + 1,
                                    tolerance=cfg.scenarios.consensus_tolerance)
         if checkpoint is None:
             logger.log_hyperparameters(cfg)
-            logger.log_records(times, states)  # record 0, the initial state
+            logger.log_records(times, states, offset=offset)  # record 0, the initial state
 
     per_chunk = max(1, round(s.chunk / s.record_every))
     n_records = round(s.duration / s.record_every)
     clock = time.perf_counter()
     last = {"t": times[-1], "wall": clock}
 
-    def snapshot(status: str) -> Checkpoint:
-        return Checkpoint.from_run(times, states, config=cfg.to_yaml(), status=status,
-                                   wall_time_s=wall_before + time.perf_counter() - clock,
-                                   diverged_at=diverged_at.clone(), divergence=dict(divergence))
+    def save_checkpoint(status: str) -> Checkpoint:
+        """Write ``trajectory.npz`` (every evaluated record; at the end every record) and then
+        ``checkpoint.pt``: a crash between the two leaves a checkpoint whose records before its
+        first state are a prefix of ``trajectory.npz``."""
+        recording.advance(times, states, offset=offset, final=status != "running")
+        if recording.n_done > 0:  # none yet: the checkpoint holds every record so far
+            recording.trajectory().save(out_dir / "trajectory.npz")
+        checkpoint = Checkpoint.from_run(
+            times, states, offset=offset, config=cfg.to_yaml(), status=status,
+            wall_time_s=wall_before + time.perf_counter() - clock,
+            diverged_at=diverged_at.clone(), divergence=dict(divergence))
+        checkpoint.save(out_dir / CHECKPOINT)
+        return checkpoint
 
     progress = Progress(s.duration, quiet=quiet, initial=times[-1])
 
     def on_chunk(k, t, y, times, states):
         now = time.perf_counter()
         if logger is not None:
-            logger.log_records(times, states)
+            logger.log_records(times, states, offset=offset)
             logger.log_speed(k, (t - last["t"]) / max(now - last["wall"], 1e-9))
         last.update(t=t, wall=now)
         progress.update(t, f"max|x| = {float(loop.layout.unpack(y)['x'].abs().max()):.2e}")
         chunk_index, boundary = divmod(k, per_chunk)
         if (s.checkpoint_every and boundary == 0 and k < n_records
                 and chunk_index % s.checkpoint_every == 0):
-            snapshot("running").save(out_dir / CHECKPOINT)
+            save_checkpoint("running")
 
     request = StopRequest()
     try:
@@ -232,11 +262,9 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
                       "interrupted" if result.interrupted else "complete")
             # The records since the last chunk, so that the checkpoint and the log agree.
             if logger is not None:
-                logger.log_records(times, states)
-            final = snapshot(status)
-            final.save(out_dir / CHECKPOINT)
-            traj = Trajectory.from_states(loop, result.times, result.states)
-            traj.save(out_dir / "trajectory.npz")
+                logger.log_records(times, states, offset=offset)
+            final = save_checkpoint(status)
+            traj = recording.trajectory()
             n_steps = round(float(result.times[-1]) / s.step_size)
             summary = summarize(traj, wall_time_s=final.wall_time_s, n_steps=n_steps,
                                 step_size=s.step_size, method=s.method, name=cfg.name,
@@ -259,7 +287,7 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
                                         tolerance=cfg.scenarios.consensus_tolerance)
                     write_figures(figs, out_dir, close=logger is None)
                 if logger is not None:
-                    logger.log_final(cfg, summary, step=len(times) - 1, figures=figs)
+                    logger.log_final(cfg, summary, record=len(times) - 1, figures=figs)
     finally:
         if logger is not None:
             logger.close()

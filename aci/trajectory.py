@@ -2,6 +2,12 @@
 
 Derived quantities (controls, Bellman errors, identifier errors) are recomputed from the saved
 states with :meth:`ClosedLoop.evaluate`, vectorised over time, so the right-hand side never logs.
+
+The states are evaluated in blocks of :func:`block_records` records that start at multiples of
+it, counted from record 0: record ``k``'s row is always evaluated together with the same other
+rows, however the run was cut into parts. So a run interrupted and resumed writes the same
+``trajectory.npz`` bitwise as one that was not, while the checkpoint holds only the states of the
+block it stopped in (:mod:`aci.checkpoint`); ``trajectory.npz`` holds the records before it.
 """
 
 from __future__ import annotations
@@ -9,11 +15,29 @@ from __future__ import annotations
 import json
 import os
 import tempfile
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 
 import numpy as np
 import torch
+
+BLOCK_RECORDS = 50
+"""Records per evaluation block (fewer for large batches, see :func:`block_records`). A resumed
+run re-evaluates the block it stopped in, so the checkpoint holds at most this many states."""
+MAX_ROWS = 4096
+"""Rows (records x scenarios) per call of :meth:`ClosedLoop.evaluate`: bounds its memory."""
+
+
+def block_records(n_scenarios: int) -> int:
+    """Records per evaluation block for a batch of ``n_scenarios``: ``BLOCK_RECORDS``, or fewer
+    so that a block's rows stay within ``MAX_ROWS``."""
+    return max(1, min(BLOCK_RECORDS, MAX_ROWS // max(n_scenarios, 1)))
+
+
+def block_start(record: int, n_scenarios: int) -> int:
+    """The first record of the evaluation block that holds ``record``."""
+    size = block_records(n_scenarios)
+    return record // size * size
 
 
 @dataclass
@@ -38,27 +62,46 @@ class Trajectory:
 
     @classmethod
     def from_states(cls, loop, times: torch.Tensor, states: torch.Tensor, *,
-                    max_rows: int = 4096) -> Trajectory:
-        """Recompute every derived quantity at the recorded ``states`` (T, B, D)."""
+                    first_record: int = 0) -> Trajectory:
+        """Recompute every derived quantity at the recorded ``states`` (T, B, D).
+
+        ``states[j]`` is record ``first_record + j``; the rows are evaluated in the blocks of
+        :func:`block_start`, so that the result for a record does not depend on where the given
+        range starts or ends, only on the blocks it covers.
+        """
         T, B, D = states.shape
-        flat = states.reshape(T * B, D)
-        t_flat = times.to(states.dtype).repeat_interleave(B)
+        size = block_records(B)
+        # Block boundaries relative to the given range: multiples of size counted from record 0.
+        cuts = sorted({0, T, *range(block_start(first_record, B) + size - first_record, T, size)})
         pieces = []
         with torch.no_grad():
-            for start in range(0, T * B, max_rows):
-                sl = slice(start, start + max_rows)
-                ev = loop.evaluate(t_flat[sl], flat[sl])
-                p = ev.parts
-                xt = (p["x"] - p["xhat"]).norm(dim=-1) if "xhat" in p else torch.zeros_like(p["cost"])
-                pieces.append(dict(
-                    x=p["x"], error=ev.error, policy=ev.policy, applied_input=ev.applied_input,
-                    critic_weights=p["critic_weights"], actor_weights=p["actor_weights"],
-                    critic_gain_trace=torch.diagonal(p["critic_gain"], dim1=-2, dim2=-1).sum(-1),
-                    bellman_error=ev.bellman_error, identifier_error=xt, cost=p["cost"]))
+            for a, b in zip(cuts[:-1], cuts[1:], strict=True):
+                flat = states[a:b].reshape((b - a) * B, D)
+                t_flat = times[a:b].to(states.dtype).repeat_interleave(B)
+                for start in range(0, flat.shape[0], MAX_ROWS):  # only when B > MAX_ROWS
+                    sl = slice(start, start + MAX_ROWS)
+                    pieces.append(_derived(loop, t_flat[sl], flat[sl]))
         arrays = {k: torch.cat([pc[k] for pc in pieces]).cpu().numpy() for k in pieces[0]}
         arrays = {k: v.reshape(T, B, *v.shape[1:]) for k, v in arrays.items()}
         return cls(times=times.cpu().numpy(), n_basis=list(loop.critic.basis.n_basis_per_agent),
                    **arrays)
+
+    @classmethod
+    def concatenate(cls, parts: list[Trajectory]) -> Trajectory:
+        """Consecutive parts of one run, in time order."""
+        first = parts[0]
+        arrays = {f.name: np.concatenate([getattr(p, f.name) for p in parts])
+                  for f in fields(cls) if f.name != "n_basis"}
+        return cls(n_basis=list(first.n_basis), **arrays)
+
+    def head(self, n_records: int) -> Trajectory:
+        """The first ``n_records`` records."""
+        arrays = {f.name: getattr(self, f.name)[:n_records] for f in fields(self)
+                  if f.name != "n_basis"}
+        return type(self)(n_basis=list(self.n_basis), **arrays)
+
+    def __len__(self) -> int:
+        return len(self.times)
 
     def critic_weights_of(self, agent: int, scenario: int = 0) -> np.ndarray:
         """Agent ``agent``'s (0-based) critic weights over time, (T, M_i)."""
@@ -75,6 +118,53 @@ class Trajectory:
             kwargs = {k: data[k] for k in data.files}
         kwargs["n_basis"] = [int(m) for m in kwargs["n_basis"]]
         return cls(**kwargs)
+
+
+def _derived(loop, t: torch.Tensor, y: torch.Tensor) -> dict:
+    """The recorded quantities at rows ``y`` (R, D), times ``t`` (R,)."""
+    ev = loop.evaluate(t, y)
+    p = ev.parts
+    xt = (p["x"] - p["xhat"]).norm(dim=-1) if "xhat" in p else torch.zeros_like(p["cost"])
+    return dict(x=p["x"], error=ev.error, policy=ev.policy, applied_input=ev.applied_input,
+                critic_weights=p["critic_weights"], actor_weights=p["actor_weights"],
+                critic_gain_trace=torch.diagonal(p["critic_gain"], dim1=-2, dim2=-1).sum(-1),
+                bellman_error=ev.bellman_error, identifier_error=xt, cost=p["cost"])
+
+
+class Recording:
+    """The derived records of a run so far, evaluated block by block as the records arrive.
+
+    Parameters
+    ----------
+    loop : ClosedLoop
+    n_scenarios : int
+        ``B``.
+    done : Trajectory, optional
+        The records already evaluated (a resumed run: ``trajectory.npz`` up to the checkpoint's
+        first state); its length must be a block boundary.
+    """
+
+    def __init__(self, loop, n_scenarios: int, *, done: Trajectory | None = None):
+        self.loop, self.n_scenarios = loop, n_scenarios
+        self.parts: list[Trajectory] = [] if done is None or len(done) == 0 else [done]
+        self.n_done = 0 if done is None else len(done)
+        if self.n_done != block_start(self.n_done, n_scenarios):
+            raise ValueError(f"{self.n_done} evaluated records is not a block boundary")
+
+    def advance(self, times: list, states: list, *, offset: int = 0, final: bool = False) -> None:
+        """Evaluate the complete blocks among the records not evaluated yet (with ``final``,
+        every record). ``times`` holds every record's time, ``states[j]`` record ``offset + j``."""
+        end = len(times) if final else block_start(len(times), self.n_scenarios)
+        if end <= self.n_done:
+            return
+        t = torch.tensor(times[self.n_done:end], dtype=torch.float64)
+        y = torch.stack(states[self.n_done - offset:end - offset])
+        self.parts.append(Trajectory.from_states(self.loop, t, y, first_record=self.n_done))
+        self.n_done = end
+
+    def trajectory(self) -> Trajectory:
+        """The records evaluated so far."""
+        return Trajectory.concatenate(self.parts)
 
 
 def _current_umask() -> int:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import re
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ from tensorboard.plugins.hparams import plugin_data_pb2
 from tensorboard.util import tensor_util
 
 from aci.config import load_config
+from aci.logger import custom_scalars_layout, step_unit, whole_records_end
 from aci.train import Progress, run
 from aci.trajectory import Trajectory
 
@@ -45,12 +47,12 @@ def test_every_tag_has_every_record(single_run):
     expected.add("time/simulated_s")
     assert expected <= scalars, expected - scalars
     for tag in expected:
-        assert [e.step for e in acc.Scalars(tag)] == list(range(6)), tag
-    # The step is the record index: t = step * record_every.
+        assert [e.step for e in acc.Scalars(tag)] == list(range(0, 60, 10)), tag
+    # The step is simulated time in milliseconds.
     t = [e.value for e in acc.Scalars("time/simulated_s")]
     np.testing.assert_allclose(t, 0.01 * np.arange(6), rtol=1e-7)  # float32 in the event file
     # One speed point per chunk, at the chunk's last record.
-    assert [e.step for e in acc.Scalars("perf/sim_seconds_per_wall_second")] == [2, 4, 5]
+    assert [e.step for e in acc.Scalars("perf/sim_seconds_per_wall_second")] == [20, 40, 50]
 
 
 def test_logged_values_are_the_trajectory(single_run):
@@ -105,7 +107,7 @@ def test_log_every_and_five_agent_tags(tmp_path):
         assert weights == {f"critic/weights/agent_{agent}/w{k:02d}"
                            for k in range(1, n_basis + 1)}
         for group in PER_AGENT:
-            assert [e.step for e in acc.Scalars(f"{group}/agent_{agent}")] == [0, 2, 4], group
+            assert [e.step for e in acc.Scalars(f"{group}/agent_{agent}")] == [0, 20, 40], group
     # The padded block of agent 2's gain is not its smallest eigenvalue: gamma(0) = g I on its 3
     # functions, so the logged minimum at t = 0 is g itself.
     assert acc.Scalars("critic/gain_min_eigenvalue/agent_2")[0].value == \
@@ -141,3 +143,69 @@ def test_progress_bar_is_quiet_off_a_terminal_or_when_asked():
         bar.update(1.0)
         bar.close()
         assert stream.getvalue() == "" and not bar.enabled
+
+
+def test_one_event_file_and_the_step_keeps_its_meaning(tmp_path):
+    # Records of 5 ms logged every 2nd and records of 10 ms: the same simulated times get the
+    # same steps (milliseconds), and each run writes one event file, hparams included.
+    steps = {}
+    for name, overrides in (("coarse", []), ("fine", ["solver.record_every=0.005", "log.every=2"])):
+        out = tmp_path / name
+        run(load_config(SINGLE, [*SHORT, *overrides]), out, quiet=True, figures=False)
+        assert len(list(out.glob("events.out.tfevents.*"))) == 1, name
+        assert not [p for p in out.rglob("*") if p.is_dir()], name  # no hparams subfolder
+        acc = accumulator(out)
+        steps[name] = [e.step for e in acc.Scalars("consensus/state_norm/agent_1")]
+        t = [e.value for e in acc.Scalars("time/simulated_s")]
+        np.testing.assert_allclose(t, np.asarray(steps[name]) * 1e-3, rtol=1e-7, atol=1e-12)
+        assert "_hparams_/session_start_info" in acc.PluginTagToContent("hparams")
+    assert steps["coarse"] == steps["fine"] == [0, 10, 20, 30, 40, 50]
+
+
+def test_step_unit():
+    assert step_unit(0.01) == step_unit(0.001) == step_unit(1.0) == 1e-3
+    assert step_unit(5e-4) == step_unit(0.0125) == 1e-6
+
+
+def test_custom_scalars_overlay_every_agent(single_run):
+    out, acc = single_run
+    from tensorboard.plugins.custom_scalar import layout_pb2
+
+    (event,) = acc.Tensors("custom_scalars__config__")
+    layout = layout_pb2.Layout.FromString(tensor_util.make_ndarray(event.tensor_proto).item())
+    charts = {c.title: list(c.multiline.tag) for cat in layout.category for c in cat.chart}
+    tags = set(acc.Tags()["scalars"])
+    # Every per-agent quantity has one chart whose patterns match its tag of every agent.
+    for group in PER_AGENT:
+        matching = [t for t in charts.values() if any(re.match(p, f"{group}/agent_1") for p in t)]
+        assert len(matching) == 1, group
+    assert any(re.match(p, "critic/weights/agent_1/w03") for p in charts["Wc_1 (agent 1)"])
+    assert {f"{g}/agent_1" for g in PER_AGENT} <= tags
+    big = custom_scalars_layout(12)
+    pattern = big["consensus"]["||e_i||, local consensus error"][1][0]
+    assert all(re.match(pattern, f"consensus/error_norm/agent_{i}") for i in (1, 9, 12))
+    assert not re.match(pattern, "consensus/error_norm/agent_1/x")
+
+
+def test_whole_records_end_cuts_a_half_written_record(tmp_path):
+    out = tmp_path / "run"
+    run(load_config(SINGLE, [*SHORT, "log.every=5"]), out, quiet=True, figures=False)
+    (events,) = out.glob("events.out.tfevents.*")
+    data = events.read_bytes()
+    assert whole_records_end(events) == len(data)
+    for cut in (1, 11, 13, len(data) - 1):  # inside a header, its CRC, the data, the last CRC
+        partial = tmp_path / f"cut{cut}"
+        partial.write_bytes(data[:cut])
+        end = whole_records_end(partial)
+        assert end < cut
+        # what is left is whole records: cut there, the file reads to its end
+        partial.write_bytes(data[:end])
+        assert whole_records_end(partial) == end
+    # the first record is 12 + length + 4 bytes; a cut after it keeps it
+    first = 16 + int.from_bytes(data[:8], "little")
+    (tmp_path / "one").write_bytes(data[:first + 5])
+    assert whole_records_end(tmp_path / "one") == first
+    corrupt = bytearray(data)
+    corrupt[-1] ^= 0xFF  # the last record's data CRC
+    (tmp_path / "corrupt").write_bytes(bytes(corrupt))
+    assert 0 < whole_records_end(tmp_path / "corrupt") < len(data)

@@ -41,9 +41,16 @@ def assert_same_trajectory(a_dir, b_dir):
 
 
 def steps_of(run_dir, tag="critic/weights/agent_1/w01"):
+    """The logged steps of ``tag``; there must be one event file."""
+    assert len(list(run_dir.glob("events.out.tfevents.*"))) == 1
     acc = EventAccumulator(str(run_dir), size_guidance={"scalars": 0})
     acc.Reload()
     return [e.step for e in acc.Scalars(tag)]
+
+
+def ms(n_records):
+    """The steps of records 0..n_records-1 of 10 ms: simulated milliseconds."""
+    return list(range(0, 10 * n_records, 10))
 
 
 def stop_after(n_records):
@@ -74,7 +81,66 @@ def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, method, extra):
     assert a["agents"] == b["agents"] and a["n_steps"] == b["n_steps"] == 120
     assert a.get("scenarios") == b.get("scenarios")
     # Every record is logged once: the resumed log continues at record 6.
-    assert steps_of(part) == list(range(13))
+    assert steps_of(part) == ms(13)
+
+
+@pytest.mark.parametrize("block", [2, 4, 5])
+def test_the_checkpoint_holds_one_block_and_trajectory_npz_the_rest(tmp_path, monkeypatch, block):
+    # Blocks of 2, 4 or 5 records: stopped at record 5, the checkpoint keeps records 4-5, 4-5 or
+    # 5 and takes records 0..3 (or 0..4) from trajectory.npz; the resumed run evaluates the
+    # block again whole, so the result is still bitwise the uninterrupted run's.
+    monkeypatch.setattr("aci.trajectory.BLOCK_RECORDS", block)
+    cfg = load_config(SINGLE, SHORT)
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    run(cfg, whole, quiet=True, figures=False)
+    run(cfg, part, quiet=True, figures=False, stop=stop_after(5))
+    ckpt = Checkpoint.load(part / CHECKPOINT)
+    assert ckpt.record_index == 5 and len(ckpt.times) == 6
+    assert ckpt.first_record == 5 // block * block and len(ckpt.states) == 6 - ckpt.first_record
+    assert len(Trajectory.load(part / "trajectory.npz")) == 6
+    run(cfg, part, quiet=True, figures=False, resume=True)
+    assert_same_trajectory(whole, part)
+    assert steps_of(part) == ms(13)
+
+
+def test_resume_needs_the_records_before_the_checkpoint(tmp_path, monkeypatch):
+    monkeypatch.setattr("aci.trajectory.BLOCK_RECORDS", 4)
+    cfg = load_config(SINGLE, SHORT)
+    run(cfg, tmp_path, quiet=True, figures=False, stop=stop_after(5))
+    (tmp_path / "trajectory.npz").unlink()
+    with pytest.raises(CheckpointError, match="trajectory.npz"):
+        run(cfg, tmp_path, quiet=True, figures=False, resume=True)
+
+
+def test_a_periodic_checkpoint_writes_the_records_it_does_not_hold(tmp_path, monkeypatch):
+    # A hard kill after a periodic checkpoint leaves trajectory.npz of that checkpoint: stop the
+    # run inside on_chunk right after the checkpoint at record 6 (chunks of 2 records), as a
+    # SIGKILL would, and resume from what is on disk.
+    monkeypatch.setattr("aci.trajectory.BLOCK_RECORDS", 4)
+    cfg = load_config(SINGLE, SHORT)
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    run(cfg, whole, quiet=True, figures=False)
+
+    class Killed(Exception):
+        pass
+
+    saved = Checkpoint.save
+
+    def save_then_kill(self, path):
+        saved(self, path)
+        if self.record_index == 6:
+            raise Killed
+
+    monkeypatch.setattr(Checkpoint, "save", save_then_kill)
+    with pytest.raises(Killed):
+        run(cfg, part, quiet=True, figures=False)
+    monkeypatch.setattr(Checkpoint, "save", saved)
+    ckpt = Checkpoint.load(part / CHECKPOINT)
+    assert ckpt.status == "running" and ckpt.first_record == 4 and len(ckpt.states) == 3
+    assert len(Trajectory.load(part / "trajectory.npz")) == 4  # the complete block 0..3
+    run(cfg, part, quiet=True, figures=False, resume=True)
+    assert_same_trajectory(whole, part)
+    assert steps_of(part) == ms(13)
 
 
 def test_resume_after_a_crash_purges_what_the_lost_records_logged(tmp_path):
@@ -84,11 +150,16 @@ def test_resume_after_a_crash_purges_what_the_lost_records_logged(tmp_path):
     run(cfg, tmp_path, quiet=True, figures=False, stop=stop_after(5))
     ckpt = Checkpoint.load(tmp_path / CHECKPOINT)
     # Roll the checkpoint back to the chunk boundary at record 4, as if killed after record 5.
+    assert ckpt.first_record == 0  # the 6 records lie in the first block
     Checkpoint(times=ckpt.times[:5], states=ckpt.states[:5], config=ckpt.config,
                status="running", wall_time_s=ckpt.wall_time_s).save(tmp_path / CHECKPOINT)
-    assert steps_of(tmp_path) == list(range(6))
+    # ... and the event file ends in half a record, as a kill in mid-write leaves it.
+    (events,) = tmp_path.glob("events.out.tfevents.*")
+    with open(events, "ab") as f:
+        f.write(b"\x10\x00\x00")
+    assert steps_of(tmp_path) == ms(6)
     run(cfg, tmp_path, quiet=True, figures=False, resume=True)
-    assert steps_of(tmp_path) == list(range(13))
+    assert steps_of(tmp_path) == ms(13)
 
 
 def test_resume_refuses_what_it_cannot_continue(tmp_path, capsys):
@@ -141,4 +212,4 @@ def test_sigterm_checkpoints_and_the_checkpoint_resumes(tmp_path):
     whole = tmp_path / "whole"
     run(load_config(SINGLE, overrides), whole, quiet=True, figures=False)
     assert_same_trajectory(whole, out)
-    assert steps_of(out) == list(range(61))
+    assert steps_of(out) == ms(61)
