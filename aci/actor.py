@@ -1,4 +1,4 @@
-"""Actor: the policy that follows the critic (paper eqs. (muhat), (WaHatdot); SPEC section 4).
+"""Actor: the policy that follows the critic (paper eqs. (muhat), (WaHatdot); docs/method.md#critic-and-actor).
 
 ``u_i = -1/2 R_i^{-1} g_i(x_i)' L_sigma_i Wa_i`` with
 ``L_sigma_i = (a_i0 + d_i) (d sigma_i / d e_i)' - sum_{j in N_i} a_ji (d sigma_i / d e_j)'`` (n, M_i),

@@ -1,4 +1,4 @@
-"""The closed-loop right-hand side over all states (SPEC sections 2-4).
+"""The closed-loop right-hand side over all states (docs/method.md#cost to #critic-and-actor).
 
 ``ClosedLoop.forward(t, y)`` stacks the time derivatives of every component: the agents (x), the
 identifiers, the critics (Wc, gamma), the actors (Wa) and the accumulated cost. One evaluation,
@@ -122,7 +122,7 @@ class ClosedLoop(nn.Module):
         return E, sigma, jac, L_sigma, g, u
 
     def learning_rates(self, E, jac, L_sigma, g, u, F_hat, parts, *, with_critic: bool = True):
-        """``omega``, ``r``, ``delta`` and the rates of ``Wc``, ``gamma``, ``Wa`` (SPEC section 4).
+        """``omega``, ``r``, ``delta`` and the rates of ``Wc``, ``gamma``, ``Wa`` (docs/method.md#critic-and-actor).
 
         Agent ``i`` reads ``E_i``, its own ``u_i``, ``g_i`` and weights, and ``Upsilon_k(Fhat)``
         for ``k in {i} | N_i``, which needs ``Fhat`` of the in-neighbours of ``k``: two hops.

@@ -38,7 +38,7 @@ exhaust memory or overflow torch's size arguments."""
 # ---------------------------------------------------------------------------- the dataclasses
 @dataclass(frozen=True)
 class GraphConfig:
-    """The pinned digraph (SPEC section 1)."""
+    """The pinned digraph (docs/method.md#graph)."""
 
     adjacency: list = field(default_factory=lambda: [[0.0]])
     """``a_ij`` (N x N): row ``i`` hears column ``j``; zero diagonal."""
@@ -51,7 +51,7 @@ class DynamicsConfig:
     """The agents' true dynamics (the plant)."""
 
     kind: str = "paper"
-    """``paper`` (SPEC section 5) or ``linear``."""
+    """``paper`` (docs/method.md#agent) or ``linear``."""
     A: Any = None
     """``linear`` only: ``A`` (n x n), shared by all agents."""
     B: Any = None
@@ -60,16 +60,20 @@ class DynamicsConfig:
 
 @dataclass(frozen=True)
 class IdentifierConfig:
-    """The DNN state-derivative estimator with RISE feedback (SPEC section 3)."""
+    """The DNN state-derivative estimator with RISE feedback (docs/method.md#identifier)."""
 
     kind: str = "dnn"
     """``dnn`` (the paper's identifier) or ``exact`` (true drift; for ablations and tests)."""
     n_hidden: int = 5
     """``M_f``, hidden units."""
     k_f: float = 600.0
+    """``k_f``, the RISE feedback gain on ``xtilde_i(t) - xtilde_i(0)``."""
     alpha_f: float = 300.0
+    """``alpha_f`` in ``v_i' = (k_f alpha_f + gamma_f) xtilde_i + beta_1f sgn(xtilde_i)``."""
     gamma_f: float = 5.0
+    """``gamma_f`` in the same law."""
     beta_1f: float = 0.2
+    """``beta_1f``, the gain of the ``sgn`` term in the same law."""
     gamma_wf: float = 0.1
     """``Gamma_wf = gamma_wf I``."""
     gamma_vf: float = 0.1
@@ -107,7 +111,7 @@ class BasisConfig:
 
 @dataclass(frozen=True)
 class CriticConfig:
-    """Least-squares critic with forgetting (SPEC section 4)."""
+    """Least-squares critic with forgetting (docs/method.md#critic-and-actor)."""
 
     eta_c: float = 20.0
     """``eta_c`` (the paper's ``phi_c``)."""
@@ -125,7 +129,7 @@ class CriticConfig:
 
 @dataclass(frozen=True)
 class ActorConfig:
-    """Actor update (SPEC section 4)."""
+    """Actor update (docs/method.md#critic-and-actor)."""
 
     eta_a: float = 10.0
     """``eta_a`` (the paper's ``phi_a2``)."""
@@ -150,8 +154,11 @@ class AgentConfig:
     R: Any = 1.0
     """``R_i`` (m x m), symmetric positive definite."""
     basis: BasisConfig = field(default_factory=BasisConfig)
+    """The critic's features ``sigma_i``."""
     critic: CriticConfig = field(default_factory=CriticConfig)
+    """The critic's update law."""
     actor: ActorConfig = field(default_factory=ActorConfig)
+    """The actor's update law."""
 
 
 @dataclass(frozen=True)
@@ -176,6 +183,7 @@ class SolverConfig:
     """``split_rk4`` (:mod:`aci.split`), ``rk4_fused`` (torchdiffeq's ``rk4`` as one compiled
     step, :class:`aci.solver.FusedRK4`) or a fixed-grid torchdiffeq method (``rk4``, ...)."""
     step_size: float = 5e-4
+    """``dt``, the fixed integration step, s."""
     duration: float = 40.0
     """Simulated time, s."""
     record_every: float = 0.01
@@ -191,7 +199,7 @@ class SolverConfig:
     """The first seconds, integrated at ``step_size / startup_substeps`` (a multiple of
     ``record_every``; 0: none). At the start the critic collapses the initial Bellman error and
     the identifier's RISE loop settles, both within milliseconds: there the splitting error of
-    ``split_rk4`` is largest, and without forgetting the critic keeps it (README, "Stiffness")."""
+    ``split_rk4`` is largest, and without forgetting the critic keeps it (docs/results/stiffness.md)."""
     startup_substeps: int = 1
     """Steps per ``step_size`` during ``startup_duration`` (integrated eagerly, see
     :func:`aci.solver.run_simulation`)."""
@@ -220,7 +228,7 @@ class ScenariosConfig:
     Scenario 0 is the configured run: each agent's ``x0`` and identifier seed ``seed`` (the
     experiment's). Scenario ``b >= 1`` draws its initial states (see ``initial_state``) and seeds
     its identifier's initial weights with ``seed + b``. The summary and figures then report
-    statistics across scenarios (README, "Batches of scenarios").
+    statistics across scenarios (docs/guide.md#batches).
     """
 
     count: int = 1
@@ -241,17 +249,27 @@ class ExperimentConfig:
     """A whole experiment."""
 
     name: str = "experiment"
+    """Names the run directory, ``runs/<name>__<seed>__<time>``; no path separators."""
     seed: int = 0
     """Seeds the identifier's initial weights."""
     dtype: str = "float64"
+    """Floating-point type of every tensor: ``float64`` or ``float32``."""
     device: str = "cpu"
+    """Torch device, e.g. ``cpu`` or ``cuda`` (``--device`` overrides it)."""
     graph: GraphConfig = field(default_factory=GraphConfig)
+    """The communication graph."""
     dynamics: DynamicsConfig = field(default_factory=DynamicsConfig)
+    """The agents' true dynamics."""
     identifier: IdentifierConfig = field(default_factory=IdentifierConfig)
+    """Each agent's state-derivative estimator (the same settings for every agent)."""
     probe: ProbeConfig = field(default_factory=ProbeConfig)
+    """The probing signal added to the policy."""
     solver: SolverConfig = field(default_factory=SolverConfig)
+    """Time integration, records, chunks and checkpoints."""
     log: LogConfig = field(default_factory=LogConfig)
+    """TensorBoard logging."""
     scenarios: ScenariosConfig = field(default_factory=ScenariosConfig)
+    """A batch of independent scenarios."""
     agents: tuple = ()
     """One :class:`AgentConfig` per agent, in agent order."""
 

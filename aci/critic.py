@@ -1,6 +1,6 @@
 """Critic: value-function weights updated by least squares with forgetting on the Bellman error.
 
-Paper eqs. (HiHat)-(Gammadot), SPEC section 4. For agent ``i``, with the regressor
+Paper eqs. (HiHat)-(Gammadot), docs/method.md#critic-and-actor. For agent ``i``, with the regressor
 ``omega_i = sum_{k in {i} | N_i} (d sigma_i / d e_k) Upsilon_k(Fhat)`` (M_i,):
 
 - Bellman error ``delta_i = r_i + Wc_i' omega_i``;
@@ -11,7 +11,7 @@ Weights are padded to ``M = max_i M_i``: ``weights`` (B, N, M), ``gain`` (B, N, 
 features are identically zero, so padded weights never move and ``gain`` stays block-diagonal
 between real and padded entries (``gain(0)`` is diagonal).
 
-The optional gain reset (SPEC section 4) puts ``gamma_i`` back to ``gamma_i(0)`` when the smallest
+The optional gain reset (docs/method.md#critic-and-actor) puts ``gamma_i`` back to ``gamma_i(0)`` when the smallest
 eigenvalue of its real block (:meth:`Critic.smallest_gain_eigenvalue`) drops below ``reset_floor``.
 It is a discrete event and is applied between integration chunks, never inside the right-hand
 side.

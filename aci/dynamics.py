@@ -29,7 +29,7 @@ class ControlAffine(nn.Module):
 
 
 class PaperAgent(ControlAffine):
-    """The two-state agent of the paper's example (SPEC section 5; Vamvoudakis and Lewis 2010).
+    """The two-state agent of the paper's example (docs/method.md#agent; Vamvoudakis and Lewis 2010).
 
     ``f(x) = [-x1 + x2, -0.5 x1 - 0.5 x2 (1 - (cos(2 x1) + 2)^2)]``, ``g(x) = [0, cos(2 x1) + 2]'``.
     Alone with ``Q = I, R = 1`` its optimal value is ``V* = 0.5 x1^2 + x2^2`` and

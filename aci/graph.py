@@ -1,4 +1,4 @@
-"""Communication graph of the network (paper Sec. II, SPEC section 1).
+"""Communication graph of the network (paper Sec. II, docs/method.md#graph).
 
 Agents are numbered ``0..N-1`` in code (``1..N`` in the paper); the leader is the origin and is not
 an agent of the graph. ``adjacency[i, j] = a_ij > 0`` iff agent ``i`` hears agent ``j`` (edge j -> i).
@@ -24,7 +24,7 @@ import torch
 
 
 class GraphError(ValueError):
-    """A graph that violates SPEC section 1 (self-loops, negative weights, unreachable agents)."""
+    """A graph that violates docs/method.md#graph (self-loops, negative weights, unreachable agents)."""
 
 
 class Graph:

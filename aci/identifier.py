@@ -1,4 +1,4 @@
-"""State-derivative estimators (paper Sec. IV-A, SPEC section 3).
+"""State-derivative estimators (paper Sec. IV-A, docs/method.md#identifier).
 
 :class:`DynamicNeuralIdentifier` is the dynamic neural network with RISE feedback of Bhasin et al.
 (2013), one per agent, all agents vectorised. :class:`ExactIdentifier` returns the true closed-loop
@@ -45,7 +45,7 @@ class ExactIdentifier(nn.Module):
 
 
 class DynamicNeuralIdentifier(nn.Module):
-    """DNN state-derivative estimator with RISE feedback (SPEC section 3).
+    """DNN state-derivative estimator with RISE feedback (docs/method.md#identifier).
 
     ``xhat' = Wf' s(Vf' xhat) + g(x) u_applied + mu``,
     ``mu = k_f (xtilde - xtilde(0)) + v``, ``v' = (k_f alpha_f + gamma_f) xtilde + beta_1f sgn(xtilde)``,
@@ -140,7 +140,7 @@ class DynamicNeuralIdentifier(nn.Module):
         return rate - radial[..., None, None] * weights
 
     def derivatives(self, x, u, u_applied, state, g=None):
-        """``Fhat`` (B, N, n) and the identifier's state derivatives (SPEC section 3)."""
+        """``Fhat`` (B, N, n) and the identifier's state derivatives (docs/method.md#identifier)."""
         g = self.dynamics.input_gain(x) if g is None else g
         xhat, W, V, v = state["xhat"], state["identifier_W"], state["identifier_V"], state["rise_v"]
         xtilde = x - xhat

@@ -27,18 +27,25 @@ def parse_args(argv=None):
 
 
 def _diverged_at(run_dir: Path, B: int):
-    """(B,) divergence times from ``summary.json`` (NaN: never diverged); None for one scenario.
+    """(B,) divergence times (NaN: never diverged), from ``checkpoint.pt`` or ``summary.json``.
 
-    A run interrupted before its summary was written reads as not diverged, with a warning:
-    the scenario figures would then count frozen diverged scenarios as if they had run on.
+    A run interrupted before either was written reads as not diverged, with a warning: the
+    figures would then count frozen diverged scenarios as if they had run on.
     """
-    if B == 1:
-        return None
+    from .checkpoint import CHECKPOINT, Checkpoint, CheckpointError
+
     try:
-        per_scenario = json.loads((run_dir / "summary.json").read_text())["scenarios"]["per_scenario"]
+        return Checkpoint.load(run_dir / CHECKPOINT).diverged_at.numpy()
+    except CheckpointError:
+        pass
+    try:
+        summary = json.loads((run_dir / "summary.json").read_text())
+        if B == 1:
+            return np.array([summary["duration"] if summary["diverged"] else math.nan])
+        per_scenario = summary["scenarios"]["per_scenario"]
     except (OSError, ValueError, KeyError) as err:
-        print(f"aci.plot: warning: no scenario outcomes in {run_dir / 'summary.json'} ({err}); "
-              f"the batch figures treat every scenario as not diverged", file=sys.stderr)
+        print(f"aci.plot: warning: no divergence times in {run_dir} ({err}); the figures treat "
+              f"every scenario as not diverged", file=sys.stderr)
         return np.full(B, np.nan)
     return np.array([math.nan if s["diverged_at"] is None else s["diverged_at"]
                      for s in per_scenario])
@@ -57,7 +64,7 @@ def main(argv=None) -> int:
     except ConfigError as err:
         print(f"aci.plot: {err}", file=sys.stderr)
         return 2
-    from .figures import save_figures
+    from .figures import figure_options, save_figures
     from .trajectory import Trajectory
 
     traj = Trajectory.load(trajectory)
@@ -68,9 +75,9 @@ def main(argv=None) -> int:
         return 2
     out = Path(args.out) if args.out else run_dir
     out.mkdir(parents=True, exist_ok=True)
-    for path in save_figures(traj, Graph(cfg.graph.adjacency, cfg.graph.pinning), out,
-                             scenario=args.scenario, diverged_at=_diverged_at(run_dir, B),
-                             tolerance=cfg.scenarios.consensus_tolerance):
+    graph = Graph(cfg.graph.adjacency, cfg.graph.pinning)
+    for path in save_figures(traj, graph, out, scenario=args.scenario,
+                             diverged_at=_diverged_at(run_dir, B), **figure_options(cfg, graph)):
         print(path)
     return 0
 

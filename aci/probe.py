@@ -1,7 +1,7 @@
 """Probing signals added to the applied input for persistence of excitation (paper Sec. VI).
 
 The paper asks for "an exponentially decreasing probing signal" and gives no formula. The signal
-of public re-implementations of the single-agent ACI (SPEC section 6) is
+of public re-implementations of the single-agent ACI (docs/method.md#five-agent-network) is
 
 ``n(t) = sin(t)^2 cos(t) + sin(2t)^2 cos(0.1t) + sin(-1.2t)^2 cos(0.5t) + sin(t)^5``.
 
@@ -16,7 +16,7 @@ from torch import nn
 
 
 def sum_of_sines(t: torch.Tensor) -> torch.Tensor:
-    """``n(t)`` of SPEC section 6."""
+    """``n(t)`` of docs/method.md#five-agent-network."""
     return (torch.sin(t) ** 2 * torch.cos(t) + torch.sin(2 * t) ** 2 * torch.cos(0.1 * t)
             + torch.sin(-1.2 * t) ** 2 * torch.cos(0.5 * t) + torch.sin(t) ** 5)
 

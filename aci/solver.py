@@ -7,7 +7,7 @@ calling ``on_chunk`` every ``chunk`` seconds, where the caller logs, shows progr
 checkpoints. Nothing is logged from inside the right-hand side.
 
 Fixed steps are the honest default: the identifier's ``sgn`` makes the right-hand side
-discontinuous (SPEC section 8), and adaptive step control chatters on it.
+discontinuous (docs/method.md#numerics), and adaptive step control chatters on it.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ The stiff part
 --------------
 Hold everything but the critic fixed. Then the regressor ``omega`` and the cost ``r`` are
 constants (they depend on ``x``, the identifier and ``Wa``, not on ``Wc`` or ``gamma``), and per
-agent, with ``c = eta_c`` (SPEC section 4)::
+agent, with ``c = eta_c`` (docs/method.md#critic-and-actor)::
 
     Wc'    = -c gamma omega (r + Wc' omega) / (1 + nu omega' gamma omega)
     gamma' =  c lambda gamma - c gamma omega omega' gamma / (1 + nu omega' gamma omega)

@@ -1,7 +1,7 @@
 """Command line: ``python -m aci.train --config FILE [--set a.b=value ...] [--out DIR]``.
 
 Runs one experiment and writes a run directory with ``config.yaml`` (the resolved config),
-``trajectory.npz``, ``summary.json`` (formats in the README), ``checkpoint.pt``, a TensorBoard
+``trajectory.npz``, ``summary.json`` (formats in docs/guide.md), ``checkpoint.pt``, a TensorBoard
 event file and the figures. ``python -m aci.train --resume RUN_DIR`` continues an interrupted run
 from its checkpoint; the result equals the uninterrupted run bitwise.
 
@@ -281,10 +281,10 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
             if status != "interrupted":
                 figs = None
                 if figures:
-                    from .figures import make_figures, write_figures
+                    from .figures import figure_options, make_figures, write_figures
 
                     figs = make_figures(traj, experiment.graph, diverged_at=diverged_at.numpy(),
-                                        tolerance=cfg.scenarios.consensus_tolerance)
+                                        **figure_options(cfg, experiment.graph))
                     write_figures(figs, out_dir, close=logger is None)
                 if logger is not None:
                     logger.log_final(cfg, summary, record=len(times) - 1, figures=figs)

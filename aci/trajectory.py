@@ -194,7 +194,7 @@ def atomic_write(path: Path, write, *, binary: bool = False) -> None:
 
 def summarize(traj: Trajectory, *, wall_time_s: float, n_steps: int, step_size: float,
               method: str, scenario: int = 0, **extra) -> dict:
-    """The ``summary.json`` of a run (format documented in the README)."""
+    """The ``summary.json`` of a run (format in docs/guide.md#run-directory)."""
     agents = []
     for i, m in enumerate(traj.n_basis):
         agents.append({

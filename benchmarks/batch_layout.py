@@ -7,7 +7,7 @@ Usage (from the repository root)::
 aci keeps every tensor batch-first, ``(B, N, ...)``, so that models (dynamics, bases, the
 identifier) are written for ``(..., n)`` rows. Compiled, the kernels then loop over inner axes of
 2 to 21 entries, too short for vector units. This script times the identifier's right-hand side
-(SPEC section 3, a large piece of a five-agent evaluation) five ways, all compiled, at one
+(docs/method.md#identifier, a large piece of a five-agent evaluation) five ways, all compiled, at one
 batch size, after checking that they agree to 1e-12 relative:
 
 - aci's ``DynamicNeuralIdentifier.derivatives`` (batch-first, scalar C++ kernels: the solver's

@@ -3,7 +3,7 @@
 ``random_graph`` draws a digraph in which every agent is reachable from the leader (a random
 spanning tree rooted at one pinned agent), with in-degree at most ``max_in_degree``: each agent
 but the root hears its parent in the tree, and with probability ``extra_edge`` one more agent.
-``network_config`` puts identical paper agents (SPEC section 5) on it, with quadratic bases over
+``network_config`` puts identical paper agents (docs/method.md#agent) on it, with quadratic bases over
 each neighbourhood (cross terms included) and the five-agent configuration's gains.
 """
 

@@ -3,7 +3,7 @@
 Written the way the field's public ACI scripts are: small NumPy arrays per agent, one Python loop
 over the agents per right-hand-side evaluation, hand-written derivatives of the bases and of the
 sigmoid, and a fixed-step Runge-Kutta loop over one flat state vector. It implements the same
-equations as :mod:`aci` (SPEC sections 1-4), independently: nothing from :mod:`aci` or torch is
+equations as :mod:`aci` (docs/method.md#graph to #critic-and-actor), independently: nothing from :mod:`aci` or torch is
 imported here, so it can serve as a cross-check of the framework (``tests/test_numpy_baseline.py``
 and ``benchmarks/run.py`` assert agreement to 1e-9) as well as a timing reference.
 
@@ -13,7 +13,7 @@ layout)::
     x (n) | xhat (n) | W_f (M_f+1, n) | V_f (n, M_f) | v (n) | xtilde0 (n)   <- DNN identifier only
     | Wc (M_i) | gamma (M_i, M_i) | Wa (M_i) | cost (1)
 
-Only the paper's agent (SPEC section 5) and quadratic bases are implemented: that is what the
+Only the paper's agent (docs/method.md#agent) and quadratic bases are implemented: that is what the
 benchmark runs.
 """
 
@@ -27,18 +27,18 @@ import numpy as np
 
 # ----------------------------------------------------------------------------- the paper's agent
 def drift(x):
-    """``f(x)`` of SPEC section 5."""
+    """``f(x)`` of docs/method.md#agent."""
     c = np.cos(2 * x[0]) + 2
     return np.array([-x[0] + x[1], -0.5 * x[0] - 0.5 * x[1] * (1 - c**2)])
 
 
 def input_gain(x):
-    """``g(x)`` (2, 1) of SPEC section 5."""
+    """``g(x)`` (2, 1) of docs/method.md#agent."""
     return np.array([[0.0], [np.cos(2 * x[0]) + 2]])
 
 
 def probe_signal(t):
-    """``n(t)`` of SPEC section 6."""
+    """``n(t)`` of docs/method.md#five-agent-network."""
     return (np.sin(t) ** 2 * np.cos(t) + np.sin(2 * t) ** 2 * np.cos(0.1 * t)
             + np.sin(-1.2 * t) ** 2 * np.cos(0.5 * t) + np.sin(t) ** 5)
 
@@ -82,7 +82,7 @@ def _matrix(value, size):
 
 # ----------------------------------------------------------------------------- the network
 class NumpyACI:
-    """The closed loop of SPEC sections 1-4 with a Python loop over the agents.
+    """The closed loop of docs/method.md#graph to #critic-and-actor with a Python loop over the agents.
 
     Build it with :meth:`from_config` from an :class:`aci.config.ExperimentConfig` (only plain
     Python values are read from it).
@@ -161,7 +161,7 @@ class NumpyACI:
         return out
 
     def reset_gains(self, y):
-        """The critic's covariance reset, a discrete event between steps (SPEC section 4):
+        """The critic's covariance reset, a discrete event between steps (docs/method.md#critic-and-actor):
         ``gamma_i <- gamma_i(0) I`` for every agent whose smallest eigenvalue is below its floor.
         Works in place on ``y`` and returns it."""
         for i, ag in enumerate(self.agents):
@@ -286,7 +286,7 @@ class NumpyACI:
         return np.concatenate(out)
 
     def _identifier(self, x, g, u, u_applied, s):
-        """``Fhat`` and the DNN identifier's derivatives (SPEC section 3)."""
+        """``Fhat`` and the DNN identifier's derivatives (docs/method.md#identifier)."""
         xhat, W, V, v = s["xhat"], s["W"], s["V"], s["v"]
         xtilde = x - xhat
         z = V.T @ xhat

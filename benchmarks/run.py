@@ -15,7 +15,7 @@ It prints a markdown table and writes it to ``--out`` (default ``benchmarks/resu
    compiled against the baseline);
 2. simulated seconds per wall second for that config over a fixed horizon, the same for both
    sides: the configured split integrator at dt = 1e-3 against the baseline's RK4 at the step it
-   needs (5e-5; 2.5e-4 and 1.25e-4 go to NaN, SPEC section 8), and at equal step;
+   needs (5e-5; 2.5e-4 and 1.25e-4 go to NaN, docs/method.md#numerics), and at equal step;
 3. cost per agent per evaluation for N identical paper agents on random graphs
    (``benchmarks/networks.py``);
 4. cost per step for a batch of B independent five-agent scenarios (different initial states
@@ -56,7 +56,7 @@ from .numpy_baseline import rk4_step  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "five_agents.yaml"
-BASELINE_STEP = 5e-5  # RK4 at 2.5e-4 and 1.25e-4 goes to NaN in the first second (SPEC 8)
+BASELINE_STEP = 5e-5  # RK4 at 2.5e-4 and 1.25e-4 goes to NaN in the first second (docs/method.md#numerics)
 TOLERANCE = 1e-9
 SPLIT_STEP = 1e-3  # section 3's split step: any step costs the same
 
@@ -282,7 +282,7 @@ def section_run(rep: Report, args, state):
     rep.add(f"Last column: are they computing the same run (max |x| = {np.abs(x_np).max():.2f})? "
             "The split scheme integrates the stiff critic exactly, so its step can be 20x the one "
             "explicit RK4 needs for stability; it is second order, so at the configured step "
-            "(with its startup layer, README \"Stiffness\") it differs from "
+            "(with its startup layer, docs/results/stiffness.md) it differs from "
             "RK4 at 5e-5 by its O(h^2) splitting error, and at equal step it makes five "
             "evaluations per step to RK4's four.", "")
     if args.compile:

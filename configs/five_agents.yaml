@@ -1,9 +1,9 @@
-# The paper's five-agent decentralized experiment (Sec. VI; SPEC section 6), the project's main job.
+# The paper's five-agent decentralized experiment (Sec. VI; docs/method.md#five-agent-network), the project's main job.
 # Values the paper gives are marked (paper); every other value is chosen here, with its reason.
 name: five_agents
 seed: 0
 graph:
-  # a_ij = 1 iff agent i hears agent j (SPEC section 6): N_1={3}, N_2={}, N_3={1}, N_4={1}, N_5={2}.
+  # a_ij = 1 iff agent i hears agent j (docs/method.md#five-agent-network): N_1={3}, N_2={}, N_3={1}, N_4={1}, N_5={2}.
   adjacency:
     - [0, 0, 1, 0, 0]
     - [0, 0, 0, 0, 0]
@@ -12,7 +12,7 @@ graph:
     - [0, 1, 0, 0, 0]
   pinning: [1, 1, 0, 0, 0]      # (paper) agents 3, 4, 5 have no link to the leader
 dynamics:
-  kind: paper                   # (paper) SPEC section 5
+  kind: paper                   # (paper) docs/method.md#agent
 identifier:
   kind: dnn
   n_hidden: 5                   # (paper)
@@ -20,13 +20,13 @@ identifier:
   alpha_f: 300                  # (paper)
   gamma_f: 5                    # (paper)
   beta_1f: 0.2                  # (paper)
-  gamma_wf: 0.1                 # (paper) 0.1 I, of size M_f + 1 = 6 (SPEC section 3)
+  gamma_wf: 0.1                 # (paper) 0.1 I, of size M_f + 1 = 6 (docs/method.md#identifier)
   gamma_vf: 0.1                 # not given; public single-agent ACI code uses 0.1 I
   init_range: 1.0               # (paper) identifier weights uniform in [-1, 1]
 probe:
-  # "Exponentially decreasing" (paper) without a formula. The SPEC section 6 signal, shifted by
+  # "Exponentially decreasing" (paper) without a formula. The docs/method.md#five-agent-network signal, shifted by
   # i seconds for agent i so that neighbours are not excited in phase. Amplitude 0.3 and off at
-  # 10 s: the setting SPEC section 8 saw approach consensus; amplitude 1 left agent 4 at 0.69.
+  # 10 s: the setting docs/method.md#numerics saw approach consensus; amplitude 1 left agent 4 at 0.69.
   # Agent 2 (the single-agent benchmark inside the network) gets the benchmark's amplitude 1:
   # at 0.3 its critic ends 0.12 from W* by 10 s (gamma(0) = 5000 I) or 0.4 (20 I).
   amplitude: [0.3, 1.0, 0.3, 0.3, 0.3]
@@ -37,7 +37,7 @@ solver:
   # The split scheme integrates the stiff critic exactly (aci/split.py). At dt = 5e-4 with the
   # startup layer below, every agent's final critic weights lie within 7e-4 of RK4 at its
   # accurate step 2.5e-5, 8x faster; at 1e-3 one of agent 4's ~100 gain resets falls one record
-  # later than RK4's and its weights end 0.08 away (README, "Stiffness").
+  # later than RK4's and its weights end 0.08 away (docs/results/stiffness.md).
   method: split_rk4
   step_size: 5.0e-4
   # The first 20 ms at step_size / 16: the initial transients (the critic collapsing its Bellman
@@ -45,13 +45,13 @@ solver:
   # critic keeps that error for the whole run (at 1e-3: 5e-2 in the weights, 2e-4 with the layer).
   startup_duration: 0.02
   startup_substeps: 16
-  duration: 30.0                # consensus to 1e-6 takes ~25 s (README); SPEC saw 14 s too short
+  duration: 30.0                # consensus to 1e-5 takes ~30 s (docs/results/five-agents.md); 14 s was too short
   record_every: 0.01
   chunk: 1.0
   compile: true
 scenarios:
   # One scenario: the configured x0. A batch, e.g. --set scenarios.count=16 --set
-  # scenarios.initial_state=uniform --set scenarios.spread=3 (README, "Batches of scenarios").
+  # scenarios.initial_state=uniform --set scenarios.spread=3 (docs/guide.md#batches).
   count: 1
 agent_defaults:
   Q: 1.0                        # (paper) Q_ii = I_2
@@ -70,16 +70,16 @@ agent_defaults:
     bound: 100.0                # projection bound on ||Wa||: never reached in the converged run
     initial_weights: 1.0        # (paper) policy weights initialised to one
 agents:
-  # Deviation for agents 1, 3, 4 (README "The paper's own gains"):
+  # Deviation for agents 1, 3, 4 (docs/results/paper-gains.md):
   # - initial weights: the paper's "all ones" is not an admissible policy for the pair 1 <-> 3
-  #   under the SPEC's conventions (linearised loop eigenvalue +3.1; SPEC section 8, and
+  #   under the conventions of docs/method.md (linearised loop eigenvalue +3.1; docs/method.md#numerics, and
   #   tests/test_network.py). Their own-error block starts at the single-agent W* = [0.5, 1, 0],
   #   every other weight at 0 (linearised loop max real part -0.47). Block order: agents in
   #   increasing index, so agent 3's and 4's own block is the second one.
   # - eta_c = 2 instead of 20: with eta_c = 20 the pair 1 <-> 3 diverges or oscillates under
   #   every gamma(0), reset floor and forgetting factor tried (experiments/gain_search.py), all
   #   measured at split_rk4 dt = 1e-3. At this file's step the published gains with this file's
-  #   other settings reach consensus (README "The paper's own gains"): kept until re-searched.
+  #   other settings reach consensus (docs/results/paper-gains.md): kept until re-searched.
   1:
     x0: [1.0, 1.0]
     Q_neighbours: {3: 0.5}      # (paper) Q_13 = 0.5 I
@@ -89,9 +89,9 @@ agents:
   2:
     x0: [3.0, -1.0]
     # Deviation: the paper's eta_c = 20, eta_a = 10 converge for this (single-agent) problem only
-    # as an RK4 step-size artefact (SPEC section 8); eta_c = 2, eta_a = 5 converge at every step.
-    # (In this network with this file's other settings the published pair converged too: README.)
-    # gamma(0) = 5000 I with a reset floor of 50: the single-agent benchmark's (SPEC section 6).
+    # as an RK4 step-size artefact (docs/method.md#numerics); eta_c = 2, eta_a = 5 converge at every step.
+    # (In this network with this file's other settings the published pair converged too: docs/results/paper-gains.md.)
+    # gamma(0) = 5000 I with a reset floor of 50: the single-agent benchmark's (docs/method.md#five-agent-network).
     critic: {eta_c: 2.0, initial_gain: 5000.0, reset_floor: 50.0}
     actor: {eta_a: 5.0}
   3:
@@ -106,5 +106,5 @@ agents:
     actor: {initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}
   5:
     x0: [-2.0, -1.0]
-    Q_neighbours: {2: 0.1}      # (paper) Q_52 = 0.1 I (the table's "Q_54" read as Q_55, SPEC 6)
+    Q_neighbours: {2: 0.1}      # (paper) Q_52 = 0.1 I (the table's "Q_54" read as Q_55, docs/method.md#five-agent-network)
     critic: {eta_c: 10.0, nu: 0.0005}   # (paper)

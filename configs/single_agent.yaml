@@ -1,4 +1,4 @@
-# The single-agent ACI benchmark (SPEC sections 5, 7, 8): one agent pinned to the leader, the
+# The single-agent ACI benchmark (docs/method.md#agent, #known-answers, #numerics): one agent pinned to the leader, the
 # paper's dynamics, Q = I, R = 1, basis [e1^2, e2^2, e1 e2]. Known answer: W* = [0.5, 1, 0].
 name: single_agent
 seed: 0
@@ -10,7 +10,7 @@ dynamics:
 identifier:
   kind: dnn
   n_hidden: 5
-  k_f: 800          # public single-agent re-implementations (SPEC section 6)
+  k_f: 800          # public single-agent re-implementations (docs/method.md#five-agent-network)
   alpha_f: 300
   gamma_f: 5
   beta_1f: 0.2
@@ -32,13 +32,13 @@ agents:
     R: 1.0
     basis: {kind: quadratic, cross_terms: false}
     critic:
-      # SPEC section 8: eta_c = 20, eta_a = 10 converge at dt = 5e-4 only as a step-size
+      # docs/method.md#numerics: eta_c = 20, eta_a = 10 converge at dt = 5e-4 only as a step-size
       # artefact; eta_c = 2, eta_a = 5 converge to W* at every step tried.
       eta_c: 2.0
       nu: 0.005
       forgetting: 0.0
       initial_gain: 5000.0
-      reset_floor: 50.0   # the gain reset is needed for convergence (SPEC section 8)
+      reset_floor: 50.0   # the gain reset is needed for convergence (docs/method.md#numerics)
       initial_weights: 1.0
     actor:
       eta_a: 5.0

@@ -1,7 +1,7 @@
 """Check a five-agent run directory against the experiment's criteria.
 
 - consensus: every ||x_i|| < 0.01 at the end;
-- agent 2's critic within 0.02 (max abs) of W* = [0.5, 1, 0] (SPEC section 7);
+- agent 2's critic within 0.02 (max abs) of W* = [0.5, 1, 0] (docs/method.md#known-answers);
 - converged weights: every critic's weights change by less than 1% of their norm over the last
   10% of the run.
 

@@ -37,11 +37,11 @@ def _merge(a, b):
 ACTIVE = (1, 3, 4, 5)
 OWN_FIRST = [0.5, 1, 0, 0, 0, 0]
 OWN_SECOND = [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]
-# SPEC section 8's last five-agent setting, for every agent and in full, so that the variants
+# docs/method.md#numerics's last five-agent setting, for every agent and in full, so that the variants
 # below do not depend on what configs/five_agents.yaml currently holds: the paper's gains (agent
 # 2 at eta_c = 2, eta_a = 5), gamma(0) = 100 I, no reset, lambda = 0, and the admissible initial
 # weights (own-error block at the single-agent W*, the rest 0). Run with
-# --set probe.amplitude=0.3 --set probe.off_after=10 (or 16) to reproduce the README's tables.
+# --set probe.amplitude=0.3 --set probe.off_after=10 (or 16) to reproduce the tables of docs/results/paper-gains.md.
 SPEC_BASE = {
     i: {"critic": {"eta_c": c, "nu": nu, "initial_gain": 100.0, "reset_floor": 0.0,
                    "forgetting": 0.0, "initial_weights": w},

@@ -1,14 +1,14 @@
 """The paper's own gains on the five-agent example, under an accurate integration.
 
-SPEC section 8 records that agent 2's published gains (eta_c = 20, eta_a = 10) diverge for the
+docs/method.md#numerics records that agent 2's published gains (eta_c = 20, eta_a = 10) diverge for the
 single-agent problem once the step is small enough, and that the paper's all-ones initial
 weights are not an admissible policy for the pair 1 <-> 3. This script runs, with the
 integrator of ``configs/five_agents.yaml`` (split_rk4 at 5e-4 with its startup layer, which
 agrees with RK4 at its accurate step 2.5e-5; at 1e-3 ``paper_admissible`` diverges where RK4 does
-not, README "The paper's own gains"):
+not, docs/results/paper-gains.md):
 
 - ``paper``: every published gain, all-ones initial weights, gamma(0) = 5000 I with a reset floor
-  of 50 and the probe at amplitude 1 until 16 s (SPEC section 8's first five-agent setting);
+  of 50 and the probe at amplitude 1 until 16 s (docs/method.md#numerics's first five-agent setting);
 - ``paper_admissible``: every published gain, with the remaining settings of
   ``configs/five_agents.yaml`` (admissible initial weights for agents 1, 3, 4, gamma(0), reset,
   probe);

@@ -21,7 +21,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:  # benchmarks/ is imported by tests, whatever the working directory
     sys.path.insert(0, str(ROOT))
 
-# The paper's five-agent network (SPEC section 6), 0-based: N_1={3}, N_2={}, N_3={1}, N_4={1},
+# The paper's five-agent network (docs/method.md#five-agent-network), 0-based: N_1={3}, N_2={}, N_3={1}, N_4={1},
 # N_5={2} in the paper's numbering; all edge weights 1; a_10 = a_20 = 1.
 FIVE_AGENT_ADJACENCY = np.array([
     [0, 0, 1, 0, 0],

@@ -1,4 +1,4 @@
-"""The critic bases of the paper's table (SPEC section 6) and their autograd jacobians."""
+"""The critic bases of the paper's table (docs/method.md#five-agent-network) and their autograd jacobians."""
 
 from __future__ import annotations
 

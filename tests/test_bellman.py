@@ -1,4 +1,4 @@
-"""Known answer of SPEC section 7: at W* with the exact drift the Bellman error vanishes."""
+"""Known answer of docs/method.md#known-answers: at W* with the exact drift the Bellman error vanishes."""
 
 from __future__ import annotations
 
@@ -81,7 +81,7 @@ def test_perturbed_actor_gives_hamiltonian_gap(loop, x):
 
 
 def test_agent_two_of_the_five_agent_network_is_the_benchmark():
-    """SPEC section 7: agent 2 (pinned, no neighbours) has W* = [0.5, 1, 0] inside the network."""
+    """docs/method.md#known-answers: agent 2 (pinned, no neighbours) has W* = [0.5, 1, 0] inside the network."""
     agents = {1: {"x0": [0, 0], "Q_neighbours": {3: 0.5}, "basis": {"cross_terms": False}},
               2: {"x0": [0, 0], "basis": {"cross_terms": False},
                   "critic": {"initial_weights": W_STAR}, "actor": {"initial_weights": W_STAR}},

@@ -1,4 +1,4 @@
-"""Graph quantities of SPEC section 1: Laplacian, reachability, neighbourhoods, Upsilon, tables."""
+"""Graph quantities of docs/method.md#graph: Laplacian, reachability, neighbourhoods, Upsilon, tables."""
 
 from __future__ import annotations
 
@@ -71,7 +71,7 @@ def test_reachability_iff_nonsingular(name):
     A, a0, unreachable = HAND_MADE[name]
     M = pinned_laplacian(A, a0)
     singular = np.linalg.matrix_rank(M) < M.shape[0]
-    # The SPEC's equivalence, checked on the definition itself.
+    # The equivalence of docs/method.md#graph, checked on the definition itself.
     assert singular == bool(unreachable)
     if unreachable:
         with pytest.raises(GraphError) as info:
@@ -102,7 +102,7 @@ def test_malformed_graphs_are_rejected(A, a0, fragment):
 
 def test_five_agent_neighbourhoods(five_agent_graph):
     g = five_agent_graph
-    # Hand-listed from SPEC section 6, 0-based: N_1={3}, N_2={}, N_3={1}, N_4={1}, N_5={2}.
+    # Hand-listed from docs/method.md#five-agent-network, 0-based: N_1={3}, N_2={}, N_3={1}, N_4={1}, N_5={2}.
     in_neighbours = [[2], [], [0], [0], [1]]
     neighbourhoods = [[0, 2], [1], [0, 2], [0, 3], [1, 4]]
     # {i} | N_i | N_j for j in N_i: e.g. agent 4 hears 1, who hears 3.
@@ -119,7 +119,7 @@ def test_five_agent_local_errors(five_agent_graph):
     x = torch.randn(3, 5, 2)
     e = five_agent_graph.upsilon(x)
     x1, x2, x3, x4, x5 = x.unbind(-2)
-    # SPEC section 6: e_1 = 2x_1 - x_3, e_2 = x_2, e_3 = x_3 - x_1, e_4 = x_4 - x_1, e_5 = x_5 - x_2.
+    # docs/method.md#five-agent-network: e_1 = 2x_1 - x_3, e_2 = x_2, e_3 = x_3 - x_1, e_4 = x_4 - x_1, e_5 = x_5 - x_2.
     expected = torch.stack([2 * x1 - x3, x2, x3 - x1, x4 - x1, x5 - x2], dim=-2)
     # Two or three float64 operations on O(1) numbers.
     torch.testing.assert_close(e, expected, rtol=0, atol=1e-14)

@@ -1,4 +1,4 @@
-"""The DNN identifier with RISE feedback (SPEC section 3) on the paper's agent."""
+"""The DNN identifier with RISE feedback (docs/method.md#identifier) on the paper's agent."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from aci.dynamics import PaperAgent
 from aci.identifier import DynamicNeuralIdentifier, ExactIdentifier
 from aci.state import StateLayout
 
-# Paper gains (SPEC section 6). The linear part of the RISE loop is
+# Paper gains (docs/method.md#five-agent-network). The linear part of the RISE loop is
 # xtilde'' + k_f xtilde' + (k_f alpha_f + gamma_f) xtilde = (forcing), poles -300 +/- 300i.
 GAINS = dict(n_hidden=5, k_f=600.0, alpha_f=300.0, gamma_f=5.0, beta_1f=0.2, gamma_wf=0.1,
              gamma_vf=0.1)
@@ -60,7 +60,7 @@ def test_identifier_state_error_converges():
 
 
 def test_derivative_estimate_excludes_probe():
-    """Fhat uses the policy's u; the identifier state is driven by u + probe (SPEC section 3)."""
+    """Fhat uses the policy's u; the identifier state is driven by u + probe (docs/method.md#identifier)."""
     plant = PaperAgent()
     ident = DynamicNeuralIdentifier(plant, 3, **GAINS)
     x = torch.randn(4, 3, 2)
@@ -113,7 +113,7 @@ def test_exact_identifier_is_the_true_closed_loop():
 
 
 def _weight_rates_by_hand(state, x, xhat_dot, gamma_wf, gamma_vf):
-    """SPEC section 3's weight laws with s' = [diag(sigmoid'(z)); 0] written out as matrices."""
+    """docs/method.md#identifier's weight laws with s' = [diag(sigmoid'(z)); 0] written out as matrices."""
     W, V, xhat = state["identifier_W"], state["identifier_V"], state["xhat"]
     z = torch.einsum("bndm,bnd->bnm", V, xhat)
     sig = torch.sigmoid(z)

@@ -1,4 +1,4 @@
-"""The networked controller: conventions of SPEC section 8 and two-hop locality by autograd."""
+"""The networked controller: conventions of docs/method.md#numerics and two-hop locality by autograd."""
 
 import numpy as np
 import pytest
@@ -25,16 +25,16 @@ def _linearised_eigenvalues(overrides):
 
 
 def test_paper_initial_weights_are_not_admissible():
-    """SPEC section 8: with all Wa = 1 the linearised loop has an eigenvalue at +3.1."""
+    """docs/method.md#numerics: with all Wa = 1 the linearised loop has an eigenvalue at +3.1."""
     ones = [f"agents.{i}.{part}.initial_weights=1.0" for i in range(1, 6)
             for part in ("critic", "actor")]
     ev = _linearised_eigenvalues(ones)
-    # SPEC quotes +3.1 (two digits); the convention errors it guards against move it by > 1.
+    # docs/method.md#numerics quotes +3.1 (two digits); the convention errors it guards against move it by > 1.
     assert abs(ev.real.max() - 3.1) < 0.05
 
 
 def test_configured_initial_weights_are_admissible():
-    """SPEC section 8: own block at the single-agent W*, the rest 0: max real part -0.47."""
+    """docs/method.md#numerics: own block at the single-agent W*, the rest 0: max real part -0.47."""
     ev = _linearised_eigenvalues([])
     assert abs(ev.real.max() - (-0.47)) < 0.01
 

@@ -1,4 +1,4 @@
-"""Known answer of SPEC section 7: a linear agent pinned alone learns the Riccati solution."""
+"""Known answer of docs/method.md#known-answers: a linear agent pinned alone learns the Riccati solution."""
 
 from __future__ import annotations
 
@@ -78,7 +78,7 @@ def test_critic_converges_to_riccati_solution(system):
 
 
 def test_halving_the_step_changes_nothing():
-    """SPEC section 8: results must not change materially when the step is halved."""
+    """docs/method.md#numerics: results must not change materially when the step is halved."""
     A, w0 = SYSTEMS["unstable"]
     # 5 s: the fast part of learning, where the weights move most (and discretization matters).
     coarse = final_weights(config(A, w0, step_size=5e-2, duration=5.0))
@@ -102,7 +102,7 @@ def test_split_scheme_agrees_with_rk4():
 
 
 def test_follower_learns_the_stacked_riccati_solution():
-    """SPEC section 7: an agent that hears only a pinned agent solves an LQR problem on (e1, e2).
+    """docs/method.md#known-answers: an agent that hears only a pinned agent solves an LQR problem on (e1, e2).
 
     Agent 1 is pinned alone; agent 2 hears agent 1 (a_21 = 1, not pinned, and agent 1 does not
     hear agent 2, so L_sigma_2 has no neighbour term). Once agent 1 plays its LQR policy
