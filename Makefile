@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 CONFIG ?= configs/five_agents.yaml
 
-.PHONY: venv run test test-slow lint bench clean
+.PHONY: venv run test test-slow lint bench docs clean
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -27,8 +27,15 @@ test-slow: venv      ## only the long checks
 bench: venv          ## benchmarks against the NumPy baseline (benchmarks/results.md); QUICK=1 reduces
 	$(PY) -m benchmarks.run $(if $(QUICK),--quick)
 
+$(VENV)/.docs-installed: $(VENV)/.installed pyproject.toml constraints.txt
+	$(PY) -m pip install -q -c constraints.txt -e '.[docs]'
+	touch $@
+
+docs: $(VENV)/.docs-installed  ## the documentation site (MkDocs, Material, mkdocstrings) into site/; warnings fail
+	NO_MKDOCS_2_WARNING=1 $(VENV)/bin/mkdocs build --strict
+
 lint: venv
 	$(VENV)/bin/ruff check aci tests experiments benchmarks
 
 clean:
-	rm -rf $(VENV) runs .pytest_cache
+	rm -rf $(VENV) runs site .pytest_cache

@@ -116,11 +116,12 @@ def _mark_events(ax, times, probe_off, diverged_at, *, label=False):
                    label=f"diverged (t = {diverged_at:.3g} s)" if label else None)
 
 
-def _scale_for(ax, values):
+def _scale_for(ax, values, diverged_at=None):
     """A symmetric log scale where a divergence would flatten everything else on a linear
-    axis: the largest value beyond 50 times the 90th percentile of the magnitudes."""
+    axis: the run diverged, or its largest value is beyond 50 times the 90th percentile of the
+    magnitudes (a burst)."""
     a = np.abs(values[np.isfinite(values)])
-    if a.size and a.max() > 50 * max(np.percentile(a, 90), 1e-12):
+    if a.size and (diverged_at is not None or a.max() > 50 * max(np.percentile(a, 90), 1e-12)):
         ax.set_yscale("symlog", linthresh=max(np.percentile(a, 50), 1e-6))
         return True
     return False
@@ -165,7 +166,7 @@ def plot_states(traj, scenario=0, *, probe_off=None, diverged_at=None):
         ax = axes[k, 0]
         for i in range(N):
             ax.plot(t, traj.x[:, scenario, i, k], color=colors[i], lw=1.2, label=f"agent {i + 1}")
-        symlog = _scale_for(ax, traj.x[:, scenario, :, k])
+        symlog = _scale_for(ax, traj.x[:, scenario, :, k], diverged_at)
         ax.set_ylabel(f"$x_{{i{k + 1}}}$" + (" (symlog)" if symlog else ""))
         ax.grid(alpha=0.3)
         _mark_events(ax, t, probe_off, diverged_at, label=k == 0)
@@ -195,7 +196,8 @@ def plot_consensus(traj, scenario=0, *, probe_off=None, diverged_at=None, tolera
                     label=f"agent {i + 1}")
     _log_limits(ax, norms)
     if tolerance is not None:
-        ax.axhline(tolerance, color="0.6", ls="--", lw=1, label=f"{tolerance:g}")
+        ax.axhline(tolerance, color="0.6", ls="--", lw=1, label=f"tolerance {tolerance:g}")
+        ax.set_ylim(bottom=min(ax.get_ylim()[0], tolerance / 3))
     _mark_events(ax, traj.times, probe_off, diverged_at, label=True)
     ax.set_xlabel("time t (s)")
     ax.set_ylabel(r"$\|e_i\|$ (log)")
@@ -218,7 +220,7 @@ def plot_controls(traj, scenario=0, *, probe_off=None, diverged_at=None):
             label = f"agent {i + 1}" + (f", $u_{{{j + 1}}}$" if m > 1 else "")
             ax.plot(traj.times, traj.policy[:, scenario, i, j], color=colors[i],
                     ls=styles[j % len(styles)], lw=1.2, label=label)
-    symlog = _scale_for(ax, traj.policy[:, scenario])
+    symlog = _scale_for(ax, traj.policy[:, scenario], diverged_at)
     _mark_events(ax, traj.times, probe_off, diverged_at, label=True)
     ax.set_xlabel("time t (s)")
     ax.set_ylabel("policy $u_i$" + (" (symlog)" if symlog else ""))
@@ -285,7 +287,7 @@ def plot_weights(traj, scenario=0, *, feature_names=None, probe_off=None, diverg
         colors, labels = _palette(M), _weight_labels(feature_names, i, M)
         for k in range(M):
             ax.plot(traj.times, w[:, k], color=colors[k], lw=1.1, label=labels[k])
-        symlog = _scale_for(ax, w)
+        symlog = _scale_for(ax, w, diverged_at)
         _mark_events(ax, traj.times, probe_off, diverged_at)
         ax.set_title(f"agent {i + 1}: critic weights $\\hat W_{{c,{i + 1}}}$", fontsize=10)
         ax.set_xlabel("time t (s)")

@@ -49,6 +49,11 @@ solver:
   record_every: 0.01
   chunk: 1.0
   compile: true
+log:
+  # Every 3rd record (every 30 ms): 1001 points per tag, as many as TensorBoard shows by default
+  # (--samples_per_plugin scalars=1000), and an event file of ~3 MB instead of ~9 MB.
+  # trajectory.npz keeps every record.
+  every: 3
 scenarios:
   # One scenario: the configured x0. A batch, e.g. --set scenarios.count=16 --set
   # scenarios.initial_state=uniform --set scenarios.spread=3 (docs/guide.md#batches).

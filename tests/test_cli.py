@@ -16,7 +16,8 @@ from aci.train import main
 
 SINGLE = str(ROOT / "configs" / "single_agent.yaml")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-FIGURES = ("topology.png", "states.png", "controls.png", "value_weights.png")
+FIGURES = ("topology.png", "states.png", "consensus.png", "controls.png", "learning_errors.png",
+           "value_weights.png")
 
 
 def run_cli(*args, timeout=120):

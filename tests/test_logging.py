@@ -91,8 +91,8 @@ def test_hyperparameters_metrics_and_figures(single_run):
     for tag in ("final/state_norm/agent_1", "final/cost/agent_1", "final/diverged"):
         assert len(acc.Scalars(tag)) == 1, tag
     assert acc.Scalars("final/diverged")[0].value == 0.0
-    assert set(acc.Tags()["images"]) == {"figures/topology", "figures/states",
-                                         "figures/controls", "figures/value_weights"}
+    assert set(acc.Tags()["images"]) == {f"figures/{name}" for name in (
+        "topology", "states", "consensus", "controls", "learning_errors", "value_weights")}
 
 
 def test_log_every_and_five_agent_tags(tmp_path):

@@ -10,7 +10,8 @@ from aci.train import run
 
 SINGLE = str(ROOT / "configs" / "single_agent.yaml")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
-FIGURES = ("topology.png", "states.png", "controls.png", "value_weights.png")
+FIGURES = ("topology.png", "states.png", "consensus.png", "controls.png", "learning_errors.png",
+           "value_weights.png")
 
 
 def test_plot_regenerates_every_figure(tmp_path, capsys):

@@ -1,0 +1,63 @@
+site_name: aci
+site_description: Decentralized actor-critic-identifier approximate optimal control for networks of agents
+repo_url: https://github.com/aci-project/aci
+edit_uri: ""
+docs_dir: docs
+site_dir: site
+strict: true
+
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - navigation.top
+    - content.code.copy
+    - toc.follow
+
+# docs/*.py are the build's own code (the config-reference generator and its hook), not pages.
+exclude_docs: |
+  *.py
+  __pycache__/
+
+hooks:
+  - docs/hooks.py
+
+markdown_extensions:
+  - attr_list
+  - admonition
+  - tables
+  - toc:
+      permalink: true
+  - pymdownx.superfences
+  - pymdownx.highlight
+
+plugins:
+  - search
+  - mkdocstrings:
+      default_handler: python
+      handlers:
+        python:
+          paths: [.]
+          options:
+            docstring_style: numpy
+            show_source: false
+            show_root_heading: true
+            show_submodules: false
+            members_order: source
+            filters: ["!^_"]
+            heading_level: 2
+
+# Add a page by adding a line; the results pages sit in their own section.
+nav:
+  - Home: index.md
+  - User guide: guide.md
+  - Config reference: config.md
+  - The method: method.md
+  - Results:
+      - The five-agent experiment: results/five-agents.md
+      - Robustness: results/robustness.md
+      - The paper's gains: results/paper-gains.md
+      - Stiffness: results/stiffness.md
+      - Deeper critics: results/deeper-critics.md
+      - Performance: results/performance.md
+  - API reference: api.md
