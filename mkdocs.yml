@@ -1,7 +1,5 @@
 site_name: aci
 site_description: Decentralized actor-critic-identifier approximate optimal control for networks of agents
-repo_url: https://github.com/aci-project/aci
-edit_uri: ""
 docs_dir: docs
 site_dir: site
 strict: true

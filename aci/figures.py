@@ -13,7 +13,8 @@
 
 Every time axis marks where the probe is switched off (grey dotted line) and, for a run that
 diverged, the time of the divergence (black dash-dotted line); the curves then end at the last
-good record, and the log-scale panels show how the run got there. Agents keep one colour
+good record, the state and control panels switch to a symmetric log scale, and the log-scale
+panels show how the run got there. Agents keep one colour
 (``tab10``) in every figure; the leader is black, a colour no agent has.
 """
 
@@ -122,7 +123,8 @@ def _scale_for(ax, values, diverged_at=None):
     magnitudes (a burst)."""
     a = np.abs(values[np.isfinite(values)])
     if a.size and (diverged_at is not None or a.max() > 50 * max(np.percentile(a, 90), 1e-12)):
-        ax.set_yscale("symlog", linthresh=max(np.percentile(a, 50), 1e-6))
+        # linear within the typical magnitude (at least 1: state and input units), log beyond
+        ax.set_yscale("symlog", linthresh=max(np.percentile(a, 50), 1.0))
         return True
     return False
 
@@ -287,7 +289,7 @@ def plot_weights(traj, scenario=0, *, feature_names=None, probe_off=None, diverg
         colors, labels = _palette(M), _weight_labels(feature_names, i, M)
         for k in range(M):
             ax.plot(traj.times, w[:, k], color=colors[k], lw=1.1, label=labels[k])
-        symlog = _scale_for(ax, w, diverged_at)
+        symlog = _scale_for(ax, w)  # weights: linear unless a burst; a divergence shows in the states
         _mark_events(ax, traj.times, probe_off, diverged_at)
         ax.set_title(f"agent {i + 1}: critic weights $\\hat W_{{c,{i + 1}}}$", fontsize=10)
         ax.set_xlabel("time t (s)")

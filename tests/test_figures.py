@@ -174,9 +174,8 @@ def test_topology_leader_colour_weights_and_labels(five):
     fig.canvas.draw()
     renderer = fig.canvas.get_renderer()
     # Weights are written only where they are not 1: the edge 1 -> 3 and agent 2's pinning.
-    numbers = sorted(t.get_text() for t in ax.texts if t.get_text().replace(".", "").isdigit()
-                     and t.get_text() not in {"0", "1", "2", "3", "4", "5"})
-    assert numbers == ["0.5", "2.5"]
+    weights = sorted(t.get_text() for t in ax.texts if t.get_bbox_patch() is not None)
+    assert weights == ["0.5", "2.5"]
     nodes = ax.collections  # one scatter per node: the leader, then agents 1..5
     leader = mcolors.to_hex(nodes[0].get_facecolor()[0])
     agents = {mcolors.to_hex(c.get_facecolor()[0]) for c in nodes[1:]}

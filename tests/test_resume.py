@@ -103,6 +103,38 @@ def test_the_checkpoint_holds_one_block_and_trajectory_npz_the_rest(tmp_path, mo
     assert steps_of(part) == ms(13)
 
 
+def test_records_are_evaluated_in_blocks_counted_from_record_0(monkeypatch):
+    # The contract behind the bitwise resume: a record's row is always evaluated with the same
+    # rows, the block of BLOCK_RECORDS records that holds it, wherever the given range starts.
+    # (On this CPU the evaluation happens to be row-independent, so the resume tests alone
+    # cannot show a broken grouping; this test sees the groups themselves.)
+    import types
+
+    import torch
+
+    import aci.trajectory as trajectory
+
+    monkeypatch.setattr(trajectory, "BLOCK_RECORDS", 4)
+    groups = []
+
+    def derived(loop, t, y):
+        groups.append([round(float(v) * 100) for v in t])
+        return {name: y[:, :1] for name in ("x", "error", "policy", "applied_input",
+                                            "critic_weights", "actor_weights",
+                                            "critic_gain_trace", "bellman_error",
+                                            "identifier_error", "cost")}
+
+    monkeypatch.setattr(trajectory, "_derived", derived)
+    loop = types.SimpleNamespace(critic=types.SimpleNamespace(
+        basis=types.SimpleNamespace(n_basis_per_agent=[1])))
+    records = torch.arange(3, 13, dtype=torch.float64)
+    traj = trajectory.Trajectory.from_states(loop, records / 100, records[:, None, None],
+                                             first_record=3)
+    assert groups == [[3], [4, 5, 6, 7], [8, 9, 10, 11], [12]]
+    np.testing.assert_array_equal(traj.x[:, 0, 0], records.numpy())
+    assert trajectory.block_start(7, 1) == 4 and trajectory.block_records(2000) == 2
+
+
 def test_resume_needs_the_records_before_the_checkpoint(tmp_path, monkeypatch):
     monkeypatch.setattr("aci.trajectory.BLOCK_RECORDS", 4)
     cfg = load_config(SINGLE, SHORT)
