@@ -3,6 +3,12 @@ site_description: Decentralized actor-critic-identifier approximate optimal cont
 docs_dir: docs
 site_dir: site
 strict: true
+# --strict turns warnings into errors; links to missing pages and missing anchors are warnings.
+validation:
+  links:
+    not_found: warn
+    anchors: warn
+    unrecognized_links: warn
 
 theme:
   name: material
