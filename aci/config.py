@@ -146,7 +146,7 @@ class AgentConfig:
     """One agent: initial state, cost, basis, critic and actor."""
 
     x0: Any = None
-    """Initial state (n)."""
+    """Initial state ``x_i(0)`` (n); required."""
     Q: Any = 1.0
     """``Q_ii`` (n x n), symmetric positive definite."""
     Q_neighbours: dict = field(default_factory=dict)
