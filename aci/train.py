@@ -1,7 +1,7 @@
 """Command line: ``python -m aci.train --config FILE [--set a.b=value ...] [--out DIR]``.
 
 Runs one experiment and writes a run directory with ``config.yaml`` (the resolved config),
-``trajectory.npz``, ``summary.json`` (formats in the README), ``checkpoint.pt``, a TensorBoard
+``trajectory.npz``, ``summary.json`` (formats in docs/guide.md), ``checkpoint.pt``, a TensorBoard
 event file and the figures. ``python -m aci.train --resume RUN_DIR`` continues an interrupted run
 from its checkpoint; the result equals the uninterrupted run bitwise.
 
@@ -35,7 +35,7 @@ from .checkpoint import CHECKPOINT, Checkpoint, CheckpointError
 from .config import ConfigError, format_config_error, from_dict, load_config
 from .experiment import build, compile_choice, scenario_initial_states
 from .solver import export_solver_state, import_solver_state, run_simulation, steps_taken
-from .trajectory import Trajectory, atomic_write, scenario_statistics, summarize, write_json
+from .trajectory import Recording, Trajectory, atomic_write, scenario_statistics, summarize, write_json
 
 
 def parse_args(argv=None):
@@ -148,6 +148,24 @@ def resumable_checkpoint(cfg, out_dir: Path) -> Checkpoint:
     return checkpoint
 
 
+def recorded_so_far(loop, checkpoint: Checkpoint, out_dir: Path) -> Recording:
+    """The records before the checkpoint's first state, from ``trajectory.npz``."""
+    path = out_dir / "trajectory.npz"
+    done = None
+    if checkpoint.first_record > 0:
+        try:
+            done = Trajectory.load(path).head(checkpoint.first_record)
+        except (OSError, ValueError, KeyError) as err:
+            raise CheckpointError(f"cannot read the records before t = "
+                                  f"{float(checkpoint.times[checkpoint.first_record]):g} s from "
+                                  f"{str(path)!r}: {err}") from None
+        if len(done) < checkpoint.first_record or not (
+                done.times == checkpoint.times[:checkpoint.first_record].numpy()).all():
+            raise CheckpointError(f"{str(path)!r} does not hold the {checkpoint.first_record} "
+                                  f"records the checkpoint continues; resuming would lose them")
+    return Recording(loop, checkpoint.states.shape[1], done=done)
+
+
 def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume: bool = False,
         stop=None) -> dict:
     """Run ``cfg`` (or continue it from ``out_dir``'s checkpoint) and write its run directory.
@@ -170,7 +188,8 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
             print(line, flush=True)
     if checkpoint is None:
         atomic_write(out_dir / "config.yaml", lambda f: f.write(cfg.to_yaml()))
-        times, states = [0.0], [experiment.initial_state.detach().clone()]
+        times, states, offset = [0.0], [experiment.initial_state.detach().clone()], 0
+        recording = Recording(loop, len(experiment.initial_state))
         diverged_at = torch.full((len(experiment.initial_state),), float("nan"),
                                  dtype=torch.float64)
         divergence, wall_before = {}, 0.0
@@ -178,48 +197,59 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
     else:
         device = experiment.initial_state.device
         times = checkpoint.times.tolist()
-        states = [y.to(device) for y in checkpoint.states]
+        # states[j] is record offset + j: the records before offset are in trajectory.npz.
+        states, offset = [y.to(device) for y in checkpoint.states], checkpoint.first_record
+        recording = recorded_so_far(loop, checkpoint, out_dir)
         diverged_at, divergence = checkpoint.diverged_at, dict(checkpoint.divergence)
         wall_before = checkpoint.wall_time_s
         solver_state = import_solver_state(checkpoint.solver_state, device)
-    start = len(states) - 1
+    start = len(times) - 1
 
     logger = None
     if cfg.log.tensorboard:
         from .logger import TensorBoardLogger
 
-        logger = TensorBoardLogger(out_dir, loop, every=cfg.log.every,
+        logger = TensorBoardLogger(out_dir, loop, every=cfg.log.every, record_every=s.record_every,
                                    first_record=0 if checkpoint is None else start + 1,
                                    tolerance=cfg.scenarios.consensus_tolerance)
         if checkpoint is None:
             logger.log_hyperparameters(cfg)
             logger.writer.add_text("run/notes", "\n\n".join(notes))
-            logger.log_records(times, states)  # record 0, the initial state
+            logger.log_records(times, states, offset=offset)  # record 0, the initial state
 
     per_chunk = max(1, round(s.chunk / s.record_every))
     n_records = round(s.duration / s.record_every)
     clock = time.perf_counter()
     last = {"t": times[-1], "wall": clock}
 
-    def snapshot(status: str) -> Checkpoint:
-        return Checkpoint.from_run(times, states, config=cfg.to_yaml(), status=status,
-                                   wall_time_s=wall_before + time.perf_counter() - clock,
-                                   diverged_at=diverged_at.clone(), divergence=dict(divergence),
-                                   solver_state=export_solver_state(solver_state))
+    def save_checkpoint(status: str) -> Checkpoint:
+        """Write ``trajectory.npz`` (every evaluated record; at the end every record) and then
+        ``checkpoint.pt``: a crash between the two leaves a checkpoint whose records before its
+        first state are a prefix of ``trajectory.npz``."""
+        recording.advance(times, states, offset=offset, final=status != "running")
+        if recording.n_done > 0:  # none yet: the checkpoint holds every record so far
+            recording.trajectory().save(out_dir / "trajectory.npz")
+        checkpoint = Checkpoint.from_run(
+            times, states, offset=offset, config=cfg.to_yaml(), status=status,
+            wall_time_s=wall_before + time.perf_counter() - clock,
+            diverged_at=diverged_at.clone(), divergence=dict(divergence),
+            solver_state=export_solver_state(solver_state))
+        checkpoint.save(out_dir / CHECKPOINT)
+        return checkpoint
 
     progress = Progress(s.duration, quiet=quiet, initial=times[-1])
 
     def on_chunk(k, t, y, times, states):
         now = time.perf_counter()
         if logger is not None:
-            logger.log_records(times, states)
+            logger.log_records(times, states, offset=offset)
             logger.log_speed(k, (t - last["t"]) / max(now - last["wall"], 1e-9))
         last.update(t=t, wall=now)
         progress.update(t, f"max|x| = {float(loop.layout.unpack(y)['x'].abs().max()):.2e}")
         chunk_index, boundary = divmod(k, per_chunk)
         if (s.checkpoint_every and boundary == 0 and k < n_records
                 and chunk_index % s.checkpoint_every == 0):
-            snapshot("running").save(out_dir / CHECKPOINT)
+            save_checkpoint("running")
 
     request = StopRequest()
     try:
@@ -244,11 +274,9 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
                       "interrupted" if result.interrupted else "complete")
             # The records since the last chunk, so that the checkpoint and the log agree.
             if logger is not None:
-                logger.log_records(times, states)
-            final = snapshot(status)
-            final.save(out_dir / CHECKPOINT)
-            traj = Trajectory.from_states(loop, result.times, result.states)
-            traj.save(out_dir / "trajectory.npz")
+                logger.log_records(times, states, offset=offset)
+            final = save_checkpoint(status)
+            traj = recording.trajectory()
             n_steps = steps_taken(float(result.times[-1]), s.step_size, s.startup_duration,
                                   s.startup_substeps)
             summary = summarize(traj, wall_time_s=final.wall_time_s, n_steps=n_steps,
@@ -267,13 +295,13 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
             if status != "interrupted":
                 figs = None
                 if figures:
-                    from .figures import make_figures, write_figures
+                    from .figures import figure_options, make_figures, write_figures
 
                     figs = make_figures(traj, experiment.graph, diverged_at=diverged_at.numpy(),
-                                        tolerance=cfg.scenarios.consensus_tolerance)
+                                        **figure_options(cfg, experiment.graph))
                     write_figures(figs, out_dir, close=logger is None)
                 if logger is not None:
-                    logger.log_final(cfg, summary, step=len(times) - 1, figures=figs)
+                    logger.log_final(cfg, summary, record=len(times) - 1, figures=figs)
     finally:
         if logger is not None:
             logger.close()
