@@ -57,6 +57,8 @@ nav:
   - User guide: guide.md
   - Config reference: config.md
   - The method: method.md
+  - Extending aci: extending.md
+  - The concurrent identifier: concurrent_identifier.md
   - Results:
       - The five-agent experiment: results/five-agents.md
       - Robustness: results/robustness.md

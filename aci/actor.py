@@ -52,7 +52,7 @@ class Actor(nn.Module):
     def extrapolated_derivative(self, weights, critic_weights, *, L_sigma, g, R_inv, omega,
                                 rho, point_L_sigma, point_g, point_omega, point_rho, eta_c,
                                 eta_c2):
-        """``Wa'`` of the authors' law with extrapolation (SPEC 9.3), projected like
+        """``Wa'`` of the authors' law with extrapolation (docs/method.md#extrapolation), projected like
         :meth:`derivative`:
 
         ``Wa' = -eta_a (Wa - Wc) - eta_a2 Wa + eta_c G Wa omega' Wc / (4 rho)

@@ -167,7 +167,7 @@ class ClosedLoop(nn.Module):
     def bellman_terms(self, E, jac, u, F_hat, critic_weights):
         """``omega``, ``r`` and ``delta`` from the policy's terms and a derivative estimate.
 
-        ``omega_i = sum_k (d sigma_i / d e_k) Upsilon_k(F_hat)``, ``r_i`` (SPEC section 2) and
+        ``omega_i = sum_k (d sigma_i / d e_k) Upsilon_k(F_hat)``, ``r_i`` (docs/method.md#cost) and
         ``delta_i = r_i + Wc_i' omega_i``: on the trajectory with the identifier's ``Fhat``, at
         the extrapolation points with the model's. Shapes (B, N, M), (B, N), (B, N).
         """
@@ -177,7 +177,7 @@ class ClosedLoop(nn.Module):
         return omega, r, self.critic.bellman_error(r, omega, critic_weights)
 
     def point_terms(self, parts: dict) -> PointTerms:
-        """Sections 1-4 at the scenario's extrapolation points, with the model (SPEC 9.1).
+        """Sections 1-4 at the scenario's extrapolation points, with the model (docs/method.md#extrapolation).
 
         The same code as on the trajectory (:meth:`policy_terms`, :meth:`bellman_terms`), on the
         batch of ``B * P`` network states ``X^k``, under every agent's current actor weights
@@ -209,7 +209,7 @@ class ClosedLoop(nn.Module):
 
     def _extrapolated_rates(self, E, jac, L_sigma, g, u, omega, r, delta, parts, *,
                             with_critic: bool):
-        """:meth:`learning_rates` with the extrapolated terms (the ``flow`` update, SPEC 9.3)."""
+        """:meth:`learning_rates` with the extrapolated terms (the ``flow`` update, docs/method.md#extrapolation)."""
         pts = self.point_terms(parts)
         W, gain, Wa = parts["critic_weights"], parts["critic_gain"], parts["actor_weights"]
         w_dot, gain_dot = self.critic.extrapolated_derivatives(W, gain, omega, delta,
@@ -387,7 +387,7 @@ class ClosedLoop(nn.Module):
         """Per-agent quantities worth watching with extrapolation (B, N) each, from the state.
 
         ``rank_condition``: ``lambda_min((1/P) sum_k omega^k omega^k' / rho^k)`` at the current
-        points (SPEC 9.4; it must stay away from 0 for the fit to be determined);
+        points (docs/method.md#extrapolation; it must stay away from 0 for the fit to be determined);
         ``points_bellman_rms``: the RMS Bellman error at the points (what the fit leaves);
         ``gain_norm``: ``||gamma_i||`` (spectral). Empty without extrapolation.
         """

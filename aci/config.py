@@ -116,7 +116,7 @@ class IdentifierConfig:
 
     kind: str = "dnn"
     """``dnn`` (the paper's identifier), ``exact`` (true drift; for ablations and tests) or
-    ``concurrent`` (``Y(x) theta_hat`` learnt from a history stack; SPEC 9.4)."""
+    ``concurrent`` (``Y(x) theta_hat`` learnt from a history stack; docs/method.md#extrapolation)."""
     n_hidden: int = 5
     """``M_f``, hidden units."""
     k_f: float = 600.0
@@ -391,6 +391,7 @@ class ExperimentConfig:
     scenarios: ScenariosConfig = field(default_factory=ScenariosConfig)
     """A batch of independent scenarios."""
     extrapolation: ExtrapolationConfig = field(default_factory=ExtrapolationConfig)
+    """Learning without a probe: the Bellman error at hypothetical states (off by default)."""
     agents: tuple = ()
     """One :class:`AgentConfig` per agent, in agent order."""
 
@@ -894,7 +895,7 @@ def graph_arrays(g: GraphConfig) -> tuple[np.ndarray, np.ndarray]:
 
 def _validate_concurrent(ident: IdentifierConfig, dynamics_kind: str, n: int,
                          step_size: float) -> None:
-    """The ``concurrent`` identifier's fields (SPEC 9.4)."""
+    """The ``concurrent`` identifier's fields (docs/method.md#extrapolation)."""
     if dynamics_kind not in ("paper", "linear"):
         raise ConfigError(f"identifier.kind: concurrent needs a dynamics with a regressor Y(x) "
                           f"(paper or linear), got dynamics.kind {dynamics_kind!r}")

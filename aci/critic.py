@@ -61,7 +61,7 @@ class Critic(nn.Module):
         for name, value in dict(eta_c2=eta_c2, beta=beta, gamma_bar=gamma_bar).items():
             self.register_buffer(name, _per_agent(value, n, dtype))
         laws = [gain_law] * n if isinstance(gain_law, str) else list(gain_law)
-        # 1 where agent i's gain follows the bounded-forgetting law (SPEC 9.3), 0 for the seed's
+        # 1 where agent i's gain follows the bounded-forgetting law (docs/method.md#extrapolation), 0 for the seed's
         self.register_buffer("bounded_forgetting",
                              torch.tensor([law == "bounded_forgetting" for law in laws], dtype=dtype))
         self.has_bounded_forgetting = bool(self.bounded_forgetting.any())
@@ -102,7 +102,7 @@ class Critic(nn.Module):
         return w_dot, gain_dot
 
     def extrapolated_derivatives(self, weights, gain, omega, delta, point_omega, point_delta):
-        """``(Wc', gamma')`` with the extrapolated terms (SPEC 9.3, the authors' laws).
+        """``(Wc', gamma')`` with the extrapolated terms (docs/method.md#extrapolation, the authors' laws).
 
         ``Wc' = -gamma [eta_c omega delta / rho + (eta_c2 / P) sum_k omega^k delta^k / rho^k]``;
         the gain follows, per agent, the seed's law with the points' term added,

@@ -11,7 +11,7 @@ A config names a model by ``dynamics.kind``: a key of :data:`DYNAMICS` or a user
 time (:func:`check_dynamics`). docs/extending.md shows a complete user model (a pendulum).
 
 A model may also offer a regressor: ``regressor(x)`` (..., N, n, p) and ``theta`` (p,), the true
-parameters, with ``drift(x) = regressor(x) @ theta`` (SPEC 9.4; the extrapolation's
+parameters, with ``drift(x) = regressor(x) @ theta`` (docs/method.md#extrapolation; the extrapolation's
 ``concurrent`` identifier learns ``theta``).
 """
 
@@ -50,7 +50,7 @@ class ControlAffine(nn.Module):
         raise NotImplementedError
 
     def regressor(self, x: torch.Tensor) -> torch.Tensor:
-        """``Y(x)`` (..., N, n, p) with ``f(x) = Y(x) theta*`` (SPEC 9.4): the drift, linear in
+        """``Y(x)`` (..., N, n, p) with ``f(x) = Y(x) theta*`` (docs/method.md#extrapolation): the drift, linear in
         its ``p`` unknown parameters. A model that has none raises ``NotImplementedError``."""
         raise NotImplementedError(
             f"{type(self).__name__} offers no regressor; the concurrent identifier and "
@@ -72,7 +72,7 @@ class PaperAgent(ControlAffine):
 
     ``f(x) = [-x1 + x2, -0.5 x1 - 0.5 x2 (1 - (cos(2 x1) + 2)^2)]``, ``g(x) = [0, cos(2 x1) + 2]'``.
     Alone with ``Q = I, R = 1`` its optimal value is ``V* = 0.5 x1^2 + x2^2`` and
-    ``u* = -(cos(2 x1) + 2) x2``. Regressor (SPEC 9.4): ``Y(x) = [[x1, x2, 0, 0], [0, 0, x1,
+    ``u* = -(cos(2 x1) + 2) x2``. Regressor (docs/method.md#extrapolation): ``Y(x) = [[x1, x2, 0, 0], [0, 0, x1,
     x2 (1 - (cos(2 x1) + 2)^2)]]``, ``theta* = [-1, 1, -0.5, -0.5]``.
     """
 
@@ -115,7 +115,7 @@ class PaperAgent(ControlAffine):
 class LinearAgent(ControlAffine):
     """``x' = A x + B u``; ``A`` (n, n) or (N, n, n), ``B`` (n, m) or (N, n, m).
 
-    Regressor (SPEC 9.4): ``Y(x) = kron(I_n, x')`` (n, n^2), ``theta = vec(A)`` row by row.
+    Regressor (docs/method.md#extrapolation): ``Y(x) = kron(I_n, x')`` (n, n^2), ``theta = vec(A)`` row by row.
     """
 
     def __init__(self, A, B, dtype=torch.float64):

@@ -27,7 +27,7 @@ Two critic updates (``update``):
   solution of ``min sum_k (r_i(X^k) + Wc_i' omega_i(X^k))^2`` (a tiny ridge), under every
   agent's current actor weights: policy evaluation at the points. The critic does not flow in
   between, and the actor follows slowly, ``Wa_i' = -eta_a (Wa_i - Wc_i)``: the timescale
-  separation of policy iteration (SPEC 9.5 saw the flowing laws diverge on the five-agent
+  separation of policy iteration (docs/method.md#extrapolation saw the flowing laws diverge on the five-agent
   network and this converge).
 - ``flow``: the authors' laws, every term normalised by ``rho = 1 + nu omega' gamma omega``
   and the sums averaged over the points (:meth:`aci.critic.Critic.extrapolated_derivatives`,

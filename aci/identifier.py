@@ -4,13 +4,13 @@
 (2013), one per agent, all agents vectorised. :class:`ExactIdentifier` returns the true closed-loop
 derivative instead; it is for ablations and for tests against known answers.
 :class:`ConcurrentIdentifier` learns a model linear in its parameters from a history stack
-(SPEC 9.4).
+(docs/method.md#extrapolation).
 
 All expose ``initial_state(x0, generator)`` and ``derivatives(x, u, u_applied, state)``, which
 returns ``Fhat`` (B, N, n) and the time derivative of the identifier's own state (a dict of tensors
 whose keys are ODE state components; empty for the exact identifier), and
 ``drift_model(X, state)``, the off-trajectory model of the drift at points ``X`` (B, P, N, n) for
-Bellman-error extrapolation (SPEC 9.1). The concurrent identifier also has ``events(layout)``:
+Bellman-error extrapolation (docs/method.md#extrapolation). The concurrent identifier also has ``events(layout)``:
 its stack update, a discrete event on the step grid.
 """
 
@@ -176,7 +176,7 @@ class DynamicNeuralIdentifier(nn.Module):
 
     def drift_model(self, X, state):
         """The off-trajectory model ``Wf' s(Vf' X)`` (B, P, N, n) at ``X`` (B, P, N, n): the
-        network part only, as the RISE term lives on the trajectory (SPEC 9.4). The weights
+        network part only, as the RISE term lives on the trajectory (docs/method.md#extrapolation). The weights
         (B, N, ...) are shared by the ``P`` points."""
         W, V = state["identifier_W"][:, None], state["identifier_V"][:, None]
         z = (V.transpose(-1, -2) @ X[..., None])[..., 0]  # (B, P, N, M_f)
@@ -186,7 +186,7 @@ class DynamicNeuralIdentifier(nn.Module):
 
 
 class ConcurrentIdentifier(nn.Module):
-    """Concurrent learning of a model linear in its parameters (SPEC 9.4, kind ``concurrent``).
+    """Concurrent learning of a model linear in its parameters (docs/method.md#extrapolation, kind ``concurrent``).
 
     ``f_hat(x) = Y(x) theta_hat`` with the known regressor ``Y`` of the dynamics
     (:meth:`~aci.dynamics.ControlAffine.regressor`, (..., n, p)), and
@@ -219,7 +219,7 @@ class ConcurrentIdentifier(nn.Module):
     Gains (scalars or per-agent (N,)): ``gain`` (k), ``gamma_theta``, ``k_theta``,
     ``stack_size`` (M, integers), ``window`` (Delta in seconds: a whole number of steps, checked
     when the integrator schedules the event). ``initial_parameters``: ``theta_hat(0)``, a scalar,
-    (p,) or (N, p). Authors' gains (SPEC 9.4): k = 10, Gamma_theta = 20 I, k_theta = 30, M = 30.
+    (p,) or (N, p). Authors' gains (docs/method.md#extrapolation): k = 10, Gamma_theta = 20 I, k_theta = 30, M = 30.
     """
 
     def __init__(self, dynamics: ControlAffine, n_agents: int, *, gain=10.0, gamma_theta=20.0,
@@ -262,7 +262,7 @@ class ConcurrentIdentifier(nn.Module):
         """``Fhat`` (B, N, n) and the identifier's state derivatives.
 
         ``Fhat = Y(x) theta_hat + g(x) u + k xtilde`` is the estimate under the policy's input
-        ``u``, without the probe (SPEC section 3's definition); ``xhat`` and the ICL input
+        ``u``, without the probe (docs/method.md#identifier's definition); ``xhat`` and the ICL input
         integral are driven by the applied input ``u_applied = u + probe``.
         """
         g = self.dynamics.input_gain(x) if g is None else g
@@ -303,7 +303,7 @@ class ConcurrentIdentifier(nn.Module):
         return torch.einsum("bnjdp,bnjdq->bnpq", stack_regressor, stack_regressor)
 
     def stack_eigenvalue(self, state):
-        """``lambda_min(sum_j Yint_j' Yint_j)`` (B, N): the rank condition to log (SPEC 9.4)."""
+        """``lambda_min(sum_j Yint_j' Yint_j)`` (B, N): the rank condition to log (docs/method.md#extrapolation)."""
         return torch.linalg.eigvalsh(self.stack_information(state["stack_regressor"]))[..., 0]
 
     def offer(self, stack_regressor, stack_data, stack_count, new_regressor, new_data):

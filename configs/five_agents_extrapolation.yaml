@@ -4,7 +4,7 @@
 # Deviations from the paper's method, each with its reason:
 # - no probe (the points excite the critics);
 # - the critic is set by least squares at the points every 0.1 s (policy evaluation) and the
-#   actor follows slowly (eta_a = 0.2): SPEC 9.5 saw the flowing laws diverge on this network,
+#   actor follows slowly (eta_a = 0.2): docs/method.md#extrapolation saw the flowing laws diverge on this network,
 #   and this timescale separation converge from 20 of 20 random starts;
 # - the admissible initial weights of configs/five_agents.yaml (deviation 1 there);
 # - identifier: the true drift here; `--set identifier.kind=concurrent` learns a linear-in-
@@ -28,7 +28,7 @@ probe:
 solver:
   # The critic does not flow between evaluations, so nothing is stiff with the exact drift:
   # plain RK4 (one compiled call a step) at 1e-3; halving it changes no final critic weight by
-  # more than 1e-3 (docs/results.md, "Extrapolation").
+  # more than 1e-3 (docs/results/extrapolation.md).
   method: rk4_fused
   step_size: 1.0e-3
   duration: 30.0
@@ -53,13 +53,13 @@ agent_defaults:
     reset_floor: 0.0
     initial_weights: 1.0        # overwritten by the first evaluation at t = 0
   actor:
-    eta_a: 0.2                  # the actor follows the evaluated critic slowly (SPEC 9.5)
+    eta_a: 0.2                  # the actor follows the evaluated critic slowly (docs/method.md#extrapolation)
     bound: 100.0
     initial_weights: 1.0
 agents:
   # Agents 1, 3, 4 start from the admissible weights of configs/five_agents.yaml: own-error
   # block at the single-agent W* = [0.5, 1, 0], every other weight 0 (the paper's all-ones
-  # policy is not stabilising for the pair 1 <-> 3, SPEC section 8).
+  # policy is not stabilising for the pair 1 <-> 3, docs/method.md#numerics).
   1:
     x0: [1.0, 1.0]
     Q_neighbours: {3: 0.5}      # (paper) Q_13 = 0.5 I

@@ -1,4 +1,4 @@
-# A seven-agent network of the paper's agent (SPEC section 5), written without any per-agent
+# A seven-agent network of the paper's agent (docs/method.md#agent), written without any per-agent
 # weights: every agent starts from initial_weights: lqr (aci/admissible.py), so an agent needs
 # only x0 and Q_neighbours. Check it before running: python -m aci.check configs/seven_agents.yaml
 #
@@ -12,7 +12,7 @@
 #
 # Deviation from the paper: the initial weights are each agent's LQR value at the origin with its
 # neighbours treated as at consensus (the paper starts every weight at 1, which is not an
-# admissible policy for a coupled pair; SPEC section 8). The gains are five_agents.yaml's.
+# admissible policy for a coupled pair; docs/method.md#numerics). The gains are five_agents.yaml's.
 name: seven_agents
 seed: 0
 graph:

@@ -23,7 +23,7 @@ solver:
 extrapolation:
   enabled: true
   points: around_state
-  n_points: 25      # the authors use 25-135 points (SPEC 9.2)
+  n_points: 25      # the authors use 25-135 points (docs/method.md#extrapolation)
   box: 1.0
   redraw_every: 0.1
   update: evaluation
