@@ -1,0 +1,823 @@
+"""How optimal is a learnt policy: the optimality gauge (SPEC section 10).
+
+``python -m aci.gauge RUN_DIR`` (or :func:`gauge_run`) freezes a finished run's learnt policies,
+``u_j(x) = -1/2 R_j^-1 g_j(x_j)' L_sigma_j Wa_j`` with the final ``Wa`` (no probe, no learning, the
+true dynamics), and measures from the run's ``x(0)`` (every scenario of a batch that did not
+diverge):
+
+- ``J_i``: the integral of ``r_i`` (SPEC 2) over ``[0, T]`` under the frozen policies, and the
+  tail beyond ``T`` (below);
+- ``J_i^BR``: agent ``i``'s best response with every other agent's frozen feedback inside, by
+  direct shooting: ``u_i(t) = pi_i(x(t)) + v_i(t)`` with ``v_i`` piecewise constant on a grid of
+  ``[0, T_v]`` and zero after it, optimised by L-BFGS from ``v_i = 0`` with gradients by autograd
+  through a fixed-step RK4 of the frozen closed loop (states and cost accumulators). The response
+  found is a feasible policy, so ``J_i^* <= J_i^BR <= J_i`` and ``gap_i = J_i - J_i^BR`` is a
+  certified lower bound of agent ``i``'s true gap; ``eps-Nash = max_i gap_i``. All agents' best
+  responses (and all scenarios) are one batch of one optimisation: the problems are separable,
+  the objective is their sum;
+- the HJB residual of each critic's greedy policy with the true drift, on a cloud of points
+  around the frozen trajectory and the origin (docs/gauge.md defines it);
+- for linear agents with quadratic bases, the exact answers of :mod:`aci.oracle` alongside.
+
+Tail: the cost after ``T`` is estimated from the closed loop linearised at the origin,
+``x(T)' P_i x(T)`` with ``A' P_i + P_i A + Q_i = 0`` (``A`` the jacobian of the frozen vector
+field, ``Q_i`` half the hessian of ``r_i``, both by autograd at ``x = 0``); after ``T_v`` the best
+response is the learnt policy again, so the same estimate applies to it. A frozen policy whose
+state does not stay finite, or whose linearisation at the origin is not Hurwitz while ``x(T)`` is
+not at the origin, does not stabilise: ``J = inf``.
+
+Policies whose ``L_sigma Wa`` is linear in ``x`` (every quadratic basis) are evaluated through the
+matrix ``G`` with ``L_sigma(Upsilon x) Wa = G x``, built from ``ClosedLoop.policy_terms`` at unit
+vectors and checked against it at random points; other bases call ``policy_terms`` at every stage.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+import torch
+from torch import nn
+
+TAIL_TOLERANCE = 1e-6
+"""The tail beyond the horizon must stay below this fraction of ``J_i`` (reported per agent)."""
+
+DIVERGENCE_BOUND = 1e6
+"""A frozen state beyond this (or not finite) has not been stabilised."""
+
+
+class GaugeError(ValueError):
+    """Input the gauge cannot work with (a run that is not finished, a grid that does not divide)."""
+
+
+# ----------------------------------------------------------------------------- settings
+def _whole(ratio: float, what: str) -> int:
+    k = round(ratio)
+    if k < 1 or abs(ratio - k) > 1e-9 * max(1.0, ratio):
+        raise GaugeError(what)
+    return k
+
+
+@dataclass(frozen=True)
+class ShootingGrid:
+    """The shooting's time grids (seconds).
+
+    ``horizon`` T: the costs are integrals over [0, T]; ``step`` h: the RK4 step;
+    ``control_horizon`` T_v: the correction ``v_i`` is zero after it; ``control_step``: the width
+    of its constant pieces. ``h`` must divide the piece width, the pieces ``T_v``, ``T_v <= T``.
+    """
+
+    horizon: float = 20.0
+    step: float = 0.02
+    control_horizon: float = 10.0
+    control_step: float = 0.1
+
+    def __post_init__(self):
+        for name in ("horizon", "step", "control_horizon", "control_step"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise GaugeError(f"{name} must be a positive number of seconds, got {value!r}")
+        if self.control_horizon > self.horizon:
+            raise GaugeError(f"control_horizon {self.control_horizon:g} s exceeds the horizon "
+                             f"{self.horizon:g} s; v_i must be zero before the horizon ends")
+        self.n_steps  # noqa: B018 - validates the divisions
+        self.steps_per_piece  # noqa: B018
+        self.n_pieces  # noqa: B018
+        self.n_total_pieces  # noqa: B018
+
+    @property
+    def n_steps(self) -> int:
+        return _whole(self.horizon / self.step,
+                      f"the RK4 step {self.step:g} s does not divide the horizon {self.horizon:g} s;"
+                      f" choose a step with horizon / step a whole number")
+
+    @property
+    def steps_per_piece(self) -> int:
+        return _whole(self.control_step / self.step,
+                      f"the RK4 step {self.step:g} s does not divide the control step "
+                      f"{self.control_step:g} s; choose control_step a whole multiple of step")
+
+    @property
+    def n_pieces(self) -> int:
+        return _whole(self.control_horizon / self.control_step,
+                      f"the control step {self.control_step:g} s does not divide the control "
+                      f"horizon {self.control_horizon:g} s; choose control_horizon a whole multiple")
+
+    @property
+    def n_total_pieces(self) -> int:
+        """Pieces of ``control_step`` in the horizon (the correction is zero after ``n_pieces``)."""
+        return _whole(self.horizon / self.control_step,
+                      f"the control step {self.control_step:g} s does not divide the horizon "
+                      f"{self.horizon:g} s; choose the horizon a whole multiple of it")
+
+    def halved(self) -> ShootingGrid:
+        """The same horizons with half the RK4 step and half the control step."""
+        return ShootingGrid(self.horizon, self.step / 2, self.control_horizon,
+                            self.control_step / 2)
+
+
+@dataclass(frozen=True)
+class GaugeSettings:
+    """Everything the gauge does besides the run: grid, optimiser, HJB cloud, compilation.
+
+    ``cloud_scale`` s: cloud points are ``x(t_k) + s xi`` around the frozen trajectory and
+    ``s xi`` around the origin, ``xi`` uniform in [-1, 1] per component; ``cloud_points`` of each
+    kind; ``max_iterations``: L-BFGS iterations; ``compile``: torch.compile the shooting's
+    control pieces (the linear-policy path only; docs/gauge.md has the measurement).
+    """
+
+    grid: ShootingGrid = ShootingGrid()
+    max_iterations: int = 100
+    cloud_scale: float = 0.5
+    cloud_points: int = 500
+    seed: int = 0
+    compile: bool = True
+
+    def __post_init__(self):
+        if not (isinstance(self.max_iterations, int) and self.max_iterations >= 1):
+            raise GaugeError(f"max_iterations must be a positive integer, got "
+                             f"{self.max_iterations!r}")
+        if not (math.isfinite(self.cloud_scale) and self.cloud_scale > 0):
+            raise GaugeError(f"cloud_scale must be positive, got {self.cloud_scale!r}")
+        if not (isinstance(self.cloud_points, int) and self.cloud_points >= 1):
+            raise GaugeError(f"cloud_points must be a positive integer, got "
+                             f"{self.cloud_points!r}")
+
+
+# ----------------------------------------------------------------------------- the frozen loop
+class FrozenNetwork(nn.Module):
+    """The network under frozen learnt policies: ``x' = f(x) + g(x) (u(x) + v)``, and ``r``.
+
+    Batch element ``b`` is scenario ``scenario[b]`` with the correction added to agent
+    ``agent[b]`` (-1: to nobody). ``actor_weights`` (S, N, M) are per scenario.
+    """
+
+    def __init__(self, loop, actor_weights: torch.Tensor, scenario, agent):
+        super().__init__()
+        self.loop = loop
+        N, n = loop.n_agents, loop.n_states
+        self.n_agents, self.n_states, self.n_inputs = N, n, loop.n_inputs
+        scenario = torch.as_tensor(scenario, dtype=torch.long)
+        agent = torch.as_tensor(agent, dtype=torch.long)
+        self.register_buffer("weights", actor_weights[scenario].detach().clone())  # (B, N, M)
+        onehot = torch.zeros(len(agent), N, 1, dtype=actor_weights.dtype)
+        chosen = agent >= 0
+        onehot[chosen, agent[chosen], 0] = 1.0
+        self.register_buffer("correction_mask", onehot)  # (B, N, 1)
+        self.register_buffer("gradient_matrix", self._linear_gradient())  # (B, N, n, N n) or empty
+        self.linear = self.gradient_matrix.numel() > 0
+
+    def gradient_term(self, x: torch.Tensor) -> torch.Tensor:
+        """``L_sigma_j(E_j) Wa_j`` (B, N, n) by ``ClosedLoop.policy_terms``."""
+        e = self.loop.ops.upsilon(x)
+        _, _, _, L_sigma, _, _ = self.loop.policy_terms(e, x, self.weights)
+        return (L_sigma @ self.weights[..., None])[..., 0]
+
+    def _linear_gradient(self) -> torch.Tensor:
+        """``G`` with ``L_sigma(Upsilon x) Wa = G x`` where that holds at random points, else empty."""
+        B, N, n = self.weights.shape[0], self.n_agents, self.n_states
+        D = N * n
+        with torch.no_grad():
+            units = torch.eye(D, dtype=self.weights.dtype).reshape(D, N, n)
+            cols = torch.stack([self._gradient_at(units, b) for b in range(B)])  # (B, D, N, n)
+            G = cols.permute(0, 2, 3, 1).contiguous()  # (B, N, n, D)
+            gen = torch.Generator().manual_seed(1234)
+            probe = 2 * torch.rand(B, 4, N, n, generator=gen, dtype=self.weights.dtype) - 1
+            for k in range(4):
+                direct = self.gradient_term(probe[:, k])
+                linear = torch.einsum("bjdk,bk->bjd", G, probe[:, k].reshape(B, D))
+                scale = direct.abs().max().clamp_min(1.0)
+                if (direct - linear).abs().max() > 1e-10 * scale:
+                    return torch.zeros(0, dtype=self.weights.dtype)
+        return G
+
+    def _gradient_at(self, x: torch.Tensor, b: int) -> torch.Tensor:
+        w = self.weights[b:b + 1].expand(x.shape[0], -1, -1)
+        e = self.loop.ops.upsilon(x)
+        _, _, _, L_sigma, _, _ = self.loop.policy_terms(e, x, w)
+        return (L_sigma @ w[..., None])[..., 0]
+
+    def policy(self, x: torch.Tensor) -> torch.Tensor:
+        """The frozen policies ``u`` (B, N, m) at ``x`` (B, N, n)."""
+        g = self.loop.dynamics.input_gain(x)
+        if self.linear:
+            grad = torch.einsum("bjdk,bk->bjd", self.gradient_matrix, x.flatten(1))
+        else:
+            grad = self.gradient_term(x)
+        return -0.5 * (self.loop.input_weights_inv @ (g.transpose(-1, -2) @ grad[..., None]))[..., 0]
+
+    def forward(self, x: torch.Tensor, v: torch.Tensor | None = None):
+        """``(x', r)``: (B, N, n) and (B, N); ``v`` (B, m) goes to each element's agent."""
+        loop = self.loop
+        g = loop.dynamics.input_gain(x)
+        if self.linear:
+            grad = torch.einsum("bjdk,bk->bjd", self.gradient_matrix, x.flatten(1))
+        else:
+            grad = self.gradient_term(x)
+        u = -0.5 * (loop.input_weights_inv @ (g.transpose(-1, -2) @ grad[..., None]))[..., 0]
+        if v is not None:
+            u = u + self.correction_mask * v[:, None, :]
+        x_dot = loop.dynamics.drift(x) + (g @ u[..., None])[..., 0]
+        E = loop.ops.gather_neighbourhood(loop.ops.upsilon(x))
+        r = torch.einsum("bnkd,nkde,bnke->bn", E, loop.state_weights, E) \
+            + torch.einsum("bni,nij,bnj->bn", u, loop.input_weights, u)
+        return x_dot, r
+
+
+def rk4_step(frozen: FrozenNetwork, x, cost, v, h: float):
+    """One classical RK4 step of ``(x, cost)``; ``v`` (B, m) is constant over the step."""
+    k1, r1 = frozen(x, v)
+    k2, r2 = frozen(x + 0.5 * h * k1, v)
+    k3, r3 = frozen(x + 0.5 * h * k2, v)
+    k4, r4 = frozen(x + h * k3, v)
+    x = x + (h / 6) * (k1 + 2 * (k2 + k3) + k4)
+    cost = cost + (h / 6) * (r1 + 2 * (r2 + r3) + r4)
+    return x, cost
+
+
+class Shooter:
+    """Rolls the frozen network out over the grid, with a piecewise-constant correction.
+
+    The unit of work is one control piece: ``steps_per_piece`` RK4 steps with ``v`` held, one
+    function (so that ``torch.compile`` fuses a whole piece, forward and backward, into a few
+    kernels; eager autograd spends most of its time on Python per small op).
+    """
+
+    def __init__(self, frozen: FrozenNetwork, grid: ShootingGrid, *, compile: bool = False):
+        self.frozen, self.grid = frozen, grid
+        h, k = grid.step, grid.steps_per_piece
+
+        def piece(x, cost, v):
+            for _ in range(k):
+                x, cost = rk4_step(frozen, x, cost, v, h)
+            return x, cost
+
+        if compile and frozen.linear:
+            from .compiling import compiled
+
+            piece = compiled(piece)
+        self.piece = piece
+
+    def rollout(self, x0: torch.Tensor, v: torch.Tensor | None = None, *,
+                record: bool = False):
+        """``J`` (B, N) over [0, T], ``x(T)`` (B, N, n), and (with ``record``) the states at
+        every piece boundary (n_total_pieces + 1, B, N, n).
+
+        ``v`` (B, n_pieces, m): the correction's pieces; None for none. Each piece is passed as
+        its own contiguous tensor: a compiled piece specialises on its inputs' layout.
+        """
+        g = self.grid
+        x = x0
+        cost = torch.zeros(x0.shape[:2], dtype=x0.dtype)
+        if v is not None and v.requires_grad:
+            # Every piece's inputs then require grad, the first one's too: one compiled version.
+            x, cost = x0.detach().clone().requires_grad_(), cost.requires_grad_()
+        zero = torch.zeros(x0.shape[0], self.frozen.n_inputs, dtype=x0.dtype)
+        records = [x0.detach().clone()] if record else []
+        for q in range(g.n_total_pieces):
+            vq = v[:, q].clone() if (v is not None and q < g.n_pieces) else zero
+            x, cost = self.piece(x, cost, vq)
+            if record:
+                records.append(x.detach().clone())
+        return cost, x, (torch.stack(records) if record else None)
+
+
+# ----------------------------------------------------------------------------- tail and stability
+def linearised_tail(frozen: FrozenNetwork, element: int) -> tuple[np.ndarray, list, float]:
+    """At the origin for batch element ``element``: ``A`` (N n, N n), per agent the ``P_i`` of the
+    tail ``x' P_i x`` (None if ``A`` is not Hurwitz), and ``max Re eig(A)``."""
+    N, n = frozen.n_agents, frozen.n_states
+    D = N * n
+    sub = _subnetwork(frozen, element)
+    zero = torch.zeros(D, dtype=frozen.weights.dtype)
+
+    def field(xf):
+        return sub(xf.reshape(1, N, n))[0].reshape(D)
+
+    def cost(xf):
+        return sub(xf.reshape(1, N, n))[1].reshape(N)
+
+    A = torch.autograd.functional.jacobian(field, zero).numpy()
+    hess = torch.autograd.functional.jacobian(
+        lambda xf: torch.autograd.functional.jacobian(cost, xf, create_graph=True), zero)
+    Q = 0.5 * hess.numpy()  # (N, D, D)
+    growth = float(np.linalg.eigvals(A).real.max())
+    P = []
+    for i in range(N):
+        if growth < 0:
+            Pi = scipy.linalg.solve_continuous_lyapunov(A.T, -0.5 * (Q[i] + Q[i].T))
+            P.append(0.5 * (Pi + Pi.T))
+        else:
+            P.append(None)
+    return A, P, growth
+
+
+def _subnetwork(frozen: FrozenNetwork, element: int) -> FrozenNetwork:
+    """A one-element view of ``frozen`` (no correction)."""
+    sub = FrozenNetwork.__new__(FrozenNetwork)
+    nn.Module.__init__(sub)
+    sub.loop = frozen.loop
+    sub.n_agents, sub.n_states, sub.n_inputs = frozen.n_agents, frozen.n_states, frozen.n_inputs
+    sub.register_buffer("weights", frozen.weights[element:element + 1])
+    sub.register_buffer("correction_mask", torch.zeros_like(frozen.correction_mask[:1]))
+    sub.linear = frozen.linear
+    sub.register_buffer("gradient_matrix", frozen.gradient_matrix[element:element + 1]
+                        if frozen.linear else frozen.gradient_matrix)
+    return sub
+
+
+def tail_costs(P: list, x_T: np.ndarray) -> np.ndarray:
+    """``x(T)' P_i x(T)`` per agent (inf where ``P_i`` is None and ``x(T) != 0``)."""
+    x = np.asarray(x_T, float).reshape(-1)
+    out = []
+    for Pi in P:
+        if Pi is None:
+            out.append(0.0 if not np.any(x) else math.inf)
+        else:
+            out.append(float(x @ Pi @ x))
+    return np.array(out)
+
+
+def stabilised(x_T: np.ndarray, growth: float) -> bool:
+    """The frozen loop has brought the state to the origin's basin (module docstring)."""
+    x = np.asarray(x_T, float)
+    if not np.all(np.isfinite(x)) or np.abs(x).max() > DIVERGENCE_BOUND:
+        return False
+    return growth < 0 or not np.any(x)
+
+
+# ----------------------------------------------------------------------------- best responses
+@dataclass
+class ShootingResult:
+    """Best responses of a batch: ``J_BR`` (B,), the corrections ``v`` (B, n_pieces, m), the
+    final states ``x_T`` (B, N, n), and the optimiser's iterations and function evaluations."""
+
+    J_BR: np.ndarray
+    v: torch.Tensor
+    x_T: np.ndarray
+    iterations: int
+    evaluations: int
+    wall_s: float
+
+
+def best_responses(shooter: Shooter, x0: torch.Tensor, agent: torch.Tensor, *,
+                   max_iterations: int) -> ShootingResult:
+    """L-BFGS on the corrections of the batch, from ``v = 0`` (SPEC 10).
+
+    The decision variable is ``w = sqrt(dt_v) v``, so that ``sum_k w_k' R w_k`` is the control
+    cost of the pieces: the Hessian is near ``2 R`` whatever the piece width.
+    """
+    g = shooter.grid
+    B, m = x0.shape[0], shooter.frozen.n_inputs
+    scale = math.sqrt(g.control_step)
+    w = torch.zeros(B, g.n_pieces, m, dtype=x0.dtype, requires_grad=True)
+    rows = torch.arange(B)
+    count = {"evaluations": 0}
+
+    def objective():
+        cost, _, _ = shooter.rollout(x0, w / scale)
+        return cost[rows, agent]
+
+    def closure():
+        optimiser.zero_grad()
+        loss = objective().sum()
+        loss.backward()
+        count["evaluations"] += 1
+        return loss
+
+    start = time.perf_counter()
+    optimiser = torch.optim.LBFGS([w], lr=1.0, max_iter=max_iterations, history_size=30,
+                                  tolerance_grad=1e-12, tolerance_change=1e-15,
+                                  line_search_fn="strong_wolfe")
+    optimiser.step(closure)
+    iterations = optimiser.state[optimiser._params[0]].get("n_iter", 0)
+    # With gradients on (and no backward): a compiled piece then runs the version it has.
+    cost, x_T, _ = shooter.rollout(x0, w / scale)
+    return ShootingResult(cost[rows, agent].detach().numpy(), (w / scale).detach(),
+                          x_T.detach().numpy(),
+                          int(iterations), count["evaluations"], time.perf_counter() - start)
+
+
+# ----------------------------------------------------------------------------- HJB residual
+def hjb_residual(loop, critic_weights: torch.Tensor, points: torch.Tensor) -> dict:
+    """The HJB residual of the critics' greedy policies with the true drift, at ``points``.
+
+    ``H_i(X) = r_i(E_i, u_i) + Wc_i' omega_i(X)``, ``omega_i = sum_k (d sigma_i / d e_k)
+    Upsilon_k(F)``, ``F = f(X) + g(X) u`` with every agent on its own critic's greedy policy
+    ``u_j = -1/2 R_j^-1 g_j' L_sigma_j Wc_j``. ``critic_weights`` (N, M); ``points`` (P, N, n).
+    Returns ``H`` (P, N) and ``r`` (P, N).
+    """
+    with torch.no_grad():
+        W = critic_weights.expand(points.shape[0], -1, -1)
+        e = loop.ops.upsilon(points)
+        E, _, jac, _, g, u = loop.policy_terms(e, points, W)
+        F = loop.dynamics.drift(points) + (g @ u[..., None])[..., 0]
+        omega = loop.critic.regressor(jac, loop.ops.gather_neighbourhood(loop.ops.upsilon(F)))
+        r = torch.einsum("bnkd,nkde,bnke->bn", E, loop.state_weights, E) \
+            + torch.einsum("bni,nij,bnj->bn", u, loop.input_weights, u)
+        H = loop.critic.bellman_error(r, omega, W)
+    return {"H": H, "r": r}
+
+
+def cloud(trajectory: torch.Tensor, *, scale: float, count: int, seed: int) -> torch.Tensor:
+    """``count`` points ``x(t_k) + s xi`` (``t_k`` drawn from the recorded ``trajectory``
+    (T, N, n)) and ``count`` points ``s xi`` around the origin; (2 count, N, n)."""
+    gen = torch.Generator().manual_seed(seed)
+    T = trajectory.shape[0]
+    dtype = trajectory.dtype
+    index = torch.randint(T, (count,), generator=gen)
+    xi = 2 * torch.rand(2 * count, *trajectory.shape[1:], generator=gen, dtype=dtype) - 1
+    return torch.cat([trajectory[index] + scale * xi[:count], scale * xi[count:]])
+
+
+# ----------------------------------------------------------------------------- the gauge
+def _oracle(loop, actor_weights: torch.Tensor, x0: torch.Tensor):
+    """The exact answers of :mod:`aci.oracle` for scenario weights, or None where it does not apply."""
+    from .basis import QuadraticBasis
+    from .dynamics import LinearAgent
+    from .oracle import LinearNetwork, best_response, learnt_cost_matrices, quadratic_form
+
+    bases = list(loop.critic.basis.bases)
+    if not isinstance(loop.dynamics, LinearAgent) or not all(
+            isinstance(b, QuadraticBasis) for b in bases):
+        return None
+    net = LinearNetwork.from_loop(loop)
+    K = net.feedback_gains(bases, actor_weights.numpy())
+    P = learnt_cost_matrices(net, K)
+    x = x0.numpy().reshape(-1)
+    out = []
+    for i in range(net.n_agents):
+        br = best_response(net, K, i)
+        J = quadratic_form(P[i], x)
+        J_BR = quadratic_form(br.P, x)
+        out.append({"J": J, "J_BR": J_BR, "gap": J - J_BR if math.isfinite(J) else math.inf,
+                    "reduced_agents": [a + 1 for a in br.agents],
+                    "stabilisable": br.stabilisable, "detectable": br.detectable})
+    return out
+
+
+def gauge(loop, x0: torch.Tensor, actor_weights: torch.Tensor, critic_weights: torch.Tensor,
+          settings: GaugeSettings = GaugeSettings(), *, scenarios=None) -> dict:
+    """The gauge of frozen policies from the initial states ``x0`` (S, N, n).
+
+    ``actor_weights``/``critic_weights`` (S, N, M): per scenario the final learnt weights;
+    ``scenarios``: the run's scenario numbers of the S rows (default 0..S-1). Returns the report
+    (the content of ``gauge.json``; module docstring), with the arrays for the figure under
+    ``"_arrays"``.
+    """
+    clock = time.perf_counter()
+    timing = {}
+    S, N, n = x0.shape
+    grid = settings.grid
+    dtype = x0.dtype
+    scenarios = list(range(S)) if scenarios is None else list(scenarios)
+    x0 = x0.detach().to(dtype)
+
+    # 1. the learnt policies: J_i, the recorded trajectory, tail and stability
+    t = time.perf_counter()
+    learnt = FrozenNetwork(loop, actor_weights, list(range(S)), [-1] * S)
+    with torch.no_grad():
+        J, x_T, traj = Shooter(learnt, grid).rollout(x0, record=True)
+    J, x_T = J.numpy(), x_T.numpy()
+    lin = [linearised_tail(learnt, s) for s in range(S)]
+    stable = np.array([stabilised(x_T[s], lin[s][2]) for s in range(S)])
+    tails = np.stack([tail_costs(lin[s][1], x_T[s]) for s in range(S)])
+    timing["learnt_rollout_s"] = time.perf_counter() - t
+
+    # 2. the best responses, one batch over (scenario, agent) of the stabilised scenarios
+    t = time.perf_counter()
+    pairs = [(s, i) for s in range(S) if stable[s] for i in range(N)]
+    J_BR = np.full((S, N), math.nan)
+    x_T_BR = np.full((S, N, N, n), math.nan)
+    v_pieces = None
+    shoot = None
+    if pairs:
+        sc = torch.tensor([p[0] for p in pairs])
+        ag = torch.tensor([p[1] for p in pairs])
+        frozen = FrozenNetwork(loop, actor_weights, sc, ag)
+        shooter = Shooter(frozen, grid, compile=settings.compile)
+        shoot = best_responses(shooter, x0[sc], ag, max_iterations=settings.max_iterations)
+        v_pieces = np.full((S, N, grid.n_pieces, loop.n_inputs), math.nan)
+        for b, (s, i) in enumerate(pairs):
+            # Both the learnt policy (v = 0) and the correction found are feasible policies: the
+            # best found is the smaller (the joint line search may raise one element a little).
+            J_BR[s, i] = min(shoot.J_BR[b], J[s, i])
+            x_T_BR[s, i] = shoot.x_T[b]
+            v_pieces[s, i] = shoot.v[b].numpy()
+    timing["best_responses_s"] = time.perf_counter() - t
+
+    # 3. HJB residual on the cloud
+    t = time.perf_counter()
+    hjb = []
+    for s in range(S):
+        finite = torch.isfinite(traj[:, s]).all(-1).all(-1)
+        pts = cloud(traj[finite, s], scale=settings.cloud_scale, count=settings.cloud_points,
+                    seed=settings.seed + s)
+        res = hjb_residual(loop, critic_weights[s], pts)
+        H, r = res["H"].numpy(), res["r"].numpy()
+        hjb.append({"rms": np.sqrt((H**2).mean(0)), "max": np.abs(H).max(0),
+                    "rms_cost": np.sqrt((r**2).mean(0))})
+    timing["hjb_s"] = time.perf_counter() - t
+
+    # 4. the oracle where it applies
+    oracle = [_oracle(loop, actor_weights[s], x0[s]) for s in range(S)]
+
+    report_scenarios = []
+    for s in range(S):
+        agents = []
+        for i in range(N):
+            Ji = float(J[s, i]) if stable[s] else math.inf
+            JBRi = float(J_BR[s, i]) if stable[s] else math.nan
+            gap = Ji - JBRi if stable[s] else math.nan
+            tail_br = (tail_costs(lin[s][1], x_T_BR[s, i])[i] if stable[s] else math.nan)
+            entry = {
+                "agent": i + 1, "stabilised": bool(stable[s]), "J": Ji, "J_BR": JBRi,
+                "gap": gap, "relative_gap": gap / Ji if stable[s] and Ji > 0 else math.nan,
+                "tail": float(tails[s, i]), "tail_fraction": float(tails[s, i] / J[s, i])
+                if stable[s] and J[s, i] > 0 else math.nan,
+                "tail_BR": float(tail_br),
+                "hjb_residual_rms": float(hjb[s]["rms"][i]),
+                "hjb_residual_max": float(hjb[s]["max"][i]),
+                "hjb_cost_rms": float(hjb[s]["rms_cost"][i]),
+            }
+            if oracle[s] is not None:
+                entry["oracle"] = oracle[s][i]
+            agents.append(entry)
+        gaps = [a["gap"] for a in agents]
+        tail_fracs = [a["tail_fraction"] for a in agents] + [
+            a["tail_BR"] / a["J"] for a in agents if stable[s] and a["J"] > 0]
+        report_scenarios.append({
+            "scenario": scenarios[s], "x0": x0[s].tolist(), "stabilised": bool(stable[s]),
+            "linearised_max_real_part": lin[s][2],
+            "eps_nash": float(max(gaps)) if stable[s] else math.inf,
+            "gap_sum": float(sum(gaps)) if stable[s] else math.inf,
+            "max_tail_fraction": float(max(tail_fracs)) if stable[s] else math.nan,
+            "tail_below_tolerance": bool(stable[s] and max(tail_fracs) < TAIL_TOLERANCE),
+            "agents": agents,
+        })
+        if oracle[s] is not None:
+            report_scenarios[-1]["eps_nash_oracle"] = max(o["gap"] for o in oracle[s])
+    timing["total_s"] = time.perf_counter() - clock
+    kept = [r for r in report_scenarios if r["stabilised"]]
+    report = {
+        "settings": {**asdict(grid), "n_steps": grid.n_steps, "n_pieces": grid.n_pieces,
+                     "max_iterations": settings.max_iterations, "compile": settings.compile,
+                     "cloud": {"scale": settings.cloud_scale,
+                               "points_around_trajectory": settings.cloud_points,
+                               "points_around_origin": settings.cloud_points,
+                               "seed": settings.seed},
+                     "tail_tolerance": TAIL_TOLERANCE,
+                     "policy_evaluation": "linear (G x)" if learnt.linear else "policy_terms"},
+        "costs": "integral of r_i (SPEC 2)",
+        "eps_nash": max((r["eps_nash"] for r in kept), default=math.nan),
+        "n_stabilised": len(kept), "n_scenarios": S,
+        "scenarios": report_scenarios,
+        "optimiser": None if shoot is None else {
+            "iterations": shoot.iterations, "evaluations": shoot.evaluations,
+            "batch": len(pairs), "wall_s": shoot.wall_s},
+        "timing": timing,
+        "_arrays": {"learnt_trajectory": traj.numpy(),
+                    "v": v_pieces, "pairs": pairs},
+    }
+    return report
+
+
+def best_response_trajectory(loop, actor_weights, x0, agent: int, v: np.ndarray,
+                             grid: ShootingGrid) -> np.ndarray:
+    """The states (T, N, n) under agent ``agent``'s best response found (for the figure)."""
+    frozen = FrozenNetwork(loop, actor_weights[None], [0], [agent])
+    with torch.no_grad():
+        _, _, rec = Shooter(frozen, grid).rollout(
+            x0[None], torch.as_tensor(v, dtype=x0.dtype)[None], record=True)
+    return rec[:, 0].numpy()
+
+
+# ----------------------------------------------------------------------------- the run directory
+@dataclass
+class LoadedRun:
+    """What the gauge needs of a run directory."""
+
+    loop: object
+    x0: torch.Tensor              # (S, N, n) of the scenarios kept
+    actor_weights: torch.Tensor   # (S, N, M)
+    critic_weights: torch.Tensor  # (S, N, M)
+    scenarios: list               # the run's scenario numbers kept
+    skipped: list                 # the diverged ones
+    summary: dict
+
+
+def load_run(run_dir: Path) -> LoadedRun:
+    """Read a finished run; :class:`GaugeError` for anything the gauge cannot use."""
+    from .config import ConfigError, load_config
+    from .experiment import build
+    from .trajectory import Trajectory
+
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise GaugeError(f"{run_dir} is not a directory; give the run directory that "
+                         f"`python -m aci.train --out DIR` wrote")
+    missing = [f for f in ("config.yaml", "summary.json", "trajectory.npz")
+               if not (run_dir / f).is_file()]
+    if missing:
+        raise GaugeError(f"{run_dir} holds no finished run (missing {', '.join(missing)}); "
+                         f"finish it first (python -m aci.train --resume {run_dir})")
+    summary = json.loads((run_dir / "summary.json").read_text())
+    status = summary.get("status")
+    if status == "diverged":
+        why = "; ".join(summary.get("divergence") or []) or "see its summary.json"
+        raise GaugeError(f"the run in {run_dir} diverged ({why}); its learnt policies are not "
+                         f"a result, and the gauge gauges nothing")
+    if status != "complete":
+        raise GaugeError(f"the run in {run_dir} is not finished (status {status!r}); finish it "
+                         f"first (python -m aci.train --resume {run_dir})")
+    try:
+        cfg = load_config(run_dir / "config.yaml", ["device=cpu"])
+    except ConfigError as err:
+        raise GaugeError(f"{run_dir / 'config.yaml'}: {err}") from None
+    if cfg.dtype != "float64":
+        cfg = load_config(run_dir / "config.yaml", ["device=cpu", "dtype=float64"])
+    experiment = build(cfg)
+    traj = Trajectory.load(run_dir / "trajectory.npz")
+    B = traj.x.shape[1]
+    diverged = [False] * B
+    if "scenarios" in summary:
+        diverged = [bool(p["diverged"]) for p in summary["scenarios"]["per_scenario"]]
+    kept = [b for b in range(B) if not diverged[b]]
+    skipped = [b for b in range(B) if diverged[b]]
+    as_tensor = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float64)  # noqa: E731
+    return LoadedRun(experiment.loop, as_tensor(traj.x[0, kept]),
+                     as_tensor(traj.actor_weights[-1, kept]),
+                     as_tensor(traj.critic_weights[-1, kept]), kept, skipped, summary)
+
+
+def gauge_run(run_dir, settings: GaugeSettings = GaugeSettings(), *, figure: bool = True,
+              tensorboard: bool = True) -> dict:
+    """Gauge the run in ``run_dir``; writes ``gauge.json``, ``gauge.png`` and TensorBoard
+    scalars under ``gauge/`` there, and returns the report."""
+    run_dir = Path(run_dir)
+    clock = time.perf_counter()
+    run = load_run(run_dir)
+    report = gauge(run.loop, run.x0, run.actor_weights, run.critic_weights, settings,
+                   scenarios=run.scenarios)
+    arrays = report.pop("_arrays")
+    report["run_dir"] = str(run_dir)
+    report["diverged_scenarios_skipped"] = run.skipped
+    report["main_job_wall_s"] = run.summary.get("wall_time_s")
+    report["timing"]["wall_s"] = time.perf_counter() - clock
+    if figure and report["scenarios"][0]["stabilised"]:
+        t = time.perf_counter()
+        from .trajectory import atomic_write
+
+        fig = plot_gauge(report, arrays, run, settings.grid)
+        atomic_write(run_dir / "gauge.png", lambda f: fig.savefig(f, format="png", dpi=110),
+                     binary=True)
+        report["timing"]["figure_s"] = time.perf_counter() - t
+    if tensorboard:
+        log_tensorboard(run_dir, report)
+    from .trajectory import write_json
+
+    write_json(run_dir / "gauge.json", _json_safe(report))
+    return report
+
+
+def _json_safe(obj):
+    """Infinities and NaN as the strings "inf"/"nan" (JSON has neither)."""
+    if isinstance(obj, dict):
+        return {k: _json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_json_safe(v) for v in obj]
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else ("inf" if obj > 0 else
+                                                      "-inf" if obj < 0 else "nan")
+    if isinstance(obj, np.integer):
+        return int(obj)
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
+
+
+def plot_gauge(report: dict, arrays: dict, run: LoadedRun, grid: ShootingGrid):
+    """Cost bars (J, J^BR) per agent, and the learnt and best-response trajectories of the agent
+    with the largest gap (scenario 0 of the report)."""
+    from .figures import plt
+
+    sc = report["scenarios"][0]
+    agents = sc["agents"]
+    N = len(agents)
+    worst = int(np.nanargmax([a["gap"] for a in agents]))
+    br = best_response_trajectory(run.loop, run.actor_weights[0], run.x0[0], worst,
+                                  arrays["v"][0, worst], grid)
+    learnt = arrays["learnt_trajectory"][:, 0]
+    times = np.arange(learnt.shape[0]) * grid.control_step
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 3.8))
+    idx = np.arange(N)
+    ax0.bar(idx - 0.2, [a["J"] for a in agents], 0.4, label="$J_i$ (learnt, frozen)")
+    ax0.bar(idx + 0.2, [a["J_BR"] for a in agents], 0.4, label=r"$J_i^{BR}$ (best response)")
+    ax0.set_xticks(idx, [f"{a['agent']}\n{a['relative_gap']:.1%}" for a in agents])
+    ax0.set_xlabel("agent (relative gap)")
+    ax0.set_ylabel(r"cost $\int r_i\,dt$")
+    ax0.set_title(f"eps-Nash = {sc['eps_nash']:.3g} (scenario {sc['scenario']})")
+    ax0.legend(fontsize=8)
+    for k in range(learnt.shape[-1]):
+        line, = ax1.plot(times, learnt[:, worst, k], label=f"$x_{{{worst + 1},{k + 1}}}$ learnt")
+        ax1.plot(times, br[:, worst, k], "--", color=line.get_color(),
+                 label=f"$x_{{{worst + 1},{k + 1}}}$ best response")
+    ax1.axvline(grid.control_horizon, color="grey", lw=0.8, ls=":")
+    ax1.set_xlim(0, min(times[-1], 2 * grid.control_horizon))
+    ax1.set_xlabel("time t (s)")
+    ax1.set_title(f"agent {worst + 1}: the largest gap ({agents[worst]['gap']:.3g})")
+    ax1.legend(fontsize=8, ncol=2)
+    ax1.grid(alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+def log_tensorboard(run_dir: Path, report: dict) -> None:
+    """Scalars under ``gauge/`` (step = the run's scenario number)."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(log_dir=str(run_dir), filename_suffix=".gauge")
+    try:
+        for sc in report["scenarios"]:
+            step = sc["scenario"]
+            if not sc["stabilised"]:
+                writer.add_scalar("gauge/stabilised", 0.0, step)
+                continue
+            writer.add_scalar("gauge/stabilised", 1.0, step)
+            writer.add_scalar("gauge/eps_nash", sc["eps_nash"], step)
+            writer.add_scalar("gauge/gap_sum", sc["gap_sum"], step)
+            writer.add_scalar("gauge/max_tail_fraction", sc["max_tail_fraction"], step)
+            for a in sc["agents"]:
+                tag = f"agent_{a['agent']}"
+                for key in ("J", "J_BR", "gap", "relative_gap", "hjb_residual_rms",
+                            "hjb_residual_max"):
+                    writer.add_scalar(f"gauge/{key}/{tag}", a[key], step)
+    finally:
+        writer.close()
+
+
+# ----------------------------------------------------------------------------- CLI
+def format_table(report: dict) -> str:
+    lines = []
+    for sc in report["scenarios"]:
+        lines.append(f"scenario {sc['scenario']}: " + (
+            f"eps-Nash = {sc['eps_nash']:.6g}, sum of gaps = {sc['gap_sum']:.6g}, max tail "
+            f"fraction = {sc['max_tail_fraction']:.2g}" if sc["stabilised"] else
+            "the frozen policies do not stabilise (J = inf)"))
+        lines.append(f"{'agent':>5} {'J':>12} {'J_BR':>12} {'gap':>11} {'rel gap':>9} "
+                     f"{'HJB rms':>10} {'HJB max':>10}")
+        for a in sc["agents"]:
+            lines.append(f"{a['agent']:>5} {a['J']:>12.6g} {a['J_BR']:>12.6g} {a['gap']:>11.4g} "
+                         f"{a['relative_gap']:>9.2e} {a['hjb_residual_rms']:>10.3g} "
+                         f"{a['hjb_residual_max']:>10.3g}")
+    return "\n".join(lines)
+
+
+def parse_args(argv=None):
+    d, g = GaugeSettings(), ShootingGrid()
+    p = argparse.ArgumentParser(prog="python -m aci.gauge", description=__doc__.splitlines()[0])
+    p.add_argument("run_dir", help="a finished run directory (python -m aci.train --out DIR)")
+    p.add_argument("--horizon", type=float, default=g.horizon, help="T (s): costs over [0, T]")
+    p.add_argument("--step", type=float, default=g.step, help="RK4 step (s); divides everything")
+    p.add_argument("--control-horizon", type=float, default=g.control_horizon,
+                   help="T_v (s): the best response's correction is zero after it")
+    p.add_argument("--control-step", type=float, default=g.control_step,
+                   help="width (s) of the correction's constant pieces")
+    p.add_argument("--max-iterations", type=int, default=d.max_iterations, help="L-BFGS iterations")
+    p.add_argument("--cloud-scale", type=float, default=d.cloud_scale,
+                   help="s: HJB cloud points x(t_k) + s xi and s xi, xi uniform in [-1, 1]")
+    p.add_argument("--cloud-points", type=int, default=d.cloud_points,
+                   help="cloud points around the trajectory (and as many around the origin)")
+    p.add_argument("--no-compile", action="store_true",
+                   help="run the shooting eager (by default its pieces are compiled)")
+    p.add_argument("--no-figure", action="store_true", help="skip gauge.png")
+    return p.parse_args(argv)
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    try:
+        settings = GaugeSettings(
+            ShootingGrid(args.horizon, args.step, args.control_horizon, args.control_step),
+            max_iterations=args.max_iterations, cloud_scale=args.cloud_scale,
+            cloud_points=args.cloud_points, compile=not args.no_compile)
+        report = gauge_run(args.run_dir, settings, figure=not args.no_figure)
+    except GaugeError as err:
+        print(f"aci.gauge: {err}", file=sys.stderr)
+        return 2
+    print(format_table(report))
+    t = report["timing"]
+    print(f"gauge wall time {t['wall_s']:.1f} s (best responses {t['best_responses_s']:.1f} s); "
+          f"written {Path(args.run_dir) / 'gauge.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
