@@ -476,9 +476,11 @@ def gauge(loop, x0: torch.Tensor, actor_weights: torch.Tensor, critic_weights: t
     timing = {}
     S, N, n = x0.shape
     grid = settings.grid
-    dtype = x0.dtype
+    dtype = loop.input_weights.dtype
     scenarios = list(range(S)) if scenarios is None else list(scenarios)
     x0 = x0.detach().to(dtype)
+    actor_weights = actor_weights.detach().to(dtype)
+    critic_weights = critic_weights.detach().to(dtype)
 
     # 1. the learnt policies: J_i, the recorded trajectory, tail and stability
     t = time.perf_counter()

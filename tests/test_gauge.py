@@ -1,0 +1,217 @@
+"""The optimality gauge (SPEC 10) against known answers: the single agent's optimum (SPEC 5), the
+Lyapunov/Riccati oracle on linear networks, step halving, and the CLI's errors."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from conftest import ROOT
+from test_oracle import CHAIN, CYCLE, linear_config, random_weights
+
+from aci.config import from_dict, load_config
+from aci.experiment import build
+from aci.gauge import FrozenNetwork, GaugeSettings, ShootingGrid, gauge, main
+from aci.oracle import LinearNetwork
+
+# The single agent's closed loop at W* decays at rate ~1 (tail fraction ~1e-13 at 12 s); RK4 at
+# 0.05 s puts J within 1.5e-5 of V* (seen), and pieces of 0.1 s over 6 s leave J^BR 1e-4 to
+# 2.3e-4 above V* (seen).
+SINGLE_GRID = ShootingGrid(horizon=12.0, step=0.05, control_horizon=6.0, control_step=0.1)
+W_STAR = [0.5, 1.0, 0.0]
+X0 = [[3.0, -1.0], [-1.0, -1.0], [1.0, 2.0]]
+
+
+@pytest.fixture(scope="module")
+def single_agent():
+    """One gauge call, six scenarios: three x(0) frozen at W* + 0.3, the same three at W*."""
+    ex = build(load_config(ROOT / "configs" / "single_agent.yaml"))
+    x0 = torch.tensor(X0 * 2)[:, None, :]
+    w_star = torch.tensor(W_STAR)
+    W = torch.stack([w_star + 0.3] * 3 + [w_star] * 3)[:, None, :]
+    report = gauge(ex.loop, x0, W, W, GaugeSettings(SINGLE_GRID, max_iterations=40,
+                                                    compile=False))
+    v_star = 0.5 * x0[:, 0, 0] ** 2 + x0[:, 0, 1] ** 2  # SPEC 5
+    return report, v_star.numpy()
+
+
+def test_single_agent_best_response_is_the_optimum(single_agent):
+    """Alone, the best response to nobody is the optimum: J^BR = V*(x0) within 0.2%."""
+    report, v_star = single_agent
+    for s in range(3):
+        a = report["scenarios"][s]["agents"][0]
+        assert a["stabilised"]
+        assert a["gap"] > 1e-3 * a["J"]  # W* + 0.3 is measurably worse
+        # J^BR >= J* = V* up to the integration error (<= 5e-5 relative, test below).
+        assert a["J_BR"] > v_star[s] * (1 - 5e-5)
+        assert abs(a["J_BR"] - v_star[s]) < 2e-3 * v_star[s], (a["J_BR"], v_star[s])
+
+
+def test_single_agent_at_the_optimum_has_no_gap(single_agent):
+    report, v_star = single_agent
+    for s in range(3, 6):
+        a = report["scenarios"][s]["agents"][0]
+        assert a["relative_gap"] < 1e-4
+        # The frozen W* policy's cost is V*(x0). RK4 at 0.05 s: seen 1.5e-5 relative from
+        # [3, -1] (8.5e-7 at 0.025 s: the 16x of a fourth-order method), 3e-6 from the others.
+        assert abs(a["J"] - v_star[s]) < 5e-5 * v_star[s]
+
+
+def test_tail_is_reported_and_small(single_agent):
+    report, _ = single_agent
+    for sc in report["scenarios"]:
+        assert sc["tail_below_tolerance"] and sc["max_tail_fraction"] < 1e-6
+        assert sc["linearised_max_real_part"] < 0
+
+
+def test_hjb_residual_vanishes_only_at_the_optimum(single_agent):
+    """SPEC 7: at W* with the true drift the HJB residual is zero at every state (rounding)."""
+    report, _ = single_agent
+    for s in range(3):
+        assert report["scenarios"][s]["agents"][0]["hjb_residual_rms"] > 0.1
+    for s in range(3, 6):
+        a = report["scenarios"][s]["agents"][0]
+        assert a["hjb_residual_max"] < 1e-12 * max(1.0, a["hjb_cost_rms"])
+    assert report["settings"]["cloud"]["scale"] == 0.5
+
+
+# ----------------------------------------------------------------------------- linear networks
+A_DAMPED = [[0.0, 1.0], [-1.0, -2.0]]  # eigenvalues -1, -1: short tails
+LINEAR_GRID = ShootingGrid(horizon=16.0, step=0.05, control_horizon=6.0, control_step=0.1)
+
+
+def linear_gauge(graph, grid, *, seed=0, scale=0.6):
+    ex = build(linear_config(*graph, A=A_DAMPED))
+    W = random_weights(ex, scale=scale, seed=seed)
+    x0 = ex.loop.layout.unpack(ex.initial_state)["x"]
+    return gauge(ex.loop, x0, W[None], W[None], GaugeSettings(grid, max_iterations=60,
+                                                              compile=False))
+
+
+@pytest.fixture(scope="module")
+def linear_reports():
+    return {name: linear_gauge(graph, LINEAR_GRID) for name, graph in
+            (("chain", CHAIN), ("cycle", CYCLE))}
+
+
+@pytest.mark.parametrize("name", ["chain", "cycle"])
+def test_shooting_matches_the_oracle(linear_reports, name):
+    """Frozen non-optimal linear policies: shooting's J and gap against Lyapunov/Riccati."""
+    sc = linear_reports[name]["scenarios"][0]
+    assert sc["stabilised"]
+    for a in sc["agents"]:
+        o = a["oracle"]
+        assert o["stabilisable"] and o["detectable"]
+        # RK4 at 0.05 s on a loop with time constants ~1 s: J to ~1e-7 relative (seen 1e-8).
+        assert abs(a["J"] - o["J"]) < 1e-6 * o["J"]
+        assert o["gap"] > 1e-3 * o["J"]  # the frozen policies are not best responses
+        # The shooting's gap is a lower bound of the exact one, and close to it.
+        assert a["gap"] <= o["gap"] + 1e-6 * o["J"]
+        assert abs(a["gap"] - o["gap"]) < 1e-2 * o["J"], (a["gap"], o["gap"])
+
+
+def test_halving_the_grids_changes_little():
+    """Half the RK4 step and half the control step: J^BR moves by less than 1e-4 of J."""
+    coarse = linear_gauge(CHAIN, LINEAR_GRID)["scenarios"][0]["agents"]
+    fine = linear_gauge(CHAIN, LINEAR_GRID.halved())["scenarios"][0]["agents"]
+    for a, b in zip(coarse, fine, strict=True):
+        assert abs(a["J_BR"] - b["J_BR"]) < 1e-4 * a["J"], (a["J_BR"], b["J_BR"])
+
+
+def test_an_unstable_frozen_loop_has_infinite_cost():
+    """The cycle at these weights has a linearised eigenvalue at +0.012 (tests/test_oracle.py)."""
+    ex = build(linear_config(*CYCLE))
+    W = random_weights(ex, scale=0.3, seed=0)
+    net = LinearNetwork.from_loop(ex.loop)
+    K = net.feedback_gains(list(ex.loop.critic.basis.bases), W.numpy())
+    assert np.linalg.eigvals(net.closed_loop(K)).real.max() > 0
+    x0 = ex.loop.layout.unpack(ex.initial_state)["x"]
+    sc = gauge(ex.loop, x0, W[None], W[None], GaugeSettings(
+        ShootingGrid(4.0, 0.1, 2.0, 0.2), compile=False))["scenarios"][0]
+    assert not sc["stabilised"] and sc["eps_nash"] == math.inf
+    assert all(a["J"] == math.inf and not a["stabilised"] for a in sc["agents"])
+
+
+def test_linear_policy_path_equals_policy_terms():
+    """The five-agent network's quadratic policies through G x equal ClosedLoop.policy_terms."""
+    ex = build(load_config(ROOT / "configs" / "five_agents.yaml", ["solver.compile=false"]))
+    W = ex.loop.layout.unpack(ex.initial_state)["actor_weights"]
+    W = W + 0.1 * torch.randn(W.shape, generator=torch.Generator().manual_seed(0))
+    W = W * ex.loop.critic.mask
+    frozen = FrozenNetwork(ex.loop, W, [0, 0], [-1, 2])
+    assert frozen.linear
+    x = 2 * torch.randn(2, 5, 2, generator=torch.Generator().manual_seed(1))
+    direct = frozen.gradient_term(x)
+    linear = torch.einsum("bjdk,bk->bjd", frozen.gradient_matrix, x.flatten(1))
+    torch.testing.assert_close(linear, direct, rtol=0, atol=1e-12)
+
+
+def test_grid_validation():
+    with pytest.raises(ValueError, match="does not divide the horizon"):
+        ShootingGrid(horizon=10.0, step=0.03)
+    with pytest.raises(ValueError, match="does not divide the control step"):
+        ShootingGrid(horizon=10.0, step=0.04, control_step=0.1)
+    with pytest.raises(ValueError, match="exceeds the horizon"):
+        ShootingGrid(horizon=5.0, control_horizon=6.0)
+
+
+# ----------------------------------------------------------------------------- CLI
+def tiny_run(tmp_path):
+    """A finished two-second run of a linear single agent."""
+    from aci.train import run
+
+    cfg = from_dict({
+        "graph": {"adjacency": [[0]], "pinning": [1]},
+        "dynamics": {"kind": "linear", "A": A_DAMPED, "B": [[0.0], [1.0]]},
+        "identifier": {"kind": "exact"},
+        "probe": {"amplitude": 1.0, "off_after": 1.0},
+        "solver": {"method": "rk4", "step_size": 0.05, "duration": 2.0, "record_every": 0.5,
+                   "chunk": 1.0},
+        "log": {"tensorboard": False},
+        "agents": {1: {"x0": [1.0, -1.0], "basis": {"kind": "quadratic", "cross_terms": False},
+                       "critic": {"eta_c": 5.0, "nu": 1.0, "initial_gain": 20.0},
+                       "actor": {"eta_a": 1.0}}},
+    })
+    out = tmp_path / "run"
+    run(cfg, out, quiet=True, figures=False)
+    return out
+
+
+def test_cli_gauges_a_run(tmp_path, capsys):
+    out = tiny_run(tmp_path)
+    rc = main([str(out), "--horizon", "8", "--step", "0.1", "--control-horizon", "4",
+               "--control-step", "0.2", "--max-iterations", "20", "--no-compile"])
+    assert rc == 0, capsys.readouterr().err
+    report = json.loads((out / "gauge.json").read_text())
+    a = report["scenarios"][0]["agents"][0]
+    assert a["J"] >= a["J_BR"] and a["oracle"]["J_BR"] <= a["J_BR"] + 1e-6
+    assert (out / "gauge.png").is_file()
+    assert list(out.glob("events.out.tfevents.*.gauge"))
+    assert "eps-Nash" in capsys.readouterr().out
+
+
+def _cli_error(args, capsys):
+    rc = main([str(a) for a in args])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert "Traceback" not in err
+    return err
+
+
+def test_cli_errors(tmp_path, capsys):
+    assert "not a directory" in _cli_error([tmp_path / "nowhere"], capsys)
+    (tmp_path / "config.yaml").write_text((ROOT / "configs" / "single_agent.yaml").read_text())
+    assert "no finished run" in _cli_error([tmp_path], capsys)
+    (tmp_path / "trajectory.npz").write_bytes(b"")
+    (tmp_path / "summary.json").write_text(json.dumps({"status": "interrupted"}))
+    assert "not finished" in _cli_error([tmp_path], capsys)
+    (tmp_path / "summary.json").write_text(json.dumps(
+        {"status": "diverged", "divergence": ["scenario 0: |x| > 1e6 at t = 3.2 s"]}))
+    err = _cli_error([tmp_path], capsys)
+    assert "diverged" in err and "gauges nothing" in err and "t = 3.2 s" in err
+    assert not (tmp_path / "gauge.json").exists()
+    assert "does not divide" in _cli_error([tmp_path, "--step", "0.03"], capsys)
+    assert "does not divide" in _cli_error([tmp_path, "--control-step", "0.15"], capsys)
