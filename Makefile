@@ -4,7 +4,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 CONFIG ?= configs/five_agents.yaml
 
-.PHONY: venv run test test-slow lint bench clean
+.PHONY: venv run test test-slow sweep-test lint bench clean
 
 $(VENV)/.installed: pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -23,6 +23,13 @@ test: venv           ## the default suite (slow checks excluded)
 
 test-slow: venv      ## only the long checks
 	$(PY) -m pytest -q -m slow
+
+$(VENV)/.sweep-installed: $(VENV)/.installed pyproject.toml constraints.txt
+	$(PY) -m pip install -q -c constraints.txt -e '.[sweep]'
+	touch $@
+
+sweep-test: $(VENV)/.sweep-installed   ## installs Ray Tune and Optuna (.[sweep]); runs the sweep tests
+	OMP_NUM_THREADS=1 $(PY) -m pytest -q -m sweep tests/test_sweep.py
 
 bench: venv          ## benchmarks against the NumPy baseline (benchmarks/results.md); QUICK=1 reduces
 	$(PY) -m benchmarks.run $(if $(QUICK),--quick)
