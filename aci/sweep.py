@@ -268,6 +268,15 @@ class Sweep:
     def trial_config(self, params: dict):
         return from_dict(apply_overrides(load_raw(self.base), self.trial_overrides(params)))
 
+    def compiles(self) -> bool:
+        """Whether some trial may use ``torch.compile``. Such trials each get a fresh worker
+        process: torch.compile may recompile for every new closed loop (a new module, new gains),
+        and past its per-process recompile limit (8) it would run a reused worker's later trials
+        eagerly, ~15x slower."""
+        if any("solver.compile" in p.keys for p in self.space):
+            return True
+        return from_dict(apply_overrides(load_raw(self.base), list(self.fixed))).solver.compile
+
     def searcher(self):
         """Ray Tune's OptunaSearch over the space, maximising or minimising ``objective``."""
         import optuna
@@ -678,7 +687,7 @@ def _tuner(sweep: Sweep, sweep_dir: Path, restore: bool):
         trainable,
         tune_config=tune.TuneConfig(search_alg=sweep.searcher(), num_samples=sweep.trials,
                                     max_concurrent_trials=sweep.max_concurrent,
-                                    reuse_actors=True,
+                                    reuse_actors=not sweep.compiles(),
                                     trial_dirname_creator=lambda t: t.trial_id),
         run_config=tune.RunConfig(name="ray", storage_path=str(sweep_dir), verbose=0,
                                   callbacks=[Progress(str(sweep_dir), sweep.trials)]),

@@ -8,6 +8,7 @@ Ray of 2 CPUs; trials are 0.2 s of the five-agent network (configs/sweeps/smoke.
 from __future__ import annotations
 
 import csv
+import importlib.util
 import json
 import math
 import os
@@ -21,12 +22,14 @@ import pytest
 import yaml
 from conftest import ROOT
 
-pytestmark = pytest.mark.sweep
-pytest.importorskip("ray")
-pytest.importorskip("optuna")
+from aci.train import main as train_main
 
-from aci.sweep import Objective, load_sweep, main  # noqa: E402
-from aci.train import main as train_main  # noqa: E402
+pytestmark = pytest.mark.sweep
+if importlib.util.find_spec("ray") is None or importlib.util.find_spec("optuna") is None:
+    pytest.skip("needs Ray Tune and Optuna, the extra .[sweep] (make sweep-test)",
+                allow_module_level=True)
+# aci.sweep imports Ray Tune (seconds): only in the tests, so that collecting the default suite,
+# which deselects them, stays fast.
 
 SMOKE = ROOT / "configs" / "sweeps" / "smoke.yaml"
 BASE = ROOT / "configs" / "five_agents.yaml"
@@ -183,6 +186,8 @@ def test_a_diverging_trial_is_scored_not_a_crash(tmp_path):
 
 
 def bad_input(capsys, argv):
+    from aci.sweep import main
+
     assert main([str(a) for a in argv]) == 2
     err = capsys.readouterr().err
     assert err.startswith("aci.sweep: ") and err.count("\n") == 1 and "Traceback" not in err
@@ -220,6 +225,8 @@ def test_unreachable_address(tmp_path, capsys):
 
 
 def test_objective_paths():
+    from aci.sweep import Objective
+
     summary = {"agents": [{"agent": 1, "cost": 2.0}, {"agent": 2, "cost": 5.0}],
                "scenarios": {"consensus_fraction": 0.25, "diverged_fraction": 0.5,
                              "agents": [{"agent": 2, "cost": None}]}}
@@ -231,6 +238,8 @@ def test_objective_paths():
 
 
 def test_gain_search_file_is_valid():
+    from aci.sweep import load_sweep
+
     sweep = load_sweep(ROOT / "configs" / "sweeps" / "gain_search.yaml", check_objective=False)
     assert sweep.trials >= 48 and len(sweep.points_to_evaluate) == 4
     cfg = sweep.trial_config(dict(sweep.points_to_evaluate[0]))
