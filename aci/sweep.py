@@ -707,7 +707,7 @@ class Progress(_Callback):
     def on_trial_complete(self, iteration, trials, trial, **info):
         r = trial.last_result or {}
         _log(self.sweep_dir, f"end {trial.trial_id} {r.get('status')} objective={r.get('objective')!r}")
-        done = sum(t.status == "TERMINATED" for t in trials)
+        done = 1 + sum(t.status == "TERMINATED" for t in trials if t is not trial)
         print(f"trial {trial.trial_id} ({done}/{self.total}): {r.get('status', '?')}, objective "
               f"{r.get('objective', math.nan):.6g}  {trial.config}", flush=True)
 
