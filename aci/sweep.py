@@ -23,14 +23,15 @@ The sweep file (docs/sweeps.md, configs/sweeps/)::
 
 The sweep directory (``--out``, default ``runs/sweeps/<name>``) holds ``sweep.yaml`` (the sweep
 as run), ``trials/<trial_id>/`` (each trial's run directory with its ``config.yaml``,
-``params.json`` and ``summary.json``), ``trials.log`` (one line per trial start and end),
+``params.json`` and ``summary.json``), ``trials.log`` (:data:`TRIALS_LOG`),
 ``results.csv`` and ``results.md`` (every trial, sorted by the objective), ``best.yaml`` (the
 best trial's resolved config, for ``python -m aci.train --config``) and ``ray/`` (Ray Tune's
 experiment state). Running the same command again restores the sweep with Ray Tune
 (``Tuner.restore``): finished trials keep their results, unfinished ones run.
 
-Exit status: 0 done; 2 invalid sweep file, base config or ``--address`` (one message, no
-traceback); 130 interrupted (rerun the command to resume).
+Exit status: 0 done (a diverged run is a scored result); 1 some trial raised (listed as
+``error``); 2 invalid sweep file, base config or ``--address`` (one message, no traceback);
+130 interrupted (rerun the command to resume).
 """
 
 from __future__ import annotations
