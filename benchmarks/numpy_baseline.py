@@ -210,12 +210,43 @@ class NumpyACI:
         return np.concatenate(blocks)
 
     # ------------------------------------------------------------------ right-hand side
+    def _prepare(self):
+        """Per-agent constants of :meth:`rhs`, computed once: the slices of every component in
+        the flat state, the basis' index arrays, ``L_sigma``'s slot coefficients repeated per
+        component and the block-diagonal state weight of ``E_i``."""
+        n, Mf = self.n, self.M_f
+        names = ["x"] + (["xhat", "W", "V", "v", "xtilde0"] if self.dnn else []) \
+            + ["Wc", "gamma", "Wa", "cost"]
+        for i, ag in enumerate(self.agents):
+            M, K = ag["M"], len(self.hood[i])
+            shapes = {"x": (n,), "xhat": (n,), "W": (Mf + 1, n), "V": (n, Mf), "v": (n,),
+                      "xtilde0": (n,), "Wc": (M,), "gamma": (M, M), "Wa": (M,), "cost": (1,)}
+            k, sl = self.offsets[i], {}
+            for name in names:
+                size = math.prod(shapes[name])
+                sl[name] = slice(k, k + size)
+                k += size
+            Qw = np.zeros((K * n, K * n))
+            for slot in range(K):
+                Qw[slot * n:(slot + 1) * n, slot * n:(slot + 1) * n] = ag["Qw"][slot]
+            ag.update(slices=sl, coeff_per_entry=np.repeat(ag["coeff"], n),
+                      Qw_block=Qw, R_inv_scalar=float(ag["R_inv"][0, 0]),
+                      R_scalar=float(ag["R"][0, 0]))
+        self._prepared = True
+
     def rhs(self, t, y):
-        """``y' = F(t, y)`` for the flat state ``y`` (one scenario)."""
+        """``y' = F(t, y)`` for the flat state ``y`` (one scenario).
+
+        One Python loop over the agents per stage of the evaluation, NumPy inside each agent;
+        ``g(x) = [0, c]'`` with ``c = cos(2 x1) + 2`` and ``m = 1`` are used as scalars (the
+        paper's agent, SPEC section 5).
+        """
+        if not getattr(self, "_prepared", False):
+            self._prepare()
         N, n = self.N, self.n
         A, a0 = self.A, self.a0
-        s = [self.unpack_agent(y, i) for i in range(N)]
-        x = [s[i]["x"] for i in range(N)]
+        out = np.empty_like(y)
+        x = [y[ag["slices"]["x"]] for ag in self.agents]
 
         # local errors e_i = sum_j a_ij (x_i - x_j) + a_i0 x_i
         e = []
@@ -226,27 +257,40 @@ class NumpyACI:
             e.append(ei)
 
         amp, decay, off, shift = self.probe
-        E, dsig, L, g, u, Fhat, ddt = [], [], [], [], [], [], []
+        probing = t < off
+        envelope = math.exp(-decay * t) if probing else 0.0
+        E, dsig, c, u, Fhat = [], [], [], [], []  # dsig: (E[P], E[Q]) per agent
         for i in range(N):
-            ag = self.agents[i]
+            ag, sl = self.agents[i], self.agents[i]["slices"]
             Ei = np.concatenate([e[k] for k in self.hood[i]])
-            sigma, ds = quadratic_basis(Ei, ag["P"], ag["Q"])
-            # L_sigma = (a_i0 + d_i) dsigma/de_i' - sum_j a_ji dsigma/de_j'
-            Li = np.zeros((n, ag["M"]))
-            for slot, c in enumerate(ag["coeff"]):
-                Li = Li + c * ds[:, slot * n:(slot + 1) * n].T
-            gi = input_gain(x[i])
-            ui = -0.5 * ag["R_inv"] @ gi.T @ Li @ s[i]["Wa"]
-            pr = amp[i] * np.exp(-decay * t) * probe_signal(t + shift * (i + 1)) if t < off else 0.0
-            ua = ui + pr
-            d = {"x": drift(x[i]) + gi @ ua}
-            if self.dnn:
-                F, ident = self._identifier(x[i], gi, ui, ua, s[i])
-                d.update(ident)
+            # d sigma_m / d E_k = [k == P_m] E[Q_m] + [k == Q_m] E[P_m] (quadratic_basis), used
+            # through its products only: (d sigma / d E)' Wa = bincount of Wa E[Q] at P, Wa E[P]
+            # at Q; (d sigma / d E) v = E[Q] v[P] + E[P] v[Q].
+            P, Q, D = ag["P"], ag["Q"], len(Ei)
+            EP, EQ = Ei[P], Ei[Q]
+            Wa = y[sl["Wa"]]
+            ds_T_Wa = np.bincount(P, Wa * EQ, D) + np.bincount(Q, Wa * EP, D)
+            # L_sigma Wa = sum over slots of coeff_slot (d sigma / d e_slot)' Wa
+            L_Wa = (ds_T_Wa * ag["coeff_per_entry"]).reshape(-1, n).sum(0)
+            x1, x2 = x[i]
+            ci = math.cos(2 * x1) + 2  # g(x) = [0, ci]'
+            ui = -0.5 * ag["R_inv_scalar"] * ci * L_Wa[1]  # -1/2 R^-1 g' L_sigma Wa
+            if probing:
+                ts = t + shift * (i + 1)
+                pr = amp[i] * envelope * (math.sin(ts) ** 2 * math.cos(ts)
+                                          + math.sin(2 * ts) ** 2 * math.cos(0.1 * ts)
+                                          + math.sin(-1.2 * ts) ** 2 * math.cos(0.5 * ts)
+                                          + math.sin(ts) ** 5)
             else:
-                F = drift(x[i]) + gi @ ui
-            E.append(Ei), dsig.append(ds), L.append(Li), g.append(gi), u.append(ui)
-            Fhat.append(F), ddt.append(d)
+                pr = 0.0
+            ua = ui + pr
+            f1, f2 = -x1 + x2, -0.5 * x1 - 0.5 * x2 * (1 - ci * ci)
+            out[sl["x"]] = (f1, f2 + ci * ua)
+            if self.dnn:
+                F = self._identifier(x[i], ci, ui, ua, y, sl, out)
+            else:
+                F = np.array([f1, f2 + ci * ui])
+            E.append(Ei), dsig.append((EP, EQ)), c.append(ci), u.append(ui), Fhat.append(F)
 
         # Upsilon(Fhat): needs Fhat of the in-neighbours (the second hop)
         ups = []
@@ -256,56 +300,73 @@ class NumpyACI:
                 uk = uk + A[k, j] * (Fhat[k] - Fhat[j])
             ups.append(uk)
 
-        out = []
         for i in range(N):
-            ag = self.agents[i]
-            ds = dsig[i]
-            omega = np.zeros(ag["M"])
-            r = 0.0
-            for slot, k in enumerate(self.hood[i]):
-                omega = omega + ds[:, slot * n:(slot + 1) * n] @ ups[k]
-                Ek = E[i][slot * n:(slot + 1) * n]
-                r = r + Ek @ ag["Qw"][slot] @ Ek
-            r = r + u[i] @ ag["R"] @ u[i]
-            Wc, G, Wa = s[i]["Wc"], s[i]["gamma"], s[i]["Wa"]
+            ag, sl = self.agents[i], self.agents[i]["slices"]
+            M = ag["M"]
+            EP, EQ = dsig[i]
+            ups_i = np.concatenate([ups[k] for k in self.hood[i]])
+            omega = EQ * ups_i[ag["P"]] + EP * ups_i[ag["Q"]]  # (d sigma / d E) Upsilon(Fhat)
+            r = E[i] @ ag["Qw_block"] @ E[i] + ag["R_scalar"] * u[i] * u[i]
+            Wc, Wa = y[sl["Wc"]], y[sl["Wa"]]
+            G = y[sl["gamma"]].reshape(M, M)
             delta = r + Wc @ omega
             g_omega = G @ omega
-            norm = 1.0 + ag["nu"] * omega @ g_omega
-            Wc_dot = -ag["eta_c"] * delta / norm * g_omega
-            G_dot = ag["eta_c"] * ag["lam"] * G - ag["eta_c"] / norm * np.outer(g_omega, g_omega)
+            norm = 1.0 + ag["nu"] * (omega @ g_omega)
+            out[sl["Wc"]] = -ag["eta_c"] * delta / norm * g_omega
+            G_dot = (-ag["eta_c"] / norm * g_omega)[:, None] * g_omega  # outer product
+            if ag["lam"] != 0:
+                G_dot += ag["eta_c"] * ag["lam"] * G
+            out[sl["gamma"]] = G_dot.ravel()
             diff = Wa - Wc
             Wa_dot = -ag["eta_a"] * diff
             if ag["eta_a1"] > 0:
-                gl = g[i].T @ L[i]
-                G_sigma = gl.T @ ag["R_inv"] @ gl
+                # G_sigma = L_sigma' g R^-1 g' L_sigma; g' L_sigma = c * (second row of L_sigma)
+                # g' L_sigma = c (d sigma / d E) w, w = the slot coefficients at component 2
+                w = np.zeros(len(EP))
+                w[1::n] = ag["coeff"]
+                gl = c[i] * (EQ * w[ag["P"]] + EP * w[ag["Q"]])
+                G_sigma = ag["R_inv_scalar"] * np.outer(gl, gl)
                 Wa_dot = Wa_dot - ag["eta_a1"] / np.sqrt(1 + omega @ omega) * delta * (G_sigma @ diff)
-            if Wa @ Wa >= ag["bound"] ** 2 and Wa @ Wa_dot > 0:
-                Wa_dot = Wa_dot - (Wa @ Wa_dot) / (Wa @ Wa) * Wa
-            ddt[i].update(Wc=Wc_dot, gamma=G_dot, Wa=Wa_dot, cost=np.array([r]))
-            out.append(self.pack_agent(ddt[i]))
-        return np.concatenate(out)
+            norm_a = Wa @ Wa
+            if norm_a >= ag["bound"] ** 2 and Wa @ Wa_dot > 0:
+                Wa_dot = Wa_dot - (Wa @ Wa_dot) / norm_a * Wa
+            out[sl["Wa"]] = Wa_dot
+            out[sl["cost"]] = r
+        return out
 
-    def _identifier(self, x, g, u, u_applied, s):
-        """``Fhat`` and the DNN identifier's derivatives (SPEC section 3)."""
-        xhat, W, V, v = s["xhat"], s["W"], s["V"], s["v"]
+    def _identifier(self, x, c, u, u_applied, y, sl, out):
+        """``Fhat`` of one agent; its DNN identifier's derivatives go into ``out`` (SPEC 3).
+
+        ``g(x) = [0, c]'``; ``s = [sigmoid(V' xhat); 1]``, ``s' = [diag(a (1 - a)); 0]``.
+        """
+        Mf, n = self.M_f, self.n
+        xhat = y[sl["xhat"]]
+        W = y[sl["W"]].reshape(Mf + 1, n)
+        V = y[sl["V"]].reshape(n, Mf)
         xtilde = x - xhat
-        z = V.T @ xhat
-        a = sigmoid(z)
-        sig = np.append(a, 1.0)
-        dsig = np.vstack([np.diag(a * (1 - a)), np.zeros((1, self.M_f))])
-        fhat = W.T @ sig
-        mu = self.k_f * (xtilde - s["xtilde0"]) + v
-        xhat_dot = fhat + g @ u_applied + mu
-        F = fhat + g @ u + mu
-        v_dot = (self.k_f * self.alpha_f + self.gamma_f) * xtilde + self.beta_1f * np.sign(xtilde)
-        W_dot = self.gamma_wf * np.outer(dsig @ V.T @ xhat_dot, xtilde)
-        V_dot = self.gamma_vf * np.outer(xhat_dot, xtilde @ W.T @ dsig)
-        if np.isfinite(self.weight_bound):  # projection (inactive without a bound)
+        a = sigmoid(xhat @ V)  # V' xhat
+        slope = a * (1 - a)
+        fhat = a @ W[:Mf] + W[Mf]  # W' s, the bias row last
+        mu = self.k_f * (xtilde - y[sl["xtilde0"]]) + y[sl["v"]]
+        F = fhat + mu
+        xhat_dot = F.copy()
+        F[1] += c * u  # + g u (the policy, no probe)
+        xhat_dot[1] += c * u_applied  # + g u_applied
+        out[sl["xhat"]] = xhat_dot
+        out[sl["v"]] = (self.k_f * self.alpha_f + self.gamma_f) * xtilde \
+            + self.beta_1f * np.sign(xtilde)
+        ds_v_xd = np.zeros(Mf + 1)
+        ds_v_xd[:Mf] = slope * (xhat_dot @ V)  # s' V' xhat'
+        W_dot = (self.gamma_wf * ds_v_xd)[:, None] * xtilde  # outer products
+        V_dot = (self.gamma_vf * xhat_dot)[:, None] * ((W[:Mf] @ xtilde) * slope)  # xhat' xtilde' W' s'
+        if self.weight_bound < math.inf:  # projection (inactive without a bound)
             for w, rate in ((W, W_dot), (V, V_dot)):
                 if np.sum(w * w) >= self.weight_bound ** 2 and np.sum(w * rate) > 0:
                     rate -= np.sum(w * rate) / np.sum(w * w) * w
-        return F, {"xhat": xhat_dot, "W": W_dot, "V": V_dot, "v": v_dot,
-                   "xtilde0": np.zeros(self.n)}
+        out[sl["W"]] = W_dot.ravel()
+        out[sl["V"]] = V_dot.ravel()
+        out[sl["xtilde0"]] = 0.0
+        return F
 
 
 # ----------------------------------------------------------------------------- time stepping

@@ -1,0 +1,429 @@
+"""The decentralized ACI network in JAX: the benchmark's second, fast baseline.
+
+What a user who cares about speed would write instead of a NumPy loop: the equations of SPEC
+sections 1-4 (the paper's agent of section 5), vectorised over the agents with padding, under
+``jax.jit``, the time loop a ``lax.scan`` and a batch of scenarios a ``jax.vmap``. It is written
+independently of :mod:`aci`: nothing from aci or torch is imported, and the derivatives of the
+bases and of the sigmoid are written by hand. ``tests/test_jax_baseline.py`` checks it against
+aci (to 1e-9 over 1 s with the exact drift, over 0.25 s with the DNN identifier) and
+``benchmarks/run.py`` times it against aci in the same run.
+
+JAX is an optional, benchmark-only dependency (``pip install -e '.[bench]'``). Importing this
+module turns on float64 in JAX (``jax_enable_x64``).
+
+State of one scenario: a dict of arrays with the agent axis first (the names of aci's layout,
+shortened)::
+
+    x (N, n) | xhat (N, n), W (N, M_f+1, n), V (N, n, M_f), v (N, n), xtilde0 (N, n)  <- DNN only
+    | Wc (N, M) | gamma (N, M, M) | Wa (N, M) | cost (N,)
+
+with ``M = max_i M_i``: agent ``i``'s basis is padded with features that are identically zero
+(their weights never move, and the padded rows and columns of ``gamma`` stay zero). A batch of
+scenarios is the same dict with a leading axis ``B``.
+
+Integrators (fixed step):
+
+- :meth:`JaxACI.rk4_step`: Kutta's 3/8 rule (torchdiffeq's ``rk4``, aci's ``rk4_fused``);
+- :meth:`JaxACI.split_step`: Strang splitting ``A(h/2) B(h) A(h/2)`` with ``A`` the exact flow of
+  the critic (``Wc``, ``gamma``) with everything else held and ``B`` classic RK4 of the rest with
+  the critic frozen (aci's ``split_rk4``). ``A`` in closed form, re-derived from SPEC section 4:
+  with ``omega`` and ``r`` held and ``lambda = 0``, ``d(gamma^-1)/dt = c omega omega' / (1 + nu s)``,
+  so ``gamma(t) = gamma0 - a/(1 + a s0) g0 g0'`` (Sherman-Morrison; ``g0 = gamma0 omega``,
+  ``s0 = omega' g0``), ``Wc(t) = Wc0 - delta0 a/(1 + a s0) g0`` and ``a`` solves
+  ``a + nu log(1 + a s0) = c t``; with ``q = log(1 + a s0)``: ``expm1(q) + nu s0 q = c t s0``,
+  solved by 8 Newton steps from ``min(log1p(c t s0), c t / nu)``. A forgetting factor is split
+  off as ``gamma <- exp(c lambda t / 2) gamma`` on both sides. The evaluation that gives
+  ``omega`` and ``r`` for the first half flow is also RK4's first stage, with the actor's rate
+  recomputed for the new ``Wc``: five evaluations a step.
+
+The gain reset (SPEC section 4) is a discrete event on the step grid: after every ``k``-th step,
+``k = reset_every / h``, ``gamma_i <- gamma_i(0)`` where the smallest eigenvalue of its real block
+is below the floor (:meth:`JaxACI.simulate`).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from functools import partial
+
+import jax
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+from jax import lax  # noqa: E402
+
+NEWTON_ITERATIONS = 8
+IDENTIFIER_NAMES = ("xhat", "W", "V", "v", "xtilde0")
+CRITIC_NAMES = ("Wc", "gamma")
+DEFAULT_RESET_EVERY = 0.01
+"""Seconds between gain resets when the config names none (aci's record interval)."""
+
+# aci's state component names -> this module's
+FRAMEWORK_NAMES = {"x": "x", "xhat": "xhat", "identifier_W": "W", "identifier_V": "V",
+                   "rise_v": "v", "xtilde0": "xtilde0", "critic_weights": "Wc",
+                   "critic_gain": "gamma", "actor_weights": "Wa", "cost": "cost"}
+
+
+# ----------------------------------------------------------------------------- the paper's agent
+def drift(x):
+    """``f(x)`` of SPEC section 5 for every agent, (..., n)."""
+    x1, x2 = x[..., 0], x[..., 1]
+    c = jnp.cos(2 * x1) + 2
+    return jnp.stack([-x1 + x2, -0.5 * x1 - 0.5 * x2 * (1 - c * c)], axis=-1)
+
+
+def input_gain(x):
+    """``g(x)`` (..., n, m = 1) of SPEC section 5."""
+    c = jnp.cos(2 * x[..., 0]) + 2
+    return jnp.stack([jnp.zeros_like(c), c], axis=-1)[..., None]
+
+
+def probe_signal(t):
+    """``n(t)`` of SPEC section 6."""
+    return (jnp.sin(t) ** 2 * jnp.cos(t) + jnp.sin(2 * t) ** 2 * jnp.cos(0.1 * t)
+            + jnp.sin(-1.2 * t) ** 2 * jnp.cos(0.5 * t) + jnp.sin(t) ** 5)
+
+
+def monomials(n_blocks, n, cross_terms):
+    """Index pairs ``(p, q)`` of the quadratic features ``E_p E_q`` in the table's order (SPEC 6):
+    per block its squares then its products; then, per pair of blocks, ``a_j b_j`` and
+    ``a_j b_k`` (``j != k``)."""
+    out = []
+    for a in range(n_blocks):
+        out += [(a * n + j, a * n + j) for j in range(n)]
+        out += [(a * n + j, a * n + k) for j, k in itertools.combinations(range(n), 2)]
+    if cross_terms:
+        for a, b in itertools.combinations(range(n_blocks), 2):
+            out += [(a * n + j, b * n + j) for j in range(n)]
+            out += [(a * n + j, b * n + k) for j in range(n) for k in range(n) if j != k]
+    return out
+
+
+def _matrix(value, size):
+    if np.isscalar(value):
+        return float(value) * np.eye(size)
+    return np.array(value, dtype=float)
+
+
+# ----------------------------------------------------------------------------- the network
+class JaxACI:
+    """The closed loop of SPEC sections 1-4, vectorised over the agents, in JAX.
+
+    Build it with :meth:`from_config` from an ``aci.config.ExperimentConfig`` (only plain Python
+    values are read from it). Every method works on one scenario; :meth:`batched` maps a step
+    over a leading scenario axis.
+    """
+
+    n = 2  # states per agent
+    m = 1  # inputs per agent
+
+    @classmethod
+    def from_config(cls, cfg, *, reset_every: float | None = None):
+        """``reset_every``: seconds between gain resets; by default the config's
+        ``critic.reset_every`` where it has one, else :data:`DEFAULT_RESET_EVERY`."""
+        if cfg.dynamics.kind != "paper":
+            raise ValueError("the JAX baseline implements the paper's agent only")
+        self = cls()
+        n = self.n
+        A = np.array(cfg.graph.adjacency, dtype=float)
+        a0 = np.array(cfg.graph.pinning, dtype=float)
+        N = A.shape[0]
+        self.N = N
+        # Upsilon(y) = (L + A0) y, L = D - A: dense, N is small
+        self.pinned_laplacian = jnp.asarray(np.diag(a0 + A.sum(1)) - A)
+        hoods = [sorted({i, *np.flatnonzero(A[i] > 0).tolist()}) for i in range(N)]
+        K = max(len(h) for h in hoods)
+        pairs = [monomials(len(h), n, a.basis.cross_terms) for h, a in zip(hoods, cfg.agents, strict=True)]
+        M = max(len(p) for p in pairs)
+        self.K, self.M = K, M
+        hood_index = np.zeros((N, K), dtype=np.int32)  # padded slots read agent 0, masked out
+        slot_mask = np.zeros((N, K))
+        coeff = np.zeros((N, K))  # L_sigma: a_i0 + d_i at i's slot, -a_ji at j's
+        Qw = np.zeros((N, K, n, n))  # Q_ii at i's slot, a_ij Q_ij at j's
+        one_p = np.zeros((N, M, K * n))  # feature m = E[p_m] E[q_m] as one-hot rows
+        one_q = np.zeros((N, M, K * n))
+        basis_mask = np.zeros((N, M))
+        for i, a in enumerate(cfg.agents):
+            for slot, j in enumerate(hoods[i]):
+                hood_index[i, slot], slot_mask[i, slot] = j, 1.0
+                coeff[i, slot] = a0[i] + A[i].sum() if j == i else -A[j, i]
+                if j == i:
+                    Qw[i, slot] = _matrix(a.Q, n)
+                elif (j + 1) in a.Q_neighbours:
+                    Qw[i, slot] = A[i, j] * _matrix(a.Q_neighbours[j + 1], n)
+            for k, (p, q) in enumerate(pairs[i]):
+                one_p[i, k, p] = one_q[i, k, q] = basis_mask[i, k] = 1.0
+        self.hood_index, self.slot_mask = jnp.asarray(hood_index), jnp.asarray(slot_mask)
+        self.coeff, self.Qw = jnp.asarray(coeff), jnp.asarray(Qw)
+        self.one_p, self.one_q = jnp.asarray(one_p), jnp.asarray(one_q)
+        self.basis_mask = jnp.asarray(basis_mask)
+        self.n_basis = [len(p) for p in pairs]
+        R = np.stack([_matrix(a.R, self.m) for a in cfg.agents])
+        self.R, self.R_inv = jnp.asarray(R), jnp.asarray(np.linalg.inv(R))
+
+        col = lambda f: jnp.asarray(np.array([f(a) for a in cfg.agents], dtype=float))  # noqa: E731
+        self.eta_c, self.nu = col(lambda a: a.critic.eta_c), col(lambda a: a.critic.nu)
+        self.forgetting = col(lambda a: a.critic.forgetting)
+        self.has_forgetting = bool(np.any(np.asarray(self.forgetting) > 0))
+        self.initial_gain = col(lambda a: a.critic.initial_gain)
+        self.reset_floor = col(lambda a: a.critic.reset_floor)
+        self.has_reset = bool(np.any(np.asarray(self.reset_floor) > 0))
+        self.eta_a, self.bound = col(lambda a: a.actor.eta_a), col(lambda a: a.actor.bound)
+        self.eta_a1 = col(lambda a: a.actor.eta_a1)
+        self.has_extra_actor_term = bool(np.any(np.asarray(self.eta_a1) > 0))
+        if reset_every is None:
+            reset_every = getattr(cfg.agents[0].critic, "reset_every", None) or DEFAULT_RESET_EVERY
+        self.reset_every = float(reset_every)
+
+        ic = cfg.identifier
+        self.dnn = ic.kind == "dnn"
+        self.M_f = ic.n_hidden
+        self.k_f, self.alpha_f, self.gamma_f, self.beta_1f = ic.k_f, ic.alpha_f, ic.gamma_f, ic.beta_1f
+        self.gamma_wf, self.gamma_vf = ic.gamma_wf, ic.gamma_vf
+        self.weight_bound = float(ic.weight_bound)
+        p = cfg.probe
+        self.probe_amplitude = jnp.asarray(np.broadcast_to(np.asarray(p.amplitude, dtype=float), (N,)))
+        self.probe_decay, self.probe_off = float(p.decay), float(p.off_after)
+        self.probe_shift = jnp.asarray(float(p.shift) * np.arange(1, N + 1))
+        return self
+
+    # ------------------------------------------------------------------ states
+    @property
+    def names(self):
+        return ("x", *(IDENTIFIER_NAMES if self.dnn else ()), "Wc", "gamma", "Wa", "cost")
+
+    def from_framework(self, parts):
+        """The state from aci's components (``StateLayout.unpack``, as NumPy arrays), with or
+        without the leading scenario axis; components this model does not have are dropped."""
+        out = {FRAMEWORK_NAMES[k]: jnp.asarray(v) for k, v in parts.items() if k in FRAMEWORK_NAMES}
+        return {k: out[k] for k in self.names}
+
+    # ------------------------------------------------------------------ right-hand side
+    def _terms(self, t, s):
+        """Everything an evaluation needs but the critic's rates; one scenario."""
+        n, N = self.n, self.N
+        x, Wa = s["x"], s["Wa"]
+        e = self.pinned_laplacian @ x  # e_i = Upsilon_i(x), (N, n)
+        E = e[self.hood_index] * self.slot_mask[..., None]  # (N, K, n)
+        flat = E.reshape(N, -1)
+        ep = jnp.einsum("imd,id->im", self.one_p, flat)  # E[p_m]
+        eq = jnp.einsum("imd,id->im", self.one_q, flat)  # E[q_m]
+        # d sigma_m / d E_d = [d == p_m] E[q_m] + [d == q_m] E[p_m]  (zero rows: padding)
+        dsigma = (self.one_p * eq[..., None] + self.one_q * ep[..., None]).reshape(N, self.M, self.K, n)
+        L_sigma = jnp.einsum("ik,imkd->idm", self.coeff, dsigma)  # (N, n, M)
+        g = input_gain(x)  # (N, n, m)
+        u = -0.5 * jnp.einsum("iab,idb,idm,im->ia", self.R_inv, g, L_sigma, Wa)  # (N, m)
+        on = (t < self.probe_off).astype(x.dtype)
+        probe = on * self.probe_amplitude * jnp.exp(-self.probe_decay * t) * probe_signal(t + self.probe_shift)
+        u_applied = u + probe[:, None]
+        f = drift(x)
+        rates = {"x": f + (g @ u_applied[..., None])[..., 0]}
+        if self.dnn:
+            F_hat, ident = self._identifier(x, g, u, u_applied, s)
+            rates.update(ident)
+        else:
+            F_hat = f + (g @ u[..., None])[..., 0]
+        ups = (self.pinned_laplacian @ F_hat)[self.hood_index] * self.slot_mask[..., None]
+        omega = jnp.einsum("imkd,ikd->im", dsigma, ups)  # (N, M)
+        r = jnp.einsum("ikd,ikde,ike->i", E, self.Qw, E) + jnp.einsum("ia,iab,ib->i", u, self.R, u)
+        rates["cost"] = r
+        return rates, dict(omega=omega, r=r, L_sigma=L_sigma, g=g)
+
+    def _identifier(self, x, g, u, u_applied, s):
+        """``Fhat`` and the DNN+RISE identifier's rates (SPEC section 3), all agents."""
+        xhat, W, V, v = s["xhat"], s["W"], s["V"], s["v"]
+        xtilde = x - xhat
+        act = 1.0 / (1.0 + jnp.exp(-jnp.einsum("idh,id->ih", V, xhat)))  # sigmoid(V' xhat)
+        slope = act * (1 - act)  # s' = [diag(slope); 0]
+        feat = jnp.concatenate([act, jnp.ones_like(act[:, :1])], axis=1)
+        fhat = jnp.einsum("ihd,ih->id", W, feat)
+        mu = self.k_f * (xtilde - s["xtilde0"]) + v
+        xhat_dot = fhat + (g @ u_applied[..., None])[..., 0] + mu
+        F_hat = fhat + (g @ u[..., None])[..., 0] + mu
+        v_dot = (self.k_f * self.alpha_f + self.gamma_f) * xtilde + self.beta_1f * jnp.sign(xtilde)
+        a = slope * jnp.einsum("idh,id->ih", V, xhat_dot)  # s' V' xhat', without the bias row
+        a = jnp.concatenate([a, jnp.zeros_like(a[:, :1])], axis=1)
+        W_dot = self.gamma_wf * a[:, :, None] * xtilde[:, None, :]
+        b = jnp.einsum("ihd,id->ih", W, xtilde)[:, :-1] * slope  # xtilde' W' s'
+        V_dot = self.gamma_vf * xhat_dot[:, :, None] * b[:, None, :]
+        if math.isfinite(self.weight_bound):
+            W_dot = _project(W, W_dot, self.weight_bound)
+            V_dot = _project(V, V_dot, self.weight_bound)
+        return F_hat, {"xhat": xhat_dot, "W": W_dot, "V": V_dot, "v": v_dot,
+                       "xtilde0": jnp.zeros_like(xtilde)}
+
+    def _actor_rate(self, Wa, Wc, aux):
+        """``Wa' = proj(-eta_a (Wa - Wc) [- eta_a1 ...])`` (SPEC section 4)."""
+        diff = Wa - Wc
+        rate = -self.eta_a[:, None] * diff
+        if self.has_extra_actor_term:
+            omega = aux["omega"]
+            delta = aux["r"] + jnp.sum(Wc * omega, -1)
+            gl = jnp.einsum("idb,idm->ibm", aux["g"], aux["L_sigma"])  # g' L_sigma (N, m, M)
+            G_sigma = jnp.einsum("ibm,ibc,icl->iml", gl, self.R_inv, gl)
+            scale = self.eta_a1 / jnp.sqrt(1 + jnp.sum(omega * omega, -1)) * delta
+            rate = rate - scale[:, None] * jnp.einsum("iml,il->im", G_sigma, diff)
+        return _project_vector(Wa, rate, self.bound)
+
+    def rhs(self, t, s):
+        """``y' = F(t, y)`` of one scenario, as a dict like the state."""
+        rates, aux = self._terms(t, s)
+        omega, Wc, gamma = aux["omega"], s["Wc"], s["gamma"]
+        delta = aux["r"] + jnp.sum(Wc * omega, -1)
+        g_omega = jnp.einsum("imk,ik->im", gamma, omega)
+        norm = 1.0 + self.nu * jnp.sum(omega * g_omega, -1)
+        rates["Wc"] = -(self.eta_c * delta / norm)[:, None] * g_omega
+        rates["gamma"] = (self.eta_c * self.forgetting)[:, None, None] * gamma \
+            - (self.eta_c / norm)[:, None, None] * g_omega[:, :, None] * g_omega[:, None, :]
+        rates["Wa"] = self._actor_rate(s["Wa"], Wc, aux)
+        return {k: rates[k] for k in self.names}
+
+    # ------------------------------------------------------------------ integrators
+    def rk4_step(self, t, s, h):
+        """Kutta's 3/8 rule (torchdiffeq's ``rk4``), one step of size ``h`` from time ``t``."""
+        f = self.rhs
+        k1 = f(t, s)
+        k2 = f(t + h / 3, _axpy(s, h / 3, k1))
+        k3 = f(t + 2 * h / 3, _axpy(s, h, _lin(k2, -1 / 3, k1)))
+        k4 = f(t + h, _axpy(s, h, jax.tree.map(lambda a, b, c: a - b + c, k1, k2, k3)))
+        total = jax.tree.map(lambda a, b, c, d: a + 3 * (b + c) + d, k1, k2, k3, k4)
+        return _axpy(s, h * 0.125, total)
+
+    def _nonstiff(self, t, s):
+        """Rates of everything but the critic (critic frozen), and omega, r for its flow."""
+        rates, aux = self._terms(t, s)
+        rates["Wa"] = self._actor_rate(s["Wa"], s["Wc"], aux)
+        return rates, aux
+
+    def _critic_flow(self, s, aux, h):
+        """The exact critic flow over ``h`` with ``omega`` and ``r`` of ``aux`` held."""
+        omega, Wc, gamma = aux["omega"], s["Wc"], s["gamma"]
+        if self.has_forgetting:
+            half = jnp.exp(0.5 * self.eta_c * self.forgetting * h)[:, None, None]
+            gamma = gamma * half
+        g0 = jnp.einsum("imk,ik->im", gamma, omega)
+        s0 = jnp.maximum(jnp.sum(omega * g0, -1), 0.0)
+        delta0 = aux["r"] + jnp.sum(Wc * omega, -1)
+        ct, nu = self.eta_c * h, self.nu
+        q = jnp.minimum(jnp.log1p(ct * s0), ct / nu)
+        for _ in range(NEWTON_ITERATIONS):  # expm1(q) + nu s0 q - c t s0 = 0, convex: monotone
+            em1 = jnp.expm1(q)
+            q = q - (em1 + nu * s0 * q - ct * s0) / (em1 + 1 + nu * s0)
+        shrink = (ct - nu * q) * jnp.exp(-q)  # alpha / (1 + alpha s0)
+        Wc = Wc - (delta0 * shrink)[:, None] * g0
+        gamma = gamma - shrink[:, None, None] * g0[:, :, None] * g0[:, None, :]
+        if self.has_forgetting:
+            gamma = gamma * half
+        return dict(s, Wc=Wc, gamma=gamma)
+
+    def split_step(self, t, s, h):
+        """Strang splitting: exact critic flow over h/2, RK4 of the rest over h, critic h/2."""
+        k1, aux = self._nonstiff(t, s)
+        s = self._critic_flow(s, aux, 0.5 * h)
+        k1 = dict(k1, Wa=self._actor_rate(s["Wa"], s["Wc"], aux))  # for the new Wc
+        k2, _ = self._nonstiff(t + 0.5 * h, _axpy(s, 0.5 * h, k1))
+        k3, _ = self._nonstiff(t + 0.5 * h, _axpy(s, 0.5 * h, k2))
+        k4, _ = self._nonstiff(t + h, _axpy(s, h, k3))
+        total = jax.tree.map(lambda a, b, c, d: a + 2 * b + 2 * c + d, k1, k2, k3, k4)
+        s = _axpy(s, h / 6.0, total)
+        _, aux = self._terms(t + h, s)
+        return self._critic_flow(s, aux, 0.5 * h)
+
+    def reset_gains(self, s):
+        """``gamma_i <- gamma_i(0)`` where ``lambda_min`` of its real block is below the floor.
+
+        The padded rows and columns (zero) are lifted above the real block's spectrum (by its
+        largest absolute row sum, a bound of every eigenvalue) so that they are never the minimum.
+        """
+        if not self.has_reset:
+            return s
+        gamma, mask = s["gamma"], self.basis_mask
+        lift = jnp.abs(gamma).sum(-1).max(-1) + 1
+        lifted = gamma + jax.vmap(jnp.diag)((1 - mask) * lift[:, None])
+        smallest = jnp.linalg.eigvalsh(lifted)[:, 0]
+        reset = (smallest < self.reset_floor) & (self.reset_floor > 0)
+        fresh = jax.vmap(jnp.diag)(mask * self.initial_gain[:, None])
+        return dict(s, gamma=jnp.where(reset[:, None, None], fresh, gamma))
+
+    def stepper(self, method):
+        return {"rk4": self.rk4_step, "split_rk4": self.split_step}[method]
+
+    # ------------------------------------------------------------------ runs
+    @partial(jax.jit, static_argnums=(0, 4, 5, 6, 7))
+    def simulate(self, s, t0, h, method="split_rk4", n_intervals=1, steps_per_interval=1,
+                 batched=False):
+        """``n_intervals`` intervals of ``steps_per_interval`` steps of ``h`` from ``t0``, the
+        gain reset after each (give ``steps_per_interval = reset_every / h``). Returns the state
+        at the end and the states at the end of every interval (leading axis ``n_intervals``).
+
+        ``batched``: ``s`` has a leading scenario axis (one time for all).
+        """
+        step = self.stepper(method)
+        reset = self.reset_gains
+        if batched:
+            step = jax.vmap(step, in_axes=(None, 0, None))
+            reset = jax.vmap(reset)
+
+        def one_step(carry, k):
+            state, t_start = carry
+            return (step(t_start + k * h, state, h), t_start), None
+
+        def interval(state, j):
+            t_start = t0 + j * steps_per_interval * h
+            (state, _), _ = lax.scan(one_step, (state, t_start), jnp.arange(steps_per_interval))
+            state = reset(state)
+            return state, state
+
+        return lax.scan(interval, s, jnp.arange(n_intervals))
+
+    def run(self, s, duration, h, *, method="split_rk4", t0=0.0, startup_duration=0.0,
+            startup_substeps=1, batched=False):
+        """``duration`` seconds from ``t0`` with the gain reset every ``reset_every`` seconds on
+        the step grid; the first ``startup_duration`` seconds at ``h / startup_substeps`` (aci's
+        startup layer). Returns the final state and the states at every reset time."""
+        records = []
+        if startup_duration > 0 and startup_substeps > 1:
+            hs = h / startup_substeps
+            n = round(startup_duration / self.reset_every)
+            s, rec = self.simulate(s, t0, hs, method, n, round(self.reset_every / hs), batched)
+            records.append(rec)
+            t0 = t0 + n * self.reset_every
+            duration = duration - n * self.reset_every
+        n = round(duration / self.reset_every)
+        s, rec = self.simulate(s, t0, h, method, n, round(self.reset_every / h), batched)
+        records.append(rec)
+        return s, jax.tree.map(lambda *r: jnp.concatenate(r), *records)
+
+
+# ----------------------------------------------------------------------------- helpers
+def _axpy(s, h, rate):
+    """``s + h * rate`` for the components ``rate`` has (the others, the critic in a split
+    stage, are left as they are)."""
+    return {k: (v + h * rate[k]) if k in rate else v for k, v in s.items()}
+
+
+def _lin(a, c, b):
+    """``a + c * b`` component by component."""
+    return jax.tree.map(lambda x, y: x + c * y, a, b)
+
+
+def _project(weights, rate, bound):
+    """Frobenius-norm projection of a matrix rate per agent: drop the outward radial part on
+    the boundary ``||weights|| = bound``."""
+    norm2 = jnp.sum(weights * weights, axis=(-2, -1))
+    outward = jnp.sum(weights * rate, axis=(-2, -1))
+    active = (norm2 >= bound**2) & (outward > 0)
+    radial = jnp.where(active, outward / jnp.maximum(norm2, 1e-300), 0.0)
+    return rate - radial[:, None, None] * weights
+
+
+def _project_vector(weights, rate, bound):
+    """``proj`` of SPEC section 4 for ``Wa`` (N, M): keeps ``||Wa_i|| <= bound_i``."""
+    norm2 = jnp.sum(weights * weights, -1)
+    outward = jnp.sum(weights * rate, -1)
+    active = (norm2 >= bound**2) & (outward > 0)
+    radial = jnp.where(active, outward / jnp.maximum(norm2, 1e-300), 0.0)
+    return rate - radial[:, None] * weights
