@@ -24,8 +24,9 @@ test: venv           ## the default suite (slow checks excluded)
 test-slow: venv      ## only the long checks
 	$(PY) -m pytest -q -m slow
 
-bench: venv          ## benchmarks against the NumPy baseline (benchmarks/results.md); QUICK=1 reduces
-	$(PY) -m benchmarks.run $(if $(QUICK),--quick)
+bench: venv          ## benchmarks against the NumPy and JAX baselines (benchmarks/results.md); QUICK=1 reduces
+	$(PY) -m pip install -q -c constraints.txt -e '.[bench]'
+	OMP_NUM_THREADS=1 $(PY) -m benchmarks.run $(if $(QUICK),--quick)
 
 lint: venv
 	$(VENV)/bin/ruff check aci tests experiments benchmarks

@@ -216,8 +216,9 @@ class JaxACI:
         L_sigma = jnp.einsum("ik,imkd->idm", self.coeff, dsigma)  # (N, n, M)
         g = input_gain(x)  # (N, n, m)
         u = -0.5 * jnp.einsum("iab,idb,idm,im->ia", self.R_inv, g, L_sigma, Wa)  # (N, m)
-        on = (t < self.probe_off).astype(x.dtype)
-        probe = on * self.probe_amplitude * jnp.exp(-self.probe_decay * t) * probe_signal(t + self.probe_shift)
+        t = jnp.asarray(t, dtype=x.dtype)
+        probe = jnp.where(t < self.probe_off, self.probe_amplitude * jnp.exp(-self.probe_decay * t)
+                          * probe_signal(t + self.probe_shift), 0.0)
         u_applied = u + probe[:, None]
         f = drift(x)
         rates = {"x": f + (g @ u_applied[..., None])[..., 0]}
@@ -427,3 +428,18 @@ def _project_vector(weights, rate, bound):
     active = (norm2 >= bound**2) & (outward > 0)
     radial = jnp.where(active, outward / jnp.maximum(norm2, 1e-300), 0.0)
     return rate - radial[:, None] * weights
+
+
+def quantity_difference(a: dict, b: dict, agent_axis: int = 0) -> float:
+    """Max over components and agents of ``max |a - b| / max(1, max |b|)`` (``b`` the
+    reference), for two states or records with the same keys; ``agent_axis`` is the agent axis
+    of every component (1 with a leading scenario or record axis, 2 with both). Per quantity,
+    not entry by entry, for the reason ``benchmarks/agreement.py`` gives."""
+    worst = 0.0
+    for k, ref in b.items():
+        got = np.moveaxis(np.asarray(a[k]), agent_axis, 0)
+        ref = np.moveaxis(np.asarray(ref), agent_axis, 0)
+        for i in range(ref.shape[0]):
+            scale = max(1.0, float(np.abs(ref[i]).max()))
+            worst = max(worst, float(np.abs(got[i] - ref[i]).max()) / scale)
+    return worst

@@ -47,12 +47,13 @@ import torch  # noqa: E402
 from aci.compiling import compiled, steady_state  # noqa: E402
 from aci.config import load_config  # noqa: E402
 from aci.experiment import build  # noqa: E402
-from aci.solver import Integrator, run_simulation  # noqa: E402
+from aci.solver import FusedRK4, Integrator, run_simulation  # noqa: E402
 from aci.split import SplitRK4  # noqa: E402
 
 from .agreement import baseline_of, trajectory_difference  # noqa: E402
 from .networks import network_config  # noqa: E402
 from .numpy_baseline import rk4_step  # noqa: E402
+from .numpy_lean import LeanLoop  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "configs" / "five_agents.yaml"
@@ -152,7 +153,13 @@ def section_rhs(rep: Report, args, state):
     loop, y = ex.loop, ex.initial_state
     base, yb = baseline_of(cfg, ex)
     t = torch.tensor(0.37, dtype=y.dtype, device=y.device)
-    fns = {"numpy": lambda: base.rhs(0.37, yb), "eager": lambda: loop(t, y)}
+    lean = LeanLoop.from_config(cfg)
+    lean_rate, base_rate = lean.rhs(0.37, yb), base.rhs(0.37, yb)
+    lean_error = float(np.abs(lean_rate - base_rate).max() / np.abs(base_rate).max())
+    if not lean_error < 1e-13:
+        raise SystemExit(f"the lean NumPy loop and the baseline disagree ({lean_error:.1e})")
+    fns = {"numpy": lambda: base.rhs(0.37, yb), "lean": lambda: lean.rhs(0.37, yb),
+           "eager": lambda: loop(t, y)}
     compile_s = {}
     if args.compile:
         rhs = compiled(loop)
@@ -173,7 +180,11 @@ def section_rhs(rep: Report, args, state):
         best = interleaved(fns, min_time=args.min_time, repeats=args.repeats)
     us = {k: v * 1e6 for k, v in best.items()}
     rows = [["NumPy baseline (Python loop over agents)", fmt(us["numpy"]), "1"],
+            ["a lean per-agent NumPy loop written apart (`benchmarks/numpy_lean.py`)",
+             fmt(us["lean"]), fmt(us["numpy"] / us["lean"])],
             ["aci, eager", fmt(us["eager"]), fmt(us["numpy"] / us["eager"])]]
+    rep.target("the NumPy baseline's RHS no slower than a lean per-agent loop",
+               f"{us['numpy']:.0f} us vs {us['lean']:.0f} us", us["numpy"] <= us["lean"])
     if args.compile:
         per_eval = us["split step"] / 5
         steady = us["steady x10"] / 10
@@ -188,6 +199,8 @@ def section_rhs(rep: Report, args, state):
         rep.target("RHS >= 5x faster than NumPy (compiled, inside the split step)",
                    f"{us['numpy'] / per_eval:.1f}x", us["numpy"] / per_eval >= 5)
     rep.table(["implementation", "us / evaluation", "speed-up vs NumPy"], rows)
+    rep.add(f"(The lean loop computes the baseline's derivative to {lean_error:.0e} relative, "
+            "checked before timing; both loop over the agents in Python.)", "")
     if compile_s:
         rep.add(f"(compile: {compile_s['rhs']:.0f} s for the right-hand side, "
                 f"{compile_s['split']:.0f} s for the split step; a split step makes five "
@@ -405,6 +418,176 @@ def section_batch(rep: Report, args):
                 rep.target(f"B = 256 costs <= 8x B = 1 per step ({mode})", f"{r:.1f}x", r <= 8)
 
 
+ONE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+"""XLA on one thread, as torch (``OMP_NUM_THREADS=1``) and NumPy run here."""
+
+
+def _import_jax():
+    """The JAX baseline, or None where JAX is not installed (the ``bench`` extra)."""
+    os.environ.setdefault("XLA_FLAGS", ONE_THREAD_XLA)  # read when JAX starts its backend
+    try:
+        import jax
+
+        from . import jax_baseline
+    except ImportError:
+        return None, None
+    return jax, jax_baseline
+
+
+def _jax_check(jax_baseline, args, identifier, duration, step):
+    """aci (eager, split at ``step``, gain reset every 0.01 s) against the JAX baseline: the
+    worst per-quantity difference over the records (``quantity_difference``)."""
+    cfg = five_agents(args, [f"identifier.kind={identifier}"])
+    ex = build(cfg)
+    record = 0.01
+    result = run_simulation(ex.loop, ex.initial_state, duration=duration, record_every=record,
+                            integrator=Integrator(ex.loop, method="split_rk4", step_size=step))
+    model = jax_baseline.JaxACI.from_config(cfg, reset_every=record)
+    parts = lambda y: {k: v[0].numpy() for k, v in ex.loop.layout.unpack(y).items()}  # noqa: E731
+    _, records = model.run(model.from_framework(parts(ex.initial_state)), duration, step)
+    worst = 0.0
+    for r, y in enumerate(result.states[1:]):
+        ref = model.from_framework(parts(y))
+        worst = max(worst, jax_baseline.quantity_difference(
+            {k: np.asarray(v[r]) for k, v in records.items()}, ref))
+    return worst
+
+
+def section_jax(rep: Report, args):
+    rep.add("## 5. Against a JAX implementation (`benchmarks/jax_baseline.py`)", "")
+    jax, jax_baseline = _import_jax()
+    if jax is None:
+        rep.add("JAX is not installed: `pip install -c constraints.txt -e '.[bench]'` "
+                "(`make bench` does it).", "")
+        return
+    rep.add("The same equations written the way a user who cares about speed would: vectorised "
+            "over agents (padded bases), `jax.jit`, `lax.scan` over the steps, `jax.vmap` over "
+            f"scenarios; JAX {jax.__version__}, float64, `XLA_FLAGS={os.environ['XLA_FLAGS']}` "
+            f"(one thread, as torch's {torch.get_num_threads()} and NumPy's). It imports nothing "
+            "from aci. aci's numbers are its compiled steps (`torch.compile`, the calls in "
+            "steady state as `Integrator` makes them), timed in turn with JAX's in this run.", "")
+    cfg = five_agents(args)
+    h_split, h_rk4 = cfg.solver.step_size, BASELINE_STEP
+
+    # agreement first: exact drift over 1 s, the DNN identifier over 0.25 s (quick: 0.1, 0.05)
+    checks = [("exact", 0.1 if args.quick else 1.0), ("dnn", 0.05 if args.quick else 0.25)]
+    rows = []
+    for identifier, duration in checks:
+        diff = _jax_check(jax_baseline, args, identifier, duration, h_split)
+        rows.append([f"{identifier}, split at {h_split:g}, gain reset every 0.01 s",
+                     f"{duration:g} s", f"{diff:.1e}", f"{TOLERANCE:g}",
+                     "pass" if diff < TOLERANCE else "FAIL"])
+        if not diff < TOLERANCE:
+            raise SystemExit(f"aci and the JAX baseline disagree ({identifier}): {diff:.2e}")
+    rep.table(["agreement with aci (eager)", "horizon", "max relative difference (per quantity)",
+               "tolerance", "result"], rows)
+
+    ex = build(cfg)
+    loop, y = ex.loop, ex.initial_state
+    base, yb = baseline_of(cfg, ex)
+    model = jax_baseline.JaxACI.from_config(cfg)
+    parts = {k: v.numpy() for k, v in loop.layout.unpack(y).items()}
+    s1 = {k: v[0] for k, v in model.from_framework(parts).items()}
+    t = torch.tensor(0.37, dtype=y.dtype)
+    n_steps = 200 if args.quick else 1000
+
+    def jax_steps(state, method, h, n, batched=False):
+        run = lambda: jax.block_until_ready(  # noqa: E731
+            model.simulate(state, 0.37, h, method, 1, n, batched))
+        return run, timed(run)[1]  # compiled on this first call
+
+    fns, compile_s = {}, {}
+    fns["jax rk4"], compile_s["jax rk4"] = jax_steps(s1, "rk4", h_rk4, n_steps)
+    fns["jax split"], compile_s["jax split"] = jax_steps(s1, "split_rk4", h_split, n_steps)
+    fused = FusedRK4(loop, compile=True)
+    _, compile_s["aci rk4"] = timed(lambda: fused._step(t, y, h_rk4))
+    split = SplitRK4(loop, compile=True)
+    ys = loop.split_state(y)
+    _, compile_s["aci split"] = timed(lambda: split._step(t, ys, h_split))
+
+    def ten(step, state, h):
+        def run():
+            with steady_state():
+                for _ in range(10):
+                    step(t, state, h)
+        return run
+
+    fns["aci rk4"], fns["aci split"] = ten(fused._step, y, h_rk4), ten(split._step, ys, h_split)
+    fns["numpy rk4"] = lambda: rk4_step(base.rhs, 0.37, yb, h_rk4)
+
+    # batch: aci's compiled split step for B scenarios against JAX's vmap of its own
+    B = 16 if args.quick else 256
+    rng = np.random.default_rng(B)
+    x0 = np.array([a.x0 for a in cfg.agents])[None] + rng.uniform(-0.5, 0.5, (B, 5, 2))
+    exb = build(cfg, batch_x0=x0, seeds=list(range(B)))
+    yb_state = exb.loop.split_state(exb.initial_state)
+    split_b = SplitRK4(exb.loop, compile=True)
+    _, compile_s["aci batch"] = timed(lambda: split_b._step(t, yb_state, h_split))
+    fns["aci batch"] = ten(split_b._step, yb_state, h_split)
+    sb = model.from_framework({k: v.numpy() for k, v in exb.loop.layout.unpack(exb.initial_state).items()})
+    n_batch = 10 if args.quick else 50
+    fns["jax batch"], compile_s["jax batch"] = jax_steps(sb, "split_rk4", h_split, n_batch, True)
+
+    best = interleaved(fns, min_time=args.min_time, repeats=args.repeats)
+    us = {"numpy rk4": best["numpy rk4"] * 1e6,
+          "aci rk4": best["aci rk4"] * 1e5, "aci split": best["aci split"] * 1e5,
+          "jax rk4": best["jax rk4"] * 1e6 / n_steps, "jax split": best["jax split"] * 1e6 / n_steps,
+          "aci batch": best["aci batch"] * 1e5 / B, "jax batch": best["jax batch"] * 1e6 / n_batch / B}
+
+    # the whole run: the config's duration at its step, with its startup layer and gain resets
+    s_cfg = cfg.solver
+    duration = 1.0 if args.quick else s_cfg.duration
+    fresh = jax_baseline.JaxACI.from_config(cfg)  # a new instance: its own, first compile
+
+    def jax_run(m):
+        out = m.run(s1, duration, h_split, startup_duration=s_cfg.startup_duration,
+                    startup_substeps=s_cfg.startup_substeps)
+        return jax.block_until_ready(out)[0]
+
+    _, jax_first = timed(lambda: jax_run(fresh))
+    final_jax, jax_wall = timed(lambda: jax_run(fresh))
+    ex_run = build(cfg)
+    integrator = Integrator(ex_run.loop, method=s_cfg.method, step_size=h_split, compile=True)
+    _, aci_compile = timed(lambda: integrator(ex_run.initial_state, 0.0, s_cfg.record_every))
+    result, aci_wall = timed(lambda: run_simulation(
+        ex_run.loop, ex_run.initial_state, duration=duration, record_every=s_cfg.record_every,
+        chunk=s_cfg.chunk, divergence_bound=s_cfg.divergence_bound, integrator=integrator,
+        startup_duration=s_cfg.startup_duration, startup_substeps=s_cfg.startup_substeps))
+    x_aci = ex_run.loop.layout.unpack(result.states[-1])["x"][0].numpy()
+    x_gap = float(np.abs(np.asarray(final_jax["x"]) - x_aci).max())
+
+    r = lambda a, b: fmt(a / b)  # noqa: E731
+    rows = [[f"RK4 step (3/8 rule), one scenario, dt = {h_rk4:g}", "us", fmt(us["numpy rk4"]),
+             fmt(us["aci rk4"]), fmt(us["jax rk4"]), r(us["aci rk4"], us["jax rk4"]),
+             r(us["numpy rk4"], us["jax rk4"])],
+            [f"split step, one scenario, dt = {h_split:g}", "us", "-", fmt(us["aci split"]),
+             fmt(us["jax split"]), r(us["aci split"], us["jax split"]), "-"],
+            [f"whole run, {duration:g} s at {h_split:g} (startup layer, resets), compile excluded",
+             "s", "-", fmt(aci_wall), fmt(jax_wall), r(aci_wall, jax_wall), "-"],
+            [f"whole run, {duration:g} s, compile included", "s", "-",
+             fmt(aci_wall + aci_compile), fmt(jax_first), r(aci_wall + aci_compile, jax_first), "-"],
+            [f"split step, batch of B = {B}, per scenario-step", "us", "-", fmt(us["aci batch"]),
+             fmt(us["jax batch"]), r(us["aci batch"], us["jax batch"]), "-"]]
+    rep.table(["quantity", "unit", "NumPy loop", "aci compiled", "JAX (jit, scan)", "aci / JAX",
+               "NumPy / JAX"], rows)
+    rep.add(f"Compile: JAX {compile_s['jax rk4']:.1f} s (RK4 scan), {compile_s['jax split']:.1f} s "
+            f"(split scan), {compile_s['jax batch']:.1f} s (batch), {jax_first - jax_wall:.1f} s "
+            f"(whole run, two step sizes); aci {compile_s['aci rk4']:.1f} s (RK4 step), "
+            f"{compile_s['aci split']:.1f} s (split step), {compile_s['aci batch']:.1f} s (batch), "
+            f"{aci_compile:.1f} s (whole run), each at its first call in this process (a version that "
+            "an earlier section compiled is reused: then ~0). Per step: JAX's scan of {n_steps} steps (batch: "
+            f"{n_batch}) / steps; aci's compiled step, ten calls in steady state / 10 (the whole "
+            "run adds its per-step Python loop, records, divergence checks, and its startup layer "
+            f"of {cfg.solver.startup_duration:g} s at 1/{cfg.solver.startup_substeps} of the "
+            "step, eager in aci). The two whole "
+            f"runs end {x_gap:.1e} apart in x (max |x| {np.abs(x_aci).max():.2f}).", "")
+    rep.target("(for the record) aci's compiled split step vs JAX's, one scenario",
+               f"aci {us['aci split'] / us['jax split']:.1f}x slower",
+               us["aci split"] <= us["jax split"])
+    rep.target(f"(for the record) aci vs JAX per scenario-step, B = {B}",
+               f"aci {us['aci batch'] / us['jax batch']:.1f}x slower", us["aci batch"] <= us["jax batch"])
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(prog="python -m benchmarks.run", description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true",
@@ -416,7 +599,7 @@ def parse_args(argv=None):
     p.add_argument("--check-horizon", type=float, help="seconds of the agreement check (1.0)")
     p.add_argument("--agents", help="comma-separated N of section 3 (5,50,200,1000)")
     p.add_argument("--batches", help="comma-separated B of section 4 (1,16,256,1024)")
-    p.add_argument("--sections", default="0,1,2,3,4", help="which sections to run")
+    p.add_argument("--sections", default="0,1,2,3,4,5", help="which sections to run")
     p.add_argument("--device", default="cpu", help="torch device (cpu or cuda)")
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results.md"),
                    help="markdown file to write ('-' for none)")
@@ -463,6 +646,8 @@ def main(argv=None):
             section_agents(rep, args)
         if 4 in args.sections:
             section_batch(rep, args)
+        if 5 in args.sections:
+            section_jax(rep, args)
     if rep.targets:
         rep.add("## Targets", "")
         rep.table(["target", "measured", "met"], rep.targets)
