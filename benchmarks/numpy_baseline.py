@@ -7,6 +7,12 @@ equations as :mod:`aci` (SPEC sections 1-4), independently: nothing from :mod:`a
 imported here, so it can serve as a cross-check of the framework (``tests/test_numpy_baseline.py``
 and ``benchmarks/run.py`` assert agreement to 1e-9) as well as a timing reference.
 
+It is kept as fast as such a loop can be without vectorising across agents, so that ratios
+against it do not flatter aci: per-agent slices are computed once, the basis jacobian enters only
+through its products (index arithmetic, no M x D matrix), and the paper's ``g(x) = [0, c]'`` is
+used as a scalar. ``benchmarks/run.py`` times it against a lean loop written apart
+(``benchmarks/numpy_lean.py``) in the same run.
+
 Per agent the state is one contiguous block (agent-major, unlike the framework's component-major
 layout)::
 

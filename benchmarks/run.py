@@ -575,7 +575,7 @@ def section_jax(rep: Report, args):
             f"(whole run, two step sizes); aci {compile_s['aci rk4']:.1f} s (RK4 step), "
             f"{compile_s['aci split']:.1f} s (split step), {compile_s['aci batch']:.1f} s (batch), "
             f"{aci_compile:.1f} s (whole run), each at its first call in this process (a version that "
-            "an earlier section compiled is reused: then ~0). Per step: JAX's scan of {n_steps} steps (batch: "
+            f"an earlier section compiled is reused: then ~0). Per step: JAX's scan of {n_steps} steps (batch: "
             f"{n_batch}) / steps; aci's compiled step, ten calls in steady state / 10 (the whole "
             "run adds its per-step Python loop, records, divergence checks, and its startup layer "
             f"of {cfg.solver.startup_duration:g} s at 1/{cfg.solver.startup_substeps} of the "
