@@ -455,6 +455,9 @@ def _jax_check(jax_baseline, args, identifier, duration, step):
 
 def section_jax(rep: Report, args):
     rep.add("## 5. Against a JAX implementation (`benchmarks/jax_baseline.py`)", "")
+    if not args.compile:
+        rep.add("(skipped: it compares aci's compiled steps; run without --no-compile)", "")
+        return
     jax, jax_baseline = _import_jax()
     if jax is None:
         rep.add("JAX is not installed: `pip install -c constraints.txt -e '.[bench]'` "
