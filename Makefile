@@ -31,8 +31,9 @@ $(VENV)/.sweep-installed: $(VENV)/.installed pyproject.toml constraints.txt
 sweep-test: $(VENV)/.sweep-installed   ## installs Ray Tune and Optuna (.[sweep]); runs the sweep tests
 	OMP_NUM_THREADS=1 $(PY) -m pytest -q -m sweep tests/test_sweep.py
 
-bench: venv          ## benchmarks against the NumPy baseline (benchmarks/results.md); QUICK=1 reduces
-	$(PY) -m benchmarks.run $(if $(QUICK),--quick)
+bench: venv          ## benchmarks against the NumPy and JAX baselines (benchmarks/results.md); QUICK=1 reduces
+	$(PY) -m pip install -q -c constraints.txt -e '.[bench]'
+	OMP_NUM_THREADS=1 $(PY) -m benchmarks.run $(if $(QUICK),--quick)
 
 $(VENV)/.docs-installed: $(VENV)/.installed pyproject.toml constraints.txt
 	$(PY) -m pip install -q -c constraints.txt -e '.[docs]'

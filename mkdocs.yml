@@ -59,6 +59,8 @@ nav:
   - The method: method.md
   - Extending aci: extending.md
   - The concurrent identifier: concurrent_identifier.md
+  - The optimality gauge: gauge.md
+  - Sweeps: sweeps.md
   - Results:
       - The five-agent experiment: results/five-agents.md
       - Robustness: results/robustness.md
@@ -66,4 +68,6 @@ nav:
       - Stiffness: results/stiffness.md
       - Deeper critics: results/deeper-critics.md
       - Performance: results/performance.md
+      - The JAX baseline: jax_baseline.md
+      - Learning without a probe: results/extrapolation.md
   - API reference: api.md

@@ -1,11 +1,11 @@
-"""How optimal is a learnt policy: the optimality gauge (SPEC section 10).
+"""How optimal is a learnt policy: the optimality gauge (docs/method.md#gauge).
 
 ``python -m aci.gauge RUN_DIR`` (or :func:`gauge_run`) freezes a finished run's learnt policies,
 ``u_j(x) = -1/2 R_j^-1 g_j(x_j)' L_sigma_j Wa_j`` with the final ``Wa`` (no probe, no learning, the
 true dynamics), and measures from the run's ``x(0)`` (every scenario of a batch that did not
 diverge):
 
-- ``J_i``: the integral of ``r_i`` (SPEC 2) over ``[0, T]`` under the frozen policies, and the
+- ``J_i``: the integral of ``r_i`` (docs/method.md#cost) over ``[0, T]`` under the frozen policies, and the
   tail beyond ``T`` (below);
 - ``J_i^BR``: agent ``i``'s best response with every other agent's frozen feedback inside, by
   direct shooting: ``u_i(t) = pi_i(x(t)) + v_i(t)`` with ``v_i`` piecewise constant on a grid of
@@ -369,7 +369,7 @@ class ShootingResult:
 
 def best_responses(shooter: Shooter, x0: torch.Tensor, agent: torch.Tensor, *,
                    max_iterations: int) -> ShootingResult:
-    """L-BFGS on the corrections of the batch, from ``v = 0`` (SPEC 10).
+    """L-BFGS on the corrections of the batch, from ``v = 0`` (docs/method.md#gauge).
 
     The decision variable is ``w = sqrt(dt_v) v``, so that ``sum_k w_k' R w_k`` is the control
     cost of the pieces: the Hessian is near ``2 R`` whatever the piece width.
@@ -577,7 +577,7 @@ def gauge(loop, x0: torch.Tensor, actor_weights: torch.Tensor, critic_weights: t
                                "seed": settings.seed},
                      "tail_tolerance": TAIL_TOLERANCE,
                      "policy_evaluation": "linear (G x)" if learnt.linear else "policy_terms"},
-        "costs": "integral of r_i (SPEC 2)",
+        "costs": "integral of r_i (docs/method.md#cost)",
         "eps_nash": max((r["eps_nash"] for r in kept), default=math.nan),
         "n_stabilised": len(kept), "n_scenarios": S,
         "scenarios": report_scenarios,

@@ -1,4 +1,4 @@
-"""Exact answers for linear agents with quadratic bases (SPEC sections 7 and 10), by scipy.
+"""Exact answers for linear agents with quadratic bases (docs/method.md#known-answers and 10), by scipy.
 
 With ``x_i' = A_i x_i + B_i u_i`` and a quadratic basis, every frozen policy is a linear feedback
 of the network state ``x`` (N n,): agent ``j``'s value ``Wa_j' sigma_j(E_j) = E_j' P_j E_j`` with
@@ -11,7 +11,7 @@ of the network state ``x`` (N n,): agent ``j``'s value ``Wa_j' sigma_j(E_j) = E_
 
 Costs are quadratic forms of ``x`` too: ``r_i = x' Qx_i x + u_i' R_i u_i`` with
 ``Qx_i = Upsilon' S_i' blockdiag(W_i) S_i Upsilon`` (``W_i`` the per-slot state weights,
-``ClosedLoop.state_weights``). Then (all costs are the integral of ``r_i``, SPEC 2):
+``ClosedLoop.state_weights``). Then (all costs are the integral of ``r_i``, docs/method.md#cost):
 
 - the learnt policies' cost ``J_i(x0) = x0' P_i x0`` with the Lyapunov equation
   ``Acl' P_i + P_i Acl + Qx_i + K_i' R_i K_i = 0``, ``Acl = A - B K`` (infinite where ``Acl`` is not
@@ -24,7 +24,7 @@ Costs are quadratic forms of ``x`` too: ``r_i = x' Qx_i x + u_i' R_i u_i`` with
   reduced pair ``(A_U, B_U)`` is stabilisable and ``(Qx_U, A_U)`` detectable; both are checked
   (PBH tests) and reported.
 
-:func:`known_answer_weights` gives SPEC 7's known answers (an agent pinned alone; an agent that
+:func:`known_answer_weights` gives docs/method.md#known-answers's known answers (an agent pinned alone; an agent that
 hears only such agents) as weights in aci's quadratic-basis order.
 """
 
@@ -245,7 +245,7 @@ class BestResponse:
 
 
 def best_response(net: LinearNetwork, K: np.ndarray, i: int) -> BestResponse:
-    """Agent ``i``'s best response to the other agents' frozen feedbacks ``K`` (SPEC 10)."""
+    """Agent ``i``'s best response to the other agents' frozen feedbacks ``K`` (docs/method.md#gauge)."""
     n, N = net.n_states, net.n_agents
     Bi = net.input_matrix(i)
     A_i = net.closed_loop(K) + Bi @ K[i]  # every other agent's feedback inside, not i's
@@ -291,7 +291,7 @@ def weights_from_value_matrix(P: np.ndarray, n_blocks: int, n_states: int, *,
 
 
 def known_answer_weights(net: LinearNetwork, agent: int, *, cross_terms: bool = True) -> np.ndarray:
-    """SPEC 7's Riccati answer for ``agent`` (0-based) as quadratic-basis weights over ``E_i``.
+    """docs/method.md#known-answers's Riccati answer for ``agent`` (0-based) as quadratic-basis weights over ``E_i``.
 
     Valid where every in-neighbour ``j`` of the agent is pinned alone (``N_j`` empty): ``j``
     then solves the LQR problem ``e_j' = A_j e_j + a_j0 B_j u_j`` and plays its LQR policy, an
@@ -309,7 +309,7 @@ def known_answer_weights(net: LinearNetwork, agent: int, *, cross_terms: bool = 
     for j in nbrs:
         if g.in_neighbours(j) or g.pinning[j] <= 0:
             raise ValueError(f"agent {i + 1} hears agent {j + 1}, which is not pinned alone; no "
-                             f"known answer (SPEC 7)")
+                             f"known answer (docs/method.md#known-answers)")
         if not np.allclose(net.A[j], net.A[i]):
             raise ValueError(f"agents {i + 1} and {j + 1} have different A; no known answer here")
         Bj = g.pinning[j] * net.B[j]
