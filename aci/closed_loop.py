@@ -147,7 +147,9 @@ class ClosedLoop(nn.Module):
             return self.layout.pack(parts)
         parts.update(ex.initial_state(B, scenario, device=x0.device))
         if ex.evaluates:
-            parts["critic_weights"] = self.evaluate_at_points(parts)
+            ready = self.identifier.model_ready(parts)[..., None]
+            parts["critic_weights"] = torch.where(ready, self.evaluate_at_points(parts),
+                                                  parts["critic_weights"])
         return self.layout.pack(parts)
 
     # ------------------------------------------------------------------ evaluation
@@ -380,7 +382,10 @@ class ClosedLoop(nn.Module):
         index = round(t / ex.redraw_every)
         p = dict(p, extrapolation_offsets=ex.redraw(p["extrapolation_offsets"], index))
         if ex.evaluates:
-            p["critic_weights"] = self._point_evaluation(p)
+            # an agent whose model is not ready yet keeps its critic (and so its policy)
+            ready = self.identifier.model_ready(p)[..., None]
+            p["critic_weights"] = torch.where(ready, self._point_evaluation(p),
+                                              p["critic_weights"])
         return self.layout.pack(p), None
 
     def extrapolation_diagnostics(self, y: torch.Tensor) -> dict:

@@ -51,6 +51,10 @@ class ExactIdentifier(nn.Module):
         g = self.dynamics.input_gain(x) if g is None else g
         return self.dynamics.drift(x) + (g @ u[..., None])[..., 0], {}
 
+    def model_ready(self, state):
+        """(B, N) bool: whether the off-trajectory model may be used (always: it is exact)."""
+        return torch.ones(state["x"].shape[:2], dtype=torch.bool, device=state["x"].device)
+
     def drift_model(self, X, state):
         """The off-trajectory model: the true drift ``f(X)`` (B, P, N, n) at ``X`` (B, P, N, n)."""
         return self.dynamics.drift(X)
@@ -174,6 +178,11 @@ class DynamicNeuralIdentifier(nn.Module):
         return F_hat, {"xhat": xhat_dot, "identifier_W": W_dot, "identifier_V": V_dot,
                        "rise_v": v_dot, "xtilde0": torch.zeros_like(xtilde)}
 
+    def model_ready(self, state):
+        """(B, N) bool: always; the network part is a model from the start (a poor one at
+        first: docs/method.md#extrapolation)."""
+        return torch.ones(state["x"].shape[:2], dtype=torch.bool, device=state["x"].device)
+
     def drift_model(self, X, state):
         """The off-trajectory model ``Wf' s(Vf' X)`` (B, P, N, n) at ``X`` (B, P, N, n): the
         network part only, as the RISE term lives on the trajectory (docs/method.md#extrapolation). The weights
@@ -186,7 +195,8 @@ class DynamicNeuralIdentifier(nn.Module):
 
 
 class ConcurrentIdentifier(nn.Module):
-    """Concurrent learning of a model linear in its parameters (docs/method.md#extrapolation, kind ``concurrent``).
+    """Concurrent learning of a model linear in its parameters (kind ``concurrent``;
+    docs/method.md#extrapolation).
 
     ``f_hat(x) = Y(x) theta_hat`` with the known regressor ``Y`` of the dynamics
     (:meth:`~aci.dynamics.ControlAffine.regressor`, (..., n, p)), and
@@ -286,6 +296,16 @@ class ConcurrentIdentifier(nn.Module):
             "icl_regressor": Y, "icl_input": g_u_applied, "icl_start": zero(x),
             "stack_regressor": zero(Ys), "stack_data": zero(ds),
             "stack_count": zero(state["stack_count"])}
+
+    def model_ready(self, state):
+        """(B, N) bool: the history stack is full (``stack_count >= stack_size``).
+
+        Until then ``theta_hat`` rests on too few windows to be trusted off the trajectory, and
+        a critic evaluated with it can come out indefinite (seen on the single agent: the
+        actor followed it and the state diverged by 2 s); extrapolation leaves those agents'
+        critics at their initial weights (:meth:`aci.closed_loop.ClosedLoop.redraw_points`).
+        """
+        return state["stack_count"] >= self.stack_capacity - 0.5
 
     def drift_model(self, X, state):
         """The off-trajectory model ``Y(X) theta_hat`` (B, P, N, n) at ``X`` (B, P, N, n), with
