@@ -111,8 +111,11 @@ def raw_configs(draw):
                            "initial_weights": draw(weights)}}
         if draw(st.integers(0, 3)) == 0:  # mostly an in-neighbour of i, sometimes not
             hood = [j + 1 for j, w in enumerate(adjacency[i - 1]) if w > 0]
-            j = draw(st.sampled_from(hood * 3 + [i])) if hood else i
-            agent["Q_neighbours"] = {j: 0.5}
+            # an agent without in-neighbours gets the bad key only sometimes: otherwise most
+            # drawn configs are rejected for it and too few are built (seen 12 of 150)
+            j = draw(st.sampled_from(hood * 3 + [i] if hood else [i, None, None, None]))
+            if j is not None:
+                agent["Q_neighbours"] = {j: 0.5}
         agents[i] = agent
     raw["agents"] = agents
     for _ in range(draw(st.sampled_from([0, 0, 1, 2]))):
