@@ -23,6 +23,13 @@ Tags, per agent ``i`` numbered from 1 (scenario 0):
 ``perf/sim_seconds_per_wall_second``  speed over the last chunk (at the chunk's last step)
 ==================================== ==========================================================
 
+With extrapolation (docs/method.md#extrapolation): ``extrapolation/rank_condition/agent_i``
+(``lambda_min((1/P) sum_k omega^k omega^k' / rho^k)`` at the record's points),
+``extrapolation/bellman_error_rms/agent_i`` (what the fit leaves at the points) and
+``critic/gain_norm/agent_i`` (``||gamma_i||``). With the concurrent identifier:
+``identifier/stack_min_eigenvalue/agent_i`` (``lambda_min(sum_j Yint_j' Yint_j)``) and
+``identifier/parameter_error/agent_i`` (``max |theta_hat_i - theta*|``, the model's truth).
+
 A batch (``scenarios.count > 1``) adds ``scenarios/within_tolerance_fraction`` (the fraction of
 scenarios whose every ``||x_i||`` is below ``scenarios.consensus_tolerance``; a diverged scenario
 is frozen at its last good state) and ``scenarios/critic_weight_spread/agent_i`` (the largest
@@ -88,6 +95,17 @@ def custom_scalars_layout(n_agents: int) -> dict:
         },
         "cost": {
             "integral of r_i": ["Multiline", [rf"cost/accumulated/{every}$"]],
+        },
+        "learning without a probe": {
+            "rank condition at the points": ["Multiline",
+                                             [rf"extrapolation/rank_condition/{every}$"]],
+            "RMS Bellman error at the points": ["Multiline",
+                                                [rf"extrapolation/bellman_error_rms/{every}$"]],
+            "||gamma_i||": ["Multiline", [rf"critic/gain_norm/{every}$"]],
+            "lambda_min of the history stack": ["Multiline",
+                                                [rf"identifier/stack_min_eigenvalue/{every}$"]],
+            "max |theta_hat - theta*|": ["Multiline",
+                                         [rf"identifier/parameter_error/{every}$"]],
         },
         "critic weights": {
             f"Wc_{i + 1} (agent {i + 1})": ["Multiline",
@@ -291,7 +309,32 @@ class TensorBoardLogger:
             for i, m in enumerate(traj.n_basis):
                 spread = traj.critic_weights[:, :, i, :m].std(axis=1).max(axis=1)
                 out.append((f"scenarios/critic_weight_spread/agent_{i + 1}", spread))
+        out.extend(self._model_based(states[:, s]))
         out.append(("time/simulated_s", traj.times))
+        return out
+
+    def _model_based(self, states: torch.Tensor) -> list[tuple[str, np.ndarray]]:
+        """Extrapolation's and the concurrent identifier's curves (none without them): per
+        agent the rank condition at the points, the points' RMS Bellman error, ``||gamma_i||``,
+        the stack's ``lambda_min`` and ``max |theta_hat - theta*|`` (the truth is the model's)."""
+        loop, out = self.loop, []
+        with torch.no_grad():
+            diag = loop.extrapolation_diagnostics(states)  # each (T, N): records as the batch
+            ident = loop.identifier
+            if hasattr(ident, "stack_eigenvalue"):
+                p = loop.layout.unpack(states)
+                diag["stack_min_eigenvalue"] = ident.stack_eigenvalue(p)
+                truth = loop.dynamics.true_parameters().to(states)
+                diag["parameter_error"] = (p["theta_hat"] - truth).abs().amax(-1)
+        groups = {"rank_condition": "extrapolation/rank_condition",
+                  "points_bellman_rms": "extrapolation/bellman_error_rms",
+                  "gain_norm": "critic/gain_norm",
+                  "stack_min_eigenvalue": "identifier/stack_min_eigenvalue",
+                  "parameter_error": "identifier/parameter_error"}
+        for key, values in diag.items():
+            v = values.cpu().numpy()
+            for i in range(loop.n_agents):
+                out.append((f"{groups[key]}/agent_{i + 1}", v[:, i]))
         return out
 
     def log_records(self, times: list, states: list, *, offset: int = 0) -> int:

@@ -189,3 +189,51 @@ def test_bad_extrapolation_settings_are_rejected(change, fragment):
     with pytest.raises(ConfigError) as info:
         from_dict(raw)
     assert fragment in str(info.value), str(info.value)
+
+
+def test_model_based_curves_are_logged(tmp_path):
+    """A short run with extrapolation and the concurrent identifier writes the rank condition,
+    the points' Bellman error, ||gamma||, the stack's lambda_min and the parameter error per
+    agent; the parameter error starts at max |theta*| = 1 (theta_hat(0) = 0) and falls, and the
+    rank condition goes from 0 to positive as the model is learnt."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from aci.train import run
+
+    cfg = load_config(SINGLE, ["solver.compile=false", "identifier.kind=concurrent",
+                               "solver.duration=0.3", "solver.chunk=0.1"])
+    run(cfg, tmp_path, quiet=True, figures=False)
+    acc = EventAccumulator(str(tmp_path), size_guidance={"scalars": 0})
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    for group in ("extrapolation/rank_condition", "extrapolation/bellman_error_rms",
+                  "critic/gain_norm", "identifier/stack_min_eigenvalue",
+                  "identifier/parameter_error"):
+        assert f"{group}/agent_1" in tags, group
+    error = [e.value for e in acc.Scalars("identifier/parameter_error/agent_1")]
+    assert error[0] == pytest.approx(1.0) and error[-1] < 0.5 * error[0]
+    # With theta_hat = 0 the model's F_hat = g u has no x1-component, so the x1^2 feature's
+    # regressor vanishes at every point: the rank condition is 0 at first and holds once the
+    # model has been learnt (a positive semi-definite matrix: never below rounding).
+    rank = [e.value for e in acc.Scalars("extrapolation/rank_condition/agent_1")]
+    assert min(rank) > -1e-9 and rank[0] < 1e-9 < rank[-1], rank
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("kind", ["exact", "concurrent"])
+def test_single_agent_learns_without_a_probe(kind):
+    """configs/single_agent_extrapolation.yaml (no probe, Wc(0) = Wa(0) = 1): max |Wc - W*| <
+    0.01 at t = 10 s with the true drift and with the concurrent model; the concurrent model's
+    theta_hat is then within 0.01 of theta* too (seen: 5e-10 and 6e-4 in Wc)."""
+    from aci.solver import run_simulation
+
+    ex = _single([f"identifier.kind={kind}"])
+    s = ex.config.solver
+    with torch.no_grad():
+        result = run_simulation(ex.loop, ex.initial_state, duration=10.0, method=s.method,
+                                step_size=s.step_size, record_every=0.1, compile=True)
+    p = ex.loop.layout.unpack(result.states[-1])
+    assert (p["critic_weights"][0, 0] - W_STAR).abs().max() < 0.01
+    if kind == "concurrent":
+        theta = torch.tensor([-1.0, 1.0, -0.5, -0.5], dtype=torch.float64)
+        assert (p["theta_hat"][0, 0] - theta).abs().max() < 0.01
