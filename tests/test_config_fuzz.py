@@ -94,7 +94,9 @@ def raw_configs(draw):
         # n(n-1)/2 products, with cross terms n^2 per pair of blocks. Weight lists mostly fit it.
         K = 1 + sum(1 for w in adjacency[i - 1] if w > 0)
         M = K * (n + n * (n - 1) // 2) + (K * (K - 1) // 2 * n * n if cross_terms else 0)
-        size = st.sampled_from([M, M, M, M + 1, max(1, M - 1)])
+        # Wrong sizes one time in five per list: with four lists per agent and up to four
+        # agents, more would leave too few configs that build (seen 12 of 150 at two in five).
+        size = st.sampled_from([M] * 8 + [M + 1, max(1, M - 1)])
         weights = st.one_of(st.sampled_from([1.0, 0.0, 0.5]),
                             size.flatmap(lambda k: st.lists(SMALL, min_size=k, max_size=k)))
         agent = {"x0": [draw(SMALL) for _ in range(n)],
