@@ -29,8 +29,9 @@ FIVE = ROOT / "configs" / "five_agents.yaml"
 TOLERANCE = 1e-9
 
 
-def _config(identifier):
-    return load_config(FIVE, ["solver.compile=false", f"identifier.kind={identifier}"])
+def _config(identifier, reset_every=0.01):
+    every = [f"agents.{i}.critic.reset_every={reset_every}" for i in range(1, 6)]
+    return load_config(FIVE, ["solver.compile=false", f"identifier.kind={identifier}", *every])
 
 
 def _parts(loop, y):
@@ -119,7 +120,7 @@ def test_split_run_with_the_dnn_identifier_matches_aci_over_025s():
 
 def test_rk4_run_with_the_exact_drift_matches_aci():
     """Kutta's 3/8 rule at 5e-5 (aci's rk4_fused), 0.02 s, gain reset every 2 ms (40 steps)."""
-    cfg = _config("exact")
+    cfg = _config("exact", reset_every=0.002)
     ex = build(cfg)
     aci = _aci_run(ex, "rk4_fused", 0.02, 5e-5, record_every=0.002)
     model = JaxACI.from_config(cfg, reset_every=0.002)
