@@ -149,6 +149,10 @@ class IdentifierConfig:
     initial_parameters: Any = 0.0
     """``concurrent``: ``theta_hat(0)``, a scalar or a list of ``p`` numbers (paper: 4, linear:
     n^2, the rows of A)."""
+    ready_eigenvalue: float = 0.0
+    """``concurrent``: extrapolation uses an agent's model only once its stack is full and
+    ``lambda_min(sum_j Yint_j' Yint_j)`` is at least this (0: full is enough). Until then the
+    agent keeps its critic and policy."""
 
 
 @dataclass(frozen=True)
@@ -901,6 +905,7 @@ def _validate_concurrent(ident: IdentifierConfig, dynamics_kind: str, n: int,
                           f"(paper or linear), got dynamics.kind {dynamics_kind!r}")
     for name in ("gain", "gamma_theta", "k_theta", "window"):
         _positive(getattr(ident, name), f"identifier.{name}")
+    _positive(ident.ready_eigenvalue, "identifier.ready_eigenvalue", allow_zero=True)
     if ident.stack_size < 1:
         raise ConfigError(f"identifier.stack_size: must be an integer >= 1, got "
                           f"{ident.stack_size}")

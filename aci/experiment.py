@@ -162,7 +162,8 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
         identifier = ConcurrentIdentifier(
             dynamics, N, gain=ic.gain, gamma_theta=ic.gamma_theta, k_theta=ic.k_theta,
             stack_size=ic.stack_size, window=ic.window,
-            initial_parameters=ic.initial_parameters, dtype=dtype)
+            initial_parameters=ic.initial_parameters, ready_eigenvalue=ic.ready_eigenvalue,
+            dtype=dtype)
     else:
         identifier = DynamicNeuralIdentifier(
             dynamics, N, n_hidden=ic.n_hidden, k_f=ic.k_f, alpha_f=ic.alpha_f,

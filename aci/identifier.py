@@ -234,9 +234,10 @@ class ConcurrentIdentifier(nn.Module):
 
     def __init__(self, dynamics: ControlAffine, n_agents: int, *, gain=10.0, gamma_theta=20.0,
                  k_theta=30.0, stack_size=30, window=0.1, initial_parameters=0.0,
-                 dtype=torch.float64):
+                 ready_eigenvalue=0.0, dtype=torch.float64):
         super().__init__()
         self.dynamics = dynamics
+        self.ready_eigenvalue = float(ready_eigenvalue)
         self.n_agents = n_agents
         n = dynamics.n_states
         p = dynamics.regressor(torch.zeros(1, n_agents, n, dtype=dtype)).shape[-1]
@@ -298,14 +299,18 @@ class ConcurrentIdentifier(nn.Module):
             "stack_count": zero(state["stack_count"])}
 
     def model_ready(self, state):
-        """(B, N) bool: the history stack is full (``stack_count >= stack_size``).
+        """(B, N) bool: the history stack is full (``stack_count >= stack_size``) and, where
+        ``ready_eigenvalue > 0``, its ``lambda_min`` is at least that.
 
         Until then ``theta_hat`` rests on too few windows to be trusted off the trajectory, and
         a critic evaluated with it can come out indefinite (seen on the single agent: the
         actor followed it and the state diverged by 2 s); extrapolation leaves those agents'
         critics at their initial weights (:meth:`aci.closed_loop.ClosedLoop.redraw_points`).
         """
-        return state["stack_count"] >= self.stack_capacity - 0.5
+        full = state["stack_count"] >= self.stack_capacity - 0.5
+        if self.ready_eigenvalue <= 0:
+            return full
+        return full & (self.stack_eigenvalue(state) >= self.ready_eigenvalue)
 
     def drift_model(self, X, state):
         """The off-trajectory model ``Y(X) theta_hat`` (B, P, N, n) at ``X`` (B, P, N, n), with

@@ -237,3 +237,21 @@ def test_single_agent_learns_without_a_probe(kind):
     if kind == "concurrent":
         theta = torch.tensor([-1.0, 1.0, -0.5, -0.5], dtype=torch.float64)
         assert (p["theta_hat"][0, 0] - theta).abs().max() < 0.01
+
+
+@pytest.mark.parametrize("threshold, moves", [(0.0, True), (1e9, False)])
+def test_critic_waits_for_an_identified_model(threshold, moves):
+    """With the concurrent model the critic is evaluated only once the agent's stack is full
+    (2 windows of 0.1 s here) and its lambda_min reaches identifier.ready_eigenvalue: at 0 it
+    moves after 0.2 s, at an unreachable 1e9 it keeps its initial weights (1) for good."""
+    from aci.solver import run_simulation
+
+    ex = _single(["identifier.kind=concurrent", "identifier.stack_size=2",
+                  f"identifier.ready_eigenvalue={threshold}"])
+    with torch.no_grad():
+        result = run_simulation(ex.loop, ex.initial_state, duration=0.5, method="split_rk4",
+                                step_size=1e-3, record_every=0.1)
+    W = torch.stack([ex.loop.layout.unpack(y)["critic_weights"][0, 0] for y in result.states])
+    assert torch.equal(W[0], torch.ones(3, dtype=W.dtype))  # not ready at t = 0
+    assert torch.equal(W[2], W[0])  # the stack fills at 0.2 s, the evaluation follows
+    assert (not torch.equal(W[-1], W[0])) == moves
