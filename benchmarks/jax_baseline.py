@@ -89,8 +89,8 @@ def probe_signal(t):
 
 def monomials(n_blocks, n, cross_terms):
     """Index pairs ``(p, q)`` of the quadratic features ``E_p E_q`` in the table's order
-    (docs/method.md#five-agent-network): per block its squares then its products; then, per pair of blocks, ``a_j b_j`` and
-    ``a_j b_k`` (``j != k``)."""
+    (docs/method.md#five-agent-network): per block its squares then its products; then, per
+    pair of blocks, ``a_j b_j`` and ``a_j b_k`` (``j != k``)."""
     out = []
     for a in range(n_blocks):
         out += [(a * n + j, a * n + j) for j in range(n)]
