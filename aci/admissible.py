@@ -141,14 +141,20 @@ def fitted_value_weights(basis, P: np.ndarray, slot: int, n: int, n_blocks: int,
     target = ((e @ torch.as_tensor(P)) * e).sum(-1)
     with torch.no_grad():
         F = basis(E).to(torch.float64)
+    w, error = bounded_least_squares(F, target, max_norm)
+    return w.numpy(), error
+
+
+def bounded_least_squares(F: torch.Tensor, target: torch.Tensor, max_norm: float):
+    """``argmin ||F w - target||`` with the smallest ridge (relative to ``trace(F'F) / M``, from
+    0 up to 1) whose solution has ``||w|| <= max_norm``; and the relative RMS error of the fit."""
     gram, M = F.T @ F, F.shape[1]
     for rho in (0.0, 1e-10, 1e-8, 1e-6, 1e-4, 1e-2, 1.0):
         lam = rho * torch.trace(gram) / M
         w = torch.linalg.solve(gram + lam * torch.eye(M, dtype=gram.dtype), F.T @ target)
         if w.norm() <= max_norm:
             break
-    error = ((F @ w - target).norm() / target.norm()).item()
-    return w.numpy(), error
+    return w, ((F @ w - target).norm() / target.norm()).item()
 
 
 @dataclass(frozen=True)

@@ -41,6 +41,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from _common import run_config, write  # noqa: E402
 
+from aci.admissible import bounded_least_squares  # noqa: E402
 from aci.autodiff import value_and_jacobian  # noqa: E402
 from aci.basis import QuadraticBasis, build_basis  # noqa: E402
 from aci.config import BasisConfig, from_dict, load_raw  # noqa: E402
@@ -90,13 +91,7 @@ def fitted_weights(basis, quadratic, w0, n_inputs, max_norm=FIT_MAX_NORM, seed=0
     with torch.no_grad():
         target = quadratic(E) @ torch.as_tensor(w0, dtype=torch.float64)
         F = basis(E)
-    gram, M = F.T @ F, F.shape[1]
-    for rho in (0.0, 1e-10, 1e-8, 1e-6, 1e-4, 1e-2, 1.0):
-        lam = rho * torch.trace(gram) / M
-        w = torch.linalg.solve(gram + lam * torch.eye(M, dtype=gram.dtype), F.T @ target)
-        if w.norm() <= max_norm:
-            break
-    error = ((F @ w - target).norm() / target.norm()).item()
+    w, error = bounded_least_squares(F, target, max_norm)
     return w.tolist(), error
 
 
