@@ -21,7 +21,6 @@ basis from its :class:`~aci.config.BasisConfig`. Every basis vanishes with its g
 
 from __future__ import annotations
 
-import importlib
 import itertools
 import math
 from collections.abc import Sequence
@@ -30,6 +29,7 @@ import torch
 from torch import nn
 
 from .autodiff import value_and_jacobian
+from .plugins import import_user_class
 
 
 class BasisError(ValueError):
@@ -495,18 +495,8 @@ def user_basis(cfg, n_blocks: int, n_states: int, dtype) -> nn.Module:
     """
     kind = cfg.kind
     _reject_unused(cfg, kind, ("options",))
-    module_name, _, class_name = kind.partition(":")
-    if not module_name or not class_name:
-        raise BasisError("kind", f"{kind!r}: a user class is given as 'module:Class', e.g. "
-                                 f"'mypkg.features:MyBasis'")
-    try:
-        module = importlib.import_module(module_name)
-    except Exception as err:  # any failure while importing user code is the config's problem
-        raise BasisError("kind", f"cannot import module {module_name!r} for the basis {kind!r}: "
-                                 f"{type(err).__name__}: {err} (is it on PYTHONPATH?)") from None
-    cls = getattr(module, class_name, None)
-    if cls is None:
-        raise BasisError("kind", f"module {module_name!r} has no attribute {class_name!r}")
+    cls = import_user_class(kind, error=BasisError, noun="user class", label="basis",
+                            example="mypkg.features:MyBasis")
     if not (isinstance(cls, type) and issubclass(cls, nn.Module)):
         raise BasisError("kind", f"{kind!r} is not an nn.Module subclass (got {cls!r}); a basis maps "
                                  f"(..., K_i * n) to (..., M_i) in forward()")
@@ -516,7 +506,7 @@ def user_basis(cfg, n_blocks: int, n_states: int, dtype) -> nn.Module:
     try:
         basis = cls(n_blocks, n_states, **options)
     except Exception as err:
-        raise BasisError("options", f"{class_name}({n_blocks}, {n_states}, **{options!r}) failed: "
+        raise BasisError("options", f"{cls.__name__}({n_blocks}, {n_states}, **{options!r}) failed: "
                                     f"{type(err).__name__}: {err}") from None
     if not isinstance(basis, nn.Module):
         raise BasisError("kind", f"{kind!r} did not construct an nn.Module")

@@ -17,10 +17,10 @@ parameters, with ``drift(x) = regressor(x) @ theta`` (docs/method.md#extrapolati
 
 from __future__ import annotations
 
-import importlib
-
 import torch
 from torch import nn
+
+from .plugins import import_user_class
 
 
 class DynamicsError(ValueError):
@@ -159,22 +159,6 @@ DYNAMICS = {"paper": PaperAgent, "linear": LinearAgent}
 config's ``A`` and ``B``). A ``kind`` containing ``:`` is a user class ``"module:Class"``."""
 
 
-def _import_class(kind: str):
-    module_name, _, class_name = kind.partition(":")
-    if not module_name or not class_name:
-        raise DynamicsError("kind", f"{kind!r}: a user model is given as 'module:Class', e.g. "
-                                    f"'mypkg.models:Pendulum'")
-    try:
-        module = importlib.import_module(module_name)
-    except Exception as err:  # any failure while importing user code is the config's problem
-        raise DynamicsError("kind", f"cannot import module {module_name!r} for the model {kind!r}: "
-                                    f"{type(err).__name__}: {err} (is it on PYTHONPATH?)") from None
-    cls = getattr(module, class_name, None)
-    if cls is None:
-        raise DynamicsError("kind", f"module {module_name!r} has no attribute {class_name!r}")
-    return cls
-
-
 def build_dynamics(cfg, dtype=torch.float64) -> ControlAffine:
     """The model of a :class:`~aci.config.DynamicsConfig` (kind, A, B, options), cast to
     ``dtype``. Raises :class:`DynamicsError` naming the field."""
@@ -195,7 +179,8 @@ def build_dynamics(cfg, dtype=torch.float64) -> ControlAffine:
             raise DynamicsError("A", f"A and B are only for kind: linear (this is {kind!r}); give a "
                                      f"model's parameters under options")
         if ":" in kind:
-            cls = _import_class(kind)
+            cls = import_user_class(kind, error=DynamicsError, noun="user model",
+                                    label="model", example="mypkg.models:Pendulum")
         elif kind in DYNAMICS:
             cls = DYNAMICS[kind]
         else:
