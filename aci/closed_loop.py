@@ -214,11 +214,8 @@ class ClosedLoop(nn.Module):
         """:meth:`learning_rates` with the extrapolated terms (the ``flow`` update, docs/method.md#extrapolation)."""
         pts = self.point_terms(parts)
         W, gain, Wa = parts["critic_weights"], parts["critic_gain"], parts["actor_weights"]
-        w_dot, gain_dot = self.critic.extrapolated_derivatives(W, gain, omega, delta,
-                                                               pts.regressor, pts.bellman_error)
-        nu = self.critic.nu
-        rho = 1 + nu * torch.einsum("bnm,bnml,bnl->bn", omega, gain, omega)
-        rho_pts = 1 + nu * torch.einsum("bpnm,bnml,bpnl->bpn", pts.regressor, gain, pts.regressor)
+        w_dot, gain_dot, rho, rho_pts = self.critic.extrapolated_derivatives(
+            W, gain, omega, delta, pts.regressor, pts.bellman_error)
         actor_dot = self.actor.extrapolated_derivative(
             Wa, W, L_sigma=L_sigma, g=g, R_inv=self.input_weights_inv, omega=omega, rho=rho,
             point_L_sigma=pts.policy_jacobian, point_g=pts.input_gain, point_omega=pts.regressor,

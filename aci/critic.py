@@ -102,7 +102,8 @@ class Critic(nn.Module):
         return w_dot, gain_dot
 
     def extrapolated_derivatives(self, weights, gain, omega, delta, point_omega, point_delta):
-        """``(Wc', gamma')`` with the extrapolated terms (docs/method.md#extrapolation, the authors' laws).
+        """``Wc'``, ``gamma'`` with the extrapolated terms (the authors' laws,
+        docs/method.md#extrapolation).
 
         ``Wc' = -gamma [eta_c omega delta / rho + (eta_c2 / P) sum_k omega^k delta^k / rho^k]``;
         the gain follows, per agent, the seed's law with the points' term added,
@@ -110,7 +111,9 @@ class Critic(nn.Module):
         omega^k omega^k' / rho^k] gamma``, or bounded forgetting, ``gamma' = beta gamma -
         gamma [eta_c omega omega' / rho^2 + (eta_c2 / P) sum_k omega^k omega^k' / (rho^k)^2]
         gamma`` while ``||gamma|| < gamma_bar`` (spectral norm), else 0. ``omega`` (B, N, M),
-        ``delta`` (B, N); ``point_omega`` (B, P, N, M), ``point_delta`` (B, P, N).
+        ``delta`` (B, N); ``point_omega`` (B, P, N, M), ``point_delta`` (B, P, N). Returns
+        ``Wc'``, ``gamma'`` and the normalisers ``rho`` (B, N) and ``rho^k`` (B, P, N), which
+        the actor's law reads too.
         """
         P = point_omega.shape[1]
         g_omega = (gain @ omega[..., None])[..., 0]
@@ -132,7 +135,7 @@ class Critic(nn.Module):
             norm = torch.linalg.matrix_norm(gain, ord=2)  # (B, N)
             frozen = (bf > 0) & (norm >= self.gamma_bar)
             gain_dot = torch.where(frozen[..., None, None], torch.zeros_like(gain_dot), gain_dot)
-        return w_dot, gain_dot
+        return w_dot, gain_dot, rho, rho_pts
 
     def exact_flow(self, weights, gain, omega, r, h):
         """The flow of ``(Wc, gamma)`` over time ``h`` with ``omega`` and ``r`` held.
