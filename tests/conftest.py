@@ -55,6 +55,20 @@ def five_agent_graph():
     return Graph(FIVE_AGENT_ADJACENCY, FIVE_AGENT_PINNING)
 
 
+def perturbed_state(ex, scale=0.1, seed=1):
+    """``ex``'s initial state moved off its symmetric values, so that no term vanishes; the
+    critic's padding stays zero and gamma symmetric, as a real state has them."""
+    gen = torch.Generator().manual_seed(seed)
+    y = ex.initial_state
+    parts = ex.loop.layout.unpack(y + scale * torch.randn(y.shape, generator=gen, dtype=y.dtype))
+    mask = ex.loop.critic.mask
+    parts["critic_weights"] = parts["critic_weights"] * mask
+    parts["actor_weights"] = parts["actor_weights"] * mask
+    gain = parts["critic_gain"]
+    parts["critic_gain"] = 0.5 * (gain + gain.transpose(-1, -2)) * mask[..., None] * mask[..., None, :]
+    return ex.loop.layout.pack(parts)
+
+
 def pytest_configure(config):
     # torch's forward-mode AD loads its jvp decompositions through torch.jit.script once, which
     # warns about its own deprecation; that is torch-internal noise, not a finding of this suite.

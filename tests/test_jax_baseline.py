@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT
+from conftest import ROOT, perturbed_state
 
 from aci.config import load_config
 from aci.experiment import build
@@ -38,18 +38,6 @@ def _parts(loop, y):
     """aci's components of ``y`` (B, D) as NumPy arrays, scenario axis kept."""
     return {k: v.detach().cpu().numpy() for k, v in loop.layout.unpack(y).items()}
 
-
-def _perturbed(ex, scale=0.1, seed=1):
-    """The initial state moved off its symmetric values (padding kept at zero, gamma symmetric)."""
-    gen = torch.Generator().manual_seed(seed)
-    y = ex.initial_state
-    parts = ex.loop.layout.unpack(y + scale * torch.randn(y.shape, generator=gen, dtype=y.dtype))
-    mask = ex.loop.critic.mask
-    parts["critic_weights"] = parts["critic_weights"] * mask
-    parts["actor_weights"] = parts["actor_weights"] * mask
-    gain = parts["critic_gain"]
-    parts["critic_gain"] = 0.5 * (gain + gain.transpose(-1, -2)) * mask[..., None] * mask[..., None, :]
-    return ex.loop.layout.pack(parts)
 
 
 def _aci_run(ex, method, duration, step, record_every):
@@ -85,7 +73,7 @@ def _resets(model, records, agent, row=None):
 def test_right_hand_side_matches_aci(identifier):
     cfg = _config(identifier)
     ex = build(cfg)
-    y = _perturbed(ex)
+    y = perturbed_state(ex)
     with torch.no_grad():
         rate = ex.loop(torch.tensor(0.37, dtype=y.dtype), y)
     model = JaxACI.from_config(cfg)

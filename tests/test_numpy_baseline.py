@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT
+from conftest import ROOT, perturbed_state
 
 from aci.config import load_config
 from aci.experiment import build
@@ -21,24 +21,10 @@ from benchmarks.numpy_baseline import NumpyACI, classic_rk4_step, integrate, rk4
 FIVE = ROOT / "configs" / "five_agents.yaml"
 
 
-def _perturbed(ex, scale=0.1, seed=1):
-    """The initial state moved off its symmetric values, so that no term vanishes."""
-    gen = torch.Generator().manual_seed(seed)
-    y = ex.initial_state
-    noise = scale * torch.randn(y.shape, generator=gen, dtype=y.dtype)
-    parts = ex.loop.layout.unpack(y + noise)
-    # keep the padding of the critic at zero and gamma symmetric, as a real state has them
-    mask = ex.loop.critic.mask
-    parts["critic_weights"] = parts["critic_weights"] * mask
-    parts["actor_weights"] = parts["actor_weights"] * mask
-    gain = parts["critic_gain"]
-    parts["critic_gain"] = 0.5 * (gain + gain.transpose(-1, -2)) * mask[..., None] * mask[..., None, :]
-    return ex.loop.layout.pack(parts)
-
 
 def _rhs_difference(cfg, t=0.37):
     ex = build(cfg)
-    y = _perturbed(ex)
+    y = perturbed_state(ex)
     base = NumpyACI.from_config(cfg)
     yb = base.from_framework(parts_of(ex.loop, y))
     with torch.no_grad():
