@@ -163,6 +163,11 @@ class Critic(nn.Module):
         smallest = torch.linalg.eigvalsh(g)[..., 0]
         return torch.where(finite, smallest, torch.full_like(smallest, float("nan")))
 
+    def lost_definiteness(self, smallest: torch.Tensor) -> torch.Tensor:
+        """(B, N) bool: gains whose smallest eigenvalue ``smallest`` (B, N) lies below
+        ``-INDEFINITE_TOLERANCE * gamma(0)``: positive definiteness lost, beyond rounding."""
+        return smallest < -INDEFINITE_TOLERANCE * self.initial_gain
+
     def reset_gain(self, gain: torch.Tensor, due: torch.Tensor | None = None):
         """Gain reset: ``gamma_i <- gamma_i(0)`` where ``lambda_min(gamma_i) < reset_floor``.
 
@@ -174,7 +179,7 @@ class Critic(nn.Module):
         """
         floor = self.reset_floor
         smallest = self.smallest_gain_eigenvalue(gain)
-        lost = smallest < -INDEFINITE_TOLERANCE * self.initial_gain
+        lost = self.lost_definiteness(smallest)
         reset = (smallest < floor) & (floor > 0) & ~lost  # NaN compares False: left alone
         if due is not None:
             reset = reset & due

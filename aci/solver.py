@@ -23,7 +23,6 @@ from torchdiffeq import odeint
 
 from .closed_loop import StiffData
 from .compiling import compiled, steady_state
-from .critic import INDEFINITE_TOLERANCE
 from .events import Schedule
 from .split import SplitRK4, as_time, march
 
@@ -224,14 +223,11 @@ class SimulationResult:
         return bool(torch.isfinite(self.diverged_at).any())
 
 
-GAIN_TOLERANCE = INDEFINITE_TOLERANCE
-
-
 def _indefinite(loop, gain: torch.Tensor, smallest: torch.Tensor | None = None):
     """(B, N) bool of gains that lost positive definiteness, and the smallest eigenvalues."""
     if smallest is None:
         smallest = loop.critic.smallest_gain_eigenvalue(gain)
-    return smallest < -GAIN_TOLERANCE * loop.critic.initial_gain, smallest
+    return loop.critic.lost_definiteness(smallest), smallest
 
 
 def diverged_rows(loop, y: torch.Tensor, bound: float,
@@ -239,8 +235,8 @@ def diverged_rows(loop, y: torch.Tensor, bound: float,
     """(B,) bool: scenarios whose state ``y`` (B, D) has diverged.
 
     A scenario has diverged when any state is non-finite, when some ``|x_i|`` exceeds ``bound``,
-    or when some critic gain ``gamma_i`` is no longer positive definite (smallest eigenvalue of
-    its real block below ``-GAIN_TOLERANCE * gamma(0)``). The exact least-squares flow keeps
+    or when some critic gain ``gamma_i`` is no longer positive definite
+    (:meth:`aci.critic.Critic.lost_definiteness`). The exact least-squares flow keeps
     ``gamma_i`` positive definite (:mod:`aci.split`), so losing it is an integration failure,
     and it makes the critic climb the Bellman error instead of descending it. ``smallest``
     (B, N): those eigenvalues where already known (the gain reset computes them).
