@@ -282,15 +282,6 @@ class ClosedLoop(nn.Module):
         """``y' = F(t, y)``, (B, D) -> (B, D)."""
         return self.layout.pack(self.evaluate(t, y).derivatives)
 
-    def actor_rate(self, evaluation: Evaluation, critic_weights: torch.Tensor) -> torch.Tensor:
-        """``Wa'`` of ``evaluation`` recomputed for other critic weights (nothing else changes)."""
-        delta = self.critic.bellman_error(evaluation.instantaneous_cost, evaluation.regressor,
-                                          critic_weights)
-        return self.actor.derivative(
-            evaluation.parts["actor_weights"], critic_weights, L_sigma=evaluation.policy_jacobian,
-            g=evaluation.input_gain, R_inv=self.input_weights_inv, omega=evaluation.regressor,
-            delta=delta)
-
     # ------------------------------------------------------------------ split integration
     # The SplitProblem protocol of aci.split: the critic (Wc, gamma) is the stiff part. The split
     # state is the pair (rest (B, D - D_c), critic (B, D_c)), laid out by ``nonstiff_layout`` and
