@@ -147,9 +147,7 @@ class ClosedLoop(nn.Module):
             return self.layout.pack(parts)
         parts.update(ex.initial_state(B, scenario, device=x0.device))
         if ex.evaluates:
-            ready = self.identifier.model_ready(parts)[..., None]
-            parts["critic_weights"] = torch.where(ready, self.evaluate_at_points(parts),
-                                                  parts["critic_weights"])
+            parts["critic_weights"] = self._evaluated_critic(parts, self.evaluate_at_points)
         return self.layout.pack(parts)
 
     # ------------------------------------------------------------------ evaluation
@@ -370,11 +368,18 @@ class ClosedLoop(nn.Module):
         index = round(t / ex.redraw_every)
         p = dict(p, extrapolation_offsets=ex.redraw(p["extrapolation_offsets"], index))
         if ex.evaluates:
-            # an agent whose model is not ready yet keeps its critic (and so its policy)
-            ready = self.identifier.model_ready(p)[..., None]
-            p["critic_weights"] = torch.where(ready, self._point_evaluation(p),
-                                              p["critic_weights"])
+            p["critic_weights"] = self._evaluated_critic(p, self._point_evaluation)
         return self.layout.pack(p), None
+
+    def _evaluated_critic(self, parts: dict, evaluation) -> torch.Tensor:
+        """The critic weights (B, N, M) after an evaluation: ``evaluation(parts)`` for the
+        agents whose model is ready; the others keep their policy, their critic set to their
+        actor's weights, so the actor, which follows the critic, stands still. (Holding the
+        critic at its initial weights instead let the actor drift towards them for the whole
+        wait, 3 s while the stack fills, away from an admissible start; on the five-agent
+        network that cost consensus in 5 of 21 starts: docs/results/extrapolation.md.)"""
+        ready = self.identifier.model_ready(parts)[..., None]
+        return torch.where(ready, evaluation(parts), parts["actor_weights"])
 
     def extrapolation_diagnostics(self, y: torch.Tensor) -> dict:
         """Per-agent quantities worth watching with extrapolation (B, N) each, from the state.

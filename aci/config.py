@@ -152,7 +152,12 @@ class IdentifierConfig:
     ready_eigenvalue: float = 0.0
     """``concurrent``: extrapolation uses an agent's model only once its stack is full and
     ``lambda_min(sum_j Yint_j' Yint_j)`` is at least this (0: full is enough). Until then the
-    agent keeps its critic and policy."""
+    agent keeps its policy (its critic is set to its actor's weights)."""
+    parameter_update: str = "gradient"
+    """``concurrent``: how ``theta_hat`` learns from the stack. ``gradient``: the authors' flow
+    (its rate ``k_theta gamma_theta lambda_min / M``, slow where a damped transient leaves the
+    stack nearly singular). ``least_squares``: at every window end ``theta_hat`` is set to the
+    stack's least-squares solution and holds between window ends (docs/method.md#extrapolation)."""
 
 
 @dataclass(frozen=True)
@@ -897,15 +902,35 @@ def graph_arrays(g: GraphConfig) -> tuple[np.ndarray, np.ndarray]:
     return A, a0
 
 
-def _validate_concurrent(ident: IdentifierConfig, dynamics_kind: str, n: int,
+def _regressor_size(cfg: ExperimentConfig) -> int:
+    """``p`` of every agent's model regressor (:func:`aci.dynamics.check_regressor`), one for
+    the network; a ConfigError where a model has none, a malformed one, or sizes differ."""
+    from .dynamics import DynamicsError, build_dynamics, check_regressor
+
+    sizes = {}
+    for i, d in enumerate(agent_dynamics(cfg)):
+        where = "dynamics" if d is cfg.dynamics else f"agents.{i + 1}.dynamics"
+        try:
+            sizes.setdefault(check_regressor(build_dynamics(d), d.kind), where)
+        except DynamicsError as err:
+            raise ConfigError(f"identifier.kind: concurrent needs a regressor Y(x) for every "
+                              f"agent's model ({where}.{err.field}: {err})") from None
+    if len(sizes) > 1:
+        raise ConfigError(f"identifier.kind: concurrent needs one regressor size p for the "
+                          f"network, got {', '.join(f'p = {p} ({w})' for p, w in sizes.items())}")
+    return next(iter(sizes))
+
+
+def _validate_concurrent(ident: IdentifierConfig, cfg: ExperimentConfig, n: int,
                          step_size: float) -> None:
     """The ``concurrent`` identifier's fields (docs/method.md#extrapolation)."""
-    if dynamics_kind not in ("paper", "linear"):
-        raise ConfigError(f"identifier.kind: concurrent needs a dynamics with a regressor Y(x) "
-                          f"(paper or linear), got dynamics.kind {dynamics_kind!r}")
+    p = _regressor_size(cfg)
     for name in ("gain", "gamma_theta", "k_theta", "window"):
         _positive(getattr(ident, name), f"identifier.{name}")
     _positive(ident.ready_eigenvalue, "identifier.ready_eigenvalue", allow_zero=True)
+    if ident.parameter_update not in PARAMETER_UPDATES:
+        raise ConfigError(f"identifier.parameter_update: expected one of "
+                          f"{', '.join(PARAMETER_UPDATES)}, got {ident.parameter_update!r}")
     if ident.stack_size < 1:
         raise ConfigError(f"identifier.stack_size: must be an integer >= 1, got "
                           f"{ident.stack_size}")
@@ -913,13 +938,12 @@ def _validate_concurrent(ident: IdentifierConfig, dynamics_kind: str, n: int,
     if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
         raise ConfigError(f"identifier.window: must be a whole multiple of solver.step_size "
                           f"({step_size:g}), got {ident.window:g}")
-    p = 4 if dynamics_kind == "paper" else n * n
     theta0 = _array(ident.initial_parameters, "identifier.initial_parameters", 1) \
         if isinstance(ident.initial_parameters, (list, tuple)) \
         else _array(ident.initial_parameters, "identifier.initial_parameters", 0)
     if theta0.ndim == 1 and theta0.size != p:
         raise ConfigError(f"identifier.initial_parameters: expected a scalar or {p} numbers (the "
-                          f"parameters of Y(x) for dynamics {dynamics_kind}), got {theta0.size}")
+                          f"parameters of Y(x) for dynamics {cfg.dynamics.kind}), got {theta0.size}")
 
 
 def validate(cfg: ExperimentConfig) -> None:
@@ -1072,7 +1096,7 @@ def _validate_identifier(cfg: ExperimentConfig, n: int | None) -> None:
     if ident.kind not in ("dnn", "exact", "concurrent"):
         raise ConfigError(f"identifier.kind: must be dnn, exact or concurrent, got {ident.kind!r}")
     if ident.kind == "concurrent" and n is not None:
-        _validate_concurrent(ident, cfg.dynamics.kind, n, cfg.solver.step_size)
+        _validate_concurrent(ident, cfg, n, cfg.solver.step_size)
     if not 1 <= ident.n_hidden <= MAX_HIDDEN:
         raise ConfigError(f"identifier.n_hidden: must lie in [1, {MAX_HIDDEN}], got "
                           f"{ident.n_hidden}")
@@ -1167,6 +1191,7 @@ def _validate_agent(cfg, i, agent, graph, n, m, errors: _Errors) -> None:
 
 
 GAIN_LAWS = ("seed", "bounded_forgetting")
+PARAMETER_UPDATES = ("gradient", "least_squares")
 
 
 def _validate_extrapolation_gains(cfg: ExperimentConfig, c: CriticConfig, a: ActorConfig,

@@ -57,7 +57,11 @@ class ControlAffine(nn.Module):
             f"extrapolation with it need one")
 
     def true_parameters(self) -> torch.Tensor:
-        """``theta*`` (p,), or (N, p) for per-agent parameters: ``drift(x) == Y(x) @ theta*``."""
+        """``theta*`` (p,), or (N, p) for per-agent parameters: ``drift(x) == Y(x) @ theta*``;
+        by default the model's ``theta`` attribute."""
+        theta = getattr(self, "theta", None)
+        if isinstance(theta, torch.Tensor):
+            return theta
         raise NotImplementedError(
             f"{type(self).__name__} offers no regressor; the concurrent identifier and "
             f"extrapolation with it need one")
@@ -238,6 +242,48 @@ def check_dynamics(model: ControlAffine, kind: str, dtype=torch.float64) -> tupl
                                     f"leader sits at the origin, which must be an equilibrium "
                                     f"(shift the state so that it is)")
     return n, m
+
+
+def check_regressor(model: ControlAffine, kind: str, dtype=torch.float64) -> int:
+    """``p``, the number of parameters of ``model``'s regressor, after checking it at random
+    states (the states of :func:`check_dynamics`): ``regressor(x)`` for ``x`` (3, 2, n) has
+    shape (3, 2, n, p) and is finite, and where the model knows its true parameters (``theta``
+    (p,)), ``regressor(x) @ theta`` is its drift. Raises :class:`DynamicsError` naming what is
+    wrong (no regressor, its shape, or the identity)."""
+    n = model.n_states
+    x = torch.randn(3, 2, n, generator=torch.Generator().manual_seed(0), dtype=dtype)
+    with torch.no_grad():
+        try:
+            Y = model.regressor(x)
+        except NotImplementedError as err:
+            raise DynamicsError("kind", f"{kind!r}: {err}") from None
+        except Exception as err:
+            raise DynamicsError("kind", f"{kind!r}: regressor fails on states of shape (3, 2, {n}): "
+                                        f"{type(err).__name__}: {err}") from None
+        got = tuple(Y.shape) if isinstance(Y, torch.Tensor) else type(Y).__name__
+        if not isinstance(Y, torch.Tensor) or Y.ndim != 4 or tuple(Y.shape[:3]) != (3, 2, n) \
+                or Y.shape[3] < 1:
+            raise DynamicsError("kind", f"{kind!r}: regressor(x) for x of shape (3, 2, {n}) must have "
+                                        f"shape (3, 2, {n}, p) (..., N, n, p: one row per state "
+                                        f"component), got {got}")
+        if not bool(torch.isfinite(Y).all()):
+            raise DynamicsError("kind", f"{kind!r}: regressor(x) is not finite at x ~ N(0, I)")
+        p = int(Y.shape[3])
+        try:
+            theta = model.true_parameters()
+        except NotImplementedError:
+            return p
+        theta = torch.as_tensor(theta, dtype=dtype)
+        if theta.ndim == 1:
+            if theta.shape[0] != p:
+                raise DynamicsError("kind", f"{kind!r}: theta has {theta.shape[0]} entries but the "
+                                            f"regressor has p = {p} columns")
+            model_drift = (Y @ theta[:, None])[..., 0]
+            if not torch.allclose(model_drift, model.drift(x), rtol=1e-10, atol=1e-12):
+                raise DynamicsError("kind", f"{kind!r}: regressor(x) @ theta differs from drift(x) "
+                                            f"(by up to {float((model_drift - model.drift(x)).abs().max()):.3g}); "
+                                            f"the drift must be Y(x) theta exactly")
+    return p
 
 
 def linearisation(model: ControlAffine, dtype=torch.float64) -> tuple[torch.Tensor, torch.Tensor]:

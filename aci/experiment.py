@@ -163,6 +163,7 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
             dynamics, N, gain=ic.gain, gamma_theta=ic.gamma_theta, k_theta=ic.k_theta,
             stack_size=ic.stack_size, window=ic.window,
             initial_parameters=ic.initial_parameters, ready_eigenvalue=ic.ready_eigenvalue,
+            parameter_update=ic.parameter_update,
             dtype=dtype)
     else:
         identifier = DynamicNeuralIdentifier(

@@ -218,6 +218,16 @@ class ConcurrentIdentifier(nn.Module):
     The stack fills with the first ``M`` entries; after that a new entry replaces the one whose
     replacement most increases ``lambda_min(sum_j Yint_j' Yint_j)``, or is dropped if none does.
 
+    ``parameter_update = "least_squares"`` replaces the ``theta_hat`` flow by the stack's
+    least-squares solution, set at every window end right after the stack update and held in
+    between (``theta_hat' = 0``): ``theta_hat <- theta_hat + S^+ (sum_j Yint_j' dint_j - S
+    theta_hat)``, ``S = sum_j Yint_j' Yint_j`` and ``S^+`` its pseudo-inverse
+    (:meth:`least_squares`; directions the stack leaves undetermined keep the estimate). Its
+    accuracy does not depend on ``lambda_min(S)`` the way the flow's rate does: an RK4 step
+    advances ``x`` and the ICL integrals with the same stages, and the true drift is ``Y theta*``
+    exactly, so every entry satisfies ``dint = Yint theta*`` up to rounding, and the solution is
+    ``theta*`` to rounding over ``lambda_min(S)``.
+
     State components per scenario ``B`` and agent ``N``: ``xhat`` (B, N, n), ``theta_hat``
     (B, N, p), ``icl_regressor`` (B, N, n, p), ``icl_input`` (B, N, n), ``icl_start`` (B, N, n),
     ``stack_regressor`` (B, N, M, n, p), ``stack_data`` (B, N, M, n) and ``stack_count`` (B, N),
@@ -234,8 +244,12 @@ class ConcurrentIdentifier(nn.Module):
 
     def __init__(self, dynamics: ControlAffine, n_agents: int, *, gain=10.0, gamma_theta=20.0,
                  k_theta=30.0, stack_size=30, window=0.1, initial_parameters=0.0,
-                 ready_eigenvalue=0.0, dtype=torch.float64):
+                 ready_eigenvalue=0.0, parameter_update="gradient", dtype=torch.float64):
         super().__init__()
+        if parameter_update not in ("gradient", "least_squares"):
+            raise ValueError(f"parameter_update: expected 'gradient' or 'least_squares', got "
+                             f"{parameter_update!r}")
+        self.parameter_update = parameter_update
         self.dynamics = dynamics
         self.ready_eigenvalue = float(ready_eigenvalue)
         self.n_agents = n_agents
@@ -292,6 +306,8 @@ class ConcurrentIdentifier(nn.Module):
         theta_dot = self.gamma_theta[:, None] * (
             (Y.transpose(-1, -2) @ xtilde[..., None])[..., 0] + concurrent)
         zero = torch.zeros_like
+        if self.parameter_update == "least_squares":
+            theta_dot = zero(theta)
         return fhat + g_u + feedback, {
             "xhat": fhat + g_u_applied + feedback, "theta_hat": theta_dot,
             "icl_regressor": Y, "icl_input": g_u_applied, "icl_start": zero(x),
@@ -304,8 +320,9 @@ class ConcurrentIdentifier(nn.Module):
 
         Until then ``theta_hat`` rests on too few windows to be trusted off the trajectory, and
         a critic evaluated with it can come out indefinite (seen on the single agent: the
-        actor followed it and the state diverged by 2 s); extrapolation leaves those agents'
-        critics at their initial weights (:meth:`aci.closed_loop.ClosedLoop.redraw_points`).
+        actor followed it and the state diverged by 2 s); extrapolation sets those agents'
+        critics to their actors' weights, so their policies stand still
+        (:meth:`aci.closed_loop.ClosedLoop.redraw_points`).
         """
         full = state["stack_count"] >= self.stack_capacity - 0.5
         if self.ready_eigenvalue <= 0:
@@ -361,14 +378,36 @@ class ConcurrentIdentifier(nn.Module):
         stack_data = torch.where(write[..., None], new_data[:, :, None], stack_data)
         return stack_regressor, stack_data, stack_count + filling.to(stack_count.dtype)
 
+    @staticmethod
+    def least_squares(stack_regressor, stack_data, theta):
+        """The stack's least-squares parameters (B, N, p), as a step from ``theta``:
+        ``theta + S^+ (sum_j Yint_j' dint_j - S theta)`` with ``S = sum_j Yint_j' Yint_j`` and
+        ``S^+`` its pseudo-inverse over the eigenvalues above ``1e-13 lambda_max(S)``
+        (``eigh``). Where the stack determines ``theta`` this is the least-squares solution,
+        with no ridge bias; along directions it leaves undetermined ``theta`` stays where it is
+        (an empty stack returns ``theta``). Empty slots hold zeros and add nothing."""
+        S = ConcurrentIdentifier.stack_information(stack_regressor)
+        b = torch.einsum("bnjdp,bnjd->bnp", stack_regressor, stack_data)
+        values, vectors = torch.linalg.eigh(S)
+        kept = values > 1e-13 * values[..., -1:]
+        inverse = torch.where(kept, 1 / torch.where(kept, values, torch.ones_like(values)),
+                              torch.zeros_like(values))
+        residual = b - (S @ theta[..., None])[..., 0]
+        step = vectors @ (inverse[..., None] * (vectors.transpose(-1, -2) @ residual[..., None]))
+        return theta + step[..., 0]
+
     def update_stack(self, layout, y, due=None):
         """The window end for the agents ``due`` (N,) bool (default all), on the flat state
         ``y`` (B, D) laid out by ``layout``: offer the window's ICL entry to the stack and
-        restart the accumulators at the current ``x``. Returns ``(y, None)``."""
+        restart the accumulators at the current ``x`` (and, with ``least_squares``, set
+        ``theta_hat`` to the stack's solution). Returns ``(y, None)``."""
         p = layout.unpack(y)
         x = p["x"]
         entry = (p["icl_regressor"], x - p["icl_start"] - p["icl_input"])
         Ys, ds, count = self.offer(p["stack_regressor"], p["stack_data"], p["stack_count"], *entry)
+        theta = p["theta_hat"]
+        if self.parameter_update == "least_squares":
+            theta = self.least_squares(Ys, ds, theta)
         if due is None:
             due = torch.ones(self.n_agents, dtype=torch.bool, device=y.device)
         at = lambda t: due.reshape(1, -1, *([1] * (t.ndim - 2)))  # noqa: E731
@@ -377,6 +416,7 @@ class ConcurrentIdentifier(nn.Module):
         new = dict(p, stack_regressor=keep(Ys, p["stack_regressor"]),
                    stack_data=keep(ds, p["stack_data"]),
                    stack_count=keep(count, p["stack_count"]),
+                   theta_hat=keep(theta, p["theta_hat"]),
                    icl_regressor=keep(torch.zeros_like(icl_regressor), icl_regressor),
                    icl_input=keep(torch.zeros_like(x), p["icl_input"]),
                    icl_start=keep(x, p["icl_start"]))

@@ -8,7 +8,8 @@
 #   and this timescale separation converge from 20 of 20 random starts;
 # - the admissible initial weights of configs/five_agents.yaml (deviation 1 there);
 # - identifier: the true drift here; `--set identifier.kind=concurrent` learns a linear-in-
-#   parameters model from a history stack instead (docs/method.md, "Models").
+#   parameters model from a history stack instead (docs/method.md, "Models"), its parameters
+#   set to the stack's least-squares solution at every window end (parameter_update below).
 name: five_agents_extrapolation
 seed: 0
 graph:
@@ -23,6 +24,11 @@ dynamics:
   kind: paper
 identifier:
   kind: exact
+  # Used by `--set identifier.kind=concurrent`: the authors' gradient flow leaves theta_hat up to
+  # 0.59 off at 30 s where the damped transient leaves an agent's stack nearly singular
+  # (lambda_min 1e-4); the least-squares solution is theta* to rounding in every start
+  # (docs/results/extrapolation.md).
+  parameter_update: least_squares
 probe:
   amplitude: 0.0
 solver:

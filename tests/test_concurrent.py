@@ -235,11 +235,65 @@ def test_theta_hat_converges_on_the_single_agent_with_the_probe():
     assert float(loop.layout.unpack(res.states[-1])["stack_count"][0, 0]) == 20
 
 
+def test_least_squares_solves_the_stack():
+    """``least_squares``: with exact data ``d_j = Y_j theta*`` the solution is ``theta*`` to
+    rounding over ``lambda_min`` even for a nearly singular stack (entries on a line ``x2 = 3 x1``
+    plus 1e-3 off it: cond(S) ~ 1e8, so rounding ~ 1e-16 * 1e8; a ridge of 1e-12 trace(S) / p
+    towards theta(0), tried first, was 9e-4 off here), it equals numpy's lstsq on noisy data,
+    and an empty stack, or a direction no entry excites, leaves ``theta`` where it is."""
+    dyn = PaperAgent()
+    gen = torch.Generator().manual_seed(3)
+    s = torch.randn(8, 1, generator=gen, dtype=torch.float64)
+    xs = torch.cat([s, 3 * s + 1e-3 * torch.randn(8, 1, generator=gen, dtype=torch.float64)], -1)
+    Ys = dyn.regressor(xs)[None, None]  # (1, 1, 8, 2, 4)
+    theta_true = dyn.true_parameters()
+    theta0 = torch.tensor([[[5.0, -5.0, 5.0, -5.0]]], dtype=torch.float64)
+    S = ConcurrentIdentifier.stack_information(Ys)[0, 0]
+    assert float(torch.linalg.cond(S)) > 1e7  # the stack is nearly singular
+    solved = ConcurrentIdentifier.least_squares(Ys, Ys @ theta_true, theta0)
+    torch.testing.assert_close(solved[0, 0], theta_true, rtol=0, atol=1e-6)
+    random = dyn.regressor(torch.randn(8, 2, generator=gen, dtype=torch.float64))[None, None]
+    noisy = random @ theta_true + 0.01 * torch.randn(1, 1, 8, 2, generator=gen, dtype=torch.float64)
+    lstsq = np.linalg.lstsq(random[0, 0].reshape(16, 4).numpy(), noisy[0, 0].reshape(16).numpy(),
+                            rcond=None)[0]
+    torch.testing.assert_close(ConcurrentIdentifier.least_squares(random, noisy, theta0)[0, 0],
+                               torch.from_numpy(lstsq), rtol=0, atol=1e-9)
+    empty = torch.zeros_like(Ys)
+    assert torch.equal(ConcurrentIdentifier.least_squares(empty, empty[..., 0], theta0), theta0)
+    # x2 = 0 everywhere: the second and fourth parameters multiply x2, so nothing pins them
+    flat = dyn.regressor(torch.cat([s, torch.zeros_like(s)], -1))[None, None]
+    partial = ConcurrentIdentifier.least_squares(flat, flat @ theta_true, theta0)[0, 0]
+    torch.testing.assert_close(partial[[0, 2]], theta_true[[0, 2]], rtol=0, atol=1e-12)
+    assert partial[[1, 3]].tolist() == theta0[0, 0, [1, 3]].tolist()
+
+
+@pytest.mark.parametrize("update", ["gradient", "least_squares"])
+def test_least_squares_update_identifies_theta_at_the_first_window_ends(update):
+    """The single agent without a probe, RK4 1e-3, windows of 0.1 s: the ICL identity holds at
+    every stage (the test above), so after two windows (4 equations, 4 unknowns) the stack's
+    least-squares solution is ``theta*`` to rounding over ``lambda_min`` (measured 4e-14 at 0.2 s)
+    and ``theta_hat`` holds between window ends. The authors' flow (``gradient``) is still far
+    off then (0.38 at 0.3 s), which is what the option is for."""
+    loop, res = _run([*CONCURRENT, "probe.amplitude=0",
+                      f"identifier.parameter_update={update}"], 0.3, 1e-3)
+    theta = torch.stack([loop.layout.unpack(y)["theta_hat"][0, 0] for y in res.states])
+    error = (theta - theta_star(loop)).abs().amax(-1)
+    if update == "least_squares":
+        assert float(error[20]) < 1e-9 and float(error[30]) < 1e-9
+        assert torch.equal(theta[21], theta[29])  # held between the window ends at 0.2 and 0.3 s
+        assert float(error[10]) > 0.1  # one window (2 equations) cannot pin 4 parameters
+    else:
+        assert float(error[30]) > 0.05
+
+
 # ------------------------------------------------------------------ resume
-def test_interrupted_and_resumed_equals_uninterrupted_with_the_concurrent_identifier(tmp_path):
+@pytest.mark.parametrize("update", ["gradient", "least_squares"])
+def test_interrupted_and_resumed_equals_uninterrupted_with_the_concurrent_identifier(tmp_path,
+                                                                                    update):
     """Windows of 0.02 s and a stack of 3: the stack fills and then replaces within the 0.12 s;
     the interruption at 0.05 s falls inside a window, so the accumulators are mid-way."""
     cfg = load_config(SINGLE, [*CONCURRENT, "identifier.window=0.02", "identifier.stack_size=3",
+                               f"identifier.parameter_update={update}",
                                "solver.duration=0.12", "solver.step_size=1e-3",
                                "solver.chunk=0.02", "solver.checkpoint_every=1",
                                "solver.compile=false"])
@@ -265,6 +319,7 @@ def test_interrupted_and_resumed_equals_uninterrupted_with_the_concurrent_identi
     ("identifier.initial_parameters=[1, 2, 3]", "identifier.initial_parameters"),
     ("identifier.initial_parameters=[[1, 2], [3, 4]]", "identifier.initial_parameters"),
     ("identifier.initial_parameters=abc", "identifier.initial_parameters"),
+    ("identifier.parameter_update=newton", "identifier.parameter_update"),
 ])
 def test_config_errors_name_the_field(override, field):
     with pytest.raises(ConfigError, match=field.replace(".", r"\.")):

@@ -172,6 +172,49 @@ def test_bad_models_are_one_clear_config_error(network, agents, fragment):
     assert len(msg.splitlines()) == 1, msg
 
 
+def concurrent(network):
+    """``network`` with the concurrent identifier, its parameters solved from the stack."""
+    return dict(copy.deepcopy(network), identifier={"kind": "concurrent",
+                                                      "parameter_update": "least_squares"})
+
+
+PENDULUMS = chain({"kind": "user_dynamics:Pendulum", "options": {"length": 1.0}},
+                  {2: {"options": {"length": 2.0, "damping": 0.3}}})
+"""Three user pendulums, two parameter sets: one regressor size p = 3."""
+
+
+def test_the_concurrent_identifier_learns_a_user_model():
+    """A user class with ``regressor`` and ``theta`` is accepted by the concurrent identifier
+    (the config check evaluates the regressor), and ``theta_hat`` ends at each agent's own
+    ``theta*``: after three windows of 0.1 s (split RK4 1e-3, no probe) the least-squares solution of
+    the stack, whose ICL entries hold their identity to rounding (measured 1.5e-14)."""
+    from aci.solver import run_simulation
+
+    cfg = from_dict(concurrent(PENDULUMS))
+    exp = build(cfg)
+    with torch.no_grad():
+        result = run_simulation(exp.loop, exp.initial_state, duration=0.3, method="split_rk4",
+                                step_size=1e-3, record_every=0.1)
+    theta = exp.loop.layout.unpack(result.states[-1])["theta_hat"][0]  # (N, 3)
+    truth = exp.loop.dynamics.true_parameters()  # (N, 3)
+    assert truth.shape == (3, 3) and not torch.equal(truth[0], truth[1])
+    torch.testing.assert_close(theta, truth.to(theta), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("network, fragment", [
+    (chain({"kind": "user_dynamics:Damped"}, {}), "Damped offers no regressor"),
+    (chain({"kind": "user_dynamics:TransposedRegressor"}, {}),
+     "regressor(x) for x of shape (3, 2, 2) must have shape (3, 2, 2, p)"),
+    (chain({"kind": "user_dynamics:WrongParameters"}, {}),
+     "regressor(x) @ theta differs from drift(x)"),
+    (USER, "one regressor size p for the network, got p = 3 (dynamics), p = 4 (agents.3.dynamics)"),
+])
+def test_a_model_the_concurrent_identifier_cannot_use_is_one_clear_error(network, fragment):
+    msg = error_of(concurrent(network))
+    assert fragment in msg, msg
+    assert len(msg.splitlines()) == 1, msg
+
+
 def test_bad_models_exit_2_without_traceback(tmp_path, capsys):
     import yaml
 

@@ -243,15 +243,24 @@ def test_single_agent_learns_without_a_probe(kind):
 def test_critic_waits_for_an_identified_model(threshold, moves):
     """With the concurrent model the critic is evaluated only once the agent's stack is full
     (2 windows of 0.1 s here) and its lambda_min reaches identifier.ready_eigenvalue: at 0 it
-    moves after 0.2 s, at an unreachable 1e9 it keeps its initial weights (1) for good."""
+    moves after 0.2 s, at an unreachable 1e9 never. While it waits the agent keeps its policy:
+    the critic is set to the actor's weights (which differ from the critic's initial ones here),
+    so the actor stands still. (Before, the critic held its initial weights and the actor moved
+    towards them: at 0.2 s Wa was 0.30 away from Wa(0), max abs.)"""
     from aci.solver import run_simulation
 
+    start = [0.6, 1.2, 0.1]
     ex = _single(["identifier.kind=concurrent", "identifier.stack_size=2",
-                  f"identifier.ready_eigenvalue={threshold}"])
+                  f"identifier.ready_eigenvalue={threshold}",
+                  f"agents.1.actor.initial_weights={start}"])
     with torch.no_grad():
         result = run_simulation(ex.loop, ex.initial_state, duration=0.5, method="split_rk4",
                                 step_size=1e-3, record_every=0.1)
-    W = torch.stack([ex.loop.layout.unpack(y)["critic_weights"][0, 0] for y in result.states])
-    assert torch.equal(W[0], torch.ones(3, dtype=W.dtype))  # not ready at t = 0
-    assert torch.equal(W[2], W[0])  # the stack fills at 0.2 s, the evaluation follows
-    assert (not torch.equal(W[-1], W[0])) == moves
+    parts = [ex.loop.layout.unpack(y) for y in result.states]
+    W = torch.stack([p["critic_weights"][0, 0] for p in parts])
+    Wa = torch.stack([p["actor_weights"][0, 0] for p in parts])
+    start = torch.tensor(start, dtype=W.dtype)
+    assert all(torch.equal(W[k], start) for k in range(3))  # waiting: critic = policy
+    assert torch.equal(Wa[2], start)  # the policy stood still for the 0.2 s wait
+    assert (not torch.equal(W[-1], start)) == moves
+    assert (not torch.equal(Wa[-1], start)) == moves

@@ -90,3 +90,35 @@ class Offset(ControlAffine):
 
     def input_gain(self, x):
         return torch.ones(*x.shape, 1, dtype=x.dtype)
+
+
+class Damped(ControlAffine):
+    """``x' = -x + u``, valid but with no regressor (the concurrent identifier cannot use it)."""
+
+    n_states, n_inputs = 2, 1
+
+    def drift(self, x):
+        return -x
+
+    def input_gain(self, x):
+        return torch.ones(*x.shape, 1, dtype=x.dtype)
+
+
+class TransposedRegressor(Damped):
+    """A regressor of shape (..., N, p, n) instead of (..., N, n, p)."""
+
+    theta = torch.tensor([-1.0, -1.0, 0.0])
+
+    def regressor(self, x):
+        zero = torch.zeros_like(x[..., 0])
+        return torch.stack([torch.stack([x[..., 0], zero], -1), torch.stack([zero, x[..., 1]], -1),
+                            torch.stack([zero, zero], -1)], dim=-2)
+
+
+class WrongParameters(Damped):
+    """A regressor whose ``Y(x) theta`` is not the drift (theta's sign is wrong)."""
+
+    theta = torch.tensor([1.0])
+
+    def regressor(self, x):
+        return x[..., None]
