@@ -81,33 +81,34 @@ agents:
   #   tests/test_network.py). Their own-error block starts at the single-agent W* = [0.5, 1, 0],
   #   every other weight at 0 (linearised loop max real part -0.47). Block order: agents in
   #   increasing index, so agent 3's and 4's own block is the second one.
-  # - eta_c = 2 instead of 20: with eta_c = 20 the pair 1 <-> 3 diverges or oscillates under
-  #   every gamma(0), reset floor and forgetting factor tried (experiments/gain_search.py), all
-  #   measured at split_rk4 dt = 1e-3. At this file's step the published gains with this file's
-  #   other settings reach consensus (docs/results/paper-gains.md): kept until re-searched.
+  # eta_c is the published 20 for every agent but 5 (10): the gain search at this file's step
+  # (configs/sweeps/gain_search.yaml, docs/sweeps.md) found that the former deviations (eta_c = 2
+  # for agents 1, 3, 4; eta_c = 2, eta_a = 5 for agent 2), chosen at split_rk4 dt = 1e-3 without
+  # the startup layer, do not beat the published gains over 20 random starts.
   1:
     x0: [1.0, 1.0]
     Q_neighbours: {3: 0.5}      # (paper) Q_13 = 0.5 I
     basis: {kind: quadratic, cross_terms: false}   # (paper) no e_1-e_3 cross terms
-    critic: {eta_c: 2.0, nu: 0.0005, initial_weights: [0.5, 1, 0, 0, 0, 0]}   # (paper) nu_1
+    critic: {nu: 0.0005, initial_weights: [0.5, 1, 0, 0, 0, 0]}   # (paper) nu_1
     actor: {initial_weights: [0.5, 1, 0, 0, 0, 0]}
   2:
     x0: [3.0, -1.0]
-    # Deviation: the paper's eta_c = 20, eta_a = 10 converge for this (single-agent) problem only
-    # as an RK4 step-size artefact (docs/method.md#numerics); eta_c = 2, eta_a = 5 converge at every step.
-    # (In this network with this file's other settings the published pair converged too: docs/results/paper-gains.md.)
+    # (paper) eta_c = 20, eta_a = 10. Alone (configs/single_agent.yaml) this pair converges only
+    # as an RK4 step-size artefact (docs/method.md#numerics), so the single-agent benchmark uses
+    # 2 and 5; in this network, at this file's step, the published pair converges
+    # (docs/results/paper-gains.md) and the gain search kept it (docs/sweeps.md).
     # gamma(0) = 5000 I with a reset floor of 50: the single-agent benchmark's (docs/method.md#five-agent-network).
-    critic: {eta_c: 2.0, initial_gain: 5000.0, reset_floor: 50.0}
-    actor: {eta_a: 5.0}
+    critic: {initial_gain: 5000.0, reset_floor: 50.0}
+    actor: {eta_a: 10.0}                # (paper)
   3:
     x0: [-1.0, 2.0]
     Q_neighbours: {1: 0.5}      # (paper) Q_31 = 0.5 I
-    critic: {eta_c: 2.0, initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}
+    critic: {initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}
     actor: {initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}
   4:
     x0: [2.0, -2.0]
     Q_neighbours: {1: 0.1}      # (paper) Q_41 = 0.1 I
-    critic: {eta_c: 2.0, initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}
+    critic: {initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}
     actor: {initial_weights: [0, 0, 0, 0.5, 1, 0, 0, 0, 0, 0]}
   5:
     x0: [-2.0, -1.0]

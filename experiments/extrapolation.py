@@ -10,7 +10,10 @@ in [-3, 3]^2 per agent (the same draws for every variant: ``scenarios.seed``). V
 
 - ``seed``: configs/five_agents.yaml (the paper's method with the probe, the default config);
 - ``extrapolation, exact``: configs/five_agents_extrapolation.yaml (no probe, the true drift);
-- ``extrapolation, concurrent``: the same with ``identifier.kind=concurrent`` (a learnt model).
+- ``extrapolation, concurrent``: the same with ``identifier.kind=concurrent`` (a learnt model);
+- ``extrapolation, dnn``: the same with the seed's DNN identifier, whose network part is the model
+  off the trajectory (its RISE feedback is stiff: the seed's split_rk4 at 5e-4 with the startup
+  layer).
 
 The table (markdown, also written to ``OUT/table.md`` with the raw numbers in
 ``OUT/results.json``) gives per variant: consensus fraction (every ||x_i(T)|| < 0.01, never
@@ -44,6 +47,9 @@ VARIANTS = {
     "extrapolation, exact": ("configs/five_agents_extrapolation.yaml", []),
     "extrapolation, concurrent": ("configs/five_agents_extrapolation.yaml",
                                   ["identifier.kind=concurrent"]),
+    "extrapolation, dnn": ("configs/five_agents_extrapolation.yaml",
+                           ["identifier.kind=dnn", "solver.method=split_rk4",
+                            "solver.step_size=5e-4", "solver.startup_duration=0.02"]),
 }
 
 

@@ -242,9 +242,11 @@ def test_gain_search_file_is_valid():
 
     sweep = load_sweep(ROOT / "configs" / "sweeps" / "gain_search.yaml", check_objective=False)
     assert sweep.trials >= 48 and len(sweep.points_to_evaluate) == 4
-    cfg = sweep.trial_config(dict(sweep.points_to_evaluate[0]))
+    cfg = sweep.trial_config(dict(sweep.points_to_evaluate[1]))
     assert cfg.scenarios.count == 21 and cfg.scenarios.spread == 3.0
     assert cfg.scenarios.initial_state == "uniform"
     from aci.config import load_config
 
-    assert cfg == load_config(BASE, list(sweep.fixed))  # the first point is today's default
+    # the second point, the published gains, is the default the search chose
+    assert cfg == load_config(BASE, list(sweep.fixed))
+    assert sweep.trial_config(dict(sweep.points_to_evaluate[0])) != cfg  # the former default
