@@ -26,9 +26,11 @@ identifier:
 probe:
   # "Exponentially decreasing" (paper) without a formula. The docs/method.md#five-agent-network signal, shifted by
   # i seconds for agent i so that neighbours are not excited in phase. Amplitude 0.3 and off at
-  # 10 s: the setting docs/method.md#numerics saw approach consensus; amplitude 1 left agent 4 at 0.69.
+  # 10 s: the setting docs/method.md#numerics saw approach consensus; at amplitude 1 for every agent
+  # the pair 1 <-> 3 and agent 4 grow after the probe stops and diverge at 20.9 s.
   # Agent 2 (the single-agent benchmark inside the network) gets the benchmark's amplitude 1:
-  # at 0.3 its critic ends 0.12 from W* by 10 s (gamma(0) = 5000 I) or 0.4 (20 I).
+  # at 0.3 its critic gain turns indefinite at 4.3 s (gamma(0) = 5000 I), or its critic ends
+  # 0.045 from W* by 10 s with the others still far from consensus (20 I, floor 5).
   amplitude: [0.3, 1.0, 0.3, 0.3, 0.3]
   decay: 0.0
   off_after: 10.0

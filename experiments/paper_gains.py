@@ -12,8 +12,8 @@ not, docs/results/paper-gains.md):
 - ``paper_admissible``: every published gain, with the remaining settings of
   ``configs/five_agents.yaml`` (admissible initial weights for agents 1, 3, 4, gamma(0), reset,
   probe);
-- ``default``: ``configs/five_agents.yaml`` itself (agents 1-4 at eta_c = 2, agent 2 at
-  eta_a = 5);
+- ``default``: ``configs/five_agents.yaml`` itself (since it has the published gains, the same
+  run as ``paper_admissible``);
 - ``default_all_ones``: the default with the paper's all-ones initial weights.
 
 and reports which agents converge (||x_i|| < 0.01 at the end, never diverged).
