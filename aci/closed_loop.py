@@ -172,9 +172,20 @@ class ClosedLoop(nn.Module):
         the extrapolation points with the model's. Shapes (B, N, M), (B, N), (B, N).
         """
         omega = self.critic.regressor(jac, self.ops.gather_neighbourhood(self.ops.upsilon(F_hat)))
-        r = torch.einsum("bnkd,nkde,bnke->bn", E, self.state_weights, E) \
-            + torch.einsum("bni,nij,bnj->bn", u, self.input_weights, u)
+        r = self.running_cost(E, u)
         return omega, r, self.critic.bellman_error(r, omega, critic_weights)
+
+    def running_cost(self, E, u):
+        """``r_i = sum_k e_k' Q_ik e_k + u_i' R_i u_i`` over the slots ``k`` of agent i's
+        neighbourhood (docs/method.md#cost), (B, N),
+        from the neighbourhood errors ``E`` (B, N, K, n) and the inputs ``u`` (B, N, m).
+
+        Written as two-operand contractions: eager ``torch.einsum`` with three operands asks
+        opt_einsum for a contraction path at every call, which was a third of the eager
+        gauge's time (tests/test_gauge.py, profiled)."""
+        QE = torch.einsum("nkde,bnke->bnkd", self.state_weights, E)
+        Ru = torch.einsum("nij,bnj->bni", self.input_weights, u)
+        return (E * QE).sum((-1, -2)) + (u * Ru).sum(-1)
 
     def point_terms(self, parts: dict) -> PointTerms:
         """Sections 1-4 at the scenario's extrapolation points, with the model (docs/method.md#extrapolation).

@@ -38,7 +38,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +47,9 @@ import torch
 from torch import nn
 
 TAIL_TOLERANCE = 1e-6
+STEP_TOLERANCE = 1e-4
+"""The learnt costs ``J_i`` at the RK4 step and at half of it may differ by this much relative
+to ``J_i`` before the report flags the step as too coarse (``step_check``)."""
 """The tail beyond the horizon must stay below this fraction of ``J_i`` (reported per agent)."""
 
 DIVERGENCE_BOUND = 1e6
@@ -75,9 +78,9 @@ class ShootingGrid:
     """
 
     horizon: float = 20.0
-    step: float = 0.02
+    step: float = 0.005
     control_horizon: float = 10.0
-    control_step: float = 0.1
+    control_step: float = 0.01
 
     def __post_init__(self):
         for name in ("horizon", "step", "control_horizon", "control_step"):
@@ -226,9 +229,21 @@ class FrozenNetwork(nn.Module):
             u = u + self.correction_mask * v[:, None, :]
         x_dot = loop.dynamics.drift(x) + (g @ u[..., None])[..., 0]
         E = loop.ops.gather_neighbourhood(loop.ops.upsilon(x))
-        r = torch.einsum("bnkd,nkde,bnke->bn", E, loop.state_weights, E) \
-            + torch.einsum("bni,nij,bnj->bn", u, loop.input_weights, u)
-        return x_dot, r
+        return x_dot, loop.running_cost(E, u)
+
+
+def step_halving_change(frozen: FrozenNetwork, x0: torch.Tensor, grid: ShootingGrid,
+                        J: np.ndarray) -> np.ndarray:
+    """``|J(h/2) - J(h)| / |J(h/2)|`` (S, N): how much the costs ``J`` (S, N) of the frozen
+    policies from ``x0`` (S, N, n), integrated at the grid's step ``h``, move at half the step.
+
+    An explicit step too coarse for the frozen loop's fastest mode gives a finite but wrong J
+    (seen: RK4 at 0.02 s on the default five-agent run, J ~ 3e7 instead of ~10), which only a
+    second step size reveals. Non-finite values count as an infinite change."""
+    with torch.no_grad():
+        J_half = Shooter(frozen, replace(grid, step=grid.step / 2)).rollout(x0)[0].numpy()
+    change = np.abs(J_half - J) / np.maximum(np.abs(J_half), np.finfo(float).tiny)
+    return np.nan_to_num(change, nan=np.inf)
 
 
 def rk4_step(frozen: FrozenNetwork, x, cost, v, h: float):
@@ -242,51 +257,73 @@ def rk4_step(frozen: FrozenNetwork, x, cost, v, h: float):
     return x, cost
 
 
+PIECES_PER_CALL = 5
+"""At most this many control pieces per (compiled) call of a rollout without records: with
+pieces of 2 RK4 steps (the default grid) a one-piece call is mostly call overhead, forward and
+backward; a longer unrolled block compiles for longer (docs/gauge.md, "Speed")."""
+
+
 class Shooter:
     """Rolls the frozen network out over the grid, with a piecewise-constant correction.
 
-    The unit of work is one control piece: ``steps_per_piece`` RK4 steps with ``v`` held, one
-    function (so that ``torch.compile`` fuses a whole piece, forward and backward, into a few
-    kernels; eager autograd spends most of its time on Python per small op).
+    The unit of work is a block of ``pieces_per_call`` control pieces (``steps_per_piece`` RK4
+    steps each, with ``v`` held over a piece), one function, so that ``torch.compile`` fuses a
+    block, forward and backward, into a few kernels (eager autograd spends most of its time on
+    Python per small op). A rollout that records the states at every piece boundary calls the
+    one-piece function instead. ``pieces_per_call`` is the largest divisor of both the number
+    of correction pieces and the total number of pieces up to :data:`PIECES_PER_CALL`.
     """
 
     def __init__(self, frozen: FrozenNetwork, grid: ShootingGrid, *, compile: bool = False):
         self.frozen, self.grid = frozen, grid
         h, k = grid.step, grid.steps_per_piece
+        common = math.gcd(grid.n_pieces, grid.n_total_pieces)
+        self.pieces_per_call = max(p for p in range(1, PIECES_PER_CALL + 1) if common % p == 0)
 
         def piece(x, cost, v):
             for _ in range(k):
                 x, cost = rk4_step(frozen, x, cost, v, h)
             return x, cost
 
+        def block(x, cost, v):
+            for p in range(v.shape[1]):
+                x, cost = piece(x, cost, v[:, p])
+            return x, cost
+
         if compile and frozen.linear:
             from .compiling import compiled
 
-            piece = compiled(piece)
-        self.piece = piece
+            piece, block = compiled(piece), compiled(block)
+        self.piece, self.block = piece, block
 
     def rollout(self, x0: torch.Tensor, v: torch.Tensor | None = None, *,
                 record: bool = False):
         """``J`` (B, N) over [0, T], ``x(T)`` (B, N, n), and (with ``record``) the states at
         every piece boundary (n_total_pieces + 1, B, N, n).
 
-        ``v`` (B, n_pieces, m): the correction's pieces; None for none. Each piece is passed as
-        its own contiguous tensor: a compiled piece specialises on its inputs' layout.
+        ``v`` (B, n_pieces, m): the correction's pieces; None for none. Each block of pieces is
+        passed as its own contiguous tensor: a compiled block specialises on its inputs' layout.
         """
         g = self.grid
         x = x0
         cost = torch.zeros(x0.shape[:2], dtype=x0.dtype)
         if v is not None and v.requires_grad:
-            # Every piece's inputs then require grad, the first one's too: one compiled version.
+            # Every block's inputs then require grad, the first one's too: one compiled version.
             x, cost = x0.detach().clone().requires_grad_(), cost.requires_grad_()
         zero = torch.zeros(x0.shape[0], self.frozen.n_inputs, dtype=x0.dtype)
-        records = [x0.detach().clone()] if record else []
-        for q in range(g.n_total_pieces):
-            vq = v[:, q].clone() if (v is not None and q < g.n_pieces) else zero
-            x, cost = self.piece(x, cost, vq)
-            if record:
+        if record:
+            records = [x0.detach().clone()]
+            for q in range(g.n_total_pieces):
+                vq = v[:, q].clone() if (v is not None and q < g.n_pieces) else zero
+                x, cost = self.piece(x, cost, vq)
                 records.append(x.detach().clone())
-        return cost, x, (torch.stack(records) if record else None)
+            return cost, x, torch.stack(records)
+        P = self.pieces_per_call
+        zeros = zero[:, None].expand(-1, P, -1).contiguous()
+        for q in range(0, g.n_total_pieces, P):
+            vq = v[:, q:q + P].clone() if (v is not None and q < g.n_pieces) else zeros
+            x, cost = self.block(x, cost, vq)
+        return cost, x, None
 
 
 # ----------------------------------------------------------------------------- tail and stability
@@ -420,8 +457,7 @@ def hjb_residual(loop, critic_weights: torch.Tensor, points: torch.Tensor) -> di
         E, _, jac, _, g, u = loop.policy_terms(e, points, W)
         F = loop.dynamics.drift(points) + (g @ u[..., None])[..., 0]
         omega = loop.critic.regressor(jac, loop.ops.gather_neighbourhood(loop.ops.upsilon(F)))
-        r = torch.einsum("bnkd,nkde,bnke->bn", E, loop.state_weights, E) \
-            + torch.einsum("bni,nij,bnj->bn", u, loop.input_weights, u)
+        r = loop.running_cost(E, u)
         H = loop.critic.bellman_error(r, omega, W)
     return {"H": H, "r": r}
 
@@ -488,6 +524,7 @@ def gauge(loop, x0: torch.Tensor, actor_weights: torch.Tensor, critic_weights: t
     with torch.no_grad():
         J, x_T, traj = Shooter(learnt, grid).rollout(x0, record=True)
     J, x_T = J.numpy(), x_T.numpy()
+    step_change = step_halving_change(learnt, x0, grid, J)
     lin = [linearised_tail(learnt, s) for s in range(S)]
     stable = np.array([stabilised(x_T[s], lin[s][2]) for s in range(S)])
     tails = np.stack([tail_costs(lin[s][1], x_T[s]) for s in range(S)])
@@ -562,6 +599,9 @@ def gauge(loop, x0: torch.Tensor, actor_weights: torch.Tensor, critic_weights: t
             "gap_sum": float(sum(gaps)) if stable[s] else math.inf,
             "max_tail_fraction": float(max(tail_fracs)) if stable[s] else math.nan,
             "tail_below_tolerance": bool(stable[s] and max(tail_fracs) < TAIL_TOLERANCE),
+            "step_check": {"max_relative_change_of_J_at_half_step":
+                           float(step_change[s].max()), "tolerance": STEP_TOLERANCE,
+                           "ok": bool(step_change[s].max() < STEP_TOLERANCE)},
             "agents": agents,
         })
         if oracle[s] is not None:
@@ -773,6 +813,12 @@ def format_table(report: dict) -> str:
             f"eps-Nash = {sc['eps_nash']:.6g}, sum of gaps = {sc['gap_sum']:.6g}, max tail "
             f"fraction = {sc['max_tail_fraction']:.2g}" if sc["stabilised"] else
             "the frozen policies do not stabilise (J = inf)"))
+        check = sc.get("step_check")
+        if check is not None and not check["ok"]:
+            lines.append(f"WARNING: halving the RK4 step changes J by up to "
+                         f"{check['max_relative_change_of_J_at_half_step']:.2g} of J (tolerance "
+                         f"{check['tolerance']:g}): the step is too coarse for these policies; "
+                         f"use a smaller --step")
         lines.append(f"{'agent':>5} {'J':>12} {'J_BR':>12} {'gap':>11} {'rel gap':>9} "
                      f"{'HJB rms':>10} {'HJB max':>10}")
         for a in sc["agents"]:

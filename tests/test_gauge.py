@@ -19,7 +19,7 @@ from test_oracle import CHAIN, CYCLE, linear_config, random_weights
 
 from aci.config import from_dict, load_config
 from aci.experiment import build
-from aci.gauge import FrozenNetwork, GaugeSettings, ShootingGrid, gauge, main
+from aci.gauge import FrozenNetwork, GaugeSettings, ShootingGrid, format_table, gauge, main
 from aci.oracle import LinearNetwork
 
 # The single agent's closed loop at W* decays at rate ~1 (tail fraction ~1e-13 at 12 s); RK4 at
@@ -208,6 +208,7 @@ def test_cli_gauges_a_run(tmp_path, capsys):
     report = json.loads((out / "gauge.json").read_text())
     a = report["scenarios"][0]["agents"][0]
     assert a["J"] >= a["J_BR"] and a["oracle"]["J_BR"] <= a["J_BR"] + 1e-6
+    assert report["scenarios"][0]["step_check"]["ok"]  # RK4 at 0.1 s on a loop at rate ~1
     assert (out / "gauge.png").is_file()
     assert list(out.glob("events.out.tfevents.*.gauge"))
     assert "eps-Nash" in capsys.readouterr().out
@@ -235,3 +236,33 @@ def test_cli_errors(tmp_path, capsys):
     assert not (tmp_path / "gauge.json").exists()
     assert "does not divide" in _cli_error([tmp_path, "--step", "0.03"], capsys)
     assert "does not divide" in _cli_error([tmp_path, "--control-step", "0.15"], capsys)
+
+
+def test_a_step_too_coarse_for_the_policies_is_flagged():
+    """A linear agent frozen at a stiff policy (u = -40 x2: a closed-loop mode at about -40 /s).
+    RK4 at 0.05 s (lambda h = -2, inside its stability region but far from accurate) gives a
+    finite J that moves by far more than 1e-4 when the step is halved (measured 2.0); at
+    0.005 s (lambda h = -0.2) by 3.4e-5. The report carries the check and the table warns."""
+    from aci.gauge import STEP_TOLERANCE, Shooter, step_halving_change
+
+    ex = build(from_dict({
+        "graph": {"adjacency": [[0]], "pinning": [1]},
+        "dynamics": {"kind": "linear", "A": A_DAMPED, "B": [[0.0], [1.0]]},
+        "identifier": {"kind": "exact"}, "probe": {"amplitude": 0.0},
+        "agents": {1: {"x0": [1.0, -1.0], "basis": {"kind": "quadratic", "cross_terms": False}}},
+    }))
+    x0 = torch.tensor([[[1.0, -1.0]]])
+    W = torch.tensor([[[0.5, 40.0, 0.0]]])  # [e1^2, e2^2, e1 e2]
+    frozen = FrozenNetwork(ex.loop, W, [0], [-1])
+    change = {}
+    for step in (0.05, 0.005):
+        grid = ShootingGrid(horizon=2.0, step=step, control_horizon=0.2, control_step=0.1)
+        with torch.no_grad():
+            J = Shooter(frozen, grid).rollout(x0)[0].numpy()
+        change[step] = float(step_halving_change(frozen, x0, grid, J).max())
+    assert change[0.05] > 1e-2 and change[0.005] < STEP_TOLERANCE, change
+    report = {"scenarios": [{"scenario": 0, "stabilised": True, "eps_nash": 0.0, "gap_sum": 0.0,
+                             "max_tail_fraction": 0.0, "agents": [],
+                             "step_check": {"max_relative_change_of_J_at_half_step": change[0.05],
+                                            "tolerance": STEP_TOLERANCE, "ok": False}}]}
+    assert "WARNING: halving the RK4 step changes J by up to 2" in format_table(report)
