@@ -19,6 +19,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
+from torch._higher_order_ops.while_loop import while_loop
+from torch.fx.experimental.proxy_tensor import make_fx
+from torch.utils import _pytree as pytree
 from torchdiffeq import odeint
 
 from .closed_loop import StiffData
@@ -77,6 +80,93 @@ class FusedRK4:
         return march(self._step, t0, y, h, n_steps, like=y)
 
 
+class MultiStep:
+    """``n`` steps of a step function as one compiled call: a ``while_loop`` around the step.
+
+    ``step(t, carry) -> carry`` is one step at time ``t`` (a 0-d tensor); ``carry`` a pytree of
+    tensors (``None`` leaves allowed: they stay ``None``). ``self(k0, n_steps, carry)`` runs
+    steps ``k = k0 .. k0 + n_steps - 1`` at ``t = k h``. ``k0`` and ``n_steps`` enter the
+    compiled loop as 0-d int64 tensors, not as constants of its graph, so that one graph serves
+    every interval and every start (no recompile).
+    The time is ``k.to(float64) * h``: the same IEEE product as :func:`~aci.split.as_time` of
+    ``k * h``, so the steps see the times the per-step loop gives them, and the results agree
+    bit for bit (tests/test_multistep.py). For one five-agent scenario the per-call overhead of
+    a compiled step is most of its cost; in one call it is paid once per interval
+    (docs/results/performance.md#many-steps-per-compiled-call).
+
+    The step is first traced to ATen operations (``make_fx``) and that graph is the loop's body:
+    dynamo cannot trace forward-mode AD (:mod:`aci.autodiff`) inside a ``while_loop`` body
+    (``aten._fw_primal`` asserts on fake tensors), and the traced graph has it expanded into
+    plain tangent arithmetic. The trace reads the problem's attributes once: like a compiled
+    step, it is specific to the problem as it was at the first call, and it keeps no guards, so
+    a problem changed afterwards (other than through the carried state) needs a new
+    :class:`MultiStep`. It integrates without gradients (``torch.no_grad``): ``while_loop``
+    has no backward.
+    """
+
+    def __init__(self, step, h: float):
+        self.step, self.h = step, h
+        self._compiled: dict = {}  # carry structure, shapes, dtypes, devices -> compiled loop
+
+    def __call__(self, k0, n_steps, carry):
+        leaves, spec = pytree.tree_flatten(carry)
+        present = tuple(i for i, x in enumerate(leaves) if x is not None)
+        # while_loop needs the body's outputs to match its inputs in strides too; dense
+        # row-major copies (a size-1 batch axis keeps a parent's stride otherwise)
+        inputs = [_dense(leaves[i]) for i in present]
+        key = (spec, present, tuple((tuple(x.shape), x.dtype, x.device) for x in inputs))
+        fn = self._compiled.get(key)
+        if fn is None:
+            fn = self._compiled[key] = self._build(spec, len(leaves), present, inputs)
+        device = inputs[0].device
+        k0 = torch.full((), k0, dtype=torch.int64, device=device)
+        n_steps = torch.full((), n_steps, dtype=torch.int64, device=device)
+        out = fn(k0, n_steps, *inputs)[1:]
+        return pytree.tree_unflatten(_refill(len(leaves), present, out), spec)
+
+    def _build(self, spec, n_leaves, present, inputs):
+        h, step, dtype = self.h, self.step, inputs[0].dtype
+
+        def flat_step(t, *xs):
+            carry = pytree.tree_unflatten(_refill(n_leaves, present, xs), spec)
+            out = pytree.tree_leaves(step(t, carry))
+            return tuple(_dense(out[i]) for i in present)
+
+        # real tensors: fake ones fail on forward-mode AD like dynamo does; make_fx still
+        # refuses data-dependent control flow (reading a tensor's value on the host)
+        t_like = torch.zeros((), dtype=dtype, device=inputs[0].device)
+        with torch.no_grad():
+            body_graph = make_fx(flat_step)(t_like, *inputs)
+        # make_dual's shape checks: results nobody reads, which dynamo refuses to trace
+        body_graph.graph.eliminate_dead_code()
+        body_graph.recompile()
+
+        def many(k0, n_steps, *xs):
+            end = k0 + n_steps
+
+            def cond(k, *xs):
+                return k < end
+
+            def body(k, *xs):
+                return (k + 1, *body_graph((k.to(torch.float64) * h).to(dtype), *xs))
+
+            return while_loop(cond, body, (k0, *xs))
+
+        return compiled(many)
+
+
+def _refill(n_leaves: int, present, tensors) -> list:
+    """The ``n_leaves`` leaves of a carry: ``tensors`` at the indices ``present``, else ``None``."""
+    leaves = [None] * n_leaves
+    for i, x in zip(present, tensors, strict=True):
+        leaves[i] = x
+    return leaves
+
+
+def _dense(x: torch.Tensor) -> torch.Tensor:
+    return x.clone(memory_format=torch.contiguous_format)
+
+
 class Integrator:
     """Advances the closed loop with a fixed step, applying its discrete events on the step grid.
 
@@ -89,10 +179,15 @@ class Integrator:
     ``loop.events()`` whose interval divides ``k`` are applied (:mod:`aci.events`). Both depend
     on ``k`` alone, so integrating ``[t0, t1]`` in one call or in many gives the same numbers,
     bit for bit. ``events=False`` integrates without them.
+
+    Compiled, ``split_rk4`` and ``rk4_fused`` run the steps between two events as one compiled
+    call (:class:`MultiStep`) where gradients are off (``torch.no_grad``, as in
+    :func:`run_simulation`); ``multistep=False``, or gradients on, calls the compiled step once
+    per step instead (the same numbers, bit for bit; slower for small batches).
     """
 
     def __init__(self, loop, *, method: str = "rk4", step_size: float = 1e-3,
-                 compile: bool = False, events: bool = True):
+                 compile: bool = False, events: bool = True, multistep: bool = True):
         if method not in METHODS:
             raise ValueError(f"unknown method {method!r}; valid: {', '.join(METHODS)}")
         self.loop, self.method, self.step_size = loop, method, step_size
@@ -104,6 +199,9 @@ class Integrator:
             self._stepper = FusedRK4(loop, compile=compile)
         else:
             self._rhs = compiled(loop) if compile else loop
+        self._multistep = None
+        if compile and multistep and method in ("split_rk4", "rk4_fused"):
+            self._multistep = MultiStep(self._one_step, step_size)
         self.schedule = Schedule(loop.events() if events else [], step_size)
         if compile and hasattr(loop, "compile_events"):
             loop.compile_events()
@@ -159,6 +257,14 @@ class Integrator:
         self._warm.add(key)
         return out, cache
 
+    def _one_step(self, t, carry):
+        """One step as :class:`MultiStep` takes it: ``carry`` is ``y`` (``rk4_fused``) or
+        ``(state, rate, aux)`` (``split_rk4``)."""
+        if self.method == "split_rk4":
+            state, rate, aux = carry
+            return self._stepper.step(t, state, self.step_size, rate, aux)
+        return self._stepper.step(t, carry, self.step_size)
+
     def _march(self, state, k0: int, n_steps: int, cache):
         h = self.step_size
         like = state[0] if isinstance(state, tuple) else state
@@ -166,12 +272,17 @@ class Integrator:
             stepper = self._stepper
             rate, aux = stepper._start(as_time(k0 * h, like=like), state) if cache is None \
                 else cache
+            if self._multistep is not None and not torch.is_grad_enabled():
+                state, rate, aux = self._multistep(k0, n_steps, (state, rate, aux))
+                return state, (rate, aux)
             for k in range(k0, k0 + n_steps):
                 # the configured step itself, not a difference of times: that float differs in
                 # its last bits from step to step, and torch.compile would recompile for each
                 state, rate, aux = stepper._step(as_time(k * h, like=like), state, h, rate, aux)
             return state, (rate, aux)
         if self.method == "rk4_fused":
+            if self._multistep is not None and not torch.is_grad_enabled():
+                return self._multistep(k0, n_steps, state), None
             for k in range(k0, k0 + n_steps):
                 state = self._stepper._step(as_time(k * h, like=like), state, h)
             return state, None
