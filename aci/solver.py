@@ -111,8 +111,8 @@ class MultiStep:
     def __call__(self, k0, n_steps, carry):
         leaves, spec = pytree.tree_flatten(carry)
         present = tuple(i for i, x in enumerate(leaves) if x is not None)
-        # while_loop needs the body's outputs to match its inputs in strides too; dense
-        # row-major copies (a size-1 batch axis keeps a parent's stride otherwise)
+        # while_loop needs the body's outputs to match its inputs in strides too: row-major
+        # (a size-1 batch axis keeps a parent's stride otherwise)
         inputs = [_dense(leaves[i]) for i in present]
         key = (spec, present, tuple((tuple(x.shape), x.dtype, x.device) for x in inputs))
         fn = self._compiled.get(key)
@@ -130,7 +130,9 @@ class MultiStep:
         def flat_step(t, *xs):
             carry = pytree.tree_unflatten(_refill(n_leaves, present, xs), spec)
             out = pytree.tree_leaves(step(t, carry))
-            return tuple(_dense(out[i]) for i in present)
+            # always copied: the strides dynamo infers for an output may differ from the real
+            # ones where an axis has size 1
+            return tuple(out[i].clone(memory_format=torch.contiguous_format) for i in present)
 
         # real tensors: fake ones fail on forward-mode AD like dynamo does; make_fx still
         # refuses data-dependent control flow (reading a tensor's value on the host)
@@ -164,6 +166,13 @@ def _refill(n_leaves: int, present, tensors) -> list:
 
 
 def _dense(x: torch.Tensor) -> torch.Tensor:
+    """``x`` with row-major strides (a copy only where it has others)."""
+    strides, size = [], 1
+    for n in reversed(x.shape):
+        strides.append(size)
+        size *= n
+    if x.stride() == tuple(reversed(strides)):
+        return x
     return x.clone(memory_format=torch.contiguous_format)
 
 

@@ -16,8 +16,9 @@ Then, repeat by repeat, every integrator in turn integrates 100 steps from t = 0
 20 steps (``Integrator.advance``, the evaluation carried; 20 steps is the default config's record
 interval, where ``run_simulation`` ends a call), with the config's events (the gain reset every
 0.01 s: after each call for split_rk4, none within the 100 steps for rk4_fused). The
-multi-step path's own loop is also timed alone, one call of 20 and one of 200 steps (no
-events): their difference gives its cost per step and its fixed cost per call. Each number is
+multi-step path's own compiled loop is also timed alone, one call of 20 and one of 200 steps
+(no events, guards skipped as in a warm integrator): their difference gives its cost per step
+and its fixed cost per call. Each number is
 the best over the repeats; the ratio compares timings taken within one round of each other, so
 that other jobs on the machine slow both sides alike. The two paths' final states are compared
 too (equal bit for bit, or not).
@@ -33,6 +34,7 @@ from pathlib import Path
 
 import torch
 
+from aci.compiling import steady_state
 from aci.config import load_config
 from aci.experiment import build
 from aci.solver import Integrator
@@ -51,13 +53,19 @@ def integrate(integ, y0, h):
     return y
 
 
-def loop_alone(integ, y0, n_steps):
-    """The multi-step path's compiled loop alone: ``n_steps`` steps from t = 0 in one call."""
-    carry = y0
-    if integ.method == "split_rk4":
-        state = integ._stepper._split_state(y0)
-        carry = (state, *integ._stepper._start(torch.zeros((), dtype=y0.dtype), state))
-    return integ._multistep(0, n_steps, carry)
+def carry_at_start(integ, y0):
+    """What the multi-step path's loop carries, at t = 0."""
+    if integ.method != "split_rk4":
+        return y0
+    state = integ._stepper._split_state(y0)
+    return state, *integ._stepper._start(torch.zeros((), dtype=y0.dtype), state)
+
+
+def loop_alone(integ, carry, n_steps):
+    """The multi-step path's compiled loop alone: ``n_steps`` steps from t = 0 in one call,
+    its guards skipped as the integrator skips them once warm."""
+    with steady_state():
+        return integ._multistep(0, n_steps, carry)
 
 
 def parse_case(text: str) -> tuple[str, int]:
@@ -90,7 +98,7 @@ def main(argv=None) -> int:
                 t = time.perf_counter()
                 integrate(integ, ex.initial_state, h)
                 if multistep:
-                    loop_alone(integ, ex.initial_state, 1)
+                    loop_alone(integ, carry_at_start(integ, ex.initial_state), 1)
                 compile_s[key] = time.perf_counter() - t
                 runs[key] = (integ, ex.initial_state, h)
                 print(f"compiled {method}:{batch} {'multi-step' if multistep else 'per-step'}"
@@ -107,8 +115,9 @@ def main(argv=None) -> int:
             for key, (integ, y0, h) in runs.items():
                 finals[key] = timed(key, integrate, integ, y0, h)
                 if key[2]:
+                    carry = carry_at_start(integ, y0)
                     for n in (STEPS_PER_CALL, 10 * STEPS_PER_CALL):
-                        timed((*key, n), loop_alone, integ, y0, n)
+                        timed((*key, n), loop_alone, integ, carry, n)
     n_steps = CALLS * STEPS_PER_CALL
     lines = ["| case | per-step path us/step | multi-step path us/step | per-step / multi-step "
              "| multi-step loop alone: us/step, fixed us/call | compile s (per-step, "
