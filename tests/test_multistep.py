@@ -50,8 +50,8 @@ def test_multistep_equals_the_step_by_step_loop_and_compiles_once():
 
 
 def _compare(config, method, step_size, duration, overrides=()):
-    """Final states of ``duration`` seconds through the compiled per-step and multi-step paths,
-    and the number of steps between events that the run took as one call."""
+    """Final states of ``duration`` seconds through the compiled per-step path (``False``) and
+    the multi-step path (``True``), each checked to have taken its path."""
     ex = build(load_config(str(ROOT / "configs" / config),
                            ["solver.startup_duration=0", *overrides]))
     finals = {}
