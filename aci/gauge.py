@@ -257,73 +257,51 @@ def rk4_step(frozen: FrozenNetwork, x, cost, v, h: float):
     return x, cost
 
 
-PIECES_PER_CALL = 5
-"""At most this many control pieces per (compiled) call of a rollout without records: with
-pieces of 2 RK4 steps (the default grid) a one-piece call is mostly call overhead, forward and
-backward; a longer unrolled block compiles for longer (docs/gauge.md, "Speed")."""
-
-
 class Shooter:
     """Rolls the frozen network out over the grid, with a piecewise-constant correction.
 
-    The unit of work is a block of ``pieces_per_call`` control pieces (``steps_per_piece`` RK4
-    steps each, with ``v`` held over a piece), one function, so that ``torch.compile`` fuses a
-    block, forward and backward, into a few kernels (eager autograd spends most of its time on
-    Python per small op). A rollout that records the states at every piece boundary calls the
-    one-piece function instead. ``pieces_per_call`` is the largest divisor of both the number
-    of correction pieces and the total number of pieces up to :data:`PIECES_PER_CALL`.
+    The unit of work is one control piece: ``steps_per_piece`` RK4 steps with ``v`` held, one
+    function (so that ``torch.compile`` fuses a whole piece, forward and backward, into a few
+    kernels; eager autograd spends most of its time on Python per small op).
     """
 
     def __init__(self, frozen: FrozenNetwork, grid: ShootingGrid, *, compile: bool = False):
         self.frozen, self.grid = frozen, grid
         h, k = grid.step, grid.steps_per_piece
-        common = math.gcd(grid.n_pieces, grid.n_total_pieces)
-        self.pieces_per_call = max(p for p in range(1, PIECES_PER_CALL + 1) if common % p == 0)
 
         def piece(x, cost, v):
             for _ in range(k):
                 x, cost = rk4_step(frozen, x, cost, v, h)
             return x, cost
 
-        def block(x, cost, v):
-            for p in range(v.shape[1]):
-                x, cost = piece(x, cost, v[:, p])
-            return x, cost
-
         if compile and frozen.linear:
             from .compiling import compiled
 
-            piece, block = compiled(piece), compiled(block)
-        self.piece, self.block = piece, block
+            piece = compiled(piece)
+        self.piece = piece
 
     def rollout(self, x0: torch.Tensor, v: torch.Tensor | None = None, *,
                 record: bool = False):
         """``J`` (B, N) over [0, T], ``x(T)`` (B, N, n), and (with ``record``) the states at
         every piece boundary (n_total_pieces + 1, B, N, n).
 
-        ``v`` (B, n_pieces, m): the correction's pieces; None for none. Each block of pieces is
-        passed as its own contiguous tensor: a compiled block specialises on its inputs' layout.
+        ``v`` (B, n_pieces, m): the correction's pieces; None for none. Each piece is passed as
+        its own contiguous tensor: a compiled piece specialises on its inputs' layout.
         """
         g = self.grid
         x = x0
         cost = torch.zeros(x0.shape[:2], dtype=x0.dtype)
         if v is not None and v.requires_grad:
-            # Every block's inputs then require grad, the first one's too: one compiled version.
+            # Every piece's inputs then require grad, the first one's too: one compiled version.
             x, cost = x0.detach().clone().requires_grad_(), cost.requires_grad_()
         zero = torch.zeros(x0.shape[0], self.frozen.n_inputs, dtype=x0.dtype)
-        if record:
-            records = [x0.detach().clone()]
-            for q in range(g.n_total_pieces):
-                vq = v[:, q].clone() if (v is not None and q < g.n_pieces) else zero
-                x, cost = self.piece(x, cost, vq)
+        records = [x0.detach().clone()] if record else []
+        for q in range(g.n_total_pieces):
+            vq = v[:, q].clone() if (v is not None and q < g.n_pieces) else zero
+            x, cost = self.piece(x, cost, vq)
+            if record:
                 records.append(x.detach().clone())
-            return cost, x, torch.stack(records)
-        P = self.pieces_per_call
-        zeros = zero[:, None].expand(-1, P, -1).contiguous()
-        for q in range(0, g.n_total_pieces, P):
-            vq = v[:, q:q + P].clone() if (v is not None and q < g.n_pieces) else zeros
-            x, cost = self.block(x, cost, vq)
-        return cost, x, None
+        return cost, x, (torch.stack(records) if record else None)
 
 
 # ----------------------------------------------------------------------------- tail and stability

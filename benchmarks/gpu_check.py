@@ -15,7 +15,14 @@ runs the same comparison CPU against CPU, a dry run of the script). Otherwise it
 2. checks that one integration interval on ``cuda`` makes no host-device synchronisation
    (``torch.cuda.set_sync_debug_mode("error")``): nothing in the hot path creates a tensor on
    the CPU or reads a value back;
-3. times the run for one scenario and for ``--batch`` scenarios on both devices.
+3. times the run for one scenario and for ``--batch`` scenarios on both devices;
+4. with ``--compile``: runs the device's integration interval once with the many-steps path
+   (the default: the steps between two events as one compiled ``while_loop``,
+   ``aci.solver.MultiStep``) and once with ``multistep=False`` (one compiled call per step),
+   checks that they agree bit for bit (they do on the CPU, tests/test_multistep.py), and times
+   both. The loop reads its stop condition on the host every iteration, so on a GPU it is
+   expected to synchronise once per step; check 2 is run on the per-step path for that reason
+   and reported for the loop separately.
 
 It exits with status 1 if a check fails.
 """
@@ -48,7 +55,7 @@ def _sync(device):
         torch.cuda.synchronize()
 
 
-def run(device: str, *, horizon: float, batch: int, compile: bool):
+def run(device: str, *, horizon: float, batch: int, compile: bool, multistep: bool = True):
     """Final state (B, D) on the CPU and wall seconds of a run of ``horizon`` seconds."""
     cfg = load_config(CONFIG, [f"device={device}", f"solver.compile={str(compile).lower()}"])
     x0 = np.array([a.x0 for a in cfg.agents])[None].repeat(batch, 0)
@@ -56,7 +63,8 @@ def run(device: str, *, horizon: float, batch: int, compile: bool):
         x0 = x0 + np.random.default_rng(0).uniform(-0.5, 0.5, x0.shape)
     ex = build(cfg, batch_x0=x0, seeds=list(range(batch)))
     s = cfg.solver
-    integrator = Integrator(ex.loop, method=s.method, step_size=s.step_size, compile=compile)
+    integrator = Integrator(ex.loop, method=s.method, step_size=s.step_size, compile=compile,
+                            multistep=multistep)
     with torch.no_grad():  # warm-up (and compile) on one recording interval
         integrator(ex.initial_state, 0.0, s.record_every)
     _sync(device)
@@ -87,7 +95,7 @@ def main(argv=None):
 
     y_cpu, wall_cpu, _, _ = run("cpu", horizon=args.horizon, batch=1, compile=args.compile)
     y_dev, wall_dev, ex, integrator = run(device, horizon=args.horizon, batch=1,
-                                          compile=args.compile)
+                                          compile=args.compile, multistep=False)
     rel = ((y_dev - y_cpu).abs() / y_cpu.abs().clamp_min(1.0)).max().item()
     ok = bool(torch.isfinite(y_dev).all()) and rel < TOLERANCE
     print(f"1. final state, {device} vs cpu: max relative difference {rel:.2e} "
@@ -119,6 +127,26 @@ def main(argv=None):
     print("   | --- | --- | --- | --- |")
     for B, c, g in ((1, wall_cpu, wall_dev), (args.batch, wall_cpu_b, wall_dev_b)):
         print(f"   | {B} | {c / args.horizon:.3g} | {g / args.horizon:.3g} | {c / g:.2f} |")
+    # 4. the many-steps path against the per-step path, on the device
+    if args.compile:
+        y_loop, wall_loop, ex_loop, loop_integrator = run(device, horizon=args.horizon, batch=1,
+                                                          compile=True, multistep=True)
+        same = bool(torch.equal(y_loop, y_dev))
+        print(f"4. many steps per call vs one call per step on {device}: "
+              f"{'equal bit for bit' if same else 'DIFFER'} (max abs difference "
+              f"{(y_loop - y_dev).abs().max().item():.2e}); wall {wall_loop:.3g} s against "
+              f"{wall_dev:.3g} s ({wall_dev / wall_loop:.2f}x)")
+        if not same:
+            failures.append("the many-steps path differs from the per-step path")
+        if torch.device(device).type == "cuda":
+            torch.cuda.synchronize()
+            try:
+                torch.cuda.set_sync_debug_mode("warn")
+                with torch.no_grad():
+                    loop_integrator(ex_loop.initial_state, 0.0, ex_loop.config.solver.record_every)
+            finally:
+                torch.cuda.set_sync_debug_mode("default")
+            print("   (the loop's synchronisations, if any, are printed as warnings above)")
     if failures:
         print("FAILED: " + "; ".join(failures))
         return 1
