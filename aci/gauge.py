@@ -78,9 +78,9 @@ class ShootingGrid:
     """
 
     horizon: float = 20.0
-    step: float = 0.005
+    step: float = 0.0025
     control_horizon: float = 10.0
-    control_step: float = 0.01
+    control_step: float = 0.005
 
     def __post_init__(self):
         for name in ("horizon", "step", "control_horizon", "control_step"):

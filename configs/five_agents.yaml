@@ -37,9 +37,9 @@ probe:
   shift: 1.0
 solver:
   # The split scheme integrates the stiff critic exactly (aci/split.py). At dt = 5e-4 with the
-  # startup layer below, every agent's final critic weights lie within 7e-4 of RK4 at its
-  # accurate step 2.5e-5, 8x faster; at 1e-3 one of agent 4's ~100 gain resets falls one record
-  # later than RK4's and its weights end 0.08 away (docs/results/stiffness.md).
+  # startup layer below the run reaches RK4's conclusions at its accurate step 2.5e-5, 21x
+  # faster: agents 1-4 end within 6e-3 of RK4's weights, agent 5 0.26 away after its gain
+  # resets flip during agent 2's transient; at 1e-3 agent 2 diverges (docs/results/stiffness.md).
   method: split_rk4
   step_size: 5.0e-4
   # The first 20 ms at step_size / 16: the initial transients (the critic collapsing its Bellman
