@@ -65,6 +65,7 @@ nav:
       - The five-agent experiment: results/five-agents.md
       - Robustness: results/robustness.md
       - The paper's gains: results/paper-gains.md
+      - "The gain search: all trials": results/gain-search.md
       - Stiffness: results/stiffness.md
       - Deeper critics: results/deeper-critics.md
       - Performance: results/performance.md

@@ -107,13 +107,16 @@ def test_split_run_with_the_dnn_identifier_matches_aci_over_025s():
 
 
 def test_rk4_run_with_the_exact_drift_matches_aci():
-    """Kutta's 3/8 rule at 5e-5 (aci's rk4_fused), 0.02 s, gain reset every 2 ms (40 steps)."""
+    """Kutta's 3/8 rule at 2.5e-5 (aci's rk4_fused), 0.02 s, gain reset every 2 ms (80 steps).
+    2.5e-5 is RK4's accurate step at the published gains (docs/results/stiffness.md's
+    reference); at 5e-5 the two implementations part from rounding (1e-13 at 10 ms, a gain
+    reset on one side only at 14 ms)."""
     cfg = _config("exact", reset_every=0.002)
     ex = build(cfg)
-    aci = _aci_run(ex, "rk4_fused", 0.02, 5e-5, record_every=0.002)
+    aci = _aci_run(ex, "rk4_fused", 0.02, 2.5e-5, record_every=0.002)
     model = JaxACI.from_config(cfg, reset_every=0.002)
     _, records = model.run({k: v[0] for k, v in model.from_framework(_parts(ex.loop, ex.initial_state)).items()},
-                           0.02, 5e-5, method="rk4")
+                           0.02, 2.5e-5, method="rk4")
     assert _records_difference(model, aci, records) < TOLERANCE
     assert _resets(model, records, agent=1) >= 1
 

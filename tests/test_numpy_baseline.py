@@ -103,14 +103,16 @@ def test_baseline_initial_state_round_trips():
 def test_gain_resets_match_the_baseline():
     """The covariance reset at the records, implemented independently on both sides: with the
     DNN identifier, agent 2 (gamma(0) = 5000 I, floor 50) resets every second record from
-    t = 0.02 s; over 0.05 s both give the same states to 1e-9 relative (seen ~1e-13; without the
-    reset on one side x differs by 1.1e-3)."""
+    t = 0.02 s; over 0.05 s both give the same states to 1e-9 relative (seen 2.7e-14; without the
+    reset on one side x differs by 1.1e-3). RK4 at 2.5e-5, its accurate step at the published
+    gains (docs/results/stiffness.md): at 5e-5 agent 1's critic (rate up to eta_c / nu =
+    40,000 /s) amplifies the two sides' rounding to 6e-5 in x by 0.05 s."""
     from aci.solver import Integrator, run_simulation
 
     cfg = load_config(FIVE, ["solver.compile=false"])
     ex = build(cfg)
     base, y = baseline_of(cfg, ex)
-    h, per_record = 5e-5, 200
+    h, per_record = 2.5e-5, 400
     resets = 0
     for k in range(5):
         for j in range(per_record):
