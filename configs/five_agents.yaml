@@ -44,7 +44,8 @@ solver:
   step_size: 5.0e-4
   # The first 20 ms at step_size / 16: the initial transients (the critic collapsing its Bellman
   # error, the RISE loop settling) are where the split errs most, and without forgetting the
-  # critic keeps that error for the whole run (at 1e-3: 5e-2 in the weights, 2e-4 with the layer).
+  # critic keeps that error for the whole run (at 1e-3, after 20 ms: 6e-2 in the weights, 1.8e-4
+  # with the layer; tests/test_solver.py).
   startup_duration: 0.02
   startup_substeps: 16
   duration: 30.0                # consensus to 1e-5 takes ~30 s (docs/results/five-agents.md); 14 s was too short

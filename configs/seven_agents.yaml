@@ -12,7 +12,9 @@
 #
 # Deviation from the paper: the initial weights are each agent's LQR value at the origin with its
 # neighbours treated as at consensus (the paper starts every weight at 1, which is not an
-# admissible policy for a coupled pair; docs/method.md#numerics). The gains are five_agents.yaml's.
+# admissible policy for a coupled pair; docs/method.md#numerics). The gains are those
+# five_agents.yaml had when this graph was tuned for nothing (eta_c = 2, the slower critic of the
+# former default), kept so that its result (docs/extending.md) stands as measured.
 name: seven_agents
 seed: 0
 graph:

@@ -49,7 +49,7 @@ SPEC_BASE = {
     for i, (c, nu, a, w) in {1: (20.0, 5e-4, 0.1, OWN_FIRST), 2: (2.0, 5e-3, 5.0, [0.5, 1, 0]),
                              3: (20.0, 5e-3, 0.1, OWN_SECOND), 4: (20.0, 5e-3, 0.1, OWN_SECOND),
                              5: (10.0, 5e-4, 0.1, OWN_SECOND)}.items()
-}  # the agents whose published gains are kept in configs/five_agents.yaml
+}  # agent 2 at the single-agent benchmark's eta_c = 2, eta_a = 5 (the search of its time, at 1e-3)
 
 VARIANTS = {
     "default": {},

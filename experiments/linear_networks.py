@@ -12,8 +12,8 @@ two-level tree (agents 1, 2 pinned; 3 hears 1; 4 hears 1 and 2; 5 hears 2). Agen
 ``x' = A x + B u`` with ``A = [[0, 1], [-1, 0.5]]`` (unstable: eigenvalues 0.25 +- 0.97i),
 ``B = [0, 1]'``, ``Q_ii = I``, ``Q_ij = 0.5 I``, ``R = 1``, full quadratic bases, the LQR start.
 
-Methods, on the same start: the seed's (probe on for 10 s, the five-agent defaults' gains
-eta_c = 2, gamma(0) = 20 I with a reset floor of 5, eta_a = 0.5) and extrapolation with the
+Methods, on the same start: the seed's (probe on for 10 s, eta_c = 2, gamma(0) = 20 I with a
+reset floor of 5, eta_a = 0.5; the former five-agent defaults' critic) and extrapolation with the
 true drift (no probe, the evaluation update, eta_a = 0.5). Reported per network and method: the
 largest |Wc_i - W_i*| over agents and weights, and per agent.
 """

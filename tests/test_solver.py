@@ -83,8 +83,8 @@ def test_startup_layer_integrates_its_intervals_at_the_fine_step():
 def test_startup_layer_removes_the_initial_splitting_error():
     """At t = 0 the critic collapses the initial Bellman error and the RISE loop settles within
     milliseconds, where Strang splitting at dt = 1e-3 errs most: after 0.02 s its weights are
-    ~5e-2 from RK4 at its accurate step 2.5e-5 (seen 5.8e-2); 16 substeps over those 0.02 s
-    cut that by ~16^2 = 256 (seen 2.0e-4, 290x)."""
+    ~5e-2 from RK4 at its accurate step 2.5e-5 (seen 6.1e-2); 16 substeps over those 0.02 s
+    cut that by ~16^2 = 256 (seen 1.8e-4, 340x)."""
     ex = _five_agents()
     with torch.no_grad():
         ref = Integrator(ex.loop, method="rk4_fused", step_size=2.5e-5)(ex.initial_state, 0.0,
