@@ -510,7 +510,10 @@ def section_jax(rep: Report, args):
     _, compile_s["aci rk4"] = timed(lambda: fused._step(t, y, h_rk4))
     split = SplitRK4(loop, compile=True)
     ys = loop.split_state(y)
-    _, compile_s["aci split"] = timed(lambda: split._step(t, ys, h_split))
+    # a split step carries its end evaluation (rate, aux) into the next: start it once
+    carried = split._start(t, ys)
+    split_step = lambda t, s, h: split._step(t, s, h, *carried)  # noqa: E731
+    _, compile_s["aci split"] = timed(lambda: split_step(t, ys, h_split))
 
     def ten(step, state, h):
         def run():
@@ -519,7 +522,7 @@ def section_jax(rep: Report, args):
                     step(t, state, h)
         return run
 
-    fns["aci rk4"], fns["aci split"] = ten(fused._step, y, h_rk4), ten(split._step, ys, h_split)
+    fns["aci rk4"], fns["aci split"] = ten(fused._step, y, h_rk4), ten(split_step, ys, h_split)
     fns["numpy rk4"] = lambda: rk4_step(base.rhs, 0.37, yb, h_rk4)
 
     # batch: aci's compiled split step for B scenarios against JAX's vmap of its own
@@ -529,17 +532,33 @@ def section_jax(rep: Report, args):
     exb = build(cfg, batch_x0=x0, seeds=list(range(B)))
     yb_state = exb.loop.split_state(exb.initial_state)
     split_b = SplitRK4(exb.loop, compile=True)
-    _, compile_s["aci batch"] = timed(lambda: split_b._step(t, yb_state, h_split))
-    fns["aci batch"] = ten(split_b._step, yb_state, h_split)
+    carried_b = split_b._start(t, yb_state)
+    split_b_step = lambda t, s, h: split_b._step(t, s, h, *carried_b)  # noqa: E731
+    _, compile_s["aci batch"] = timed(lambda: split_b_step(t, yb_state, h_split))
+    fns["aci batch"] = ten(split_b_step, yb_state, h_split)
     sb = model.from_framework({k: v.numpy() for k, v in exb.loop.layout.unpack(exb.initial_state).items()})
     n_batch = 10 if args.quick else 50
     fns["jax batch"], compile_s["jax batch"] = jax_steps(sb, "split_rk4", h_split, n_batch, True)
+
+    # many steps per compiled call (aci.solver.MultiStep): one call integrates n_steps steps
+    # in a compiled while_loop, no events (events=False), as between two events of a run
+    for name, method, h in (("aci rk4 loop", "rk4_fused", h_rk4), ("aci split loop", "split_rk4",
+                                                                    h_split)):
+        integ = Integrator(loop, method=method, step_size=h, compile=True, events=False)
+
+        def many(integ=integ, h=h):
+            with torch.no_grad():
+                integ(y, 0.0, n_steps * h)
+
+        fns[name], compile_s[name] = many, timed(many)[1]
 
     best = interleaved(fns, min_time=args.min_time, repeats=args.repeats)
     us = {"numpy rk4": best["numpy rk4"] * 1e6,
           "aci rk4": best["aci rk4"] * 1e5, "aci split": best["aci split"] * 1e5,
           "jax rk4": best["jax rk4"] * 1e6 / n_steps, "jax split": best["jax split"] * 1e6 / n_steps,
-          "aci batch": best["aci batch"] * 1e5 / B, "jax batch": best["jax batch"] * 1e6 / n_batch / B}
+          "aci batch": best["aci batch"] * 1e5 / B, "jax batch": best["jax batch"] * 1e6 / n_batch / B,
+          "aci rk4 loop": best["aci rk4 loop"] * 1e6 / n_steps,
+          "aci split loop": best["aci split loop"] * 1e6 / n_steps}
 
     # the whole run: the config's duration at its step, with its startup layer and gain resets
     s_cfg = cfg.solver
@@ -567,8 +586,13 @@ def section_jax(rep: Report, args):
     rows = [[f"RK4 step (3/8 rule), one scenario, dt = {h_rk4:g}", "us", fmt(us["numpy rk4"]),
              fmt(us["aci rk4"]), fmt(us["jax rk4"]), r(us["aci rk4"], us["jax rk4"]),
              r(us["numpy rk4"], us["jax rk4"])],
+            [f"RK4 step, one scenario, {n_steps} steps per compiled call (while_loop)", "us", "-",
+             fmt(us["aci rk4 loop"]), fmt(us["jax rk4"]), r(us["aci rk4 loop"], us["jax rk4"]), "-"],
             [f"split step, one scenario, dt = {h_split:g}", "us", "-", fmt(us["aci split"]),
              fmt(us["jax split"]), r(us["aci split"], us["jax split"]), "-"],
+            [f"split step, one scenario, {n_steps} steps per compiled call (while_loop)", "us",
+             "-", fmt(us["aci split loop"]), fmt(us["jax split"]),
+             r(us["aci split loop"], us["jax split"]), "-"],
             [f"whole run, {duration:g} s at {h_split:g} (startup layer, resets), compile excluded",
              "s", "-", fmt(aci_wall), fmt(jax_wall), r(aci_wall, jax_wall), "-"],
             [f"whole run, {duration:g} s, compile included", "s", "-",
@@ -588,6 +612,11 @@ def section_jax(rep: Report, args):
             f"of {cfg.solver.startup_duration:g} s at 1/{cfg.solver.startup_substeps} of the "
             "step, eager in aci). The two whole "
             f"runs end {x_gap:.1e} apart in x (max |x| {np.abs(x_aci).max():.2f}).", "")
+    rep.target("aci's compiled RK4 step, many per call, within 3x of JAX's RK4 step",
+               f"{us['aci rk4 loop'] / us['jax rk4']:.2f}x", us["aci rk4 loop"] <= 3 * us["jax rk4"])
+    rep.target("aci's split step, many per call, within 3x of JAX's RK4 step at equal step",
+               f"{us['aci split loop'] / us['jax rk4']:.2f}x (JAX's RK4 step at {h_rk4:g}; "
+               "its cost does not depend on the step)", us["aci split loop"] <= 3 * us["jax rk4"])
     rep.target("(for the record) aci's compiled split step vs JAX's, one scenario",
                f"aci {us['aci split'] / us['jax split']:.1f}x slower",
                us["aci split"] <= us["jax split"])
