@@ -203,6 +203,12 @@ def build_dynamics(cfg, dtype=torch.float64) -> ControlAffine:
     return model.to(dtype)
 
 
+def _check_states(n: int, dtype) -> torch.Tensor:
+    """The load-time checks' states (3, 2, n): 3 scenarios of 2 agents, N(0, I), from a fixed
+    generator (deterministic; the global RNG is untouched)."""
+    return torch.randn(3, 2, n, generator=torch.Generator().manual_seed(0), dtype=dtype)
+
+
 def check_dynamics(model: ControlAffine, kind: str, dtype=torch.float64) -> tuple[int, int]:
     """``(n, m)`` of ``model`` after checking it at random states: shapes, finiteness, the
     origin an equilibrium, and the same result for a row alone as in a batch.
@@ -214,8 +220,7 @@ def check_dynamics(model: ControlAffine, kind: str, dtype=torch.float64) -> tupl
         if isinstance(value, bool) or not isinstance(value, int) or value < 1:
             raise DynamicsError("kind", f"{kind!r}: {name} must be a positive integer (set it in the "
                                         f"class or in __init__), got {value!r}")
-    gen = torch.Generator().manual_seed(0)
-    x = torch.randn(3, 2, n, generator=gen, dtype=dtype)  # 3 scenarios, 2 agents
+    x = _check_states(n, dtype)
     with torch.no_grad():
         try:
             f, g = model.drift(x), model.input_gain(x)
@@ -251,7 +256,7 @@ def check_regressor(model: ControlAffine, kind: str, dtype=torch.float64) -> int
     (p,)), ``regressor(x) @ theta`` is its drift. Raises :class:`DynamicsError` naming what is
     wrong (no regressor, its shape, or the identity)."""
     n = model.n_states
-    x = torch.randn(3, 2, n, generator=torch.Generator().manual_seed(0), dtype=dtype)
+    x = _check_states(n, dtype)
     with torch.no_grad():
         try:
             Y = model.regressor(x)

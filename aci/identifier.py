@@ -299,15 +299,16 @@ class ConcurrentIdentifier(nn.Module):
         g_u = (g @ u[..., None])[..., 0]
         g_u_applied = (g @ u_applied[..., None])[..., 0]
         Ys, ds = state["stack_regressor"], state["stack_data"]
-        residual = ds - (Ys @ theta[:, :, None, :, None])[..., 0]  # (B, N, M, n)
-        filled = self._filled(state["stack_count"])  # (B, N, M)
-        stack_term = torch.einsum("bnjdp,bnjd->bnp", Ys, residual * filled[..., None])
-        concurrent = (self.k_theta / self.stack_capacity)[:, None] * stack_term
-        theta_dot = self.gamma_theta[:, None] * (
-            (Y.transpose(-1, -2) @ xtilde[..., None])[..., 0] + concurrent)
         zero = torch.zeros_like
         if self.parameter_update == "least_squares":
-            theta_dot = zero(theta)
+            theta_dot = zero(theta)  # set at the window ends (update_stack), held in between
+        else:
+            residual = ds - (Ys @ theta[:, :, None, :, None])[..., 0]  # (B, N, M, n)
+            filled = self._filled(state["stack_count"])  # (B, N, M)
+            stack_term = torch.einsum("bnjdp,bnjd->bnp", Ys, residual * filled[..., None])
+            concurrent = (self.k_theta / self.stack_capacity)[:, None] * stack_term
+            theta_dot = self.gamma_theta[:, None] * (
+                (Y.transpose(-1, -2) @ xtilde[..., None])[..., 0] + concurrent)
         return fhat + g_u + feedback, {
             "xhat": fhat + g_u_applied + feedback, "theta_hat": theta_dot,
             "icl_regressor": Y, "icl_input": g_u_applied, "icl_start": zero(x),

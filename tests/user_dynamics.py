@@ -92,16 +92,11 @@ class Offset(ControlAffine):
         return torch.ones(*x.shape, 1, dtype=x.dtype)
 
 
-class Damped(ControlAffine):
-    """``x' = -x + u``, valid but with no regressor (the concurrent identifier cannot use it)."""
+class Damped(ThreeStates):
+    """``x' = -x + u`` with n = 2, valid but with no regressor (the concurrent identifier cannot
+    use it)."""
 
-    n_states, n_inputs = 2, 1
-
-    def drift(self, x):
-        return -x
-
-    def input_gain(self, x):
-        return torch.ones(*x.shape, 1, dtype=x.dtype)
+    n_states = 2
 
 
 class TransposedRegressor(Damped):
