@@ -363,9 +363,9 @@ class ClosedLoop(nn.Module):
                                 self.reset_gains, changes_rates=False))
         ex = self.extrapolation
         if ex is not None and (ex.evaluates or ex.points_kind == "around_state"):
-            # host-side draws keyed by the redraw index: not compiled
+            # host-side draws keyed by the redraw index: never compiled
             events.append(Event("extrapolation", (ex.redraw_every,) * self.n_agents,
-                                self.redraw_points, changes_rates=True, compile=False))
+                                self.redraw_points, changes_rates=True))
         if hasattr(self.identifier, "events"):
             events += self.identifier.events(self.layout)
         return events

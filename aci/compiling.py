@@ -4,15 +4,29 @@ from __future__ import annotations
 
 import torch
 
-COMPILE_OPTIONS = {"cpp.simdlen": 1, "cpp_wrapper": True}
-"""Inductor options of ``compile``, both measured on a 2-core CPU:
+COMPILE_OPTIONS = {
+    "cpp.simdlen": 1,
+    "cpp.vec_isa_ok": False,
+    "cpp_wrapper": True,
+    "unsafe_marked_cacheable_functions": {"torch.ops.higher_order.while_loop": torch.__version__},
+}
+"""Inductor options of ``compile`` and of :class:`~aci.solver.MultiStep`, measured on a 2-core CPU:
 
 - scalar C++ (``cpp.simdlen`` 1) for CPU kernels: the closed loop's innermost axes are tiny
   (n = 2, M <= 21), where masked vector loops lose; scalar kernels were 1.5x faster (five
   agents with 256 scenarios; 1000 agents) and compiled sooner. GPU (Triton) kernels ignore it.
+- no probing of the CPU's vector instruction sets (``cpp.vec_isa_ok`` false): scalar kernels
+  do not use them, and on a fresh cache the probe (a C++ compile per instruction set) made a
+  process's first compile of even a one-line function take 13-20 s instead of 2-3 s.
 - the C++ wrapper (``cpp_wrapper``): the code that allocates buffers and launches the kernels
   runs in C++ instead of Python; for one five-agent scenario, where that code is most of the
-  cost, a compiled split step took 0.55-0.6 ms instead of 0.7 ms.
+  cost, a compiled split step took 0.55-0.6 ms instead of 0.7 ms, and the multi-step loop runs
+  its iterations in C++.
+- the multi-step loop's graph in inductor's cache (``unsafe_marked_cacheable_functions``):
+  inductor does not cache graphs with a ``while_loop`` unless told to, and the main job then
+  compiled it again in every process (~20 s on a warm cache). Marking it is safe here: the
+  cache key holds the loop's body and condition graphs whole, and the problem's tensors are
+  inputs of the graph, not constants baked into it; the key carries the torch version.
 """
 
 

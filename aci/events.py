@@ -24,7 +24,10 @@ class Event:
     by the event's index use ``round(t / interval)``), and returns the new state and a tensor
     (or ``None``) that the integrator keeps for the caller (the gain reset's ``lambda_min``).
     With ``compile`` it goes through ``torch.compile`` when the integrator compiles: it must then
-    be branch-free in the data (no host synchronisation), and it receives ``t = None``.
+    be branch-free in the data (no host synchronisation), and it receives ``t = None``. The
+    events here run eagerly: the gain reset costs 158 us eagerly per call (3,000 calls in the
+    main job, 0.5 s), and its compile 8-10 s on a fresh cache and ~2 s in every process on a
+    warm one (tracing again before the cache lookup; benchmarks/cold_start.py).
     ``changes_rates``: whether the right-hand side reads what the event changes,
     so that an evaluation made before the event cannot be reused after it.
     """
@@ -33,7 +36,7 @@ class Event:
     interval: tuple[float, ...]
     apply: Callable
     changes_rates: bool = True
-    compile: bool = True
+    compile: bool = False
 
 
 def steps_per_interval(interval: float, step_size: float) -> int:

@@ -14,18 +14,19 @@ discontinuous (docs/method.md#numerics), and adaptive step control chatters on i
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
-from torch._higher_order_ops.while_loop import while_loop
+from torch._higher_order_ops.while_loop import while_loop_op
 from torch.fx.experimental.proxy_tensor import make_fx
 from torch.utils import _pytree as pytree
 from torchdiffeq import odeint
 
 from .closed_loop import StiffData
-from .compiling import compiled, steady_state
+from .compiling import COMPILE_OPTIONS, compiled, steady_state
 from .events import Schedule
 from .split import SplitRK4, as_time, march
 
@@ -83,15 +84,17 @@ class FusedRK4:
 class MultiStep:
     """``n`` steps of a step function as one compiled call: a ``while_loop`` around the step.
 
-    ``step(t, carry) -> carry`` is one step at time ``t`` (a 0-d tensor); ``carry`` a pytree of
-    tensors (``None`` leaves allowed: they stay ``None``). ``self(k0, n_steps, carry)`` runs
-    steps ``k = k0 .. k0 + n_steps - 1`` at ``t = k h``. ``k0`` and ``n_steps`` enter the
-    compiled loop as 0-d int64 tensors, not as constants of its graph, so that one graph serves
-    every interval and every start (no recompile).
+    ``step(t, h, carry) -> carry`` is one step of size ``h`` at time ``t`` (both 0-d tensors);
+    ``carry`` a pytree of tensors (``None`` leaves allowed: they stay ``None``).
+    ``self(k0, n_steps, h, carry)`` runs steps ``k = k0 .. k0 + n_steps - 1`` at ``t = k h``.
+    ``k0``, ``n_steps`` and ``h`` enter the compiled loop as 0-d tensors, not as constants of
+    its graph, so that one graph serves every interval, every start and every step size (no
+    recompile: the startup layer's finer step runs through the main step's graph).
     The time is ``k.to(float64) * h``: the same IEEE product as :func:`~aci.split.as_time` of
-    ``k * h``, so the steps see the times the per-step loop gives them, and the results agree
-    bit for bit (tests/test_multistep.py). For one five-agent scenario the per-call overhead of
-    a compiled step is most of its cost; in one call it is paid once per interval
+    ``k * h``, and ``h`` a float64 tensor computes ``0.5 * h`` and ``h / 6`` as Python does, so
+    the steps see the numbers the per-step loop gives them, and the results agree bit for bit
+    (tests/test_multistep.py). For one five-agent scenario the per-call overhead of a compiled
+    step is most of its cost; in one call it is paid once per interval
     (docs/results/performance.md#many-steps-per-compiled-call).
 
     The step is first traced to ATen operations (``make_fx``) and that graph is the loop's body:
@@ -104,57 +107,102 @@ class MultiStep:
     has no backward.
     """
 
-    def __init__(self, step, h: float):
-        self.step, self.h = step, h
+    def __init__(self, step):
+        self.step = step
         self._compiled: dict = {}  # carry structure, shapes, dtypes, devices -> compiled loop
 
-    def __call__(self, k0, n_steps, carry):
+    def __call__(self, k0: int, n_steps: int, h: float, carry):
         leaves, spec = pytree.tree_flatten(carry)
         present = tuple(i for i, x in enumerate(leaves) if x is not None)
         # while_loop needs the body's outputs to match its inputs in strides too: row-major
         # (a size-1 batch axis keeps a parent's stride otherwise)
         inputs = [_dense(leaves[i]) for i in present]
         key = (spec, present, tuple((tuple(x.shape), x.dtype, x.device) for x in inputs))
-        fn = self._compiled.get(key)
-        if fn is None:
-            fn = self._compiled[key] = self._build(spec, len(leaves), present, inputs)
+        compiled_loop = self._compiled.get(key)
+        if compiled_loop is None:
+            compiled_loop = self._compiled[key] = self._build(spec, len(leaves), present, inputs)
+        fn, constants = compiled_loop
         device = inputs[0].device
         k0 = torch.full((), k0, dtype=torch.int64, device=device)
         n_steps = torch.full((), n_steps, dtype=torch.int64, device=device)
-        out = fn(k0, n_steps, *inputs)[1:]
+        h = torch.full((), h, dtype=torch.float64, device=device)
+        out = fn(k0, n_steps, h, *inputs, *constants)[1:len(inputs) + 1]
         return pytree.tree_unflatten(_refill(len(leaves), present, out), spec)
 
     def _build(self, spec, n_leaves, present, inputs):
-        h, step, dtype = self.h, self.step, inputs[0].dtype
+        step, dtype = self.step, inputs[0].dtype
 
-        def flat_step(t, *xs):
+        def flat_step(t, h, *xs):
             carry = pytree.tree_unflatten(_refill(n_leaves, present, xs), spec)
-            out = pytree.tree_leaves(step(t, carry))
+            out = pytree.tree_leaves(step(t, h, carry))
             # always copied: the strides dynamo infers for an output may differ from the real
             # ones where an axis has size 1
             return tuple(out[i].clone(memory_format=torch.contiguous_format) for i in present)
 
         # real tensors: fake ones fail on forward-mode AD like dynamo does; make_fx still
         # refuses data-dependent control flow (reading a tensor's value on the host)
-        t_like = torch.zeros((), dtype=dtype, device=inputs[0].device)
+        device = inputs[0].device
+        # distinct tensors: make_fx traces one object passed twice as one input (a leaf that
+        # appears twice in the carry, likewise)
+        t_like = torch.zeros((), dtype=dtype, device=device)
+        h_like = torch.ones((), dtype=torch.float64, device=device)
+        traced = [x.clone() if any(x is y for y in inputs[:i]) else x for i, x in enumerate(inputs)]
         with torch.no_grad():
-            body_graph = make_fx(flat_step)(t_like, *inputs)
-        # make_dual's shape checks: results nobody reads, which dynamo refuses to trace
+            body_graph = make_fx(flat_step)(t_like, h_like, *traced)
+        # make_dual's shape checks: results nobody reads
         body_graph.graph.eliminate_dead_code()
-        body_graph.recompile()
+        constants = _lift_constants(body_graph)
+        n_carry = len(traced)
 
-        def many(k0, n_steps, *xs):
-            end = k0 + n_steps
+        def cond(k, *rest):  # rest: the carry, then the additional inputs (end, h, constants)
+            return k < rest[n_carry]
 
-            def cond(k, *xs):
-                return k < end
+        def body(k, *rest):
+            xs, h, consts = rest[:n_carry], rest[n_carry + 1], rest[n_carry + 2:]
+            return (k + 1, *body_graph((k.to(torch.float64) * h).to(dtype), h, *xs, *consts))
 
-            def body(k, *xs):
-                return (k + 1, *body_graph((k.to(torch.float64) * h).to(dtype), *xs))
+        def many(k0, n_steps, h, *rest):
+            xs, consts = rest[:n_carry], rest[n_carry:]
+            # the operator itself: while_loop() would trace the body with dynamo first
+            return while_loop_op(cond, body, (k0, *xs), (k0 + n_steps, h, *consts))
 
-            return while_loop(cond, body, (k0, *xs))
+        # The loop, traced with fake tensors (the body is plain ATen arithmetic now) and handed
+        # to inductor directly: no dynamo, so no bytecode tracing of the body (~4 s, on a warm
+        # cache too) and no guard or cache lookup per call (~100 us of a call's ~200 us;
+        # docs/results/performance.md#cold-start). The problem's tensors that the trace read
+        # are inputs, not constants of the graph: functionalization refuses real tensors inside
+        # a while_loop body.
+        counts = [torch.zeros((), dtype=torch.int64, device=device) for _ in range(2)]
+        example = [*counts, h_like, *traced, *constants]
+        with torch.no_grad():
+            loop_graph = make_fx(many, tracing_mode="fake")(*example)
+        fn = torch._inductor.compile(loop_graph, example, options=dict(COMPILE_OPTIONS))
+        return fn, constants
 
-        return compiled(many)
+
+def _lift_constants(graph_module: torch.fx.GraphModule) -> list:
+    """Turn the tensor attributes that ``graph_module`` reads (``get_attr``) into trailing
+    inputs, one per tensor; returns their values, in input order: copies, so that no two alias
+    (``while_loop`` refuses inputs that share storage)."""
+    graph = graph_module.graph
+    last = [n for n in graph.nodes if n.op == "placeholder"][-1]
+    values, inputs = [], {}  # id of a tensor -> its placeholder
+    for node in list(graph.nodes):
+        if node.op != "get_attr":
+            continue
+        value = graph_module
+        for name in node.target.split("."):
+            value = getattr(value, name)
+        if not isinstance(value, torch.Tensor):
+            continue
+        if id(value) not in inputs:
+            with graph.inserting_after(last):
+                last = inputs[id(value)] = graph.placeholder(f"constant_{len(values)}")
+            values.append(value.detach().clone())
+        node.replace_all_uses_with(inputs[id(value)])
+        graph.erase_node(node)
+    graph_module.recompile()
+    return values
 
 
 def _refill(n_leaves: int, present, tensors) -> list:
@@ -163,6 +211,11 @@ def _refill(n_leaves: int, present, tensors) -> list:
     for i, x in zip(present, tensors, strict=True):
         leaves[i] = x
     return leaves
+
+
+def _dense_tree(tree):
+    """``tree`` with every tensor leaf row-major (:func:`_dense`)."""
+    return pytree.tree_map(lambda x: _dense(x) if isinstance(x, torch.Tensor) else x, tree)
 
 
 def _dense(x: torch.Tensor) -> torch.Tensor:
@@ -210,7 +263,7 @@ class Integrator:
             self._rhs = compiled(loop) if compile else loop
         self._multistep = None
         if compile and multistep and method in ("split_rk4", "rk4_fused"):
-            self._multistep = MultiStep(self._one_step, step_size)
+            self._multistep = MultiStep(self._one_step)
         self.schedule = Schedule(loop.events() if events else [], step_size)
         if compile and hasattr(loop, "compile_events"):
             loop.compile_events()
@@ -218,6 +271,25 @@ class Integrator:
                        for e in self.schedule.events}
         self.last_event_info = None
         """``(k, info)``: what the last event that returned something returned, after step k."""
+
+    def with_step_size(self, step_size: float) -> Integrator:
+        """An integrator of the same loop, method and events at another step size.
+
+        On the multi-step path it shares this one's compiled loop, whose step size is an input
+        (:class:`MultiStep`): the startup layer's finer step costs no second compile (with
+        gradients on it takes the per-step path, and compiles its step again). Otherwise it is
+        an eager integrator: a second compile would cost more than the few hundred steps of a
+        startup layer save.
+        """
+        if self._multistep is None:
+            return Integrator(self.loop, method=self.method, step_size=step_size,
+                              events=bool(self.schedule))
+        other = copy.copy(self)
+        other.step_size = step_size
+        other.schedule = Schedule(self.schedule.events, step_size, device=self.schedule.device)
+        other._warm = set()
+        other.last_event_info = None
+        return other
 
     @staticmethod
     def _compiled_event(event):
@@ -266,13 +338,13 @@ class Integrator:
         self._warm.add(key)
         return out, cache
 
-    def _one_step(self, t, carry):
+    def _one_step(self, t, h, carry):
         """One step as :class:`MultiStep` takes it: ``carry`` is ``y`` (``rk4_fused``) or
         ``(state, rate, aux)`` (``split_rk4``)."""
         if self.method == "split_rk4":
             state, rate, aux = carry
-            return self._stepper.step(t, state, self.step_size, rate, aux)
-        return self._stepper.step(t, carry, self.step_size)
+            return self._stepper.step(t, state, h, rate, aux)
+        return self._stepper.step(t, carry, h)
 
     def _march(self, state, k0: int, n_steps: int, cache):
         h = self.step_size
@@ -282,8 +354,12 @@ class Integrator:
             rate, aux = stepper._start(as_time(k0 * h, like=like), state) if cache is None \
                 else cache
             if self._multistep is not None and not torch.is_grad_enabled():
-                state, rate, aux = self._multistep(k0, n_steps, (state, rate, aux))
+                state, rate, aux = self._multistep(k0, n_steps, h, (state, rate, aux))
                 return state, (rate, aux)
+            # row-major, as the compiled step returns them: the guards that steady_state keeps
+            # tell compiled versions apart, so a state whose strides no earlier call had (a
+            # critic sliced out of the flat state after an eager event) must not reach it
+            state, rate, aux = _dense_tree((state, rate, aux))
             for k in range(k0, k0 + n_steps):
                 # the configured step itself, not a difference of times: that float differs in
                 # its last bits from step to step, and torch.compile would recompile for each
@@ -291,7 +367,8 @@ class Integrator:
             return state, (rate, aux)
         if self.method == "rk4_fused":
             if self._multistep is not None and not torch.is_grad_enabled():
-                return self._multistep(k0, n_steps, state), None
+                return self._multistep(k0, n_steps, h, state), None
+            state = _dense(state)
             for k in range(k0, k0 + n_steps):
                 state = self._stepper._step(as_time(k * h, like=like), state, h)
             return state, None
@@ -459,9 +536,9 @@ def run_simulation(loop, y0: torch.Tensor, *, duration: float, method: str = "rk
     ``loop`` (and what it has compiled); ``method``, ``step_size`` and ``compile`` are then its
     own.
 
-    The time before ``startup_duration`` is integrated at ``step_size / startup_substeps``,
-    through an eager integrator: a compiled one for a second step size would cost a second
-    compile (~30 s on 2 cores), more than the few hundred eager steps of a startup layer (~3 s).
+    The time before ``startup_duration`` is integrated at ``step_size / startup_substeps``
+    (:meth:`Integrator.with_step_size`): compiled, through the main step's compiled loop, or
+    eagerly where that loop is not used.
     """
     n_records = round(duration / record_every)
     per_chunk = max(1, round(chunk / record_every))
@@ -470,8 +547,8 @@ def run_simulation(loop, y0: torch.Tensor, *, duration: float, method: str = "rk
     if integrator is None:
         integrator = Integrator(loop, method=method, step_size=step_size, compile=compile)
     layered = startup_duration > 0 and startup_substeps > 1
-    startup = Integrator(loop, method=integrator.method,
-                         step_size=integrator.step_size / startup_substeps) if layered else None
+    startup = integrator.with_step_size(integrator.step_size / startup_substeps) if layered \
+        else None
     B = y0.shape[0]
     # Updated in place, like times and states, so the caller can checkpoint at any chunk.
     diverged_at = torch.full((B,), math.nan, dtype=torch.float64) if diverged_at is None \

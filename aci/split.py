@@ -150,7 +150,7 @@ class SplitRK4:
 
     A step is ``A(h/2) B(h) A(h/2)``: second order. ``problem`` follows :class:`SplitProblem`
     (:class:`~aci.closed_loop.ClosedLoop` does). With ``compile`` the step goes through
-    ``torch.compile``.
+    ``torch.compile`` (:meth:`start` stays eager).
 
     The evaluation at the end of a step, ``B`` at ``(t + h, y)`` before the last half of ``A``,
     gives the data of that half (``A`` changes neither ``omega`` nor ``r``), and, once
@@ -170,7 +170,9 @@ class SplitRK4:
         self._split_state = _method(problem, "split_state")
         self._merge_state = _method(problem, "merge_state")
         self._step = compiled(self.step) if compile else self.step
-        self._start = compiled(self.start) if compile else self.start
+        # eager even when compiling: one evaluation per run (and per event that changes the
+        # rates) costs ~1 ms, its compile ~8 s on a fresh cache (benchmarks/cold_start.py)
+        self._start = self.start
 
     def start(self, t, y):
         """``(rate, aux)`` of ``B`` at ``(t, y)``: what the first of a run of :meth:`step` needs."""

@@ -65,7 +65,7 @@ def loop_alone(integ, carry, n_steps):
     """The multi-step path's compiled loop alone: ``n_steps`` steps from t = 0 in one call,
     its guards skipped as the integrator skips them once warm."""
     with steady_state():
-        return integ._multistep(0, n_steps, carry)
+        return integ._multistep(0, n_steps, integ.step_size, carry)
 
 
 def parse_case(text: str) -> tuple[str, int]:

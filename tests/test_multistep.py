@@ -13,6 +13,7 @@ from conftest import ROOT
 from torch._dynamo.utils import counters
 
 from aci import autodiff
+from aci.compiling import compiled
 from aci.config import load_config
 from aci.experiment import build
 from aci.solver import Integrator, MultiStep, run_simulation
@@ -21,32 +22,41 @@ from aci.split import as_time
 H = 1e-3
 
 
-def _toy_step(t, carry):
+def _toy_step(t, h, carry):
     """A step that uses what the closed loop's step uses: forward-mode jacobians
-    (aci.autodiff), the time, and a carry with a ``None`` leaf and a size-1 batch axis."""
+    (aci.autodiff), the time, the step size, and a carry with a ``None`` leaf and a size-1
+    batch axis."""
     y, aux = carry
     value, jac = autodiff.value_and_jacobian(torch.tanh, y)  # (1, 3), (1, 3, 3)
     rate = -value + torch.sin(t) * jac.sum(-1) + 0.1 * aux[0]
-    return y + H * rate, (rate, None)
+    return y + (0.5 * h) * rate + (h / 6.0) * rate, (rate, None)
 
 
 def test_multistep_equals_the_step_by_step_loop_and_compiles_once():
-    """Steps k0 .. k0 + n - 1 in one call equal the Python loop of the same steps bit for bit,
-    for two interval lengths and starts, through one compiled graph (no recompile)."""
+    """Steps k0 .. k0 + n - 1 in one call equal the loop of the same compiled step called once
+    per step bit for bit, for two interval lengths and starts and two step sizes, through one
+    compiled graph (no recompile: the step size is an input). The reference is compiled too:
+    eager ATen's vectorised tanh and sin differ from the compiled scalar ones in the last bit."""
     torch.manual_seed(0)
     y0 = torch.randn(1, 3, dtype=torch.float64)
     carry0 = (y0, (torch.zeros(1, 3, dtype=torch.float64), None))
-    many = MultiStep(_toy_step, H)
+    many = MultiStep(_toy_step)
+    cases = ((0, 7, H), (7, 30, H), (3, 11, H / 16))
     counters.clear()
-    for k0, n in ((0, 7), (7, 30)):
-        with torch.no_grad():
-            got = many(k0, n, carry0)
+    with torch.no_grad():
+        got = [many(k0, n, h, carry0) for k0, n, h in cases]
+    inductor = counters["inductor"]
+    assert len(many._compiled) == 1
+    assert inductor["fxgraph_cache_miss"] + inductor["fxgraph_cache_hit"] == 1, dict(inductor)
+    assert not counters["stats"]["unique_graphs"]  # no dynamo: the loop goes to inductor as traced
+    step = compiled(_toy_step)
+    for (k0, n, h), out in zip(cases, got, strict=True):
         carry = carry0
-        for k in range(k0, k0 + n):
-            carry = _toy_step(as_time(k * H, like=y0), carry)
-        assert got[1][1] is None
-        assert torch.equal(got[0], carry[0]) and torch.equal(got[1][0], carry[1][0]), (k0, n)
-    assert counters["stats"]["unique_graphs"] == 1, dict(counters["stats"])
+        with torch.no_grad():
+            for k in range(k0, k0 + n):
+                carry = step(as_time(k * h, like=y0), h, carry)
+        assert out[1][1] is None
+        assert torch.equal(out[0], carry[0]) and torch.equal(out[1][0], carry[1][0]), (k0, n, h)
 
 
 def _compare(config, method, step_size, duration, overrides=()):
@@ -95,3 +105,56 @@ def test_five_agents_extrapolation_rk4_fused_multistep_equals_per_step():
     finals = _compare("five_agents_extrapolation.yaml", "rk4_fused", 1e-3, 0.1,
                       ["extrapolation.redraw_every=0.035"])
     assert torch.equal(finals[True], finals[False])
+
+
+@pytest.mark.slow
+def test_startup_layer_runs_through_the_main_steps_graph():
+    """The startup layer (0.02 s at a quarter of the step) runs through the main step's
+    compiled loop, the step size being one of its inputs: 0.04 s of layered run compile one
+    graph (nothing else runs compiled: the start evaluation and the gain reset are eager), and
+    its first 0.02 s equal the per-step compiled path at the fine step bit for bit."""
+    ex = build(load_config(str(ROOT / "configs" / "five_agents.yaml"), ["solver.startup_duration=0"]))
+    integ = Integrator(ex.loop, method="split_rk4", step_size=5e-4, compile=True)
+    counters.clear()
+    with torch.no_grad():
+        layered = run_simulation(ex.loop, ex.initial_state, duration=0.04, record_every=0.01,
+                                 chunk=0.04, integrator=integ, startup_duration=0.02,
+                                 startup_substeps=4)
+    inductor = counters["inductor"]
+    assert inductor["fxgraph_cache_miss"] + inductor["fxgraph_cache_hit"] == 1, dict(inductor)
+    fine = Integrator(ex.loop, method="split_rk4", step_size=1.25e-4, compile=True,
+                      multistep=False)
+    with torch.no_grad():
+        reference = run_simulation(ex.loop, ex.initial_state, duration=0.02, record_every=0.01,
+                                   chunk=0.02, integrator=fine)
+    assert not fine._multistep
+    assert torch.equal(layered.states[2], reference.states[-1])
+    assert not torch.equal(layered.states[4], layered.states[2])
+
+
+def test_a_problem_with_other_tensors_reuses_the_cached_loop_with_its_own_values():
+    """The problem's tensors are inputs of the compiled loop, not constants of it: a second
+    problem that differs only in a tensor's values finds the first one's loop in inductor's
+    cache (no second compile) and still integrates with its own values."""
+    y0 = torch.linspace(-1.0, 1.0, 3, dtype=torch.float64)[None]
+
+    def toy(scale):
+        def step(t, h, carry):
+            (y,) = carry
+            return (y + h * (-scale * y + torch.sin(t)),)
+        return step
+
+    scales = [torch.tensor([0.5, 1.0, 2.0], dtype=torch.float64) * c for c in (1.0, 3.0)]
+    counters.clear()
+    with torch.no_grad():
+        got = [MultiStep(toy(scale))(0, 50, H, (y0,))[0] for scale in scales]
+    inductor = counters["inductor"]
+    assert inductor["fxgraph_cache_miss"] + inductor["fxgraph_cache_hit"] == 2, dict(inductor)
+    assert inductor["fxgraph_cache_hit"] >= 1, dict(inductor)
+    assert not torch.equal(got[0], got[1])
+    for scale, out in zip(scales, got, strict=True):
+        step, carry = compiled(toy(scale)), (y0,)
+        with torch.no_grad():
+            for k in range(50):
+                carry = step(as_time(k * H, like=y0), H, carry)
+        assert torch.equal(out, carry[0])

@@ -1,0 +1,71 @@
+"""What the main job costs on a fresh machine and on a warm one: compile included.
+
+Runs ``python -m aci.train --config CONFIG`` as a user does, in a new process each time, with
+``TORCHINDUCTOR_CACHE_DIR`` set to an empty directory (a fresh machine: nothing compiled yet),
+then again with the same directory (a warm one: inductor's caches kept between runs, as they
+are by default under ``/tmp/torchinductor_$USER``). Each run writes its own run directory; the
+script checks that their final x, critic and actor weights agree bit for bit (the cache must not change the numbers).
+
+    OMP_NUM_THREADS=1 python -m benchmarks.cold_start [--config configs/five_agents.yaml] [--warm 2]
+
+Prints, per run: the process's wall time (start to exit: imports, compile, the run, figures,
+TensorBoard), the run's own wall time (``summary.json``, integration and checkpoints) and the
+rest. Nothing compiled is kept in the repository: the cache directory is a temporary one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def run_main_job(config: str, out: Path, cache: Path) -> dict:
+    env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(cache),
+               OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-m", "aci.train", "--config", config, "--out",
+                           str(out)], env=env, capture_output=True, text=True)
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise SystemExit(f"the main job failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
+    summary = json.loads((out / "summary.json").read_text())
+    with np.load(out / "trajectory.npz") as traj:
+        final = np.concatenate([traj[k][-1].ravel() for k in ("x", "critic_weights",
+                                                              "actor_weights")])
+    return {"process_s": wall, "run_s": summary["wall_time_s"], "final": final}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--config", default="configs/five_agents.yaml")
+    parser.add_argument("--warm", type=int, default=2, help="warm runs after the fresh one")
+    args = parser.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="aci-cold-") as tmp:
+        cache = Path(tmp) / "inductor"
+        rows = []
+        for i in range(1 + args.warm):
+            label = "fresh cache" if i == 0 else f"warm cache ({i})"
+            r = run_main_job(args.config, Path(tmp) / f"run{i}", cache)
+            rows.append((label, r))
+            print(f"{label}: process {r['process_s']:.1f} s, run {r['run_s']:.1f} s, "
+                  f"outside the run {r['process_s'] - r['run_s']:.1f} s", flush=True)
+        first = rows[0][1]["final"]
+        same = all(np.array_equal(r["final"], first) for _, r in rows[1:])
+        print(f"final states of all runs equal bit for bit: {'yes' if same else 'NO'}")
+    print("\n| run | process s | run s (summary.json) | outside the run s |\n| --- | --- | --- | --- |")
+    for label, r in rows:
+        print(f"| {label} | {r['process_s']:.1f} | {r['run_s']:.1f} | "
+              f"{r['process_s'] - r['run_s']:.1f} |")
+    return 0 if same else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
