@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import torch
 
 COMPILE_OPTIONS = {
@@ -31,8 +33,21 @@ COMPILE_OPTIONS = {
 
 
 def compiled(fn):
-    """``torch.compile`` as the solvers use it: static shapes, :data:`COMPILE_OPTIONS`."""
-    return torch.compile(fn, dynamic=False, options=dict(COMPILE_OPTIONS))
+    """``torch.compile`` as the solvers use it: static shapes, :data:`COMPILE_OPTIONS`.
+
+    The wrapper is made at the first call: making it imports dynamo (~3 s), which a run whose
+    compiled functions are never called (the multi-step path calls none) need not pay.
+    """
+    made = None
+
+    @functools.wraps(fn)
+    def call(*args, **kwargs):
+        nonlocal made
+        if made is None:
+            made = torch.compile(fn, dynamic=False, options=dict(COMPILE_OPTIONS))
+        return made(*args, **kwargs)
+
+    return call
 
 
 def steady_state():

@@ -262,9 +262,10 @@ def section_run(rep: Report, args, state):
                    f"at {BASELINE_STEP:g})",
                    f"{wall_np / wall_cfg:.0f}x", wall_np / wall_cfg >= 5)
     if args.compile and not args.quick:
-        # The configured run over its whole duration: its fixed costs (the eager startup layer,
-        # ~6 s) weigh on a 0.25 s horizon as they do not on the real run. NumPy's cost per step
-        # is constant (no compile, no layer), so its time for the duration is extrapolated.
+        # The configured run over its whole duration: its fixed costs (the startup layer's
+        # steps, the first calls) weigh on a 0.25 s horizon as they do not on the real run.
+        # NumPy's cost per step is constant (no compile), so its time for the duration is
+        # extrapolated.
         ex = build(cfg)
         integrator = Integrator(ex.loop, method=s.method, step_size=s.step_size, compile=True)
         with torch.no_grad():
@@ -608,9 +609,9 @@ def section_jax(rep: Report, args):
             f"{aci_compile:.1f} s (whole run), each at its first call in this process (a version that "
             f"an earlier section compiled is reused: then ~0). Per step: JAX's scan of {n_steps} steps (batch: "
             f"{n_batch}) / steps; aci's compiled step, ten calls in steady state / 10 (the whole "
-            "run adds its per-step Python loop, records, divergence checks, and its startup layer "
+            "run adds the events between calls, records, divergence checks, and its startup layer "
             f"of {cfg.solver.startup_duration:g} s at 1/{cfg.solver.startup_substeps} of the "
-            "step, eager in aci). The two whole "
+            "step, through the same compiled loop in aci). The two whole "
             f"runs end {x_gap:.1e} apart in x (max |x| {np.abs(x_aci).max():.2f}).", "")
     rep.target("aci's compiled RK4 step, many per call, within 3x of JAX's RK4 step",
                f"{us['aci rk4 loop'] / us['jax rk4']:.2f}x", us["aci rk4 loop"] <= 3 * us["jax rk4"])
