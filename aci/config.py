@@ -302,7 +302,8 @@ class SolverConfig:
     the identifier's RISE loop settles, both within milliseconds: there the splitting error of
     ``split_rk4`` is largest, and without forgetting the critic keeps it (docs/results/stiffness.md)."""
     startup_substeps: int = 1
-    """Steps per ``step_size`` during ``startup_duration`` (integrated eagerly, see
+    """Steps per ``step_size`` during ``startup_duration`` (a compiled run integrates them
+    through its main step's compiled loop, the step size being an input of it; see
     :func:`aci.solver.run_simulation`)."""
     checkpoint_every: int = 5
     """Write ``checkpoint.pt`` every this many chunks (0: only at the end, on divergence and on

@@ -27,20 +27,20 @@ from .probe import Probe
 from .solver import SimulationResult, run_simulation
 
 COMPILE_THRESHOLD_STEPS = 2_500
-"""``solver.compile: auto`` compiles a run of more steps than this (after the eager startup
+"""``solver.compile: auto`` compiles a run of more steps than this (after the startup
 layer): there the compile pays for itself. Measured by benchmarks/compile_threshold.py on the
 default five-agent config (split_rk4, dt = 5e-4, one thread, eager and compiled intervals timed
-in turn in one process) on the 2-core development machine under load from other jobs: compile
-cost / (eager - compiled time per step) = 206 s / 98 ms = 2103 steps and 169 s / 58 ms = 2935
-steps in two runs (docs/extending.md). Load slows the compile and the eager step alike, so the
-ratio moved far less than either. A run near the threshold loses little either way."""
+in turn in one process) on the 2-core development machine: compile cost / (eager - compiled time
+per step) = 6.1 s / 4.0 ms = 1509 steps with inductor's cache warm (a user's second run on), and
+about 36 s / 4.0 ms = 9000 steps on a fresh cache (docs/extending.md). 2500 lies between; a run
+near the threshold loses little either way."""
 
 
 def compile_choice(cfg: ExperimentConfig) -> tuple[bool, str]:
     """Whether the run of ``cfg`` compiles, and why (for the log).
 
     ``solver.compile`` true or false decides; ``auto`` compiles when the steps after the
-    startup layer (integrated eagerly in any case) exceed :data:`COMPILE_THRESHOLD_STEPS`.
+    startup layer exceed :data:`COMPILE_THRESHOLD_STEPS`.
     """
     s = cfg.solver
     steps = round((s.duration - s.startup_duration) / s.step_size)

@@ -97,14 +97,17 @@ class MultiStep:
     step is most of its cost; in one call it is paid once per interval
     (docs/results/performance.md#many-steps-per-compiled-call).
 
-    The step is first traced to ATen operations (``make_fx``) and that graph is the loop's body:
-    dynamo cannot trace forward-mode AD (:mod:`aci.autodiff`) inside a ``while_loop`` body
-    (``aten._fw_primal`` asserts on fake tensors), and the traced graph has it expanded into
-    plain tangent arithmetic. The trace reads the problem's attributes once: like a compiled
-    step, it is specific to the problem as it was at the first call, and it keeps no guards, so
-    a problem changed afterwards (other than through the carried state) needs a new
-    :class:`MultiStep`. It integrates without gradients (``torch.no_grad``): ``while_loop``
-    has no backward.
+    The step is first traced to ATen operations (``make_fx`` on real tensors) and that graph is
+    the loop's body: forward-mode AD (:mod:`aci.autodiff`) fails on fake tensors, as in dynamo
+    (``aten._fw_primal`` asserts), and the traced graph has it expanded into plain tangent
+    arithmetic. The loop around it (``while_loop``'s operator) is then traced with fake tensors
+    and compiled by inductor directly, without dynamo. The problem's tensors that the step reads
+    become inputs of the compiled loop (copied once, at the first call), so a problem that
+    differs only in their values reuses the compiled loop from inductor's cache. The trace reads
+    the problem once: like a compiled step, it is specific to the problem as it was at the first
+    call, and it keeps no guards, so a problem changed afterwards (other than through the
+    carried state) needs a new :class:`MultiStep`. It integrates without gradients
+    (``torch.no_grad``): ``while_loop`` has no backward.
     """
 
     def __init__(self, step):
@@ -135,7 +138,7 @@ class MultiStep:
         def flat_step(t, h, *xs):
             carry = pytree.tree_unflatten(_refill(n_leaves, present, xs), spec)
             out = pytree.tree_leaves(step(t, h, carry))
-            # always copied: the strides dynamo infers for an output may differ from the real
+            # always copied: the strides a trace infers for an output may differ from the real
             # ones where an axis has size 1
             return tuple(out[i].clone(memory_format=torch.contiguous_format) for i in present)
 
@@ -168,7 +171,7 @@ class MultiStep:
 
         # The loop, traced with fake tensors (the body is plain ATen arithmetic now) and handed
         # to inductor directly: no dynamo, so no bytecode tracing of the body (~4 s, on a warm
-        # cache too) and no guard or cache lookup per call (~100 us of a call's ~200 us;
+        # cache too) and no cache lookup per call (~210 us a call in torch.profiler;
         # docs/results/performance.md#cold-start). The problem's tensors that the trace read
         # are inputs, not constants of the graph: functionalization refuses real tensors inside
         # a while_loop body.

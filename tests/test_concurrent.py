@@ -378,9 +378,9 @@ def test_drift_models_off_the_trajectory():
 
 @pytest.mark.slow
 def test_compiled_stack_event_equals_eager():
-    """The stack update runs compiled (``Event(compile=True)``, ``k = None``): with windows of
-    0.01 s and a stack of 3 it fills and replaces within 0.1 s; the compiled step and events give
-    the eager numbers bit for bit (measured: max difference 0.0; the compile takes minutes)."""
+    """With windows of 0.01 s and a stack of 3 the stack fills and replaces within 0.1 s; the
+    compiled steps (``rk4_fused``, many per call) between the stack updates, which run eagerly
+    between calls, give the eager numbers bit for bit."""
     from aci.solver import Integrator
 
     cfg = load_config(SINGLE, [*CONCURRENT, "identifier.window=0.01", "identifier.stack_size=3",
