@@ -925,6 +925,8 @@ def _regressor_size(cfg: ExperimentConfig) -> int:
 def _validate_concurrent(ident: IdentifierConfig, cfg: ExperimentConfig, n: int,
                          step_size: float) -> None:
     """The ``concurrent`` identifier's fields (docs/method.md#extrapolation)."""
+    from .identifier import PARAMETER_UPDATES
+
     p = _regressor_size(cfg)
     for name in ("gain", "gamma_theta", "k_theta", "window"):
         _positive(getattr(ident, name), f"identifier.{name}")
@@ -1192,7 +1194,6 @@ def _validate_agent(cfg, i, agent, graph, n, m, errors: _Errors) -> None:
 
 
 GAIN_LAWS = ("seed", "bounded_forgetting")
-PARAMETER_UPDATES = ("gradient", "least_squares")
 
 
 def _validate_extrapolation_gains(cfg: ExperimentConfig, c: CriticConfig, a: ActorConfig,

@@ -27,7 +27,7 @@ class Event:
     be branch-free in the data (no host synchronisation), and it receives ``t = None``. The
     events here run eagerly: the gain reset costs 158 us eagerly per call (3,000 calls in the
     main job, 0.5 s), and its compile 8-10 s on a fresh cache and ~2 s in every process on a
-    warm one (tracing again before the cache lookup; benchmarks/cold_start.py).
+    warm one (tracing again before the cache lookup; docs/results/performance.md#cold-start).
     ``changes_rates``: whether the right-hand side reads what the event changes,
     so that an evaluation made before the event cannot be reused after it.
     """

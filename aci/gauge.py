@@ -47,10 +47,11 @@ import torch
 from torch import nn
 
 TAIL_TOLERANCE = 1e-6
+"""The tail beyond the horizon must stay below this fraction of ``J_i`` (reported per agent)."""
+
 STEP_TOLERANCE = 1e-4
 """The learnt costs ``J_i`` at the RK4 step and at half of it may differ by this much relative
 to ``J_i`` before the report flags the step as too coarse (``step_check``)."""
-"""The tail beyond the horizon must stay below this fraction of ``J_i`` (reported per agent)."""
 
 DIVERGENCE_BOUND = 1e6
 """A frozen state beyond this (or not finite) has not been stabilised."""

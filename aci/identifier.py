@@ -25,6 +25,9 @@ from .autodiff import value_and_derivative, value_and_jacobian
 from .dynamics import ControlAffine
 from .events import Event
 
+PARAMETER_UPDATES = ("gradient", "least_squares")
+"""How :class:`ConcurrentIdentifier` learns ``theta_hat`` from its stack."""
+
 ELEMENTWISE_ACTIVATIONS = (nn.Sigmoid, nn.Tanh, nn.ReLU, nn.LeakyReLU, nn.ELU, nn.SiLU, nn.GELU,
                            nn.Softplus, nn.Identity)
 """Activations applied entry by entry: their jacobian is diagonal (one forward-mode pass)."""
@@ -246,9 +249,9 @@ class ConcurrentIdentifier(nn.Module):
                  k_theta=30.0, stack_size=30, window=0.1, initial_parameters=0.0,
                  ready_eigenvalue=0.0, parameter_update="gradient", dtype=torch.float64):
         super().__init__()
-        if parameter_update not in ("gradient", "least_squares"):
-            raise ValueError(f"parameter_update: expected 'gradient' or 'least_squares', got "
-                             f"{parameter_update!r}")
+        if parameter_update not in PARAMETER_UPDATES:
+            raise ValueError(f"parameter_update: expected one of {', '.join(PARAMETER_UPDATES)}, "
+                             f"got {parameter_update!r}")
         self.parameter_update = parameter_update
         self.dynamics = dynamics
         self.ready_eigenvalue = float(ready_eigenvalue)

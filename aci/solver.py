@@ -354,7 +354,7 @@ class Integrator:
         like = state[0] if isinstance(state, tuple) else state
         if self.method == "split_rk4":
             stepper = self._stepper
-            rate, aux = stepper._start(as_time(k0 * h, like=like), state) if cache is None \
+            rate, aux = stepper.start(as_time(k0 * h, like=like), state) if cache is None \
                 else cache
             if self._multistep is not None and not torch.is_grad_enabled():
                 state, rate, aux = self._multistep(k0, n_steps, h, (state, rate, aux))

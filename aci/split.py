@@ -150,7 +150,9 @@ class SplitRK4:
 
     A step is ``A(h/2) B(h) A(h/2)``: second order. ``problem`` follows :class:`SplitProblem`
     (:class:`~aci.closed_loop.ClosedLoop` does). With ``compile`` the step goes through
-    ``torch.compile`` (:meth:`start` stays eager).
+    ``torch.compile``. :meth:`start` stays eager: one evaluation per run (and per event that
+    changes the rates) costs ~1 ms, its compile ~8 s on a fresh cache
+    (docs/results/performance.md#cold-start).
 
     The evaluation at the end of a step, ``B`` at ``(t + h, y)`` before the last half of ``A``,
     gives the data of that half (``A`` changes neither ``omega`` nor ``r``), and, once
@@ -170,9 +172,6 @@ class SplitRK4:
         self._split_state = _method(problem, "split_state")
         self._merge_state = _method(problem, "merge_state")
         self._step = compiled(self.step) if compile else self.step
-        # eager even when compiling: one evaluation per run (and per event that changes the
-        # rates) costs ~1 ms, its compile ~8 s on a fresh cache (benchmarks/cold_start.py)
-        self._start = self.start
 
     def start(self, t, y):
         """``(rate, aux)`` of ``B`` at ``(t, y)``: what the first of a run of :meth:`step` needs."""
@@ -199,7 +198,7 @@ class SplitRK4:
         """Advance ``y`` from ``t0`` by ``n_steps`` steps of size ``h`` (no events)."""
         t0 = as_time(t0, like=y)
         state = self._split_state(y)
-        rate, aux = self._start(t0, state)
+        rate, aux = self.start(t0, state)
         for k in range(n_steps):
             state, rate, aux = self._step(t0 + k * h, state, h, rate, aux)
         return self._merge_state(state)

@@ -43,17 +43,15 @@ def main(argv=None) -> int:
     from aci.config import load_config
     from aci.experiment import build
     from aci.solver import Integrator
-    from aci.split import as_time
+    from benchmarks.multistep import carry_at_start
 
     torch.set_num_threads(1)
     cfg = load_config(args.config)
     s = cfg.solver
     ex = build(cfg)
     integ = Integrator(ex.loop, method="split_rk4", step_size=s.step_size, compile=True)
-    stepper = integ._stepper
     with torch.no_grad():
-        state = stepper._split_state(ex.initial_state)
-        carry = (state, *stepper.start(as_time(0.0, like=ex.initial_state), state))
+        carry = carry_at_start(integ, ex.initial_state)
         t0 = time.perf_counter()
         carry = integ._multistep(0, 20, s.step_size, carry)
         compile_s = time.perf_counter() - t0

@@ -58,7 +58,7 @@ def carry_at_start(integ, y0):
     if integ.method != "split_rk4":
         return y0
     state = integ._stepper._split_state(y0)
-    return state, *integ._stepper._start(torch.zeros((), dtype=y0.dtype), state)
+    return state, *integ._stepper.start(torch.zeros((), dtype=y0.dtype), state)
 
 
 def loop_alone(integ, carry, n_steps):
