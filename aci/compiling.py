@@ -10,6 +10,7 @@ COMPILE_OPTIONS = {
     "cpp.simdlen": 1,
     "cpp.vec_isa_ok": False,
     "cpp_wrapper": True,
+    "cpp_wrapper_build_separate": True,
     "unsafe_marked_cacheable_functions": {"torch.ops.higher_order.while_loop": torch.__version__},
 }
 """Inductor options of ``compile`` and of :class:`~aci.solver.MultiStep`, measured on a 2-core CPU:
@@ -24,6 +25,12 @@ COMPILE_OPTIONS = {
   runs in C++ instead of Python; for one five-agent scenario, where that code is most of the
   cost, a compiled split step took 0.55-0.6 ms instead of 0.7 ms, and the multi-step loop runs
   its iterations in C++.
+- the wrapper compiled apart from the kernels (``cpp_wrapper_build_separate``): g++ then builds
+  the wrapper at ``-O1`` and only the kernels at ``-O3``. The wrapper of the main job's loop
+  (~1,000 lines of buffer allocations and kernel calls) took 17.6-18.5 s to compile at ``-O3``
+  with its kernel, and 1.6 s at ``-O1`` (its kernel apart: 1.9 s); the loop's first call fell from
+  31-33 s to 17.6 s on an empty cache, at the same cost per step (68 vs 69 us) and the same
+  numbers, bit for bit.
 - the multi-step loop's graph in inductor's cache (``unsafe_marked_cacheable_functions``):
   inductor does not cache graphs with a ``while_loop`` unless told to, and the main job then
   compiled it again in every process (~20 s on a warm cache). Marking it is safe here: the

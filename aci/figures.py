@@ -20,6 +20,7 @@ panels show how the run got there. Agents keep one colour
 
 from __future__ import annotations
 
+import io
 import math
 from pathlib import Path
 
@@ -436,18 +437,35 @@ def make_figures(traj, graph, scenario: int = 0, *, diverged_at=None, tolerance:
     return figs
 
 
-def write_figures(figs: dict, out_dir: Path, *, close: bool = True) -> list[Path]:
-    """Write ``{name: Figure}`` as ``<name>.png`` (atomically); returns their paths."""
+def render_figures(figs: dict) -> dict[str, bytes]:
+    """``{name: Figure}`` as ``{name: PNG bytes}``, each figure drawn once; closes them.
+
+    The run directory's files and TensorBoard's images are these bytes: drawing is most of the
+    figures' cost (~0.25 s a figure), and TensorBoard's ``add_figure`` would draw each again.
+    """
+    pngs = {}
+    for name, fig in figs.items():
+        buffer = io.BytesIO()
+        fig.savefig(buffer, dpi=110, format="png", bbox_inches="tight")
+        plt.close(fig)
+        pngs[name] = buffer.getvalue()
+    return pngs
+
+
+def write_pngs(pngs: dict, out_dir: Path) -> list[Path]:
+    """Write ``{name: PNG bytes}`` as ``<name>.png`` (atomically); returns their paths."""
     out_dir = Path(out_dir)
     paths = []
-    for name, fig in figs.items():
+    for name, png in pngs.items():
         path = out_dir / f"{name}.png"
-        atomic_write(path, lambda f, fig=fig: fig.savefig(f, dpi=110, format="png",
-                                                          bbox_inches="tight"), binary=True)
-        if close:
-            plt.close(fig)
+        atomic_write(path, lambda f, png=png: f.write(png), binary=True)
         paths.append(path)
     return paths
+
+
+def write_figures(figs: dict, out_dir: Path) -> list[Path]:
+    """Write ``{name: Figure}`` as ``<name>.png`` (atomically) and close them; returns the paths."""
+    return write_pngs(render_figures(figs), out_dir)
 
 
 def save_figures(traj, graph, out_dir: Path, scenario: int = 0, **options) -> list[Path]:

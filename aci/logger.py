@@ -38,7 +38,8 @@ standard deviation across scenarios of an entry of ``Wc_i``).
 At the start: the resolved config as a markdown table (``add_text("hyperparameters")``) and a
 custom-scalars layout (:func:`custom_scalars_layout`: the CUSTOM SCALARS tab shows one chart per
 quantity with every agent on it). At the end: the hparams summaries with the final metrics
-(``final/...``) and the figures of :mod:`aci.figures` (``add_figure``, tags ``figures/<name>``).
+(``final/...``) and the figures of :mod:`aci.figures` as images (tags ``figures/<name>``: the
+run directory's PNG files, not drawn a second time).
 
 **One event file per run.** The hparams summaries go into the run's own file (torch's
 ``add_hparams`` would open a second one), and a resumed run appends to the file it finds, after
@@ -371,7 +372,8 @@ class TensorBoardLogger:
     # ------------------------------------------------------------------ end
     def log_final(self, cfg, summary: dict, *, record: int, figures: dict | None = None) -> None:
         """The hparams summaries with the final metrics, and the run's figures
-        (``{name: Figure}``), at the step of record ``record``."""
+        (``{name: PNG bytes}``, :func:`aci.figures.render_figures`), at the step of record
+        ``record``."""
         from torch.utils.tensorboard.summary import hparams as hparams_summaries
 
         hparams = {k: _hparam_value(v) for k, v in flatten(cfg.to_dict()).items()}
@@ -398,8 +400,22 @@ class TensorBoardLogger:
             file_writer.add_summary(summary_proto, step)
         for tag, value in metrics.items():
             self.writer.add_scalar(tag, value, step)
-        for name, fig in (figures or {}).items():
-            self.writer.add_figure(f"figures/{name}", fig, global_step=step, close=True)
+        for name, png in (figures or {}).items():
+            file_writer.add_summary(_png_summary(f"figures/{name}", png), step)
 
     def close(self) -> None:
         self.writer.close()
+
+
+def _png_summary(tag: str, png: bytes):
+    """An image summary that holds ``png`` (PNG bytes) as they are: what ``add_figure`` writes,
+    without drawing the figure again. Size and channels come from the PNG's ``IHDR`` header."""
+    from tensorboard.compat.proto.summary_pb2 import Summary
+
+    if png[:8] != b"\x89PNG\r\n\x1a\n":
+        raise ValueError(f"{tag}: not PNG bytes (first bytes {png[:8]!r})")
+    width, height = struct.unpack(">II", png[16:24])
+    channels = {0: 1, 2: 3, 4: 2, 6: 4}.get(png[25], 3)  # IHDR colour type (3: palette, RGB)
+    image = Summary.Image(height=height, width=width, colorspace=channels,
+                          encoded_image_string=png)
+    return Summary(value=[Summary.Value(tag=tag, image=image)])

@@ -23,7 +23,6 @@ import torch
 from torch._higher_order_ops.while_loop import while_loop_op
 from torch.fx.experimental.proxy_tensor import make_fx
 from torch.utils import _pytree as pytree
-from torchdiffeq import odeint
 
 from .closed_loop import StiffData
 from .compiling import COMPILE_OPTIONS, compiled, steady_state
@@ -375,6 +374,10 @@ class Integrator:
             for k in range(k0, k0 + n_steps):
                 state = self._stepper._step(as_time(k * h, like=like), state, h)
             return state, None
+        # imported here: torchdiffeq imports scipy.integrate (~0.4 s), which the split and fused
+        # methods, the main job's included, never use
+        from torchdiffeq import odeint
+
         t = torch.tensor([k0 * h, (k0 + n_steps) * h], dtype=state.dtype, device=state.device)
         out = odeint(self._rhs, state, t, method=self.method,
                      options={"grid_constructor": _grid(k0, n_steps, self.step_size)})[-1]

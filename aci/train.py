@@ -293,15 +293,16 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
             # An interrupted run leaves quickly (a scheduler's SIGTERM grace is short); its figures
             # can be made from the saved trajectory with `python -m aci.plot`.
             if status != "interrupted":
-                figs = None
+                pngs = None
                 if figures:
-                    from .figures import figure_options, make_figures, write_figures
+                    from .figures import figure_options, make_figures, render_figures, write_pngs
 
-                    figs = make_figures(traj, experiment.graph, diverged_at=diverged_at.numpy(),
-                                        **figure_options(cfg, experiment.graph))
-                    write_figures(figs, out_dir, close=logger is None)
+                    pngs = render_figures(make_figures(
+                        traj, experiment.graph, diverged_at=diverged_at.numpy(),
+                        **figure_options(cfg, experiment.graph)))
+                    write_pngs(pngs, out_dir)
                 if logger is not None:
-                    logger.log_final(cfg, summary, record=len(times) - 1, figures=figs)
+                    logger.log_final(cfg, summary, record=len(times) - 1, figures=pngs)
     finally:
         if logger is not None:
             logger.close()

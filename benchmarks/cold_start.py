@@ -1,9 +1,11 @@
 """What the main job costs on a fresh machine and on a warm one: compile included.
 
 Runs ``python -m aci.train --config CONFIG`` as a user does, in a new process each time, with
-``TORCHINDUCTOR_CACHE_DIR`` set to an empty directory (a fresh machine: nothing compiled yet),
-then again with the same directory (a warm one: inductor's caches kept between runs, as they
-are by default under ``/tmp/torchinductor_$USER``). Each run writes its own run directory; the
+``TMPDIR`` set to an empty directory, so that inductor's default cache
+(``$TMPDIR/torchinductor_$USER``) is empty: a fresh machine, nothing compiled yet, not even the
+precompiled headers, which inductor keeps there whatever ``TORCHINDUCTOR_CACHE_DIR`` says. Then
+again with the same directory: a warm machine, inductor's caches kept between runs as they are
+by default. Each run writes its own run directory; the
 script checks that their final x, critic and actor weights agree bit for bit (the cache must not change the numbers).
 
     OMP_NUM_THREADS=1 python -m benchmarks.cold_start [--config configs/five_agents.yaml] [--warm 2]
@@ -27,9 +29,9 @@ from pathlib import Path
 import numpy as np
 
 
-def run_main_job(config: str, out: Path, cache: Path) -> dict:
-    env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=str(cache),
-               OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
+def run_main_job(config: str, out: Path, tmp: Path) -> dict:
+    env = dict(os.environ, TMPDIR=str(tmp), OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
+    env.pop("TORCHINDUCTOR_CACHE_DIR", None)
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-m", "aci.train", "--config", config, "--out",
                            str(out)], env=env, capture_output=True, text=True)
@@ -49,11 +51,12 @@ def main(argv=None) -> int:
     parser.add_argument("--warm", type=int, default=2, help="warm runs after the fresh one")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="aci-cold-") as tmp:
-        cache = Path(tmp) / "inductor"
+        machine_tmp = Path(tmp) / "tmp"
+        machine_tmp.mkdir()
         rows = []
         for i in range(1 + args.warm):
             label = "fresh cache" if i == 0 else f"warm cache ({i})"
-            r = run_main_job(args.config, Path(tmp) / f"run{i}", cache)
+            r = run_main_job(args.config, Path(tmp) / f"run{i}", machine_tmp)
             rows.append((label, r))
             print(f"{label}: process {r['process_s']:.1f} s, run {r['run_s']:.1f} s, "
                   f"outside the run {r['process_s'] - r['run_s']:.1f} s", flush=True)
