@@ -512,7 +512,7 @@ def section_jax(rep: Report, args):
     split = SplitRK4(loop, compile=True)
     ys = loop.split_state(y)
     # a split step carries its end evaluation (rate, aux) into the next: start it once
-    carried = split._start(t, ys)
+    carried = split.start(t, ys)
     split_step = lambda t, s, h: split._step(t, s, h, *carried)  # noqa: E731
     _, compile_s["aci split"] = timed(lambda: split_step(t, ys, h_split))
 
@@ -533,7 +533,7 @@ def section_jax(rep: Report, args):
     exb = build(cfg, batch_x0=x0, seeds=list(range(B)))
     yb_state = exb.loop.split_state(exb.initial_state)
     split_b = SplitRK4(exb.loop, compile=True)
-    carried_b = split_b._start(t, yb_state)
+    carried_b = split_b.start(t, yb_state)
     split_b_step = lambda t, s, h: split_b._step(t, s, h, *carried_b)  # noqa: E731
     _, compile_s["aci batch"] = timed(lambda: split_b_step(t, yb_state, h_split))
     fns["aci batch"] = ten(split_b_step, yb_state, h_split)

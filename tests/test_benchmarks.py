@@ -77,6 +77,18 @@ def test_benchmark_writes_its_tables(tmp_path):
     assert "NumPy baseline (Python loop over agents)" in text
 
 
+@pytest.mark.slow
+def test_benchmark_jax_section_runs(tmp_path):
+    # Section 5 needs JAX and the compiled paths, which the quick test above leaves out; it broke
+    # once when a private method it called was removed.
+    pytest.importorskip("jax")
+    out = tmp_path / "results.md"
+    bench.main(["--quick", "--sections", "5", "--out", str(out)])
+    text = out.read_text()
+    assert "## 5. Against a JAX implementation" in text
+    assert "| pass |" in text and "FAIL" not in text
+
+
 def test_batch_layout_equations_are_acis_identifier():
     """benchmarks/batch_layout.py times hand-written copies of the identifier's equations; they
     must be aci's (relative 1e-12: rounding of sums in another order, outputs up to ~1e4)."""
