@@ -16,12 +16,14 @@ from __future__ import annotations
 import contextlib
 import copy
 import math
+import operator
 from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
-from torch._higher_order_ops.while_loop import while_loop_op
+from torch._subclasses.fake_tensor import FakeTensorMode
 from torch.fx.experimental.proxy_tensor import make_fx
+from torch.fx.experimental.symbolic_shapes import ShapeEnv
 from torch.utils import _pytree as pytree
 
 from .closed_loop import StiffData
@@ -99,7 +101,7 @@ class MultiStep:
     The step is first traced to ATen operations (``make_fx`` on real tensors) and that graph is
     the loop's body: forward-mode AD (:mod:`aci.autodiff`) fails on fake tensors, as in dynamo
     (``aten._fw_primal`` asserts), and the traced graph has it expanded into plain tangent
-    arithmetic. The loop around it (``while_loop``'s operator) is then traced with fake tensors
+    arithmetic. The loop around it (a ``while_loop``) is built as a graph (:func:`_loop_module`)
     and compiled by inductor directly, without dynamo. The problem's tensors that the step reads
     become inputs of the compiled loop (copied once, at the first call), so a problem that
     differs only in their values reuses the compiled loop from inductor's cache. The trace reads
@@ -155,31 +157,75 @@ class MultiStep:
         body_graph.graph.eliminate_dead_code()
         constants = _lift_constants(body_graph)
         n_carry = len(traced)
-
-        def cond(k, *rest):  # rest: the carry, then the additional inputs (end, h, constants)
-            return k < rest[n_carry]
-
-        def body(k, *rest):
-            xs, h, consts = rest[:n_carry], rest[n_carry + 1], rest[n_carry + 2:]
-            return (k + 1, *body_graph((k.to(torch.float64) * h).to(dtype), h, *xs, *consts))
-
-        def many(k0, n_steps, h, *rest):
-            xs, consts = rest[:n_carry], rest[n_carry:]
-            # the operator itself: while_loop() would trace the body with dynamo first
-            return while_loop_op(cond, body, (k0, *xs), (k0 + n_steps, h, *consts))
-
-        # The loop, traced with fake tensors (the body is plain ATen arithmetic now) and handed
-        # to inductor directly: no dynamo, so no bytecode tracing of the body (~4 s, on a warm
-        # cache too) and no cache lookup per call (~210 us a call in torch.profiler;
-        # docs/results/performance.md#cold-start). The problem's tensors that the trace read
-        # are inputs, not constants of the graph: functionalization refuses real tensors inside
-        # a while_loop body.
+        # The loop around the body, written as the graph that make_fx of while_loop's operator
+        # would trace (no dynamo, so no bytecode tracing of the body: ~4 s, on a warm cache too,
+        # and no cache lookup per call: ~210 us a call in torch.profiler), built node by node:
+        # tracing it with fake tensors ran the body twice more (~1.2 s in every process). The
+        # problem's tensors that the trace read are inputs, not constants of the graph:
+        # functionalization refuses real tensors inside a while_loop body.
+        # docs/results/performance.md#cold-start
+        loop_graph = _loop_module(body_graph, n_carry, len(constants), dtype)
         counts = [torch.zeros((), dtype=torch.int64, device=device) for _ in range(2)]
-        example = [*counts, h_like, *traced, *constants]
-        with torch.no_grad():
-            loop_graph = make_fx(many, tracing_mode="fake")(*example)
+        # fake inputs, of a mode with a shape environment: while_loop's fake implementation needs
+        # one, and inductor takes the mode of its inputs (static shapes all the same)
+        fake_mode = FakeTensorMode(shape_env=ShapeEnv())
+        example = [fake_mode.from_tensor(x, static_shapes=True)
+                   for x in (*counts, h_like, *traced, *constants)]
         fn = torch._inductor.compile(loop_graph, example, options=dict(COMPILE_OPTIONS))
         return fn, constants
+
+
+def _loop_module(body_graph: torch.fx.GraphModule, n_carry: int, n_constants: int,
+                 dtype: torch.dtype) -> torch.fx.GraphModule:
+    """``(k0, n_steps, h, *carry, *constants) -> (k0 + n_steps, *carry after n_steps steps)``:
+    a ``while_loop`` over ``body_graph`` (``(t, h, *carry, *constants) -> carry``), with
+    ``t = (k.to(float64) * h).to(dtype)`` at step ``k``.
+
+    The graph ``make_fx`` gives ``while_loop_op(cond, body, (k0, *carry), (k0 + n_steps, h,
+    *constants))``, built without tracing: inductor traces it again anyway (functionalization),
+    and a trace here would run the body's ~1,500 operations twice on fake tensors.
+    """
+    aten = torch.ops.aten
+    if any(n.op == "get_attr" for n in body_graph.graph.nodes):
+        raise AssertionError("the step's graph reads attributes that are not tensors; "
+                             "MultiStep lifts only tensors to inputs")
+
+    def placeholders(graph, names):
+        return [graph.placeholder(name) for name in names]
+
+    # inside the loop: (k, *carry, end, h, *constants), as while_loop passes them
+    names = ["k", *(f"carry_{i}" for i in range(n_carry)), "end", "h",
+             *(f"constant_{i}" for i in range(n_constants))]
+    cond = torch.fx.Graph()
+    args = placeholders(cond, names)
+    cond.output(cond.call_function(aten.lt.Tensor, (args[0], args[n_carry + 1])))
+
+    body = torch.fx.Graph()
+    args = placeholders(body, names)
+    k, carry, h, consts = args[0], args[1:n_carry + 1], args[n_carry + 2], args[n_carry + 3:]
+    t = body.call_function(aten._to_copy.default, (k,), {"dtype": torch.float64})
+    t = body.call_function(aten.mul.Tensor, (t, h))
+    if dtype != torch.float64:
+        t = body.call_function(aten._to_copy.default, (t,), {"dtype": dtype})
+    step_inputs = [n for n in body_graph.graph.nodes if n.op == "placeholder"]
+    out = body.graph_copy(body_graph.graph, dict(zip(step_inputs, [t, h, *carry, *consts],
+                                                     strict=True)))
+    body.output((body.call_function(aten.add.Tensor, (k, 1)), *out))
+
+    outer = torch.fx.Graph()
+    k0, n_steps, h, *rest = placeholders(
+        outer, ["k0", "n_steps", "h", *names[1:n_carry + 1], *names[n_carry + 3:]])
+    carry, consts = rest[:n_carry], rest[n_carry:]
+    end = outer.call_function(aten.add.Tensor, (k0, n_steps))
+    loop = outer.call_function(torch.ops.higher_order.while_loop, (
+        outer.get_attr("while_loop_cond_graph_0"), outer.get_attr("while_loop_body_graph_0"),
+        (k0, *carry), (end, h, *consts)))
+    outer.output(tuple(outer.call_function(operator.getitem, (loop, i))
+                       for i in range(n_carry + 1)))
+    root = torch.nn.Module()
+    root.while_loop_cond_graph_0 = torch.fx.GraphModule(root, cond)
+    root.while_loop_body_graph_0 = torch.fx.GraphModule(root, body)
+    return torch.fx.GraphModule(root, outer)
 
 
 def _lift_constants(graph_module: torch.fx.GraphModule) -> list:
