@@ -13,7 +13,7 @@ from tensorboard.plugins.hparams import plugin_data_pb2
 from tensorboard.util import tensor_util
 
 from aci.config import load_config
-from aci.logger import custom_scalars_layout, step_unit, whole_records_end
+from aci.logger import _png_summary, custom_scalars_layout, step_unit, whole_records_end
 from aci.train import Progress, run
 from aci.trajectory import Trajectory
 
@@ -80,7 +80,7 @@ def test_logged_values_are_the_trajectory(single_run):
 
 
 def test_hyperparameters_metrics_and_figures(single_run):
-    _, acc = single_run
+    out, acc = single_run
     (text,) = acc.Tensors("hyperparameters/text_summary")
     table = tensor_util.make_ndarray(text.tensor_proto).item().decode()
     assert table.startswith("|parameter|value|\n|-|-|\n")
@@ -93,6 +93,15 @@ def test_hyperparameters_metrics_and_figures(single_run):
     assert acc.Scalars("final/diverged")[0].value == 0.0
     assert set(acc.Tags()["images"]) == {f"figures/{name}" for name in (
         "topology", "states", "consensus", "controls", "learning_errors", "value_weights")}
+    # TensorBoard holds the run directory's PNG files as they are (drawn once), with their size.
+    import matplotlib.image
+
+    for tag in acc.Tags()["images"]:
+        (image,) = acc.Images(tag)
+        png = (out / f"{tag.removeprefix('figures/')}.png").read_bytes()
+        assert image.encoded_image_string == png, tag
+        height, width = matplotlib.image.imread(out / f"{tag.removeprefix('figures/')}.png").shape[:2]
+        assert (image.width, image.height) == (width, height), tag
 
 
 def test_log_every_and_five_agent_tags(tmp_path):
@@ -209,3 +218,8 @@ def test_whole_records_end_cuts_a_half_written_record(tmp_path):
     corrupt[-1] ^= 0xFF  # the last record's data CRC
     (tmp_path / "corrupt").write_bytes(bytes(corrupt))
     assert 0 < whole_records_end(tmp_path / "corrupt") < len(data)
+
+
+def test_png_summary_refuses_other_bytes():
+    with pytest.raises(ValueError, match="not PNG bytes"):
+        _png_summary("figures/x", b"GIF89a" + bytes(30))
