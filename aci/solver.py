@@ -186,9 +186,6 @@ def _loop_module(body_graph: torch.fx.GraphModule, n_carry: int, n_constants: in
     and a trace here would run the body's ~1,500 operations twice on fake tensors.
     """
     aten = torch.ops.aten
-    if any(n.op == "get_attr" for n in body_graph.graph.nodes):
-        raise AssertionError("the step's graph reads attributes that are not tensors; "
-                             "MultiStep lifts only tensors to inputs")
 
     def placeholders(graph, names):
         return [graph.placeholder(name) for name in names]
@@ -224,33 +221,101 @@ def _loop_module(body_graph: torch.fx.GraphModule, n_carry: int, n_constants: in
                        for i in range(n_carry + 1)))
     root = torch.nn.Module()
     root.while_loop_cond_graph_0 = torch.fx.GraphModule(root, cond)
-    root.while_loop_body_graph_0 = torch.fx.GraphModule(root, body)
+    # from body_graph: the subgraphs its nodes read (a torch.cond in the step, say); its tensors
+    # are inputs already (_lift_constants)
+    root.while_loop_body_graph_0 = torch.fx.GraphModule(body_graph, body)
     return torch.fx.GraphModule(root, outer)
 
 
 def _lift_constants(graph_module: torch.fx.GraphModule) -> list:
-    """Turn the tensor attributes that ``graph_module`` reads (``get_attr``) into trailing
-    inputs, one per tensor; returns their values, in input order: copies, so that no two alias
-    (``while_loop`` refuses inputs that share storage)."""
+    """Turn the tensor attributes that ``graph_module`` reads (``get_attr``), in its own graph or
+    in the subgraphs of a ``cond`` or ``while_loop`` in it, into trailing inputs, one per tensor;
+    returns their values, in input order: copies, so that no two alias (``while_loop`` refuses
+    inputs that share storage)."""
+    _hoist_subgraph_reads(graph_module)
+    tensors = list(_tensor_reads(graph_module).values())
+    _reads_to_inputs(graph_module, tensors, "constant")
+    return [value.detach().clone() for value in tensors]
+
+
+# A higher-order operator's subgraph arguments, and the argument of the operands that its
+# subgraphs take as their trailing inputs.
+_SUBGRAPH_OPERANDS = {
+    torch.ops.higher_order.cond: ((1, 2), 3),  # (pred, true_fn, false_fn, operands)
+    torch.ops.higher_order.while_loop: ((0, 1), 3),  # (cond_fn, body_fn, carried, additional)
+}
+
+
+def _hoist_subgraph_reads(graph_module: torch.fx.GraphModule) -> None:
+    """Make the tensors that the subgraphs of ``graph_module``'s ``cond`` and ``while_loop``
+    nodes read through ``get_attr`` extra operands of those nodes, read by ``graph_module``
+    itself, and trailing inputs of every subgraph of the node (each takes all of them, so that
+    their signatures still agree); nested subgraphs first."""
     graph = graph_module.graph
-    last = [n for n in graph.nodes if n.op == "placeholder"][-1]
-    values, inputs = [], {}  # id of a tensor -> its placeholder
     for node in list(graph.nodes):
-        if node.op != "get_attr":
+        spec = _SUBGRAPH_OPERANDS.get(node.target) if node.op == "call_function" else None
+        if spec is None:
             continue
-        value = graph_module
-        for name in node.target.split("."):
-            value = getattr(value, name)
-        if not isinstance(value, torch.Tensor):
+        positions, operands = spec
+        subgraphs = [_attribute(graph_module, node.args[i].target) for i in positions]
+        found: dict = {}
+        for sub in subgraphs:
+            _hoist_subgraph_reads(sub)
+            found.update(_tensor_reads(sub))
+        if not found:
             continue
-        if id(value) not in inputs:
-            with graph.inserting_after(last):
-                last = inputs[id(value)] = graph.placeholder(f"constant_{len(values)}")
-            values.append(value.detach().clone())
-        node.replace_all_uses_with(inputs[id(value)])
-        graph.erase_node(node)
+        tensors = list(found.values())
+        for sub in subgraphs:
+            _reads_to_inputs(sub, tensors, "lifted")
+        reads = []
+        for value in tensors:
+            name = next(f"_lifted_tensor_{i}" for i in range(len(graph.nodes) + 1)
+                        if not hasattr(graph_module, f"_lifted_tensor_{i}"))
+            graph_module.register_buffer(name, value, persistent=False)
+            with graph.inserting_before(node):
+                reads.append(graph.get_attr(name))
+        args = list(node.args)
+        args[operands] = (*args[operands], *reads)
+        node.args = tuple(args)
     graph_module.recompile()
-    return values
+
+
+def _attribute(module: torch.nn.Module, target: str):
+    for name in target.split("."):
+        module = getattr(module, name)
+    return module
+
+
+def _tensor_reads(graph_module: torch.fx.GraphModule) -> dict:
+    """The tensors ``graph_module``'s own graph reads through ``get_attr``: id -> tensor, in the
+    order of their first read."""
+    found: dict = {}
+    for node in graph_module.graph.nodes:
+        if node.op == "get_attr":
+            value = _attribute(graph_module, node.target)
+            if isinstance(value, torch.Tensor):
+                found.setdefault(id(value), value)
+    return found
+
+
+def _reads_to_inputs(graph_module: torch.fx.GraphModule, tensors: list, prefix: str) -> None:
+    """Replace ``graph_module``'s ``get_attr`` reads of ``tensors`` with new trailing inputs, one
+    per tensor of ``tensors`` in order (read or not)."""
+    graph = graph_module.graph
+    placeholders = [n for n in graph.nodes if n.op == "placeholder"]
+    anchor, inputs = (placeholders[-1] if placeholders else None), {}
+    for j, value in enumerate(tensors):
+        where = (graph.inserting_after(anchor) if anchor is not None
+                 else graph.inserting_before(next(iter(graph.nodes))))
+        with where:
+            anchor = inputs[id(value)] = graph.placeholder(f"{prefix}_{j}")
+    for node in list(graph.nodes):
+        if node.op == "get_attr":
+            placeholder = inputs.get(id(_attribute(graph_module, node.target)))
+            if placeholder is not None:
+                node.replace_all_uses_with(placeholder)
+                graph.erase_node(node)
+    graph_module.recompile()
 
 
 def _refill(n_leaves: int, present, tensors) -> list:

@@ -158,3 +158,35 @@ def test_a_problem_with_other_tensors_reuses_the_cached_loop_with_its_own_values
             for k in range(50):
                 carry = step(as_time(k * H, like=y0), H, carry)
         assert torch.equal(out, carry[0])
+
+
+def test_a_step_with_a_subgraph_in_its_trace_runs_in_the_loop():
+    """A step whose trace holds a subgraph (a ``cond``, read through ``get_attr``) keeps it in
+    the loop's body, and a problem tensor read inside a branch is an input like the others: the
+    loop takes both branches as the Python ``if`` of an eager loop does, bit for bit (additions
+    and multiplications only, so eager and compiled round alike)."""
+    from torch._higher_order_ops.cond import cond_op
+
+    offset = torch.tensor([0.3, 0.2, 0.1], dtype=torch.float64)
+
+    def shrink(y):
+        return (y * 0.5 - offset,)
+
+    def grow(y):
+        return (y + 1.0,)
+
+    def step(t, h, carry):
+        (y,) = carry
+        (z,) = cond_op(y[0, 0] > 0, shrink, grow, (y,))
+        return (z + h * y,)
+
+    y0 = torch.tensor([[0.4, -0.2, 0.1]], dtype=torch.float64)
+    with torch.no_grad():
+        (got,) = MultiStep(step)(0, 40, H, (y0,))
+    y, signs = y0, set()
+    for _ in range(40):
+        signs.add(bool(y[0, 0] > 0))
+        (z,) = shrink(y) if y[0, 0] > 0 else grow(y)
+        y = z + H * y
+    assert signs == {True, False}
+    assert torch.equal(got, y)
