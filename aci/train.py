@@ -180,7 +180,7 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
     loop, s = experiment.loop, cfg.solver
     out_dir.mkdir(parents=True, exist_ok=True)
     compiling, compile_reason = compile_choice(cfg)
-    notes = start_notes(cfg, compile_reason)
+    notes = start_notes(cfg, compile_reason, compiling)
     if not quiet:
         # First, so that TensorBoard can be pointed at the directory while the run goes on.
         print(f"run directory: {out_dir}  (tensorboard --logdir {out_dir})", flush=True)
@@ -309,10 +309,17 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
     return summary
 
 
-def start_notes(cfg, compile_reason: str) -> list[str]:
-    """The lines logged at the start of a run: the compile choice and its reason, and the
-    deviations from the paper that the config asks for (``initial_weights: lqr``)."""
+def start_notes(cfg, compile_reason: str, compiling: bool = False) -> list[str]:
+    """The lines logged at the start of a run: the compile choice and its reason (and, when it
+    compiles, what the first interval will cost), and the deviations from the paper that the
+    config asks for (``initial_weights: lqr``)."""
     notes = [f"compile: {compile_reason}"]
+    if compiling:
+        # the first record interval is silent while it compiles: say how long that can be
+        notes.append("compile: the first record interval builds the compiled steps: a few "
+                     "seconds when inductor's cache holds them, ~15-40 s for the five-agent "
+                     "network when it does not (a new machine, network shape or torch version; "
+                     "docs/results/performance.md#cold-start)")
     lqr = [i + 1 for i, a in enumerate(cfg.agents)
            if any(isinstance(w, str) and w.strip().lower() == "lqr"
                   for w in (a.critic.initial_weights, a.actor.initial_weights))]

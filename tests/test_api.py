@@ -104,6 +104,15 @@ def test_console_prints_the_run_directory_first_and_a_verdict_last(tmp_path, cap
     assert summary["compile"]["compiled"] is False
 
 
+def test_a_compiling_run_says_what_its_first_interval_costs():
+    from aci.train import start_notes
+
+    cfg = load_config(SINGLE)
+    assert not any("first record interval" in line for line in start_notes(cfg, "r"))
+    (reason, cost) = start_notes(cfg, "r", compiling=True)
+    assert reason == "compile: r" and "first record interval builds the compiled steps" in cost
+
+
 def test_the_example_script_runs(tmp_path, monkeypatch):
     """examples/network_in_python.py, shortened to 0.2 s (the default suite's budget)."""
     monkeypatch.setenv("ACI_EXAMPLE_DURATION", "0.2")
