@@ -157,13 +157,8 @@ class MultiStep:
         body_graph.graph.eliminate_dead_code()
         constants = _lift_constants(body_graph)
         n_carry = len(traced)
-        # The loop around the body, written as the graph that make_fx of while_loop's operator
-        # would trace (no dynamo, so no bytecode tracing of the body: ~4 s, on a warm cache too,
-        # and no cache lookup per call: ~210 us a call in torch.profiler), built node by node:
-        # tracing it with fake tensors ran the body twice more (~1.2 s in every process). The
-        # problem's tensors that the trace read are inputs, not constants of the graph:
-        # functionalization refuses real tensors inside a while_loop body.
-        # docs/results/performance.md#cold-start
+        # Straight to inductor, without dynamo: no bytecode tracing of the body (~4 s, on a warm
+        # cache too) and no cache lookup per call (~210 us; docs/results/performance.md#cold-start)
         loop_graph = _loop_module(body_graph, n_carry, len(constants), dtype)
         counts = [torch.zeros((), dtype=torch.int64, device=device) for _ in range(2)]
         # fake inputs, of a mode with a shape environment: while_loop's fake implementation needs

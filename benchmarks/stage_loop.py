@@ -93,17 +93,17 @@ def _problem():
 
     from aci.config import load_config
     from aci.experiment import build
-    from aci.split import SplitRK4, as_time
+    from aci.solver import Integrator
+    from benchmarks.multistep import carry_at_start
 
     torch.set_num_threads(1)
     cfg = load_config("configs/five_agents.yaml")
     ex = build(cfg)
-    loop, y = ex.loop, ex.initial_state
+    loop, h = ex.loop, cfg.solver.step_size
     if loop.actor.has_extra_term:
         raise SystemExit("the staged step carries omega and r only: the default config's actor")
-    split = SplitRK4(loop)
-    state = split._split_state(y)
-    return loop, split, (state, *split.start(as_time(0.0, like=y), state)), cfg.solver.step_size
+    integ = Integrator(loop, method="split_rk4", step_size=h)  # eager: its stepper and carry
+    return loop, integ._stepper, carry_at_start(integ, ex.initial_state), h
 
 
 def _body(which, loop, split, carry):
