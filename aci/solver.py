@@ -155,6 +155,9 @@ class MultiStep:
             body_graph = make_fx(flat_step)(t_like, h_like, *traced)
         # make_dual's shape checks: results nobody reads
         body_graph.graph.eliminate_dead_code()
+        # a fifth of the trace repeats itself (each evaluation recomputes the same products,
+        # the tangents the primal's): inductor merges them only after tracing them again
+        merge_common_subexpressions(body_graph.graph)
         constants = _lift_constants(body_graph)
         n_carry = len(traced)
         # Straight to inductor, without dynamo: no bytecode tracing of the body (~4 s, on a warm
@@ -220,6 +223,50 @@ def _loop_module(body_graph: torch.fx.GraphModule, n_carry: int, n_constants: in
     # are inputs already (_lift_constants)
     root.while_loop_body_graph_0 = torch.fx.GraphModule(body_graph, body)
     return torch.fx.GraphModule(root, outer)
+
+
+def merge_common_subexpressions(graph: torch.fx.Graph) -> int:
+    """Replace each pure ATen operation that repeats an earlier one (the same operation on the
+    same nodes and the same constants) by that earlier one, in place; returns how many went.
+
+    Pure: an ``OpOverload`` that draws no random numbers, in a graph where nothing mutates
+    (a graph with an in-place operation is left as it is: two merged buffers would alias), so
+    the merged graph computes every value it computed before, bit for bit. Constants count as
+    equal only if they are of one type and print the same (``0.0`` and ``-0.0``, ``1`` and
+    ``1.0`` or ``True`` stay apart); tensors only if they are one object.
+    """
+    calls = [n for n in graph.nodes if n.op == "call_function"]
+    if any(isinstance(n.target, torch._ops.OpOverload) and n.target._schema.is_mutable
+           for n in calls):
+        return 0
+    seen: dict = {}
+    merged = 0
+    for node in calls:
+        target = node.target
+        if not isinstance(target, torch._ops.OpOverload) \
+                or torch.Tag.nondeterministic_seeded in target.tags:
+            continue
+        key = (target, _constant_key(node.args), _constant_key(node.kwargs))
+        earlier = seen.setdefault(key, node)
+        if earlier is not node:
+            node.replace_all_uses_with(earlier)
+            graph.erase_node(node)
+            merged += 1
+    return merged
+
+
+def _constant_key(value):
+    """A hashable key of an operation's arguments: nodes as themselves, containers by their
+    items, tensors by identity, every other value by its type and its ``repr``."""
+    if isinstance(value, torch.fx.Node):
+        return value
+    if isinstance(value, torch.Tensor):
+        return ("tensor", id(value))
+    if isinstance(value, (list, tuple)):
+        return (type(value).__name__, tuple(_constant_key(v) for v in value))
+    if isinstance(value, dict):
+        return ("dict", tuple((k, _constant_key(v)) for k, v in value.items()))
+    return (type(value).__name__, repr(value))
 
 
 def _lift_constants(graph_module: torch.fx.GraphModule) -> list:

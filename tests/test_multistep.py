@@ -16,7 +16,7 @@ from aci import autodiff
 from aci.compiling import compiled
 from aci.config import load_config
 from aci.experiment import build
-from aci.solver import Integrator, MultiStep, run_simulation
+from aci.solver import Integrator, MultiStep, merge_common_subexpressions, run_simulation
 from aci.split import as_time
 
 H = 1e-3
@@ -190,3 +190,54 @@ def test_a_step_with_a_subgraph_in_its_trace_runs_in_the_loop():
         y = z + H * y
     assert signs == {True, False}
     assert torch.equal(got, y)
+
+
+def _calls(graph_module):
+    return [n for n in graph_module.graph.nodes if n.op == "call_function"]
+
+
+def test_merging_common_subexpressions_keeps_every_value_bit_for_bit():
+    """Repeated pure operations go, each value stays: the merged graph gives the traced
+    function's outputs exactly; constants that compare equal in Python but differ as floats
+    (0.0 and -0.0: ``x * 0.0`` is -0.0 where x < 0) stay apart, and random draws stay two."""
+    from torch.fx.experimental.proxy_tensor import make_fx
+
+    def f(x):
+        a = torch.sin(x) * torch.cos(x)
+        b = torch.sin(x) * torch.cos(x)  # the same three operations again
+        signed = x * 0.0, x * -0.0  # not the same constant
+        noise = torch.rand_like(x), torch.rand_like(x)  # never merged
+        return a + b, *signed, noise[0] - noise[1]
+
+    x = torch.tensor([-1.5, 0.25, 2.0], dtype=torch.float64)
+    graph_module = make_fx(f)(x)
+    before = len(_calls(graph_module))
+    assert merge_common_subexpressions(graph_module.graph) == 3
+    graph_module.recompile()
+    assert len(_calls(graph_module)) == before - 3
+    total, zero, negative_zero, noise = graph_module(x)
+    expected = f(x)
+    assert torch.equal(total, expected[0])
+    assert torch.equal(torch.signbit(zero), torch.signbit(expected[1]))
+    assert torch.equal(torch.signbit(negative_zero), torch.signbit(expected[2]))
+    assert not torch.equal(torch.signbit(zero), torch.signbit(negative_zero))
+    assert bool((noise != 0).all())  # two draws, not one subtracted from itself
+
+
+def test_a_graph_that_mutates_is_not_merged():
+    """Two equal ``zeros`` merged would be one buffer, and an in-place add on one would show in
+    the other: a graph with any in-place operation is left as it is."""
+    from torch.fx.experimental.proxy_tensor import make_fx
+
+    def f(x):
+        a, b = torch.zeros(3, dtype=x.dtype), torch.zeros(3, dtype=x.dtype)
+        a.add_(x)
+        return a, b
+
+    graph_module = make_fx(f)(torch.ones(3, dtype=torch.float64))
+    before = len(_calls(graph_module))
+    assert merge_common_subexpressions(graph_module.graph) == 0
+    assert len(_calls(graph_module)) == before
+    graph_module.recompile()
+    a, b = graph_module(torch.ones(3, dtype=torch.float64))
+    assert torch.equal(b, torch.zeros(3, dtype=torch.float64))
