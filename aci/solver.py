@@ -155,10 +155,11 @@ class MultiStep:
             body_graph = make_fx(flat_step)(t_like, h_like, *traced)
         # make_dual's shape checks: results nobody reads
         body_graph.graph.eliminate_dead_code()
-        # a fifth of the trace repeats itself (each evaluation recomputes the same products,
-        # the tangents the primal's): inductor merges them only after tracing them again
-        merge_common_subexpressions(body_graph.graph)
         constants = _lift_constants(body_graph)
+        # a fifth of the trace repeats itself (each evaluation recomputes the same products,
+        # the tangents the primal's): inductor merges them only after tracing them again.
+        # After the lifting: a tensor read twice is then one input, and what is made of it one
+        merge_common_subexpressions(body_graph.graph)
         n_carry = len(traced)
         # Straight to inductor, without dynamo: no bytecode tracing of the body (~4 s, on a warm
         # cache too) and no cache lookup per call (~210 us; docs/results/performance.md#cold-start)
@@ -229,9 +230,10 @@ def merge_common_subexpressions(graph: torch.fx.Graph) -> int:
     """Replace each pure ATen operation that repeats an earlier one (the same operation on the
     same nodes and the same constants) by that earlier one, in place; returns how many went.
 
-    Pure: an ``OpOverload`` that draws no random numbers, in a graph where nothing mutates
-    (a graph with an in-place operation is left as it is: two merged buffers would alias), so
-    the merged graph computes every value it computed before, bit for bit. Constants count as
+    Pure: an ``OpOverload`` that draws no random numbers, in a graph where nothing mutates (a
+    graph with an in-place operation is left as it is: two merged buffers would alias), so the
+    merged graph computes every value it computed before, bit for bit. The graph's outputs stay
+    apart (two outputs made one would alias: ``while_loop`` refuses such a body). Constants count as
     equal only if they are of one type and print the same (``0.0`` and ``-0.0``, ``1`` and
     ``1.0`` or ``True`` stay apart); tensors only if they are one object.
     """
@@ -239,11 +241,12 @@ def merge_common_subexpressions(graph: torch.fx.Graph) -> int:
     if any(isinstance(n.target, torch._ops.OpOverload) and n.target._schema.is_mutable
            for n in calls):
         return 0
+    outputs = {value for out in graph.find_nodes(op="output") for value in out.all_input_nodes}
     seen: dict = {}
     merged = 0
     for node in calls:
         target = node.target
-        if not isinstance(target, torch._ops.OpOverload) \
+        if not isinstance(target, torch._ops.OpOverload) or node in outputs \
                 or torch.Tag.nondeterministic_seeded in target.tags:
             continue
         key = (target, _constant_key(node.args), _constant_key(node.kwargs))

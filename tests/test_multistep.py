@@ -207,7 +207,7 @@ def test_merging_common_subexpressions_keeps_every_value_bit_for_bit():
         b = torch.sin(x) * torch.cos(x)  # the same three operations again
         signed = x * 0.0, x * -0.0  # not the same constant
         noise = torch.rand_like(x), torch.rand_like(x)  # never merged
-        return a + b, *signed, noise[0] - noise[1]
+        return a + b, *signed, noise[0] - noise[1], x.clone(), x.clone()  # outputs stay apart
 
     x = torch.tensor([-1.5, 0.25, 2.0], dtype=torch.float64)
     graph_module = make_fx(f)(x)
@@ -215,7 +215,9 @@ def test_merging_common_subexpressions_keeps_every_value_bit_for_bit():
     assert merge_common_subexpressions(graph_module.graph) == 3
     graph_module.recompile()
     assert len(_calls(graph_module)) == before - 3
-    total, zero, negative_zero, noise = graph_module(x)
+    outputs = next(n for n in graph_module.graph.nodes if n.op == "output").args[0]
+    assert outputs[-1] is not outputs[-2]
+    total, zero, negative_zero, noise, _, _ = graph_module(x)
     expected = f(x)
     assert torch.equal(total, expected[0])
     assert torch.equal(torch.signbit(zero), torch.signbit(expected[1]))
