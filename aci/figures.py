@@ -36,6 +36,11 @@ LEADER_COLOR = "black"
 PROBE_STYLE = dict(color="0.45", ls=":", lw=1.2)
 DIVERGENCE_STYLE = dict(color="black", ls="-.", lw=1.2)
 FLOOR = 1e-16
+DPI = 110
+"""Pixels per inch of the PNG files, and of every figure from its start: ``tight_layout`` and
+``bbox_inches="tight"`` then measure the text (mathtext for most labels and log ticks) at the
+resolution it is drawn at, once, instead of again at another (0.3-0.4 s less for the main job's
+six figures)."""
 """Values below this are drawn at it on log axes (an exact zero would vanish)."""
 
 
@@ -162,7 +167,8 @@ def plot_states(traj, scenario=0, *, probe_off=None, diverged_at=None):
     """Each state component per agent (linear; symmetric-log when a divergence would flatten
     the rest), then ``||x_i||`` on a log scale."""
     T, B, N, n = traj.x.shape
-    fig, axes = plt.subplots(n + 1, 1, figsize=(8, 2.3 * (n + 1)), sharex=True, squeeze=False)
+    fig, axes = plt.subplots(n + 1, 1, figsize=(8, 2.3 * (n + 1)), sharex=True, squeeze=False,
+                             dpi=DPI)
     colors = _agent_colors(N)
     t = traj.times
     for k in range(n):
@@ -191,7 +197,7 @@ def plot_states(traj, scenario=0, *, probe_off=None, diverged_at=None):
 def plot_consensus(traj, scenario=0, *, probe_off=None, diverged_at=None, tolerance=None):
     """``||e_i||`` on a log scale: consensus is every ``e_i -> 0`` (the paper's argument)."""
     T, B, N, n = traj.error.shape
-    fig, ax = plt.subplots(figsize=(8, 3.4))
+    fig, ax = plt.subplots(figsize=(8, 3.4), dpi=DPI)
     colors = _agent_colors(N)
     norms = np.linalg.norm(traj.error[:, scenario], axis=-1)
     for i in range(N):
@@ -215,7 +221,7 @@ def plot_consensus(traj, scenario=0, *, probe_off=None, diverged_at=None, tolera
 def plot_controls(traj, scenario=0, *, probe_off=None, diverged_at=None):
     """The policy ``u_i`` without the probe."""
     T, B, N, m = traj.policy.shape
-    fig, ax = plt.subplots(figsize=(8, 3.2))
+    fig, ax = plt.subplots(figsize=(8, 3.2), dpi=DPI)
     colors = _agent_colors(N)
     styles = ["-", "--", ":", "-."]
     for i in range(N):
@@ -240,7 +246,8 @@ def plot_learning_errors(traj, scenario=0, *, probe_off=None, diverged_at=None):
     T, B, N = traj.bellman_error.shape
     has_identifier = bool(np.any(traj.identifier_error[:, scenario] != 0))
     rows = 2 if has_identifier else 1
-    fig, axes = plt.subplots(rows, 1, figsize=(8, 2.9 * rows), sharex=True, squeeze=False)
+    fig, axes = plt.subplots(rows, 1, figsize=(8, 2.9 * rows), sharex=True, squeeze=False,
+                             dpi=DPI)
     colors = _agent_colors(N)
     panels = [(np.abs(traj.bellman_error[:, scenario]),
                r"$|\delta_i|$, Bellman error (log)")]
@@ -268,7 +275,8 @@ def _agent_grid(N, *, width=6.4, height=2.8):
     """A figure with one axes per agent, two columns; the unused cells are switched off."""
     cols = min(N, 2) if N > 1 else 1
     rows = int(np.ceil(N / cols))
-    fig, axes = plt.subplots(rows, cols, figsize=(width * cols, height * rows), squeeze=False)
+    fig, axes = plt.subplots(rows, cols, figsize=(width * cols, height * rows), squeeze=False,
+                             dpi=DPI)
     for j in range(N, rows * cols):
         axes[j // cols, j % cols].axis("off")
     return fig, [axes[i // cols, i % cols] for i in range(N)]
@@ -311,7 +319,7 @@ def plot_topology(graph, x0):
     angles = np.pi / 2 - 2 * np.pi * np.arange(N) / max(N, 1)
     pos = np.c_[np.cos(angles), np.sin(angles)]
     leader = np.array([0.0, 0.0])
-    fig, ax = plt.subplots(figsize=(6.2, 6.2))
+    fig, ax = plt.subplots(figsize=(6.2, 6.2), dpi=DPI)
     colors = _agent_colors(N)
     node_size = 700
 
@@ -362,7 +370,7 @@ def plot_scenario_outcomes(traj, diverged_at, tolerance):
     diverged = np.isfinite(diverged_at)
     norms = np.linalg.norm(traj.x[-1], axis=-1)  # (B, N)
     consensus = consensus_mask(traj, diverged_at, tolerance)
-    fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * N + 3.5), 3.6))
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * N + 3.5), 3.6), dpi=DPI)
     colors = _agent_colors(N)
     jitter = np.random.default_rng(0).uniform(-0.18, 0.18, size=B)  # fixed: same figure each time
     for i in range(N):
@@ -446,7 +454,7 @@ def render_figures(figs: dict) -> dict[str, bytes]:
     pngs = {}
     for name, fig in figs.items():
         buffer = io.BytesIO()
-        fig.savefig(buffer, dpi=110, format="png", bbox_inches="tight")
+        fig.savefig(buffer, dpi=DPI, format="png", bbox_inches="tight")
         plt.close(fig)
         pngs[name] = buffer.getvalue()
     return pngs
