@@ -159,6 +159,7 @@ class MultiStep:
         # a fifth of the trace repeats itself (each evaluation recomputes the same products,
         # the tangents the primal's): inductor merges them only after tracing them again.
         # After the lifting: a tensor read twice is then one input, and what is made of it one
+        drop_identity_views(body_graph.graph)
         merge_common_subexpressions(body_graph.graph)
         n_carry = len(traced)
         # Straight to inductor, without dynamo: no bytecode tracing of the body (~4 s, on a warm
@@ -232,8 +233,8 @@ def merge_common_subexpressions(graph: torch.fx.Graph) -> int:
 
     Pure: an ``OpOverload`` that draws no random numbers, in a graph where nothing mutates (a
     graph with an in-place operation is left as it is: two merged buffers would alias), so the
-    merged graph computes every value it computed before, bit for bit. The graph's outputs stay
-    apart (two outputs made one would alias: ``while_loop`` refuses such a body). Constants count as
+    merged graph computes every value it computed before, bit for bit. The graph's outputs and
+    the arguments of its higher-order operators stay apart (:func:`_kept_apart`). Constants count as
     equal only if they are of one type and print the same (``0.0`` and ``-0.0``, ``1`` and
     ``1.0`` or ``True`` stay apart); tensors only if they are one object.
     """
@@ -241,12 +242,12 @@ def merge_common_subexpressions(graph: torch.fx.Graph) -> int:
     if any(isinstance(n.target, torch._ops.OpOverload) and n.target._schema.is_mutable
            for n in calls):
         return 0
-    outputs = {value for out in graph.find_nodes(op="output") for value in out.all_input_nodes}
+    apart = _kept_apart(graph)
     seen: dict = {}
     merged = 0
     for node in calls:
         target = node.target
-        if not isinstance(target, torch._ops.OpOverload) or node in outputs \
+        if not isinstance(target, torch._ops.OpOverload) or node in apart \
                 or torch.Tag.nondeterministic_seeded in target.tags:
             continue
         key = (target, _constant_key(node.args), _constant_key(node.kwargs))
@@ -256,6 +257,49 @@ def merge_common_subexpressions(graph: torch.fx.Graph) -> int:
             graph.erase_node(node)
             merged += 1
     return merged
+
+
+def _kept_apart(graph: torch.fx.Graph) -> set:
+    """The nodes that must stay distinct values: the graph's outputs and the arguments of its
+    higher-order operators (a ``cond``, an inner ``while_loop``). ``while_loop`` refuses a body
+    whose outputs alias, or carries that alias; two such nodes made one would."""
+    return {value for node in graph.nodes
+            if node.op == "output" or (node.op == "call_function"
+                                       and isinstance(node.target, torch._ops.HigherOrderOperator))
+            for value in node.all_input_nodes}
+
+
+_IDENTITY_CANDIDATES = frozenset({
+    torch.ops.aten.alias.default, torch.ops.aten.expand.default, torch.ops.aten.view.default,
+    torch.ops.aten._unsafe_view.default, torch.ops.aten.reshape.default,
+    torch.ops.aten.permute.default, torch.ops.aten.slice.Tensor, torch.ops.aten.clone.default})
+
+
+def drop_identity_views(graph: torch.fx.Graph) -> int:
+    """Replace each view or copy of a node that is that node again (an ``expand`` to its own
+    shape, an ``alias``, a full ``slice``: the same shape, strides, offset and dtype in the
+    trace's ``meta["val"]``) by the node itself, in place; returns how many went.
+
+    The values are the same, bit for bit; inductor drops such operations too, but only after
+    tracing them again. What :func:`_kept_apart` names stays (the step's outputs are its own
+    copies).
+    """
+    apart = _kept_apart(graph)
+    dropped = 0
+    for node in list(graph.nodes):
+        if node.op != "call_function" or node.target not in _IDENTITY_CANDIDATES \
+                or node in apart or not isinstance(node.args[0], torch.fx.Node):
+            continue
+        source = node.args[0]
+        new, old = node.meta.get("val"), source.meta.get("val")
+        if not isinstance(new, torch.Tensor) or not isinstance(old, torch.Tensor):
+            continue
+        if (new.shape, new.stride(), new.storage_offset(), new.dtype) == \
+                (old.shape, old.stride(), old.storage_offset(), old.dtype):
+            node.replace_all_uses_with(source)
+            graph.erase_node(node)
+            dropped += 1
+    return dropped
 
 
 def _constant_key(value):

@@ -16,7 +16,7 @@ from aci import autodiff
 from aci.compiling import compiled
 from aci.config import load_config
 from aci.experiment import build
-from aci.solver import Integrator, MultiStep, merge_common_subexpressions, run_simulation
+from aci.solver import Integrator, MultiStep, drop_identity_views, merge_common_subexpressions, run_simulation
 from aci.split import as_time
 
 H = 1e-3
@@ -243,3 +243,61 @@ def test_a_graph_that_mutates_is_not_merged():
     graph_module.recompile()
     a, b = graph_module(torch.ones(3, dtype=torch.float64))
     assert torch.equal(b, torch.zeros(3, dtype=torch.float64))
+
+
+def test_identity_views_go_and_real_ones_stay():
+    """An ``expand`` to its own shape, a full slice, a ``view`` to the same shape, an ``alias``
+    and a ``clone`` inside the graph are their input again and go; an ``expand`` that broadcasts
+    and a slice that cuts stay, and so does the copy that is an output; the values are the
+    same, bit for bit."""
+    from torch.fx.experimental.proxy_tensor import make_fx
+
+    def f(x):
+        same = x.expand(2, 3)[:, 0:3].view(2, 3).clone() * torch.ops.aten.alias(x)
+        wider = x[None].expand(4, 2, 3).sum(0)
+        cut = x[:, 1:]
+        return same + wider, cut.sum(), x.clone()
+
+    x = torch.arange(6, dtype=torch.float64).reshape(2, 3) / 7
+    graph_module = make_fx(f)(x)
+    targets = [n.target for n in _calls(graph_module)]
+    assert drop_identity_views(graph_module.graph) == 5
+    graph_module.recompile()
+    kept = [n.target for n in _calls(graph_module)]
+    aten = torch.ops.aten
+    assert kept.count(aten.expand.default) == targets.count(aten.expand.default) - 1 == 1
+    assert kept.count(aten.slice.Tensor) == 1  # the cut
+    assert kept.count(aten.clone.default) == 1  # the output's
+    assert aten.alias.default not in kept and aten.view.default not in kept
+    for got, expected in zip(graph_module(x), f(x), strict=True):
+        assert torch.equal(got, expected)
+
+
+def test_the_inputs_of_a_loop_inside_the_step_stay_apart():
+    """Two equal expressions that enter a ``while_loop`` inside the step (two zero carries) are
+    not merged into one: the inner loop refuses carries that alias. The loop runs, bit for bit
+    the eager loop."""
+    from torch._higher_order_ops.while_loop import while_loop_op
+
+    def cond(i, a, b, y):
+        return i < 3
+
+    def body(i, a, b, y):
+        return i + 1, a + y, b - 0.5 * y
+
+    def step(t, h, carry):
+        (y,) = carry
+        start = (torch.zeros((), dtype=torch.int64), torch.zeros_like(y), torch.zeros_like(y))
+        _, a, b = while_loop_op(cond, body, start, (y,))
+        return (y + h * (a * b),)
+
+    y0 = torch.tensor([[0.4, -0.2, 0.1]], dtype=torch.float64)
+    with torch.no_grad():
+        (got,) = MultiStep(step)(0, 5, H, (y0,))
+    y = y0
+    for _ in range(5):
+        a, b = torch.zeros_like(y), torch.zeros_like(y)
+        for _ in range(3):
+            a, b = a + y, b - 0.5 * y
+        y = y + H * (a * b)
+    assert torch.equal(got, y)
