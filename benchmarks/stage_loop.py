@@ -137,25 +137,38 @@ def measure(which: str) -> None:
     print(f"| {which} | {first:.1f} | {best / 2000 * 1e6:.1f} |", flush=True)
 
 
-def compare() -> None:
-    import torch
-    import torch.utils._pytree as pytree
-
+def split_loops():
+    """The default config's split step and staged split step as :class:`~aci.solver.MultiStep`
+    loops, their carry at the start and the step size."""
     from aci.solver import MultiStep
 
     loop, split, carry, h = _problem()
-    loops = {w: MultiStep(_body(w, loop, split, carry)) for w in VARIANTS[1:]}
-    times = {w: [] for w in loops}
+    return {w: MultiStep(_body(w, loop, split, carry)) for w in VARIANTS[1:]}, carry, h
+
+
+def equal_after(loops: dict, carry, h: float, n_steps: int = 40) -> bool:
+    """Whether the loops end ``n_steps`` steps from ``carry`` in the same state, bit for bit."""
+    import torch
+    import torch.utils._pytree as pytree
+
     with torch.no_grad():
-        ends = {w: [x for x in pytree.tree_leaves(f(0, 40, h, carry)) if x is not None]
-                for w, f in loops.items()}
+        a, b = ([x for x in pytree.tree_leaves(f(0, n_steps, h, carry)) if x is not None]
+                for f in loops.values())
+    return len(a) == len(b) and all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+def compare() -> None:
+    import torch
+
+    loops, carry, h = split_loops()
+    times = {w: [] for w in loops}
+    same = equal_after(loops, carry, h)
+    with torch.no_grad():
         for _ in range(10):
             for w, f in loops.items():
                 t0 = time.perf_counter()
                 f(0, 1000, h, carry)
                 times[w].append((time.perf_counter() - t0) / 1000 * 1e6)
-    a, b = ends.values()
-    same = len(a) == len(b) and all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
     print("\n| loop (cache loaded) | us per step, best | median |\n| --- | --- | --- |")
     for w, ts in times.items():
         print(f"| {w} | {min(ts):.1f} | {statistics.median(ts):.1f} |")

@@ -89,6 +89,16 @@ def test_benchmark_jax_section_runs(tmp_path):
     assert "| pass |" in text and "FAIL" not in text
 
 
+@pytest.mark.slow
+def test_the_staged_split_step_equals_the_split_step():
+    # benchmarks/stage_loop.py measures the trade the performance page quotes; its staged loop
+    # broke once unseen (a change to how MultiStep prepares a step's graph)
+    from benchmarks import stage_loop
+
+    loops, carry, h = stage_loop.split_loops()
+    assert stage_loop.equal_after(loops, carry, h, n_steps=40)
+
+
 def test_batch_layout_equations_are_acis_identifier():
     """benchmarks/batch_layout.py times hand-written copies of the identifier's equations; they
     must be aci's (relative 1e-12: rounding of sums in another order, outputs up to ~1e4)."""
