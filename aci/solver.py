@@ -183,7 +183,7 @@ def _loop_module(body_graph: torch.fx.GraphModule, n_carry: int, n_constants: in
 
     The graph ``make_fx`` gives ``while_loop_op(cond, body, (k0, *carry), (k0 + n_steps, h,
     *constants))``, built without tracing: inductor traces it again anyway (functionalization),
-    and a trace here would run the body's ~1,200 operations twice on fake tensors.
+    and a trace here would run the body's ~1,100 operations twice on fake tensors.
     """
     aten = torch.ops.aten
 
