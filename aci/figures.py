@@ -36,12 +36,12 @@ LEADER_COLOR = "black"
 PROBE_STYLE = dict(color="0.45", ls=":", lw=1.2)
 DIVERGENCE_STYLE = dict(color="black", ls="-.", lw=1.2)
 FLOOR = 1e-16
+"""Values below this are drawn at it on log axes (an exact zero would vanish)."""
 DPI = 110
 """Pixels per inch of the PNG files, and of every figure from its start: ``tight_layout`` and
 ``bbox_inches="tight"`` then measure the text (mathtext for most labels and log ticks) at the
 resolution it is drawn at, once, instead of again at another (0.3-0.4 s less for the main job's
 six figures)."""
-"""Values below this are drawn at it on log axes (an exact zero would vanish)."""
 
 
 def _agent_colors(n):

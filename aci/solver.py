@@ -156,9 +156,10 @@ class MultiStep:
         # make_dual's shape checks: results nobody reads
         body_graph.graph.eliminate_dead_code()
         constants = _lift_constants(body_graph)
-        # a fifth of the trace repeats itself (each evaluation recomputes the same products,
-        # the tangents the primal's): inductor merges them only after tracing them again.
-        # After the lifting: a tensor read twice is then one input, and what is made of it one
+        # A fifth of the trace repeats itself (each evaluation recomputes the same products,
+        # the tangents the primal's) and a tenth is views that change nothing: inductor drops
+        # both only after tracing them again. After the lifting, where a tensor read twice
+        # becomes one input and so what is made of it mergeable.
         drop_identity_views(body_graph.graph)
         merge_common_subexpressions(body_graph.graph)
         n_carry = len(traced)
@@ -234,14 +235,13 @@ def merge_common_subexpressions(graph: torch.fx.Graph) -> int:
     Pure: an ``OpOverload`` that draws no random numbers, in a graph where nothing mutates (a
     graph with an in-place operation is left as it is: two merged buffers would alias), so the
     merged graph computes every value it computed before, bit for bit. The graph's outputs and
-    the arguments of its higher-order operators stay apart (:func:`_kept_apart`). Constants count as
-    equal only if they are of one type and print the same (``0.0`` and ``-0.0``, ``1`` and
-    ``1.0`` or ``True`` stay apart); tensors only if they are one object.
+    the arguments of its higher-order operators stay apart (:func:`_kept_apart`). Constants
+    count as equal only if they are of one type and print the same (``0.0`` and ``-0.0``, ``1``
+    and ``1.0`` or ``True`` stay apart); tensors only if they are one object.
     """
-    calls = [n for n in graph.nodes if n.op == "call_function"]
-    if any(isinstance(n.target, torch._ops.OpOverload) and n.target._schema.is_mutable
-           for n in calls):
+    if _mutates(graph):
         return 0
+    calls = [n for n in graph.nodes if n.op == "call_function"]
     apart = _kept_apart(graph)
     seen: dict = {}
     merged = 0
@@ -257,6 +257,12 @@ def merge_common_subexpressions(graph: torch.fx.Graph) -> int:
             graph.erase_node(node)
             merged += 1
     return merged
+
+
+def _mutates(graph: torch.fx.Graph) -> bool:
+    """Whether any operation of ``graph`` is in place (its schema mutates an argument)."""
+    return any(isinstance(n.target, torch._ops.OpOverload) and n.target._schema.is_mutable
+               for n in graph.nodes if n.op == "call_function")
 
 
 def _kept_apart(graph: torch.fx.Graph) -> set:
@@ -282,8 +288,11 @@ def drop_identity_views(graph: torch.fx.Graph) -> int:
 
     The values are the same, bit for bit; inductor drops such operations too, but only after
     tracing them again. What :func:`_kept_apart` names stays (the step's outputs are its own
-    copies).
+    copies), and a graph with an in-place operation is left as it is (a copy dropped there would
+    let it write into the original).
     """
+    if _mutates(graph):
+        return 0
     apart = _kept_apart(graph)
     dropped = 0
     for node in list(graph.nodes):

@@ -228,20 +228,24 @@ def test_merging_common_subexpressions_keeps_every_value_bit_for_bit():
 
 def test_a_graph_that_mutates_is_not_merged():
     """Two equal ``zeros`` merged would be one buffer, and an in-place add on one would show in
-    the other: a graph with any in-place operation is left as it is."""
+    the other; a copy dropped would let an in-place add write into its original: a graph with
+    any in-place operation is left as it is."""
     from torch.fx.experimental.proxy_tensor import make_fx
 
     def f(x):
         a, b = torch.zeros(3, dtype=x.dtype), torch.zeros(3, dtype=x.dtype)
         a.add_(x)
-        return a, b
+        c = b.clone()
+        c.add_(x)
+        return a, b, c
 
     graph_module = make_fx(f)(torch.ones(3, dtype=torch.float64))
     before = len(_calls(graph_module))
     assert merge_common_subexpressions(graph_module.graph) == 0
+    assert drop_identity_views(graph_module.graph) == 0
     assert len(_calls(graph_module)) == before
     graph_module.recompile()
-    a, b = graph_module(torch.ones(3, dtype=torch.float64))
+    a, b, c = graph_module(torch.ones(3, dtype=torch.float64))
     assert torch.equal(b, torch.zeros(3, dtype=torch.float64))
 
 
