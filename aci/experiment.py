@@ -32,7 +32,7 @@ layer): there the compile pays for itself. Measured by benchmarks/compile_thresh
 default five-agent config (split_rk4, dt = 5e-4, one thread, eager and compiled intervals timed
 in turn in one process) on the 2-core development machine: compile cost / (eager - compiled time
 per step) = 6.1 s / 4.0 ms = 1509 steps with inductor's cache warm (a user's second run on), and
-about 22 s / 4.0 ms = 5500 steps on a fresh cache (docs/extending.md). 2500 lies between; a run
+about 17 s / 4.0 ms = 4200 steps on a fresh cache (docs/extending.md). 2500 lies between; a run
 near the threshold loses little either way."""
 
 

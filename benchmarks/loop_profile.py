@@ -36,8 +36,13 @@ def main(argv=None) -> int:
     parser.add_argument("--config", default="configs/five_agents.yaml")
     parser.add_argument("--seconds", type=float, default=5.0, help="of steady-state stepping")
     args = parser.parse_args(argv)
-    cache = Path(tempfile.mkdtemp(prefix="aci-loop-"))
-    os.environ["TORCHINDUCTOR_CACHE_DIR"] = str(cache)  # before torch reads it
+    with tempfile.TemporaryDirectory(prefix="aci-loop-") as cache:
+        os.environ["TORCHINDUCTOR_CACHE_DIR"] = cache  # before torch reads it
+        return profile(args, Path(cache))
+
+
+def profile(args, cache: Path) -> int:
+    """Build, report and time the loop of ``args.config`` with inductor's cache at ``cache``."""
     import torch
 
     from aci.config import load_config

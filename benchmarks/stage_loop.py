@@ -51,7 +51,7 @@ def staged_split_step(loop, example):
     from torch.fx.experimental.proxy_tensor import make_fx
 
     from aci.closed_loop import StiffData
-    from aci.solver import _lift_constants
+    from aci.solver import _lift_constants, drop_identity_views, merge_common_subexpressions
 
     def stage(s, k, acc, rest, critic, t, h):
         c = torch.where(s < 2, 0.5, 1.0).to(h.dtype)
@@ -68,6 +68,10 @@ def staged_split_step(loop, example):
                                rest0, critic0, scalar, scalar.clone())
     graph.graph.eliminate_dead_code()
     constants = _lift_constants(graph)
+    # cleaned as MultiStep cleans the step it traces (it sees this graph only as a subgraph)
+    drop_identity_views(graph.graph)
+    merge_common_subexpressions(graph.graph)
+    graph.recompile()
 
     def body(s, k, acc, omega, r, rest, critic, t, h, *consts):
         out = graph(s, k, acc, rest, critic, t, h, *consts)
@@ -183,10 +187,11 @@ def main() -> int:
         return 0
     print("| loop body | first call s (traces, compile; not in the cache) | us per iteration |\n"
           "| --- | --- | --- |", flush=True)
-    env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=tempfile.mkdtemp(prefix="aci-stage-"))
-    for which in (*VARIANTS, "compare"):
-        subprocess.run([sys.executable, "-m", "benchmarks.stage_loop", which], env=env,
-                       check=True)
+    with tempfile.TemporaryDirectory(prefix="aci-stage-") as cache:
+        env = dict(os.environ, TORCHINDUCTOR_CACHE_DIR=cache)
+        for which in (*VARIANTS, "compare"):
+            subprocess.run([sys.executable, "-m", "benchmarks.stage_loop", which], env=env,
+                           check=True)
     return 0
 
 
