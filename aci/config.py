@@ -154,10 +154,13 @@ class IdentifierConfig:
     ``lambda_min(sum_j Yint_j' Yint_j)`` is at least this (0: full is enough). Until then the
     agent keeps its policy (its critic is set to its actor's weights)."""
     parameter_update: str = "gradient"
-    """``concurrent``: how ``theta_hat`` learns from the stack. ``gradient``: the authors' flow
+    """``concurrent``: how ``theta_hat`` learns from the stack. ``gradient``: SPEC 9.4's flow
     (its rate ``k_theta gamma_theta lambda_min / M``, slow where a damped transient leaves the
-    stack nearly singular). ``least_squares``: at every window end ``theta_hat`` is set to the
-    stack's least-squares solution and holds between window ends (docs/method.md#extrapolation)."""
+    stack nearly singular). ``authors``: the authors' code (no ``Gamma_theta Y' xtilde`` term, the
+    stack's sum over the filled entries divided by their number, the entries read as window means;
+    :class:`aci.identifier.ConcurrentIdentifier`). ``least_squares``: at every window end
+    ``theta_hat`` is set to the stack's least-squares solution and holds between window ends
+    (docs/method.md#extrapolation)."""
 
 
 @dataclass(frozen=True)
@@ -211,13 +214,18 @@ class CriticConfig:
     eta_c2: float = 0.0
     """Extrapolation's ``flow`` update: gain of the points' term (the authors' ``eta_c2``)."""
     gain_law: str = "seed"
-    """``seed`` (section 4's law, with the points' term when extrapolating) or
-    ``bounded_forgetting`` (the authors' law: rate ``beta``, frozen at ``||gamma|| >=
-    gamma_bar``; needs no reset). Only with extrapolation's ``flow`` update."""
+    """``seed`` (section 4's law, with the points' term when extrapolating); the authors' laws
+    ``authors_2016`` (their single-agent code: no points' term) and ``authors_2018`` (their
+    network code: the points' sum inside, no gain factors); or ``scaled_forgetting`` (SPEC 9.3's
+    line with ``eta_c``, ``eta_c2`` factors, not the authors' code). All but ``seed`` grow at rate
+    ``beta``, normalise by ``rho^2``, freeze while ``||gamma|| > gamma_bar`` and need no reset
+    (:meth:`aci.critic.Critic.extrapolated_derivatives`). Only with extrapolation's ``flow``
+    update."""
     beta: float = 0.0
-    """Bounded forgetting: the gain's growth rate, 1/s (not section 4's forgetting factor)."""
+    """The gain's growth rate, 1/s, of every ``gain_law`` but ``seed`` (not section 4's
+    forgetting factor)."""
     gamma_bar: float = math.inf
-    """Bounded forgetting: the gain freezes while its spectral norm is at least this."""
+    """Every ``gain_law`` but ``seed``: the gain freezes while its spectral norm exceeds this."""
 
 
 @dataclass(frozen=True)
@@ -331,7 +339,10 @@ class ExtrapolationConfig:
     """Evaluate the Bellman error at ``n_points`` hypothetical states per scenario too."""
     points: str = "around_state"
     """``around_state`` (``x(t) + box * xi``, redrawn every ``redraw_every``) or ``fixed``
-    (``box * xi``, drawn once); ``xi`` uniform in ``[-1, 1]`` per component."""
+    (``box * xi``, drawn once), ``xi`` uniform in ``[-1, 1]`` per component; or ``grid``
+    (``box * xi``, ``xi`` the nodes of a regular grid on ``[-1, 1]`` in each of the ``N n``
+    components, ``n_points = g^(N n)``: 25 with ``box: 2`` is the authors' 5 x 5 grid on
+    ``[-2, 2]^2``)."""
     n_points: int = 50
     """``P``, points per scenario, shared by its agents."""
     box: float = 1.0
@@ -1013,7 +1024,7 @@ def validate(cfg: ExperimentConfig) -> None:
     errors.raise_any()
     basis_sizes = [basis_size(a.basis, len(graph.neighbourhood(i)), n, f"agents.{i + 1}.basis")
                    for i, a in enumerate(cfg.agents)]
-    _validate_extrapolation(cfg, basis_sizes)
+    _validate_extrapolation(cfg, basis_sizes, n)
 
 
 def _validate_solver(s: SolverConfig) -> None:
@@ -1193,15 +1204,24 @@ def _validate_agent(cfg, i, agent, graph, n, m, errors: _Errors) -> None:
             )
 
 
-GAIN_LAWS = ("seed", "bounded_forgetting")
+RENAMED_GAIN_LAWS = {"bounded_forgetting": "scaled_forgetting"}
+"""Old ``critic.gain_law`` names and what they became: ``bounded_forgetting`` was SPEC 9.3's line,
+which is not the authors' code (their laws are ``authors_2016`` and ``authors_2018``)."""
 
 
 def _validate_extrapolation_gains(cfg: ExperimentConfig, c: CriticConfig, a: ActorConfig,
                                   where: str) -> None:
+    from .critic import GAIN_LAWS
+
     _positive(c.eta_c2, f"{where}.critic.eta_c2", allow_zero=True)
     _positive(c.beta, f"{where}.critic.beta", allow_zero=True)
     _positive(c.gamma_bar, f"{where}.critic.gamma_bar", allow_inf=True)
     _positive(a.eta_a2, f"{where}.actor.eta_a2", allow_zero=True)
+    if c.gain_law in RENAMED_GAIN_LAWS:
+        raise ConfigError(f"{where}.critic.gain_law: {c.gain_law!r} is now called "
+                          f"{RENAMED_GAIN_LAWS[c.gain_law]!r} (the same law, SPEC 9.3's line with eta_c and "
+                          f"eta_c2 factors, which is not the authors' code); the authors' laws are "
+                          f"'authors_2016' and 'authors_2018'")
     if c.gain_law not in GAIN_LAWS:
         raise ConfigError(f"{where}.critic.gain_law: must be one of {', '.join(GAIN_LAWS)}, got "
                           f"{c.gain_law!r}")
@@ -1214,13 +1234,13 @@ def _validate_extrapolation_gains(cfg: ExperimentConfig, c: CriticConfig, a: Act
                 raise ConfigError(f"{where}.{name}: only used by extrapolation's flow update "
                                   f"(extrapolation.enabled: true, extrapolation.update: flow); "
                                   f"got {value!r}")
-    if c.gain_law == "bounded_forgetting" and c.reset_floor > 0:
-        raise ConfigError(f"{where}.critic.reset_floor: the bounded-forgetting gain law needs no "
-                          f"reset; set reset_floor: 0 (got {c.reset_floor:g})")
+    if c.gain_law != "seed" and c.reset_floor > 0:
+        raise ConfigError(f"{where}.critic.reset_floor: the {c.gain_law} gain law is bounded by "
+                          f"gamma_bar and needs no reset; set reset_floor: 0 (got {c.reset_floor:g})")
 
 
-def _validate_extrapolation(cfg: ExperimentConfig, basis_sizes: list[int]) -> None:
-    from .extrapolation import POINT_SETS, UPDATES
+def _validate_extrapolation(cfg: ExperimentConfig, basis_sizes: list[int], n_states: int) -> None:
+    from .extrapolation import POINT_SETS, UPDATES, grid_nodes
 
     e = cfg.extrapolation
     if not e.enabled:
@@ -1240,7 +1260,12 @@ def _validate_extrapolation(cfg: ExperimentConfig, basis_sizes: list[int]) -> No
     if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
         raise ConfigError(f"extrapolation.redraw_every: must be a whole multiple of "
                           f"solver.step_size ({cfg.solver.step_size:g}), got {e.redraw_every:g}")
-    if e.points == "fixed":
+    if e.points == "grid":
+        try:
+            grid_nodes(e.n_points, len(basis_sizes) * n_states)
+        except ValueError as err:
+            raise ConfigError(f"extrapolation.n_points: {err}") from None
+    if e.points in ("fixed", "grid"):
         for i, size in enumerate(basis_sizes):
             if e.n_points < size:
                 raise ConfigError(

@@ -26,6 +26,9 @@ from .basis import NetworkBasis
 from .identifier import _per_agent
 from .split import critic_flow
 
+GAIN_LAWS = ("seed", "scaled_forgetting", "authors_2016", "authors_2018")
+"""``critic.gain_law`` with extrapolation's ``flow`` update (:meth:`Critic.extrapolated_derivatives`)."""
+
 INDEFINITE_TOLERANCE = 1e-9
 """``gamma_i``'s smallest eigenvalue may round to slightly below 0 once the least-squares flow
 has collapsed a direction (seen: -9.9e-14 with gamma(0) = 5000 I); eigenvalues are accurate to
@@ -61,10 +64,14 @@ class Critic(nn.Module):
         for name, value in dict(eta_c2=eta_c2, beta=beta, gamma_bar=gamma_bar).items():
             self.register_buffer(name, _per_agent(value, n, dtype))
         laws = [gain_law] * n if isinstance(gain_law, str) else list(gain_law)
-        # 1 where agent i's gain follows the bounded-forgetting law (docs/method.md#extrapolation), 0 for the seed's
-        self.register_buffer("bounded_forgetting",
-                             torch.tensor([law == "bounded_forgetting" for law in laws], dtype=dtype))
-        self.has_bounded_forgetting = bool(self.bounded_forgetting.any())
+        unknown = sorted(set(laws) - set(GAIN_LAWS))
+        if unknown:
+            raise ValueError(f"unknown gain law {unknown[0]!r}; valid: {', '.join(GAIN_LAWS)}")
+        # per agent, 1 where its gain follows that law (docs/method.md#extrapolation); all 0: the seed's
+        for law in GAIN_LAWS[1:]:
+            self.register_buffer(law, torch.tensor([v == law for v in laws], dtype=dtype))
+        self.has_bounded_gain = any(v != "seed" for v in laws)
+        """Whether some agent's gain freezes above ``gamma_bar`` (every law but the seed's)."""
         self.flows = bool(flows)
         """False when the critic is set by least squares at events (extrapolation's
         ``evaluation`` update): then it has no rate between them."""
@@ -102,18 +109,25 @@ class Critic(nn.Module):
         return w_dot, gain_dot
 
     def extrapolated_derivatives(self, weights, gain, omega, delta, point_omega, point_delta):
-        """``Wc'``, ``gamma'`` with the extrapolated terms (the authors' laws,
-        docs/method.md#extrapolation).
+        """``Wc'``, ``gamma'`` with the extrapolated terms (SPEC 9.3, docs/method.md#extrapolation).
 
-        ``Wc' = -gamma [eta_c omega delta / rho + (eta_c2 / P) sum_k omega^k delta^k / rho^k]``;
-        the gain follows, per agent, the seed's law with the points' term added,
-        ``gamma' = eta_c lambda gamma - gamma [eta_c omega omega' / rho + (eta_c2 / P) sum_k
-        omega^k omega^k' / rho^k] gamma``, or bounded forgetting, ``gamma' = beta gamma -
-        gamma [eta_c omega omega' / rho^2 + (eta_c2 / P) sum_k omega^k omega^k' / (rho^k)^2]
-        gamma`` while ``||gamma|| < gamma_bar`` (spectral norm), else 0. ``omega`` (B, N, M),
-        ``delta`` (B, N); ``point_omega`` (B, P, N, M), ``point_delta`` (B, P, N). Returns
-        ``Wc'``, ``gamma'`` and the normalisers ``rho`` (B, N) and ``rho^k`` (B, P, N), which
-        the actor's law reads too.
+        ``Wc' = -gamma [eta_c omega delta / rho + (eta_c2 / P) sum_k omega^k delta^k / rho^k]``
+        for every law. The gain follows, per agent (``critic.gain_law``):
+
+        - ``seed``: section 4's law with the points' term added, ``gamma' = eta_c lambda gamma -
+          gamma [eta_c omega omega' / rho + (eta_c2 / P) sum_k omega^k omega^k' / rho^k] gamma``;
+        - ``scaled_forgetting`` (SPEC 9.3's first line, not the authors' code): ``gamma' = beta
+          gamma - gamma [eta_c omega omega' / rho^2 + (eta_c2 / P) sum_k omega^k omega^k' /
+          (rho^k)^2] gamma``;
+        - ``authors_2016`` (their single-agent code): ``gamma' = beta gamma - gamma (omega omega'
+          / rho^2) gamma``, no points' term and no gain factor;
+        - ``authors_2018`` (their network code): ``gamma' = beta gamma - gamma (omega omega' /
+          rho^2) gamma - (1/P) sum_k gamma (omega^k omega^k' / (rho^k)^2) gamma``.
+
+        Every law but the seed's freezes the gain (``gamma' = 0``) while its spectral norm
+        exceeds ``gamma_bar``. ``omega`` (B, N, M), ``delta`` (B, N); ``point_omega`` (B, P, N,
+        M), ``point_delta`` (B, P, N). Returns ``Wc'``, ``gamma'`` and the normalisers ``rho``
+        (B, N) and ``rho^k`` (B, P, N), which the actor's law reads too.
         """
         P = point_omega.shape[1]
         g_omega = (gain @ omega[..., None])[..., 0]
@@ -123,17 +137,21 @@ class Critic(nn.Module):
         c, c2 = self.eta_c, self.eta_c2
         w_dot = -(c * delta / rho)[..., None] * g_omega \
             - torch.einsum("bpn,bpnm->bnm", c2 * point_delta / rho_pts, g_pts) / P
-        bf = self.bounded_forgetting
-        # the seed's law normalises by rho, bounded forgetting by rho^2
-        own = (c / rho) * (1 - bf) + (c / rho**2) * bf
-        pts = (c2 / rho_pts) * (1 - bf) + (c2 / rho_pts**2) * bf
+        a16, a18 = self.authors_2016, self.authors_2018
+        authors = a16 + a18
+        bounded = self.scaled_forgetting + authors  # the laws normalised by rho^2, rate beta
+        # the authors' laws carry no eta factor; their 2016 law has no points' term
+        own_scale = c * (1 - authors) + authors
+        pts_scale = c2 * (1 - authors) + a18
+        own = (own_scale / rho) * (1 - bounded) + (own_scale / rho**2) * bounded
+        pts = (pts_scale / rho_pts) * (1 - bounded) + (pts_scale / rho_pts**2) * bounded
         collapse = own[..., None, None] * (g_omega[..., :, None] * g_omega[..., None, :]) \
             + torch.einsum("bpn,bpnm,bpnl->bnml", pts, g_pts, g_pts) / P
-        growth = ((c * self.forgetting) * (1 - bf) + self.beta * bf)[:, None, None] * gain
+        growth = ((c * self.forgetting) * (1 - bounded) + self.beta * bounded)[:, None, None] * gain
         gain_dot = growth - collapse
-        if self.has_bounded_forgetting:
+        if self.has_bounded_gain:
             norm = torch.linalg.matrix_norm(gain, ord=2)  # (B, N)
-            frozen = (bf > 0) & (norm >= self.gamma_bar)
+            frozen = (bounded > 0) & (norm > self.gamma_bar)
             gain_dot = torch.where(frozen[..., None, None], torch.zeros_like(gain_dot), gain_dot)
         return w_dot, gain_dot, rho, rho_pts
 

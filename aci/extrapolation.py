@@ -14,12 +14,17 @@ Points (one set per scenario, shared by its agents: agent ``i`` reads only its u
 this project's choice, where the authors draw per agent):
 
 - ``fixed``: ``X^k = s xi^k``, drawn once, ``xi`` uniform in ``[-1, 1]`` per component;
+- ``grid``: ``X^k = s xi^k`` with ``xi`` the nodes of a regular grid on ``[-1, 1]`` in every
+  component of the network state, ``g`` nodes per component (``P = g^(N n)``; the authors'
+  single-agent grid is ``g = 5``, ``s = 2``: 25 points on ``[-2, 2]^2``), the same in every scenario;
 - ``around_state``: ``X^k = x(t) + s xi^k``, ``xi`` redrawn every ``redraw_every`` seconds on
   the step grid (an event) and held across the steps in between.
 
 ``xi`` is part of the ODE state (rate zero), drawn from a NumPy generator keyed by
 ``(seed, scenario, redraw index)``: the right-hand side is a deterministic function of the
-state, a resumed run is bitwise equal, and no draw happens inside a compiled step.
+state, a resumed run is bitwise equal, and no draw happens inside a compiled step. The scenario
+of a row is its index in the run's batch (row ``b`` is scenario ``b``), for the first draw and
+every redraw alike (:meth:`Extrapolation.draws`).
 
 Two critic updates (``update``):
 
@@ -45,7 +50,7 @@ import numpy as np
 import torch
 from torch import nn
 
-POINT_SETS = ("fixed", "around_state")
+POINT_SETS = ("fixed", "around_state", "grid")
 UPDATES = ("evaluation", "flow")
 
 
@@ -59,7 +64,7 @@ class Extrapolation(nn.Module):
         ``P``, points per scenario.
     box : float
         ``s``: half-width of the draws, in state units.
-    points : ``fixed`` or ``around_state``
+    points : ``fixed``, ``around_state`` or ``grid``
     update : ``evaluation`` or ``flow``
     redraw_every : float
         Seconds between redraws (``around_state``) and least-squares evaluations
@@ -84,6 +89,8 @@ class Extrapolation(nn.Module):
         self.box, self.points_kind, self.update = float(box), points, update
         self.redraw_every, self.seed, self.ridge = float(redraw_every), int(seed), float(ridge)
         self.dtype = dtype
+        if points == "grid":
+            self.grid_nodes = grid_nodes(n_points, n_agents * n_states)
         self.state_shapes = {"extrapolation_offsets": (n_points, n_states)}
 
     @property
@@ -98,26 +105,41 @@ class Extrapolation(nn.Module):
 
     def draw(self, scenario: int, index: int, device=None) -> torch.Tensor:
         """``xi`` for one scenario: (N, P, n), uniform in ``[-1, 1]``, keyed by
-        ``(seed, scenario, index)`` (the same numbers on every machine and every resume)."""
-        rng = np.random.default_rng([self.seed, int(scenario), int(index)])
-        xi = rng.uniform(-1.0, 1.0, size=(self.n_points, self.n_agents, self.n_states))
+        ``(seed, scenario, index)`` (the same numbers on every machine and every resume); the
+        grid's nodes for ``grid`` points, whatever the key."""
+        if self.points_kind == "grid":
+            nodes = np.linspace(-1.0, 1.0, self.grid_nodes)
+            # every combination of the N n components, the network state flattened agent by agent
+            xi = np.stack(np.meshgrid(*[nodes] * (self.n_agents * self.n_states), indexing="ij"), -1)
+            xi = xi.reshape(self.n_points, self.n_agents, self.n_states)
+        else:
+            rng = np.random.default_rng([self.seed, int(scenario), int(index)])
+            xi = rng.uniform(-1.0, 1.0, size=(self.n_points, self.n_agents, self.n_states))
         return torch.as_tensor(xi.transpose(1, 0, 2).copy(), dtype=self.dtype, device=device)
 
+    def draws(self, batch: int, index: int, first_scenario: int = 0, device=None) -> torch.Tensor:
+        """The offsets (B, N, P, n) of rows ``0 .. batch - 1``, row ``b`` being scenario
+        ``first_scenario + b``, at draw ``index``: the one keying rule of the first draw and
+        every redraw."""
+        return torch.stack([self.draw(first_scenario + b, index, device) for b in range(batch)])
+
     def initial_state(self, batch: int, scenario: int = 0, device=None) -> dict:
-        """The offsets of scenarios ``scenario .. scenario + batch - 1`` at index 0."""
-        return {"extrapolation_offsets": torch.stack(
-            [self.draw(scenario + b, 0, device) for b in range(batch)])}
+        """The offsets of scenarios ``scenario .. scenario + batch - 1`` at index 0
+        (``scenario``: the first row's index in the run's batch)."""
+        return {"extrapolation_offsets": self.draws(batch, 0, scenario, device)}
 
     def points(self, x: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
         """``X^k`` (B, P, N, n) from the state ``x`` (B, N, n) and the offsets (B, N, P, n)."""
         X = self.box * offsets.transpose(1, 2)
         return X + x[:, None] if self.points_kind == "around_state" else X
 
-    def redraw(self, offsets: torch.Tensor, index: int) -> torch.Tensor:
-        """New offsets for every scenario (``around_state``); ``fixed`` points stay."""
-        if self.points_kind == "fixed":
+    def redraw(self, offsets: torch.Tensor, index: int, first_scenario: int = 0) -> torch.Tensor:
+        """New offsets (``around_state``) for the rows of ``offsets``, the run's whole batch
+        (row ``b`` is scenario ``first_scenario + b``, as in :meth:`initial_state`); ``fixed``
+        and ``grid`` points stay."""
+        if self.points_kind != "around_state":
             return offsets
-        return torch.stack([self.draw(b, index, offsets.device) for b in range(offsets.shape[0])])
+        return self.draws(offsets.shape[0], index, first_scenario, offsets.device)
 
     def least_squares(self, omega: torch.Tensor, r: torch.Tensor, mask: torch.Tensor):
         """``argmin_W sum_k (r^k + W' omega^k)^2`` per scenario and agent: (B, N, M).
@@ -143,3 +165,17 @@ class Extrapolation(nn.Module):
         lift = A.abs().sum(-1).amax(-1) + 1
         A = A + torch.diag_embed((1 - mask) * lift[..., None])
         return torch.linalg.eigvalsh(A)[..., 0]
+
+
+def grid_nodes(n_points: int, n_components: int) -> int:
+    """``g`` with ``g^n_components = n_points``, ``g >= 2``: the grid's nodes per component.
+
+    Raises ValueError, naming the nearest valid counts, when ``n_points`` is not such a power.
+    """
+    g = max(2, round(n_points ** (1.0 / n_components)))
+    if g ** n_components != n_points:
+        below, above = max(2, g - 1) ** n_components, (g + 1) ** n_components
+        raise ValueError(f"grid points need n_points = g^{n_components} (g nodes in each of the "
+                         f"{n_components} components of the network state, g >= 2), got {n_points}; "
+                         f"e.g. {below}, {g ** n_components} or {above}")
+    return g

@@ -25,7 +25,7 @@ from .autodiff import value_and_derivative, value_and_jacobian
 from .dynamics import ControlAffine
 from .events import Event
 
-PARAMETER_UPDATES = ("gradient", "least_squares")
+PARAMETER_UPDATES = ("gradient", "least_squares", "authors")
 """How :class:`ConcurrentIdentifier` learns ``theta_hat`` from its stack."""
 
 ELEMENTWISE_ACTIVATIONS = (nn.Sigmoid, nn.Tanh, nn.ReLU, nn.LeakyReLU, nn.ELU, nn.SiLU, nn.GELU,
@@ -221,6 +221,17 @@ class ConcurrentIdentifier(nn.Module):
     The stack fills with the first ``M`` entries; after that a new entry replaces the one whose
     replacement most increases ``lambda_min(sum_j Yint_j' Yint_j)``, or is dropped if none does.
 
+    ``parameter_update = "authors"`` is the authors' code (SPEC 9.4): no ``Gamma_theta Y' xtilde``
+    term, the stack's sum divided by the number of filled entries ``c`` (not ``M``; no term while
+    the stack is empty), and the stack's entries read as window means, ``Yint / Delta`` and ``dint /
+    Delta``: ``theta_hat' = k_theta Gamma_theta (1/c) sum_j (Yint_j / Delta)' (dint_j - Yint_j
+    theta_hat) / Delta``. A window mean is derivative-scale data without a derivative estimate
+    (``dint / Delta`` is the mean of ``x' - g u_applied`` over the window, equal to ``(Yint / Delta)
+    theta*``), so the authors' gains learn at their rate, where the raw integrals would scale the
+    term by ``Delta^2``. The authors' stack holds samples of ``Y(x)`` and ``x'`` at instants; with
+    a smooth state over ``Delta`` the two differ by ``O(Delta)`` in the regressor, not in the
+    fixed point (every entry still satisfies the data equation at ``theta*``).
+
     ``parameter_update = "least_squares"`` replaces the ``theta_hat`` flow by the stack's
     least-squares solution, set at every window end right after the stack update and held in
     between (``theta_hat' = 0``): ``theta_hat <- theta_hat + S^+ (sum_j Yint_j' dint_j - S
@@ -267,6 +278,7 @@ class ConcurrentIdentifier(nn.Module):
         self.register_buffer("stack_slots", torch.arange(M)[None, :] < sizes[:, None])  # (N, M)
         self.register_buffer("stack_capacity", sizes.to(dtype))
         self.window = tuple(float(v) for v in _per_agent(window, n_agents, torch.float64))
+        self.register_buffer("window_squared", _per_agent(window, n_agents, dtype) ** 2)
         theta0 = torch.as_tensor(initial_parameters, dtype=dtype)
         self.register_buffer("initial_parameters", theta0.expand(n_agents, p).clone())
         self.state_shapes = {"xhat": (n,), "theta_hat": (p,), "icl_regressor": (n, p),
@@ -309,9 +321,15 @@ class ConcurrentIdentifier(nn.Module):
             residual = ds - (Ys @ theta[:, :, None, :, None])[..., 0]  # (B, N, M, n)
             filled = self._filled(state["stack_count"])  # (B, N, M)
             stack_term = torch.einsum("bnjdp,bnjd->bnp", Ys, residual * filled[..., None])
-            concurrent = (self.k_theta / self.stack_capacity)[:, None] * stack_term
-            theta_dot = self.gamma_theta[:, None] * (
-                (Y.transpose(-1, -2) @ xtilde[..., None])[..., 0] + concurrent)
+            if self.parameter_update == "authors":
+                # window means (Yint / Delta, dint / Delta), averaged over the filled entries
+                per_entry = self.k_theta / self.window_squared  # (N,)
+                count = state["stack_count"].clamp_min(1.0)  # an empty stack's sum is 0
+                theta_dot = (self.gamma_theta * per_entry)[:, None] * stack_term / count[..., None]
+            else:
+                concurrent = (self.k_theta / self.stack_capacity)[:, None] * stack_term
+                theta_dot = self.gamma_theta[:, None] * (
+                    (Y.transpose(-1, -2) @ xtilde[..., None])[..., 0] + concurrent)
         return fhat + g_u + feedback, {
             "xhat": fhat + g_u_applied + feedback, "theta_hat": theta_dot,
             "icl_regressor": Y, "icl_input": g_u_applied, "icl_start": zero(x),

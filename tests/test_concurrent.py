@@ -180,6 +180,31 @@ def test_only_filled_entries_enter_the_parameter_law():
     assert torch.equal(ident.derivatives(x, u, u, state)[1]["theta_hat"], clean)
 
 
+def test_authors_parameter_law_matches_spec_9_4():
+    """``parameter_update: authors`` against a NumPy evaluation of SPEC 9.4's authors' variant:
+    no ``Gamma_theta Y' xtilde`` term (xtilde is nonzero here, so a leftover term would show),
+    the stack's sum over its 3 filled entries divided by 3 (not M = 5), the entries read as window
+    means ``Yint / Delta``, ``dint / Delta`` (Delta = 0.2): equal to rounding. An empty stack gives
+    ``theta' = 0``."""
+    delta = 0.2
+    ident = ConcurrentIdentifier(PaperAgent(), 1, stack_size=5, window=delta, gamma_theta=20.0,
+                                 k_theta=30.0, parameter_update="authors")
+    gen = torch.Generator().manual_seed(3)
+    x = torch.randn(1, 1, 2, generator=gen, dtype=torch.float64)
+    state = ident.initial_state(x + 0.3)  # xtilde = -0.3
+    u = torch.zeros(1, 1, 1, dtype=torch.float64)
+    assert not ident.derivatives(x, u, u, state)[1]["theta_hat"].any()
+    state["theta_hat"] = torch.randn(1, 1, 4, generator=gen, dtype=torch.float64)
+    state["stack_regressor"][...] = torch.randn(1, 1, 5, 2, 4, generator=gen, dtype=torch.float64)
+    state["stack_data"][...] = torch.randn(1, 1, 5, 2, generator=gen, dtype=torch.float64)
+    state["stack_count"][:] = 3
+    got = ident.derivatives(x, u, u, state)[1]["theta_hat"][0, 0].numpy()
+    Ys, ds = state["stack_regressor"][0, 0, :3].numpy(), state["stack_data"][0, 0, :3].numpy()
+    theta = state["theta_hat"][0, 0].numpy()
+    want = 30.0 * 20.0 * sum((Y / delta).T @ (d / delta - (Y / delta) @ theta) for Y, d in zip(Ys, ds, strict=True)) / 3
+    np.testing.assert_allclose(got, want, rtol=1e-13, atol=1e-13 * np.abs(want).max())
+
+
 # ------------------------------------------------------------------ convergence
 def test_concurrent_term_alone_converges_exponentially_with_exact_data():
     """Stack entries with exact derivatives ``d_j = Y_j theta*`` and ``xtilde = 0``: the law is
@@ -287,12 +312,16 @@ def test_least_squares_update_identifies_theta_at_the_first_window_ends(update):
 
 
 # ------------------------------------------------------------------ resume
-@pytest.mark.parametrize("update", ["gradient", "least_squares"])
+@pytest.mark.parametrize("update", ["gradient", "least_squares", "authors"])
 def test_interrupted_and_resumed_equals_uninterrupted_with_the_concurrent_identifier(tmp_path,
                                                                                     update):
     """Windows of 0.02 s and a stack of 3: the stack fills and then replaces within the 0.12 s;
-    the interruption at 0.05 s falls inside a window, so the accumulators are mid-way."""
-    cfg = load_config(SINGLE, [*CONCURRENT, "identifier.window=0.02", "identifier.stack_size=3",
+    the interruption at 0.05 s falls inside a window, so the accumulators are mid-way. The
+    authors' law reads the entries as window means, whose rate at x(0) = [3, -1] with k_theta = 30
+    is about k_theta gamma_theta lambda_max(Y' Y) ~ 600 * 69 = 4e4 1/s, beyond RK4 at 1 ms: it
+    runs with k_theta = 0.3 here."""
+    slow = ["identifier.k_theta=0.3"] if update == "authors" else []
+    cfg = load_config(SINGLE, [*CONCURRENT, *slow, "identifier.window=0.02", "identifier.stack_size=3",
                                f"identifier.parameter_update={update}",
                                "solver.duration=0.12", "solver.step_size=1e-3",
                                "solver.chunk=0.02", "solver.checkpoint_every=1",

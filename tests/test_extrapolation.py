@@ -77,7 +77,7 @@ def test_point_terms_at_the_state_equal_the_trajectory_terms():
                                    atol=1e-13)
 
 
-def test_redraws_are_keyed_and_resumable():
+def test_draws_are_keyed():
     """The draws depend on (seed, scenario, index) alone: the same key gives the same numbers,
     another scenario or index other numbers."""
     ex = _single()
@@ -86,6 +86,50 @@ def test_redraws_are_keyed_and_resumable():
     assert torch.equal(a, b)
     assert not torch.equal(a, ext.draw(1, 3)) and not torch.equal(a, ext.draw(0, 4))
     assert a.abs().max() <= 1 and a.shape == (1, ext.n_points, 2)
+
+
+def test_redraws_are_keyed_and_resumable():
+    """The redraw event at t gives row b the draw keyed (scenario b, index t / redraw_every), as
+    the first draw gives it (scenario b, index 0); it reads only (state, t), so a run resumed from
+    a checkpoint at any step redraws the same points; and a batch built at once (rows keyed by
+    their index) equals the scenarios built one by one (the experiment's way)."""
+    ex = _single(["scenarios.count=3", "scenarios.initial_state=uniform"])
+    loop, ext = ex.loop, ex.loop.extrapolation
+    offsets = loop.layout.unpack(ex.initial_state)["extrapolation_offsets"]
+    for b in range(3):
+        assert torch.equal(offsets[b], ext.draw(b, 0))
+    x0 = loop.layout.unpack(ex.initial_state)["x"]
+    at_once = loop.layout.unpack(loop.initial_state(
+        x0, critic_weights=torch.ones(1, 3, dtype=torch.float64),
+        actor_weights=torch.ones(1, 3, dtype=torch.float64)))["extrapolation_offsets"]
+    assert torch.equal(at_once, offsets)
+    t = 0.7  # redraw index 7
+    y, _ = loop.redraw_points(ex.initial_state, t=t)
+    again, _ = loop.redraw_points(ex.initial_state.clone(), t=t)
+    assert torch.equal(y, again)
+    redrawn = loop.layout.unpack(y)["extrapolation_offsets"]
+    for b in range(3):
+        assert torch.equal(redrawn[b], ext.draw(b, 7))
+        assert not torch.equal(redrawn[b], offsets[b])
+    assert torch.equal(ext.redraw(offsets[1:], 7, first_scenario=1), redrawn[1:])
+
+
+def test_grid_points_are_the_authors_grid():
+    """``grid`` with 25 points and box 2 on the single agent is the 5 x 5 grid on [-2, 2]^2,
+    the same in every scenario and never redrawn; a count that is no g^(N n) is refused."""
+    ex = _single(["extrapolation.points=grid", "extrapolation.box=2", "scenarios.count=2",
+                  "scenarios.initial_state=uniform"])
+    loop = ex.loop
+    parts = loop.layout.unpack(ex.initial_state)
+    X = loop.extrapolation.points(parts["x"], parts["extrapolation_offsets"])  # (B, P, N, n)
+    nodes = np.linspace(-2, 2, 5)
+    expected = np.array([[a, b] for a in nodes for b in nodes])
+    for b in range(2):
+        np.testing.assert_array_equal(X[b, :, 0].numpy(), expected)
+    off = parts["extrapolation_offsets"]
+    assert torch.equal(loop.extrapolation.redraw(off, 3), off)
+    with pytest.raises(ConfigError, match="n_points = g\\^2"):
+        _single(["extrapolation.points=grid", "extrapolation.n_points=24"])
 
 
 def _upstream(graph, i, hops):
@@ -166,7 +210,13 @@ def test_extrapolated_updates_are_local(kind, n, seed, update):
 @pytest.mark.parametrize("change, fragment", [
     ({"extrapolation": {"points": "fixed", "n_points": 2}}, "can never satisfy the rank condition"),
     ({"extrapolation": {"box": -1.0}}, "extrapolation.box"),
-    ({"extrapolation": {"points": "grid"}}, "extrapolation.points"),
+    ({"extrapolation": {"points": "sphere"}}, "extrapolation.points"),
+    ({"extrapolation": {"points": "grid", "n_points": 27}}, "n_points = g^2"),
+    ({"extrapolation": {"update": "flow"}, "solver": {"method": "rk4_fused"},
+      "agents": {1: {"critic": {"gain_law": "bounded_forgetting"}}}}, "now called 'scaled_forgetting'"),
+    ({"extrapolation": {"update": "flow"}, "solver": {"method": "rk4_fused"},
+      "agents": {1: {"critic": {"gain_law": "authors_2016", "reset_floor": 1.0}}}},
+     "needs no reset"),
     ({"extrapolation": {"redraw_every": 0.0105}}, "whole multiple of solver.step_size"),
     ({"agents": {1: {"critic": {"eta_c2": 1.0}}}}, "only used by extrapolation's flow update"),
     ({"extrapolation": {"update": "flow"}, "agents": {1: {"critic": {"eta_c2": -1.0}}}},
@@ -264,3 +314,86 @@ def test_critic_waits_for_an_identified_model(threshold, moves):
     assert torch.equal(Wa[2], start)  # the policy stood still for the 0.2 s wait
     assert (not torch.equal(W[-1], start)) == moves
     assert (not torch.equal(Wa[-1], start)) == moves
+
+
+def _gain_law_reference(law, W, G, omega, delta, pw, pd, *, eta_c, eta_c2, nu, lam, beta, gamma_bar):
+    """SPEC 9.3 (with its Correction) for one agent, in NumPy: Wc' and gamma' of ``law``.
+
+    W (M,), G (M, M), omega (M,), delta scalar, pw (P, M), pd (P,)."""
+    P = len(pd)
+    rho = 1 + nu * omega @ G @ omega
+    rho_k = 1 + nu * np.einsum("pm,ml,pl->p", pw, G, pw)
+    w_dot = -G @ (eta_c * omega * delta / rho + eta_c2 / P * (pw * (pd / rho_k)[:, None]).sum(0))
+    own = np.outer(omega, omega)
+    pts = [np.outer(w, w) for w in pw]
+    if law == "seed":
+        return w_dot, eta_c * lam * G - G @ (eta_c * own / rho
+                                             + eta_c2 / P * sum(a / r for a, r in zip(pts, rho_k, strict=True))) @ G
+    if law == "scaled_forgetting":
+        g_dot = beta * G - G @ (eta_c * own / rho**2
+                                + eta_c2 / P * sum(a / r**2 for a, r in zip(pts, rho_k, strict=True))) @ G
+    elif law == "authors_2016":
+        g_dot = beta * G - G @ (own / rho**2) @ G
+    else:  # authors_2018
+        g_dot = beta * G - G @ (own / rho**2) @ G - sum(G @ (a / r**2) @ G for a, r in zip(pts, rho_k, strict=True)) / P
+    return w_dot, g_dot if np.linalg.norm(G, 2) <= gamma_bar else np.zeros_like(G)
+
+
+def test_every_gain_law_matches_an_independent_evaluation_of_spec_9_3():
+    """One evaluation of Wc' and gamma' under each gain law, per agent (one law each on the
+    five-agent network, padded features included), against a NumPy evaluation of SPEC 9.3's
+    formulas: equal to rounding (1e-12 relative). The second scenario's gains lie above
+    gamma_bar: every law but the seed's freezes them there."""
+    from aci.critic import Critic
+
+    ex = build(load_config(str(ROOT / "configs" / "five_agents.yaml"), ["solver.compile=false"]))
+    basis = ex.loop.critic.basis
+    laws = ["seed", "scaled_forgetting", "authors_2016", "authors_2018", "authors_2016"]
+    gains = dict(eta_c=0.7, eta_c2=0.5, nu=0.005, forgetting=0.1, beta=3.0, gamma_bar=400.0)
+    critic = Critic(basis, gain_law=laws, initial_gain=100.0, **gains)
+    rng = np.random.default_rng(0)
+    mask = critic.mask.numpy()  # (N, M)
+    B, P, (N, M) = 2, 7, mask.shape
+    omega = rng.normal(size=(B, N, M)) * mask
+    pw = rng.normal(size=(B, P, N, M)) * mask
+    delta, pd = rng.normal(size=(B, N)), rng.normal(size=(B, P, N))
+    W = rng.normal(size=(B, N, M)) * mask
+    A = rng.normal(size=(B, N, M, M))
+    G = (A @ A.transpose(0, 1, 3, 2) + 50 * np.eye(M)) * mask[..., :, None] * mask[..., None, :]
+    G[1] *= 20  # above gamma_bar = 400
+    w_dot, g_dot, _, _ = critic.extrapolated_derivatives(*(torch.as_tensor(a) for a in (W, G, omega, delta, pw, pd)))
+    for b in range(B):
+        for i, law in enumerate(laws):
+            ref_w, ref_g = _gain_law_reference(
+                law, W[b, i], G[b, i], omega[b, i], delta[b, i], pw[b, :, i], pd[b, :, i],
+                eta_c=0.7, eta_c2=0.5, nu=0.005, lam=0.1, beta=3.0, gamma_bar=400.0)
+            np.testing.assert_allclose(w_dot[b, i].numpy(), ref_w, rtol=1e-12, atol=1e-12 * np.abs(ref_w).max())
+            np.testing.assert_allclose(g_dot[b, i].numpy(), ref_g, rtol=1e-12,
+                                       atol=1e-12 * max(np.abs(ref_g).max(), 1.0))
+            assert (b == 1 and law != "seed") == (not ref_g.any()), (b, law)
+
+
+AUTHORS = str(ROOT / "configs" / "single_agent_authors.yaml")
+
+
+def _authors_error(duration, overrides=()):
+    """||Wc(t) - W*|| at t = duration in the authors' single-agent setting (SPEC 9.3)."""
+    ex = build(load_config(AUTHORS, ["solver.compile=false", *overrides]))
+    r = ex.simulate(duration=duration, record_every=duration, chunk=duration)
+    assert torch.isnan(r.diverged_at).all(), r.divergence
+    wc = ex.loop.layout.unpack(r.states[-1])["critic_weights"][0, 0]
+    return float(torch.linalg.vector_norm(wc - W_STAR))
+
+
+def test_authors_single_agent_setting_reaches_the_optimum_by_2_s():
+    """SPEC 9.3's claim, in aci: the authors' gains, x(0) = [-1, -1], the exact model, their 2016
+    gain law, extrapolation at the 5 x 5 grid on [-2, 2]^2: ||Wc(2 s) - W*|| <= 1e-3 (measured
+    1.5e-4, the same to 3 digits at 1 ms). RK4 at 5 ms to keep the test fast: the stiffest rate is
+    about eta_c2 / nu = 100 1/s, so h lambda = 0.5, inside RK4's stability region (2.78)."""
+    assert _authors_error(2.0, ["solver.step_size=5e-3"]) <= 1e-3
+
+
+@pytest.mark.slow
+def test_authors_single_agent_setting_reaches_the_optimum_at_random_points_by_3_s():
+    """The same with 25 fixed random points in the box [-2, 2]^2: within 1e-3 by 3 s."""
+    assert _authors_error(3.0, ["solver.step_size=5e-3", "extrapolation.points=fixed"]) <= 1e-3
