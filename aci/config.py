@@ -154,7 +154,7 @@ class IdentifierConfig:
     ``lambda_min(sum_j Yint_j' Yint_j)`` is at least this (0: full is enough). Until then the
     agent keeps its policy (its critic is set to its actor's weights)."""
     parameter_update: str = "gradient"
-    """``concurrent``: how ``theta_hat`` learns from the stack. ``gradient``: SPEC 9.4's flow
+    """``concurrent``: how ``theta_hat`` learns from the stack. ``gradient``: the law of docs/method.md#extrapolation
     (its rate ``k_theta gamma_theta lambda_min / M``, slow where a damped transient leaves the
     stack nearly singular). ``authors``: the authors' code (no ``Gamma_theta Y' xtilde`` term, the
     stack's sum over the filled entries divided by their number, the entries read as window means;
@@ -216,7 +216,7 @@ class CriticConfig:
     gain_law: str = "seed"
     """``seed`` (section 4's law, with the points' term when extrapolating); the authors' laws
     ``authors_2016`` (their single-agent code: no points' term) and ``authors_2018`` (their
-    network code: the points' sum inside, no gain factors); or ``scaled_forgetting`` (SPEC 9.3's
+    network code: the points' sum inside, no gain factors); or ``scaled_forgetting`` (the specification's
     line with ``eta_c``, ``eta_c2`` factors, not the authors' code). All but ``seed`` grow at rate
     ``beta``, normalise by ``rho^2``, freeze while ``||gamma|| > gamma_bar`` and need no reset
     (:meth:`aci.critic.Critic.extrapolated_derivatives`). Only with extrapolation's ``flow``
@@ -1205,7 +1205,7 @@ def _validate_agent(cfg, i, agent, graph, n, m, errors: _Errors) -> None:
 
 
 RENAMED_GAIN_LAWS = {"bounded_forgetting": "scaled_forgetting"}
-"""Old ``critic.gain_law`` names and what they became: ``bounded_forgetting`` was SPEC 9.3's line,
+"""Old ``critic.gain_law`` names and what they became: ``bounded_forgetting`` was the specification's line,
 which is not the authors' code (their laws are ``authors_2016`` and ``authors_2018``)."""
 
 
@@ -1219,7 +1219,7 @@ def _validate_extrapolation_gains(cfg: ExperimentConfig, c: CriticConfig, a: Act
     _positive(a.eta_a2, f"{where}.actor.eta_a2", allow_zero=True)
     if c.gain_law in RENAMED_GAIN_LAWS:
         raise ConfigError(f"{where}.critic.gain_law: {c.gain_law!r} is now called "
-                          f"{RENAMED_GAIN_LAWS[c.gain_law]!r} (the same law, SPEC 9.3's line with eta_c and "
+                          f"{RENAMED_GAIN_LAWS[c.gain_law]!r} (the same law: the specification's line with eta_c and "
                           f"eta_c2 factors, which is not the authors' code); the authors' laws are "
                           f"'authors_2016' and 'authors_2018'")
     if c.gain_law not in GAIN_LAWS:

@@ -109,14 +109,14 @@ class Critic(nn.Module):
         return w_dot, gain_dot
 
     def extrapolated_derivatives(self, weights, gain, omega, delta, point_omega, point_delta):
-        """``Wc'``, ``gamma'`` with the extrapolated terms (SPEC 9.3, docs/method.md#extrapolation).
+        """``Wc'``, ``gamma'`` with the extrapolated terms (docs/method.md#extrapolation).
 
         ``Wc' = -gamma [eta_c omega delta / rho + (eta_c2 / P) sum_k omega^k delta^k / rho^k]``
         for every law. The gain follows, per agent (``critic.gain_law``):
 
         - ``seed``: section 4's law with the points' term added, ``gamma' = eta_c lambda gamma -
           gamma [eta_c omega omega' / rho + (eta_c2 / P) sum_k omega^k omega^k' / rho^k] gamma``;
-        - ``scaled_forgetting`` (SPEC 9.3's first line, not the authors' code): ``gamma' = beta
+        - ``scaled_forgetting`` (the specification's first line, not the authors' code): ``gamma' = beta
           gamma - gamma [eta_c omega omega' / rho^2 + (eta_c2 / P) sum_k omega^k omega^k' /
           (rho^k)^2] gamma``;
         - ``authors_2016`` (their single-agent code): ``gamma' = beta gamma - gamma (omega omega'

@@ -221,7 +221,7 @@ class ConcurrentIdentifier(nn.Module):
     The stack fills with the first ``M`` entries; after that a new entry replaces the one whose
     replacement most increases ``lambda_min(sum_j Yint_j' Yint_j)``, or is dropped if none does.
 
-    ``parameter_update = "authors"`` is the authors' code (SPEC 9.4): no ``Gamma_theta Y' xtilde``
+    ``parameter_update = "authors"`` is the authors' code (docs/concurrent_identifier.md): no ``Gamma_theta Y' xtilde``
     term, the stack's sum divided by the number of filled entries ``c`` (not ``M``; no term while
     the stack is empty), and the stack's entries read as window means, ``Yint / Delta`` and ``dint /
     Delta``: ``theta_hat' = k_theta Gamma_theta (1/c) sum_j (Yint_j / Delta)' (dint_j - Yint_j

@@ -1,4 +1,4 @@
-# The authors' single-agent setting (Kamalapurkar, Walters, Dixon, Automatica 2016; SPEC 9.3):
+# The authors' single-agent setting (Kamalapurkar, Walters, Dixon, Automatica 2016; docs/method.md#extrapolation):
 # section 5's agent, Q = I, R = 1, no probe, the exact model, their gains and their 2016 gain law
 # (critic.gain_law: authors_2016, no points' term in the gain), extrapolation's flow update at a
 # 5 x 5 grid on [-2, 2]^2. Known answer: W* = [0.5, 1, 0] in the basis [e1^2, e2^2, e1 e2].

@@ -1,8 +1,8 @@
-"""The authors' single-agent setting (SPEC 9.3): ||Wc(t) - W*|| under each point set and gain law.
+"""The authors' single-agent setting (docs/method.md#extrapolation): ||Wc(t) - W*|| under each point set and gain law.
 
 Runs configs/single_agent_authors.yaml (their gains, x(0) = [-1, -1], the exact model, the flow
 update) with the 5 x 5 grid on [-2, 2]^2 and with 25 fixed random points in the same box, under
-the authors' 2016 gain law and under ``scaled_forgetting`` (SPEC 9.3's first line, with eta
+the authors' 2016 gain law and under ``scaled_forgetting`` (the specification's first line, with eta
 factors), and prints ||Wc(t) - W*|| and trace(gamma) every ``--every`` seconds:
 
     python experiments/authors_single_agent.py --duration 3 --step 5e-3
