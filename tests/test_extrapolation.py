@@ -389,11 +389,13 @@ def test_authors_single_agent_setting_reaches_the_optimum_by_2_s():
     """SPEC 9.3's claim, in aci: the authors' gains, x(0) = [-1, -1], the exact model, their 2016
     gain law, extrapolation at the 5 x 5 grid on [-2, 2]^2: ||Wc(2 s) - W*|| <= 1e-3 (measured
     1.5e-4, the same to 3 digits at 1 ms). RK4 at 5 ms to keep the test fast: the stiffest rate is
-    about eta_c2 / nu = 100 1/s, so h lambda = 0.5, inside RK4's stability region (2.78)."""
+    about eta_c2 / nu = 100 1/s, so h lambda = 0.5, inside RK4's stability region (2.78). (On the
+    grid scaled_forgetting passes too, 7.9e-5; the random points below tell the laws apart.)"""
     assert _authors_error(2.0, ["solver.step_size=5e-3"]) <= 1e-3
 
 
 @pytest.mark.slow
 def test_authors_single_agent_setting_reaches_the_optimum_at_random_points_by_3_s():
-    """The same with 25 fixed random points in the box [-2, 2]^2: within 1e-3 by 3 s."""
+    """The same with 25 fixed random points in the box [-2, 2]^2: within 1e-3 by 3 s (measured
+    7.7e-5; scaled_forgetting, with its eta factors, ends 0.45 away on these points)."""
     assert _authors_error(3.0, ["solver.step_size=5e-3", "extrapolation.points=fixed"]) <= 1e-3
