@@ -29,6 +29,7 @@ from .dynamics import ControlAffine
 from .events import Event
 from .extrapolation import Extrapolation
 from .graph import Graph
+from .linalg import spectral_norm
 from .probe import Probe
 from .state import StateLayout
 
@@ -410,7 +411,7 @@ class ClosedLoop(nn.Module):
         return {"rank_condition": self.extrapolation.rank_condition(pts.regressor, rho,
                                                                     self.critic.mask),
                 "points_bellman_rms": pts.bellman_error.pow(2).mean(1).sqrt(),
-                "gain_norm": torch.linalg.matrix_norm(gain, ord=2)}
+                "gain_norm": spectral_norm(gain)}
 
     def compile_events(self) -> None:
         """Compile what the extrapolation event computes (its draws stay on the host): the

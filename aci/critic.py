@@ -24,6 +24,7 @@ from torch import nn
 
 from .basis import NetworkBasis
 from .identifier import _per_agent
+from .linalg import spectral_norm
 from .split import critic_flow
 
 INDEFINITE_TOLERANCE = 1e-9
@@ -132,7 +133,7 @@ class Critic(nn.Module):
         growth = ((c * self.forgetting) * (1 - bf) + self.beta * bf)[:, None, None] * gain
         gain_dot = growth - collapse
         if self.has_bounded_forgetting:
-            norm = torch.linalg.matrix_norm(gain, ord=2)  # (B, N)
+            norm = spectral_norm(gain)  # (B, N); NaN, not an error, for a diverged gain
             frozen = (bf > 0) & (norm >= self.gamma_bar)
             gain_dot = torch.where(frozen[..., None, None], torch.zeros_like(gain_dot), gain_dot)
         return w_dot, gain_dot, rho, rho_pts

@@ -45,6 +45,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from .linalg import eigvalsh, solve
+
 POINT_SETS = ("fixed", "around_state")
 UPDATES = ("evaluation", "flow")
 
@@ -131,7 +133,7 @@ class Extrapolation(nn.Module):
         scale = torch.diagonal(A, dim1=-2, dim2=-1).sum(-1) / size  # trace / M_i, (B, N)
         diag = self.ridge * scale[..., None] * mask + (1 - mask)
         A = A + torch.diag_embed(diag)
-        return torch.linalg.solve(A, rhs[..., None])[..., 0] * mask
+        return solve(A, rhs[..., None])[..., 0] * mask
 
     @staticmethod
     def rank_condition(omega: torch.Tensor, rho: torch.Tensor, mask: torch.Tensor):
@@ -142,4 +144,4 @@ class Extrapolation(nn.Module):
         A = torch.einsum("bpnm,bpnl,bpn->bnml", omega, omega, 1 / rho) / omega.shape[1]
         lift = A.abs().sum(-1).amax(-1) + 1
         A = A + torch.diag_embed((1 - mask) * lift[..., None])
-        return torch.linalg.eigvalsh(A)[..., 0]
+        return eigvalsh(A)[..., 0]

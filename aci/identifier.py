@@ -24,6 +24,7 @@ from torch import nn
 from .autodiff import value_and_derivative, value_and_jacobian
 from .dynamics import ControlAffine
 from .events import Event
+from .linalg import eigh, eigvalsh
 
 PARAMETER_UPDATES = ("gradient", "least_squares")
 """How :class:`ConcurrentIdentifier` learns ``theta_hat`` from its stack."""
@@ -350,7 +351,7 @@ class ConcurrentIdentifier(nn.Module):
 
     def stack_eigenvalue(self, state):
         """``lambda_min(sum_j Yint_j' Yint_j)`` (B, N): the rank condition to log (docs/method.md#extrapolation)."""
-        return torch.linalg.eigvalsh(self.stack_information(state["stack_regressor"]))[..., 0]
+        return eigvalsh(self.stack_information(state["stack_regressor"]))[..., 0]
 
     def offer(self, stack_regressor, stack_data, stack_count, new_regressor, new_data):
         """The stack after offering every agent the entry ``(new_regressor (B, N, n, p),
@@ -371,7 +372,7 @@ class ConcurrentIdentifier(nn.Module):
         total = per_entry.sum(dim=2)  # (B, N, p, p)
         new = new_regressor.transpose(-1, -2) @ new_regressor
         candidates = total[:, :, None] - per_entry + new[:, :, None]  # (B, N, M, p, p)
-        smallest = torch.linalg.eigvalsh(torch.cat([total[:, :, None], candidates], dim=2))[..., 0]
+        smallest = eigvalsh(torch.cat([total[:, :, None], candidates], dim=2))[..., 0]
         now = smallest[..., 0]
         after = torch.where(valid, smallest[..., 1:], torch.full_like(smallest[..., 1:], -math.inf))
         best_value, best = after.max(dim=-1)
@@ -392,7 +393,7 @@ class ConcurrentIdentifier(nn.Module):
         (an empty stack returns ``theta``). Empty slots hold zeros and add nothing."""
         S = ConcurrentIdentifier.stack_information(stack_regressor)
         b = torch.einsum("bnjdp,bnjd->bnp", stack_regressor, stack_data)
-        values, vectors = torch.linalg.eigh(S)
+        values, vectors = eigh(S)
         kept = values > 1e-13 * values[..., -1:]
         inverse = torch.where(kept, 1 / torch.where(kept, values, torch.ones_like(values)),
                               torch.zeros_like(values))

@@ -45,6 +45,8 @@ class Trajectory:
     """Arrays of a run, time first: ``times`` (T,), everything else (T, B, N, ...).
 
     Weights are trimmed to each agent's basis size when read through :meth:`critic_weights_of`.
+    ``theta_hat`` and ``parameter_error`` exist (else ``None``) only with the concurrent
+    identifier (SPEC 9.4), ``parameter_error`` only where the dynamics know ``theta*``.
     """
 
     times: np.ndarray
@@ -59,6 +61,8 @@ class Trajectory:
     identifier_error: np.ndarray  # ||x - xhat|| (T, B, N), zero for the exact identifier
     cost: np.ndarray              # integral of r_i (T, B, N)
     n_basis: list                 # M_i per agent
+    theta_hat: np.ndarray | None = None        # concurrent identifier's estimate (T, B, N, p)
+    parameter_error: np.ndarray | None = None  # ||theta_hat - theta*|| (T, B, N), truth known
 
     @classmethod
     def from_states(cls, loop, times: torch.Tensor, states: torch.Tensor, *,
@@ -91,13 +95,13 @@ class Trajectory:
         """Consecutive parts of one run, in time order."""
         first = parts[0]
         arrays = {f.name: np.concatenate([getattr(p, f.name) for p in parts])
-                  for f in fields(cls) if f.name != "n_basis"}
+                  for f in fields(cls) if f.name != "n_basis" and getattr(first, f.name) is not None}
         return cls(n_basis=list(first.n_basis), **arrays)
 
     def head(self, n_records: int) -> Trajectory:
         """The first ``n_records`` records."""
         arrays = {f.name: getattr(self, f.name)[:n_records] for f in fields(self)
-                  if f.name != "n_basis"}
+                  if f.name != "n_basis" and getattr(self, f.name) is not None}
         return type(self)(n_basis=list(self.n_basis), **arrays)
 
     def __len__(self) -> int:
@@ -108,7 +112,8 @@ class Trajectory:
         return self.critic_weights[:, scenario, agent, : self.n_basis[agent]]
 
     def save(self, path: Path) -> None:
-        arrays = {k: getattr(self, k) for k in self.__dataclass_fields__ if k != "n_basis"}
+        arrays = {k: getattr(self, k) for k in self.__dataclass_fields__
+                  if k != "n_basis" and getattr(self, k) is not None}
         arrays["n_basis"] = np.asarray(self.n_basis)
         atomic_write(path, lambda f: np.savez_compressed(f, **arrays), binary=True)
 
@@ -125,10 +130,24 @@ def _derived(loop, t: torch.Tensor, y: torch.Tensor) -> dict:
     ev = loop.evaluate(t, y)
     p = ev.parts
     xt = (p["x"] - p["xhat"]).norm(dim=-1) if "xhat" in p else torch.zeros_like(p["cost"])
-    return dict(x=p["x"], error=ev.error, policy=ev.policy, applied_input=ev.applied_input,
-                critic_weights=p["critic_weights"], actor_weights=p["actor_weights"],
-                critic_gain_trace=torch.diagonal(p["critic_gain"], dim1=-2, dim2=-1).sum(-1),
-                bellman_error=ev.bellman_error, identifier_error=xt, cost=p["cost"])
+    out = dict(x=p["x"], error=ev.error, policy=ev.policy, applied_input=ev.applied_input,
+               critic_weights=p["critic_weights"], actor_weights=p["actor_weights"],
+               critic_gain_trace=torch.diagonal(p["critic_gain"], dim1=-2, dim2=-1).sum(-1),
+               bellman_error=ev.bellman_error, identifier_error=xt, cost=p["cost"])
+    if "theta_hat" in p:  # the concurrent identifier (SPEC 9.4)
+        out["theta_hat"] = p["theta_hat"]
+        truth = true_parameters(loop)
+        if truth is not None:
+            out["parameter_error"] = (p["theta_hat"] - truth.to(p["theta_hat"])).norm(dim=-1)
+    return out
+
+
+def true_parameters(loop) -> torch.Tensor | None:
+    """``theta*`` (p,) or (N, p) of the loop's dynamics, or ``None`` where they do not know it."""
+    try:
+        return loop.dynamics.true_parameters()
+    except NotImplementedError:
+        return None
 
 
 class Recording:
@@ -197,14 +216,19 @@ def summarize(traj: Trajectory, *, wall_time_s: float, n_steps: int, step_size: 
     """The ``summary.json`` of a run (format in docs/guide.md#run-directory)."""
     agents = []
     for i, m in enumerate(traj.n_basis):
-        agents.append({
+        agent = {
             "agent": i + 1,
             "critic_weights": traj.critic_weights[-1, scenario, i, :m].tolist(),
             "actor_weights": traj.actor_weights[-1, scenario, i, :m].tolist(),
             "final_state": traj.x[-1, scenario, i].tolist(),
             "final_state_norm": float(np.linalg.norm(traj.x[-1, scenario, i])),
             "cost": float(traj.cost[-1, scenario, i]),
-        })
+        }
+        if traj.theta_hat is not None:
+            agent["theta_hat"] = traj.theta_hat[-1, scenario, i].tolist()
+        if traj.parameter_error is not None:
+            agent["parameter_error"] = float(traj.parameter_error[-1, scenario, i])
+        agents.append(agent)
     return {"agents": agents, "wall_time_s": wall_time_s, "n_steps": n_steps,
             "step_size": step_size, "method": method, "duration": float(traj.times[-1]),
             **extra}

@@ -17,6 +17,7 @@ from aci.dynamics import ControlAffine, LinearAgent, PaperAgent
 from aci.experiment import build
 from aci.identifier import ConcurrentIdentifier
 from aci.solver import run_simulation
+from aci.trajectory import Trajectory
 from aci.train import run
 
 SINGLE = str(ROOT / "configs" / "single_agent.yaml")
@@ -390,3 +391,36 @@ def test_compiled_stack_event_equals_eager():
         exp.initial_state, 0.0, 0.1) for c in (False, True)]
     assert float(exp.loop.layout.unpack(out[1])["stack_count"][0, 0]) == 3
     assert torch.equal(out[0], out[1])
+
+
+# ------------------------------------------------------------------ run directory
+def test_theta_hat_and_its_error_are_in_the_summary_and_the_trajectory(tmp_path):
+    """SPEC 9.4's ``theta_hat`` reaches ``summary.json`` (per agent, its final value and
+    ``||theta_hat - theta*||``) and ``trajectory.npz`` (every record), read back from the state
+    the checkpoint holds; without the concurrent identifier neither field exists."""
+    cfg = load_config(SINGLE, [*CONCURRENT, "identifier.window=0.02", "identifier.stack_size=3",
+                               "identifier.parameter_update=least_squares",
+                               "solver.duration=0.1", "solver.step_size=1e-3",
+                               "solver.compile=false", "log.tensorboard=false"])
+    summary = run(cfg, tmp_path / "run", quiet=True, figures=False)
+    traj = Trajectory.load(tmp_path / "run" / "trajectory.npz")
+    loop = build(cfg).loop
+    final = loop.layout.unpack(Checkpoint.load(tmp_path / "run" / CHECKPOINT).state)["theta_hat"]
+    truth = theta_star(loop).numpy()
+    assert traj.theta_hat.shape == (len(traj), 1, 1, 4)
+    np.testing.assert_array_equal(traj.theta_hat[-1, 0], final[0].numpy())
+    np.testing.assert_array_equal(traj.parameter_error,
+                                  np.linalg.norm(traj.theta_hat - truth, axis=-1))
+    (agent,) = summary["agents"]
+    assert agent["theta_hat"] == final[0, 0].tolist()
+    assert agent["parameter_error"] == float(np.linalg.norm(final[0, 0].numpy() - truth))
+    # theta_hat(0) = 0; the least-squares windows identify theta* (to rounding) by 0.1 s
+    assert traj.parameter_error[0, 0, 0] == pytest.approx(float(np.linalg.norm(truth)), rel=1e-12)
+    assert agent["parameter_error"] < 1e-6
+
+    exact = run(load_config(SINGLE, ["solver.duration=0.02", "solver.compile=false",
+                                     "log.tensorboard=false"]),
+                tmp_path / "exact", quiet=True, figures=False)
+    assert "theta_hat" not in exact["agents"][0] and "parameter_error" not in exact["agents"][0]
+    with np.load(tmp_path / "exact" / "trajectory.npz") as data:
+        assert "theta_hat" not in data.files and "parameter_error" not in data.files
