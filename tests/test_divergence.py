@@ -121,3 +121,44 @@ def test_rounding_below_zero_is_not_divergence(five):
         gain[0, 2, 4, 4] = value  # agent 3 (gamma(0) = 20 I), inside its real block
         y_bad = loop.layout.pack(dict(parts, critic_gain=gain))
         assert bool(diverged_rows(loop, y_bad, bound=1e6).any()) is expected
+
+
+def test_guarded_linalg_is_bitwise_torch_on_finite_matrices_and_nan_on_the_rest():
+    from aci import linalg
+
+    gen = torch.Generator().manual_seed(0)
+    a = torch.randn(3, 4, 4, generator=gen, dtype=torch.float64)
+    spd = a @ a.transpose(-1, -2) + 0.1 * torch.eye(4, dtype=torch.float64)
+    rhs = torch.randn(3, 4, 1, generator=gen, dtype=torch.float64)
+    bad = spd.clone()
+    bad[1, 0, 2] = math.nan
+    bad[2, 3, 3] = math.inf
+    for f, ref in ((linalg.eigvalsh, torch.linalg.eigvalsh),
+                   (lambda m: linalg.eigh(m)[0], lambda m: torch.linalg.eigh(m)[0]),
+                   (lambda m: linalg.eigh(m)[1], lambda m: torch.linalg.eigh(m)[1]),
+                   (linalg.spectral_norm, lambda m: torch.linalg.matrix_norm(m, ord=2)),
+                   (lambda m: linalg.solve(m, rhs), lambda m: torch.linalg.solve(m, rhs))):
+        torch.testing.assert_close(f(spd), ref(spd), rtol=0, atol=0)
+        out = f(bad)  # torch.linalg raises or returns finite nonsense on these
+        torch.testing.assert_close(out[0], ref(spd)[0], rtol=0, atol=0)
+        assert torch.isnan(out[1:]).all()
+
+
+def test_a_divergence_inside_the_flow_update_with_a_learnt_model_is_named(tmp_path, capsys):
+    # The authors' flowing laws with the concurrent identifier at a 10x step: the state blows up
+    # within a record, and non-finite values reached the bounded-forgetting gain law's spectral
+    # norm (linalg.svd raised) and the stack update's eigvalsh (linalg.eigh raised) inside the step.
+    out = tmp_path / "run"
+    code = main(["--config", str(ROOT / "configs" / "single_agent_extrapolation.yaml"),
+                 *sum((["--set", s] for s in (
+                     "extrapolation.update=flow", "identifier.kind=concurrent",
+                     "agents.1.critic.gain_law=bounded_forgetting", "solver.method=rk4",
+                     "solver.step_size=0.01", "solver.record_every=0.1",
+                     "solver.divergence_bound=.inf", "solver.duration=0.5", *FAST)), []),
+                 "--out", str(out), "--quiet", "--no-figures"])
+    err = capsys.readouterr().err
+    assert code == 3, err
+    assert re.search(r"the run diverged: agent 1: \w+ became non-finite at t = 0\.1\d0 s", err), err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "diverged" and summary["divergence"][0].startswith("agent 1:")
+    assert Checkpoint.load(out / CHECKPOINT).status == "diverged"
