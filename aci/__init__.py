@@ -13,13 +13,27 @@ The public surface (docs/extending.md):
 ``python -m aci.check CONFIG`` checks a config before a run.
 """
 
-from .api import RunResult, run
-from .closed_loop import ClosedLoop
-from .config import ConfigError, ExperimentConfig, from_dict, load_config
-from .dynamics import ControlAffine
-from .experiment import Experiment, build
-from .graph import Graph
-from .solver import simulate
+# The names load on first use (PEP 562): ``python -m aci.train`` imports this package before
+# its own code runs, and a Ctrl-C during seconds of eager imports here (torch) would escape it
+# as a traceback, before the run directory exists.
+_EXPORTS = {"RunResult": "api", "run": "api", "ClosedLoop": "closed_loop",
+            "ConfigError": "config", "ExperimentConfig": "config", "from_dict": "config",
+            "load_config": "config", "ControlAffine": "dynamics", "Experiment": "experiment",
+            "build": "experiment", "Graph": "graph", "simulate": "solver"}
 
 __all__ = ["ClosedLoop", "ConfigError", "ControlAffine", "Experiment", "ExperimentConfig", "Graph",
            "RunResult", "build", "from_dict", "load_config", "run", "simulate"]
+
+
+def __getattr__(name: str):
+    if name not in _EXPORTS:
+        raise AttributeError(f"module 'aci' has no attribute {name!r}")
+    from importlib import import_module
+
+    value = getattr(import_module(f".{_EXPORTS[name]}", __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted({*globals(), *__all__})

@@ -12,7 +12,12 @@ SIGTERM stop it at the next record with a checkpoint (a second signal stops at o
 A config with ``scenarios.count: B`` runs B scenarios as one batch; the summary, the console and
 the figures then add statistics across them (consensus fraction, mean and spread of the weights).
 
-Exit status: 0 done; 2 invalid config or nothing to resume; 3 diverged (every scenario of a
+A run directory that already holds a run is refused (exit 2) unless ``--overwrite`` replaces
+it. The directory and its ``config.yaml`` are written before anything slow, so a run stopped
+at any moment can be continued with ``--resume``; one stopped before its first checkpoint
+starts again from t = 0 (and says so).
+
+Exit status: 0 done; 2 invalid config, a run directory in use or nothing to resume; 3 diverged (every scenario of a
 batch; the trajectory up to the divergence, the summary marked diverged and a checkpoint are
 written); 128 + signal number when
 interrupted (130 for Ctrl-C, 143 for SIGTERM).
@@ -27,15 +32,27 @@ import threading
 import time
 from pathlib import Path
 
-import torch
-import yaml
 
-from .api import default_run_dir
-from .checkpoint import CHECKPOINT, Checkpoint, CheckpointError
-from .config import ConfigError, format_config_error, from_dict, load_config
-from .experiment import build, compile_choice, scenario_initial_states
-from .solver import export_solver_state, import_solver_state, run_simulation, steps_taken
-from .trajectory import Recording, Trajectory, atomic_write, scenario_statistics, summarize, write_json
+def _interrupted_while_importing(signum, frame):
+    print(f"aci.train: interrupted ({signal.Signals(signum).name}) before the run started; "
+          f"nothing written", file=sys.stderr, flush=True)
+    raise SystemExit(128 + signum)
+
+
+if __name__ == "__main__":
+    # python -m aci.train: the imports below take seconds; a Ctrl-C there ends with the message
+    # and 130, not a traceback (main() takes over from here)
+    signal.signal(signal.SIGINT, _interrupted_while_importing)
+
+import torch  # noqa: E402
+import yaml  # noqa: E402
+
+from .api import RunDirectoryError, claim_run_dir, default_run_dir  # noqa: E402
+from .checkpoint import CHECKPOINT, Checkpoint, CheckpointError  # noqa: E402
+from .config import ConfigError, format_config_error, from_dict, load_config  # noqa: E402
+from .experiment import build, compile_choice, scenario_initial_states  # noqa: E402
+from .solver import export_solver_state, import_solver_state, run_simulation, steps_taken  # noqa: E402
+from .trajectory import Recording, Trajectory, atomic_write, scenario_statistics, summarize, write_json  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -48,7 +65,10 @@ def parse_args(argv=None):
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set solver.step_size=1e-3 "
                         "or --set agents.2.critic.eta_c=2 (repeatable)")
-    p.add_argument("--out", help="run directory (default: runs/<name>__<seed>__<time>)")
+    p.add_argument("--out", help="run directory (default: runs/<name>__<seed>__<time>); one "
+                                 "that holds a run is refused unless --overwrite")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace the run already in --out (its files are removed first)")
     p.add_argument("--device", help="torch device, e.g. cpu or cuda (overrides the config)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no final report")
     p.add_argument("--no-figures", action="store_true",
@@ -175,10 +195,14 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
     """
     out_dir = Path(out_dir)
     checkpoint = resumable_checkpoint(cfg, out_dir) if resume else None
+    # The directory and its config first, before anything slow: a run stopped from here on
+    # can be continued with --resume (from t = 0 while it has no checkpoint).
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if checkpoint is None:
+        atomic_write(out_dir / "config.yaml", lambda f: f.write(cfg.to_yaml()))
     torch.manual_seed(cfg.seed)
     experiment = build(cfg)
     loop, s = experiment.loop, cfg.solver
-    out_dir.mkdir(parents=True, exist_ok=True)
     compiling, compile_reason = compile_choice(cfg)
     notes = start_notes(cfg, compile_reason, compiling)
     if not quiet:
@@ -187,7 +211,6 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
         for line in notes:
             print(line, flush=True)
     if checkpoint is None:
-        atomic_write(out_dir / "config.yaml", lambda f: f.write(cfg.to_yaml()))
         times, states, offset = [0.0], [experiment.initial_state.detach().clone()], 0
         recording = Recording(loop, len(experiment.initial_state))
         diverged_at = torch.full((len(experiment.initial_state),), float("nan"),
@@ -361,17 +384,48 @@ def batch_report(stats: dict) -> str:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if threading.current_thread() is threading.main_thread():
+        # Ctrl-C raises KeyboardInterrupt until the run loop's StopRequest takes it over
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    where: dict = {}
+    try:
+        return _main(args, where)
+    except KeyboardInterrupt:
+        out = where.get("out")
+        if out is None or not (out / "config.yaml").is_file():
+            print("aci.train: interrupted (SIGINT) before the run started; nothing written",
+                  file=sys.stderr)
+        elif not (out / CHECKPOINT).is_file():
+            print(f"aci.train: interrupted (SIGINT) before the first checkpoint; {out} holds the "
+                  f"config. Start it again (from t = 0) with: python -m aci.train --resume {out}",
+                  file=sys.stderr)
+        else:
+            print(f"aci.train: stopped at once by a second signal; the last periodic checkpoint "
+                  f"is in {out}. Continue with: python -m aci.train --resume {out}",
+                  file=sys.stderr)
+        return 128 + signal.SIGINT
+
+
+def _main(args, where: dict) -> int:
+    """:func:`main` after the arguments; ``where["out"]`` is the run directory once known."""
+    resume = bool(args.resume)
     if args.resume:
-        if args.overrides or args.out or args.device:
-            print("aci.train: --resume continues a run with its own config.yaml; --set, --out and "
-                  "--device do not apply", file=sys.stderr)
+        if args.overrides or args.out or args.device or args.overwrite:
+            print("aci.train: --resume continues a run with its own config.yaml; --set, --out, "
+                  "--device and --overwrite do not apply", file=sys.stderr)
             return 2
-        out = Path(args.resume)
+        out = where["out"] = Path(args.resume)
         try:
             cfg = load_config(out / "config.yaml")
         except ConfigError as err:
             print(format_config_error(err, f"aci.train: cannot resume {out}"), file=sys.stderr)
             return 2
+        if not (out / CHECKPOINT).is_file():
+            # stopped before its first checkpoint: nothing to continue, so the run starts again
+            print(f"aci.train: {out} has no checkpoint yet (the run stopped before its first); "
+                  f"starting it from t = 0", file=sys.stderr)
+            claim_run_dir(out, overwrite=True, keep_config=True)
+            resume = False
     else:
         overrides = list(args.overrides)
         if args.device:
@@ -382,19 +436,20 @@ def main(argv=None) -> int:
             print(format_config_error(err, "aci.train"), file=sys.stderr)
             return 2
         out = Path(args.out) if args.out else default_run_dir(cfg)
+        try:
+            claim_run_dir(out, overwrite=args.overwrite)
+        except RunDirectoryError as err:
+            print(f"aci.train: {err}", file=sys.stderr)
+            return 2
+        where["out"] = out
     try:
-        summary = run(cfg, out, quiet=args.quiet, figures=not args.no_figures,
-                      resume=bool(args.resume))
+        summary = run(cfg, out, quiet=args.quiet, figures=not args.no_figures, resume=resume)
     except ConfigError as err:
         print(format_config_error(err, "aci.train"), file=sys.stderr)
         return 2
     except CheckpointError as err:
         print(f"aci.train: cannot resume: {err}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"aci.train: stopped at once by a second signal; the last periodic checkpoint, if "
-              f"any, is in {out}", file=sys.stderr)
-        return 128 + signal.SIGINT
     if summary["status"] == "diverged":
         print(f"aci.train: the run diverged: {'; '.join(summary['divergence'])}. The trajectory up "
               f"to that point, the summary (marked diverged) and a checkpoint are in {out}",

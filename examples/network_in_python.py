@@ -73,7 +73,7 @@ from aci.check import report  # noqa: E402
 
 cfg = aci.from_dict(config)
 assert report(cfg), "the initial policies do not stabilise the linearised network"
-result = aci.run(cfg, out_dir)
+result = aci.run(cfg, out_dir, overwrite=True)  # the example may run again
 print(result.status, "consensus per agent:", result.consensus())
 
 # %% [markdown]

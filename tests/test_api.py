@@ -122,3 +122,15 @@ def test_the_example_script_runs(tmp_path, monkeypatch):
     assert result.status == "complete" and (tmp_path / "run" / "example.png").stat().st_size > 0
     assert result.trajectory.x.shape == (21, 1, 3, 2)
     assert os.path.samefile(result.run_dir, tmp_path / "run")
+
+
+def test_run_into_a_run_directory_needs_overwrite(tmp_path):
+    first = aci.run(SINGLE, tmp_path / "run", overrides=SHORT, figures=False)
+    with pytest.raises(FileExistsError, match=r"already holds a run .*overwrite=True") as err:
+        aci.run(SINGLE, tmp_path / "run", overrides={**SHORT, "solver.duration": 0.02},
+                figures=False)
+    assert str(tmp_path / "run") in str(err.value)
+    assert json.loads((tmp_path / "run" / "summary.json").read_text()) == first.summary
+    again = aci.run(SINGLE, tmp_path / "run", overrides={**SHORT, "solver.duration": 0.02},
+                    figures=False, overwrite=True)
+    assert again.summary["duration"] == pytest.approx(0.02)

@@ -134,3 +134,28 @@ def test_a_complete_run_has_nothing_to_resume(run_dir, capsys):
     assert main(["--resume", str(run_dir), "--quiet"]) == 2
     err = capsys.readouterr().err
     assert "complete" in err and len(err.strip().splitlines()) == 1
+
+
+def test_out_into_a_run_directory_is_refused_unless_overwrite(tmp_path, capsys):
+    out = tmp_path / "run"
+    args = ["--config", SINGLE, "--set", "solver.duration=0.02", "--set", "solver.compile=false",
+            "--out", str(out), "--quiet", "--no-figures"]
+    assert main(args) == 0
+    before = {p.name: p.read_bytes() for p in out.iterdir()}
+    capsys.readouterr()
+    assert main([*args, "--set", "solver.duration=0.03"]) == 2
+    err = capsys.readouterr().err
+    assert str(out) in err and "--overwrite" in err and "--resume" in err
+    assert len(err.strip().splitlines()) == 1
+    assert {p.name: p.read_bytes() for p in out.iterdir()} == before  # untouched
+    assert main([*args, "--set", "solver.duration=0.03", "--overwrite"]) == 0
+    # the old run's event file is gone: TensorBoard sees one run
+    assert len(list(out.glob("events.out.tfevents.*"))) == 1
+    assert json.loads((out / "summary.json").read_text())["duration"] == pytest.approx(0.03)
+    # an empty directory, or one of other files, is no run directory
+    (tmp_path / "empty").mkdir()
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "notes.txt").write_text("mine")
+    for d in ("empty", "other"):
+        assert main([*args[:-4], "--out", str(tmp_path / d), "--quiet", "--no-figures"]) == 0
+    assert (tmp_path / "other" / "notes.txt").read_text() == "mine"

@@ -17,8 +17,8 @@ from aci.dynamics import ControlAffine, LinearAgent, PaperAgent
 from aci.experiment import build
 from aci.identifier import ConcurrentIdentifier
 from aci.solver import run_simulation
-from aci.trajectory import Trajectory
 from aci.train import run
+from aci.trajectory import Trajectory
 
 SINGLE = str(ROOT / "configs" / "single_agent.yaml")
 CONCURRENT = ["identifier.kind=concurrent"]

@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -247,3 +248,85 @@ def test_sigterm_checkpoints_and_the_checkpoint_resumes(tmp_path):
     run(load_config(SINGLE, overrides), whole, quiet=True, figures=False)
     assert_same_trajectory(whole, out)
     assert steps_of(out) == ms(61)
+
+
+def _train_process(out, overrides):
+    env = dict(os.environ, OMP_NUM_THREADS="1", MPLBACKEND="Agg")
+    args = [sys.executable, "-m", "aci.train", "--config", SINGLE, "--out", str(out), "--quiet",
+            "--no-figures", *sum((["--set", o] for o in overrides), [])]
+    return subprocess.Popen(args, cwd=ROOT, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+
+
+def _interrupt(proc, when):
+    """SIGINT once ``when()`` holds; returns the exit status and stderr."""
+    try:
+        deadline = time.monotonic() + 120
+        while not when():
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "the moment never came within 120 s"
+            time.sleep(0.005)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    return proc.returncode, err
+
+
+def _loading_torch(pid) -> bool:
+    """Whether process ``pid`` has begun to load torch's library (its imports take seconds)."""
+    try:
+        return "libtorch" in Path(f"/proc/{pid}/maps").read_text()
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not Path("/proc/self/maps").exists(), reason="reads /proc/PID/maps")
+def test_ctrl_c_while_importing_exits_130_without_a_traceback(tmp_path):
+    # Once torch's library is mapped the process is in aci.train's imports (aci itself imports
+    # nothing eagerly); before that it is the interpreter's own start, out of aci's reach.
+    proc = _train_process(tmp_path / "run", SHORT)
+    code, err = _interrupt(proc, lambda: _loading_torch(proc.pid))
+    assert code == 128 + signal.SIGINT, err
+    assert "Traceback" not in err and "interrupted (SIGINT) before the run started" in err, err
+    assert not (tmp_path / "run").exists()
+
+
+def test_ctrl_c_once_the_config_is_written_exits_130_and_resumes(tmp_path, capsys):
+    # The directory and its config come before anything slow; a Ctrl-C from then on, before
+    # the first checkpoint or after it, leaves a directory that --resume continues.
+    out = tmp_path / "run"
+    code, err = _interrupt(_train_process(out, SHORT), (out / "config.yaml").is_file)
+    assert code == 128 + signal.SIGINT, err
+    assert "Traceback" not in err and f"--resume {out}" in err, err
+    assert main(["--resume", str(out), "--quiet", "--no-figures"]) == 0
+    if "before the first checkpoint" in err:
+        assert "starting it from t = 0" in capsys.readouterr().err
+    run(load_config(SINGLE, SHORT), tmp_path / "whole", quiet=True, figures=False)
+    assert_same_trajectory(tmp_path / "whole", out)
+    assert steps_of(out) == ms(13)  # one event file, every record once
+
+
+def test_resume_without_a_checkpoint_starts_from_0_and_says_so(tmp_path, capsys, monkeypatch):
+    # Ctrl-C while the experiment is built (before the run loop): the directory holds the
+    # config and the start's event file, no checkpoint.
+    import aci.train
+
+    def interrupted(cfg):
+        raise KeyboardInterrupt
+
+    out = tmp_path / "run"
+    with monkeypatch.context() as m:
+        m.setattr(aci.train, "build", interrupted)
+        assert main(["--config", SINGLE, *sum((["--set", o] for o in SHORT), []), "--out",
+                     str(out), "--quiet"]) == 128 + signal.SIGINT
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and "before the first checkpoint" in err
+    assert f"python -m aci.train --resume {out}" in err
+    assert (out / "config.yaml").is_file() and not (out / CHECKPOINT).exists()
+    assert main(["--resume", str(out), "--quiet", "--no-figures"]) == 0
+    err = capsys.readouterr().err
+    assert f"{out} has no checkpoint yet" in err and "starting it from t = 0" in err
+    run(load_config(SINGLE, SHORT), tmp_path / "whole", quiet=True, figures=False)
+    assert_same_trajectory(tmp_path / "whole", out)
