@@ -400,9 +400,10 @@ def main(argv=None) -> int:
                   f"config. Start it again (from t = 0) with: python -m aci.train --resume {out}",
                   file=sys.stderr)
         else:
-            print(f"aci.train: stopped at once by a second signal; the last periodic checkpoint "
-                  f"is in {out}. Continue with: python -m aci.train --resume {out}",
-                  file=sys.stderr)
+            # a second signal in the run loop, or the first one before it (the StopRequest
+            # takes Ctrl-C over only once the loop starts)
+            print(f"aci.train: stopped at once (SIGINT); the last checkpoint is in {out}. "
+                  f"Continue with: python -m aci.train --resume {out}", file=sys.stderr)
         return 128 + signal.SIGINT
 
 

@@ -46,7 +46,7 @@ class Trajectory:
 
     Weights are trimmed to each agent's basis size when read through :meth:`critic_weights_of`.
     ``theta_hat`` and ``parameter_error`` exist (else ``None``) only with the concurrent
-    identifier (SPEC 9.4), ``parameter_error`` only where the dynamics know ``theta*``.
+    identifier (docs/method.md#extrapolation), ``parameter_error`` only where the dynamics know ``theta*``.
     """
 
     times: np.ndarray
@@ -134,7 +134,7 @@ def _derived(loop, t: torch.Tensor, y: torch.Tensor) -> dict:
                critic_weights=p["critic_weights"], actor_weights=p["actor_weights"],
                critic_gain_trace=torch.diagonal(p["critic_gain"], dim1=-2, dim2=-1).sum(-1),
                bellman_error=ev.bellman_error, identifier_error=xt, cost=p["cost"])
-    if "theta_hat" in p:  # the concurrent identifier (SPEC 9.4)
+    if "theta_hat" in p:  # the concurrent identifier (docs/method.md#extrapolation)
         out["theta_hat"] = p["theta_hat"]
         truth = true_parameters(loop)
         if truth is not None:
