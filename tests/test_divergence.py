@@ -152,7 +152,7 @@ def test_a_divergence_inside_the_flow_update_with_a_learnt_model_is_named(tmp_pa
     code = main(["--config", str(ROOT / "configs" / "single_agent_extrapolation.yaml"),
                  *sum((["--set", s] for s in (
                      "extrapolation.update=flow", "identifier.kind=concurrent",
-                     "agents.1.critic.gain_law=bounded_forgetting", "solver.method=rk4",
+                     "agents.1.critic.gain_law=scaled_forgetting", "solver.method=rk4",
                      "solver.step_size=0.01", "solver.record_every=0.1",
                      "solver.divergence_bound=.inf", "solver.duration=0.5", *FAST)), []),
                  "--out", str(out), "--quiet", "--no-figures"])
