@@ -261,28 +261,36 @@ class AgentConfig:
 
 @dataclass(frozen=True)
 class ProbeConfig:
-    """Probing signal for persistence of excitation (:mod:`aci.probe`)."""
+    """Probing signal for persistence of excitation (:mod:`aci.probe`).
 
-    amplitude: Any = 1.0
+    The defaults are ``configs/five_agents.yaml``'s probe (that file gives agent 2, whose critic
+    starts at ``gamma(0) = 5000 I``, amplitude 1).
+    """
+
+    amplitude: Any = 0.3
     """A scalar for every agent, or one amplitude per agent (in agent order)."""
     decay: float = 0.0
     """Exponential decay rate of the amplitude, 1/s."""
-    off_after: float = 16.0
+    off_after: float = 10.0
     """Switched off from this time on, s."""
-    shift: float = 0.0
+    shift: float = 1.0
     """Agent ``i`` receives the signal at ``t + shift * i``."""
 
 
 @dataclass(frozen=True)
 class SolverConfig:
-    """Time integration (:mod:`aci.solver`)."""
+    """Time integration (:mod:`aci.solver`).
 
-    method: str = "rk4"
+    The defaults of the method, step, startup layer and duration are ``configs/five_agents.yaml``'s
+    (docs/results/stiffness.md).
+    """
+
+    method: str = "split_rk4"
     """``split_rk4`` (:mod:`aci.split`), ``rk4_fused`` (torchdiffeq's ``rk4`` as one compiled
     step, :class:`aci.solver.FusedRK4`) or a fixed-grid torchdiffeq method (``rk4``, ...)."""
     step_size: float = 5e-4
     """``dt``, the fixed integration step, s."""
-    duration: float = 40.0
+    duration: float = 30.0
     """Simulated time, s."""
     record_every: float = 0.01
     """Interval of the saved trajectory; a multiple of ``step_size``. Only observes: the results
@@ -296,12 +304,12 @@ class SolverConfig:
     divergence_bound: float = 1e6
     """A scenario whose ``|x|`` exceeds this, whose state is non-finite or whose critic gain
     ``gamma_i`` is no longer positive definite, has diverged."""
-    startup_duration: float = 0.0
+    startup_duration: float = 0.02
     """The first seconds, integrated at ``step_size / startup_substeps`` (a multiple of
     ``step_size``; 0: none). At the start the critic collapses the initial Bellman error and
     the identifier's RISE loop settles, both within milliseconds: there the splitting error of
     ``split_rk4`` is largest, and without forgetting the critic keeps it (docs/results/stiffness.md)."""
-    startup_substeps: int = 1
+    startup_substeps: int = 16
     """Steps per ``step_size`` during ``startup_duration`` (a compiled run integrates them
     through its main step's compiled loop, the step size being an input of it; see
     :func:`aci.solver.run_simulation`)."""
@@ -316,8 +324,11 @@ class LogConfig:
 
     tensorboard: bool = True
     """Write an event file into the run directory."""
-    every: int = 1
-    """Log every this many records (global step = record index, ``t = step * record_every``)."""
+    every: int = 3
+    """Log every this many records (3: every 30 ms at the default ``solver.record_every``, the
+    default 30 s in 1001 points per tag, as many as TensorBoard shows by default). The global step
+    is simulated time in milliseconds, microseconds when ``solver.record_every`` is not a whole
+    number of milliseconds (:func:`aci.logger.step_unit`), whatever ``every`` is."""
 
 
 @dataclass(frozen=True)
@@ -490,8 +501,10 @@ def _build(cls, data, where, errors: _Errors | None = None):
     fields = {f.name: f for f in dataclasses.fields(cls)}
     collect = errors is not None
     errors = _Errors() if errors is None else errors
+    # agent_defaults is read by from_dict before the rest reaches here, but is valid all the same
+    valid = [*fields, "agent_defaults"] if cls is ExperimentConfig else list(fields)
     errors.messages += [f"unknown key {k!r} in {where or 'the config'}; valid keys: "
-                        f"{', '.join(fields)}" for k in data if k not in fields]
+                        f"{', '.join(valid)}" for k in data if k not in fields]
     hints = typing.get_type_hints(cls)
     kwargs = {}
     for name, value in data.items():
@@ -868,6 +881,11 @@ def graph_arrays(g: GraphConfig) -> tuple[np.ndarray, np.ndarray]:
 
     Reachability from the leader is checked by :class:`aci.graph.Graph` in :func:`validate`.
     """
+    from .graph import ragged_rows
+
+    ragged = ragged_rows(g.adjacency)
+    if ragged:
+        raise ConfigError(f"graph.adjacency: {ragged}")
     A = _array(g.adjacency, "graph.adjacency", 2)
     if A.shape[0] != A.shape[1] or A.shape[0] == 0:
         raise ConfigError(

@@ -27,6 +27,26 @@ class GraphError(ValueError):
     """A graph that violates docs/method.md#graph (self-loops, negative weights, unreachable agents)."""
 
 
+def ragged_rows(rows) -> str | None:
+    """Which rows of a nested-list adjacency matrix keep it from being square, or None.
+
+    ``None`` also where ``rows`` is not a list of lists at all (the array checks say what it is);
+    otherwise each row that is not a list of ``N`` entries (``N`` the number of rows) is named,
+    numbered from 1 as the agents are.
+    """
+    if not isinstance(rows, (list, tuple)) or not rows:
+        return None
+    lengths = [len(r) if isinstance(r, (list, tuple)) else None for r in rows]
+    if all(k is None for k in lengths) or len(set(lengths)) == 1:
+        return None
+    n = len(rows)
+    listed = ", ".join(f"row {i + 1} has {k} entr{'y' if k == 1 else 'ies'}" if k is not None
+                       else f"row {i + 1} is {rows[i]!r}, not a list"
+                       for i, k in enumerate(lengths) if k != n)
+    return (f"the rows differ in length ({listed}); a square N x N matrix of N = {n} rows needs "
+            f"{n} entries in each (row i: a_ij, how strongly agent i hears agent j)")
+
+
 class Graph:
     """A pinned digraph with its Laplacian, neighbourhoods and the ``Upsilon`` operator.
 
@@ -39,6 +59,9 @@ class Graph:
     """
 
     def __init__(self, adjacency, pinning):
+        ragged = ragged_rows(adjacency)
+        if ragged:
+            raise GraphError(f"adjacency: {ragged}")
         A = np.asarray(adjacency, dtype=float)
         a0 = np.asarray(pinning, dtype=float).reshape(-1)
         if A.ndim != 2 or A.shape[0] != A.shape[1]:

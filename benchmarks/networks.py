@@ -47,7 +47,8 @@ def network_config(n_agents: int, *, seed: int = 0, identifier: str = "dnn", ove
         "graph": {"adjacency": A.tolist(), "pinning": pinning.tolist()},
         "identifier": {"kind": identifier},
         "probe": {"amplitude": 0.3, "off_after": 10.0, "shift": 1.0},
-        "solver": {"method": "split_rk4", "step_size": 1e-3, "duration": 1.0},
+        "solver": {"method": "split_rk4", "step_size": 1e-3, "startup_duration": 0.0, "duration": 1.0},
+        "log": {"every": 1},
         "agent_defaults": {
             "basis": {"kind": "quadratic", "cross_terms": True},
             "critic": {"eta_c": 20.0, "nu": 0.005, "initial_gain": 100.0,

@@ -37,10 +37,13 @@ solver:
   # more than 1e-3 (docs/results/extrapolation.md).
   method: rk4_fused
   step_size: 1.0e-3
+  startup_duration: 0.0         # none: the critic does not flow, so there is no initial transient to resolve
   duration: 30.0
   record_every: 0.01
   chunk: 1.0
   compile: true
+log:
+  every: 1                      # every record: 3001 points per tag
 extrapolation:
   enabled: true
   points: around_state
@@ -53,9 +56,11 @@ agent_defaults:
   R: 1.0                        # (paper) R_i = 1
   basis: {kind: quadratic, cross_terms: true}
   critic:
-    # eta_c and gamma(0) are not used: the critic is set at the points, not flowed; nu only
-    # enters the logged rank condition (docs/method.md, "Extrapolation").
+    # eta_c is not used: the critic is set at the points, not flowed. Neither does gamma flow:
+    # it stays gamma(0), which with nu enters only rho = 1 + nu omega' gamma omega, and so the
+    # logged rank condition lambda_min((1/P) sum_k omega omega' / rho) (docs/method.md, "Extrapolation").
     nu: 0.005
+    initial_gain: 5000.0        # gamma(0) = 5000 I (the critic's default)
     reset_floor: 0.0
     initial_weights: 1.0        # overwritten by the first evaluation at t = 0
   actor:

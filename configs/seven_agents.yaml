@@ -52,6 +52,8 @@ solver:
   record_every: 0.01
   chunk: 1.0
   compile: auto
+log:
+  every: 1                      # every record: 3001 points per tag
 agent_defaults:
   Q: 1.0
   R: 1.0

@@ -19,12 +19,16 @@ identifier:
 probe:
   amplitude: 1.0
   off_after: 16.0   # the public single-agent runs switch the probe off after 16 s
+  shift: 0.0        # the signal at t itself
 solver:
   method: rk4
   step_size: 5.0e-4
+  startup_duration: 0.0   # none: the startup layer is for split_rk4's splitting error (docs/results/stiffness.md)
   duration: 40.0
   record_every: 0.01
   chunk: 1.0
+log:
+  every: 1          # every record: 4001 points per tag
 agents:
   1:
     x0: [3.0, -1.0]

@@ -17,9 +17,12 @@ probe:
 solver:
   method: split_rk4
   step_size: 1.0e-3
+  startup_duration: 0.0   # none: the critic does not flow, so there is no initial transient to resolve
   duration: 10.0
   record_every: 0.01
   chunk: 1.0
+log:
+  every: 1          # every record: 1001 points per tag
 extrapolation:
   enabled: true
   points: around_state

@@ -13,6 +13,7 @@ import ast
 import dataclasses
 import inspect
 import math
+import re
 import sys
 import textwrap
 import typing
@@ -82,8 +83,15 @@ def _default(f: dataclasses.Field) -> str:
 
 
 def _cell(text: str) -> str:
-    """A docstring as one table cell: reST literals as Markdown code, no line breaks or pipes."""
-    text = " ".join(text.split()).replace("``", "`").replace("|", "\\|")
+    """A docstring as one table cell: reST literals as Markdown code, no line breaks, and the
+    pipes outside code escaped.
+
+    Python-Markdown's tables (MkDocs) split no cell at a pipe inside a code span, and there a
+    backslash is literal: ``|x|`` stays as written, or the page would show ``\\|x\\|``.
+    """
+    text = " ".join(text.split()).replace("``", "`")
+    text = "".join(part if part.startswith("`") else part.replace("|", "\\|")
+                   for part in re.split(r"(`[^`]*`)", text))
     for role in (":class:", ":func:", ":meth:", ":data:", ":mod:"):
         text = text.replace(role, "")
     return text
@@ -125,6 +133,10 @@ def reference_markdown(module=None) -> str:
         lines += ["| key | type | default | meaning |", "| --- | --- | --- | --- |"]
         for f in dataclasses.fields(cls):
             key = f"{path}.{f.name}" if path else f.name
+            if key == "agents":  # not a field: from_dict merges it into every agent's entry
+                lines.append("| `agent_defaults` | `dict` | `{}` | Keys of "
+                             "[`agents.N`](#agents-n), applied to every agent that does not set "
+                             "them. |")
             lines.append(f"| `{key}` | `{types.get(f.name, '?')}` | {_default(f)} | "
                          f"{_cell(docs.get(f.name, ''))} |")
         lines.append("")

@@ -48,8 +48,9 @@ config = {
     "graph": {"adjacency": [[0, 0, 0], [1, 0, 0], [0, 1, 0]], "pinning": [1, 0, 0]},
     "dynamics": {"kind": "paper"},
     "probe": {"amplitude": 0.3, "off_after": 0.5 * duration, "shift": 1.0},
-    "solver": {"method": "split_rk4", "step_size": 5e-4, "duration": duration,
+    "solver": {"method": "split_rk4", "step_size": 5e-4, "startup_duration": 0.0, "duration": duration,
                "record_every": 0.01, "chunk": min(1.0, duration)},
+    "log": {"every": 1},
     "agent_defaults": {
         "critic": {"eta_c": 2.0, "nu": 0.005, "initial_gain": 20.0, "reset_floor": 5.0,
                    "initial_weights": "lqr"},

@@ -51,8 +51,8 @@ def network_config(adjacency, pinning, method: str, duration: float) -> dict:
               for i in range(N)}
     raw = {"name": "linear", "graph": {"adjacency": adjacency, "pinning": pinning},
            "dynamics": {"kind": "linear", "A": A, "B": B},
-           "solver": {"method": "split_rk4", "step_size": 1e-3, "duration": duration,
-                      "record_every": 0.01, "compile": "auto"},
+           "solver": {"method": "split_rk4", "step_size": 1e-3, "startup_duration": 0.0,
+                      "duration": duration, "record_every": 0.01, "compile": "auto"},
            "log": {"tensorboard": False},
            "agent_defaults": {"basis": {"kind": "quadratic", "cross_terms": True},
                               "critic": {"initial_weights": "lqr", "eta_c": 2.0,

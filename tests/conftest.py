@@ -74,3 +74,31 @@ def pytest_configure(config):
     # warns about its own deprecation; that is torch-internal noise, not a finding of this suite.
     config.addinivalue_line(
         "filterwarnings", "ignore:`torch.jit.script` is deprecated:DeprecationWarning")
+
+
+RK4_SETTINGS = {"solver": {"method": "rk4", "duration": 40.0, "startup_duration": 0.0,
+                           "startup_substeps": 1},
+                "probe": {"amplitude": 1.0, "off_after": 16.0, "shift": 0.0},
+                "log": {"every": 1}}
+"""What the inline configs of the unit tests were written for, where they set nothing else: plain
+RK4 without a startup layer for 40 s, a probe of amplitude 1 until 16 s, unshifted, every record
+logged. (The defaults are configs/five_agents.yaml's: split_rk4 with a startup layer, 30 s, a
+probe of 0.3 until 10 s shifted by 1 s per agent, every third record.)"""
+
+
+def rk4_settings(raw: dict) -> dict:
+    """A copy of the raw config ``raw`` with :data:`RK4_SETTINGS` where it does not set them."""
+    import copy
+
+    out = copy.deepcopy(raw)
+    for section, values in RK4_SETTINGS.items():
+        node = out.get(section) or {}
+        out[section] = {**values, **node}
+    return out
+
+
+def rk4_config(raw: dict):
+    """``from_dict`` of ``raw`` with :data:`RK4_SETTINGS` where it does not set them."""
+    from aci.config import from_dict
+
+    return from_dict(rk4_settings(raw))

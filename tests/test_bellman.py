@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
-from conftest import FIVE_AGENT_ADJACENCY, FIVE_AGENT_PINNING, ROOT
+from conftest import FIVE_AGENT_ADJACENCY, FIVE_AGENT_PINNING, ROOT, rk4_config
 
 from aci.config import apply_overrides, from_dict, load_raw
 from aci.experiment import build
@@ -147,7 +147,7 @@ def test_agent_two_of_the_five_agent_network_is_the_benchmark():
               3: {"x0": [0, 0], "Q_neighbours": {1: 0.5}},
               4: {"x0": [0, 0], "Q_neighbours": {1: 0.1}},
               5: {"x0": [0, 0], "Q_neighbours": {2: 0.1}}}
-    cfg = from_dict({"graph": {"adjacency": FIVE_AGENT_ADJACENCY.tolist(),
+    cfg = rk4_config({"graph": {"adjacency": FIVE_AGENT_ADJACENCY.tolist(),
                                "pinning": FIVE_AGENT_PINNING.tolist()},
                      "identifier": {"kind": "exact"}, "probe": {"amplitude": 0.0},
                      "agents": agents})

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 import torch
 import yaml
-from conftest import ROOT
+from conftest import ROOT, rk4_config
 from test_network import _linearised_eigenvalues
 
 from aci.admissible import agent_initial_weights, fitted_value_weights, value_weights
@@ -57,7 +57,7 @@ def scalar_network(a=1.0, b=1.0, pin=2.0, edge=1.5, q=(1.0, 3.0), r=(1.0, 0.5)):
 
 def test_lqr_of_a_scalar_agent_matches_the_closed_form():
     a, b = 1.0, 1.0
-    cfg = from_dict(scalar_network(a=a, b=b))
+    cfg = rk4_config(scalar_network(a=a, b=b))
     graph = Graph(cfg.graph.adjacency, cfg.graph.pinning)
     for i, (c, q, r) in enumerate([(2.0, 1.0, 1.0), (1.5, 3.0, 0.5)]):  # c = d_i + a_i0
         cb = c * b

@@ -68,6 +68,13 @@ def test_unknown_keys_are_named_with_the_valid_ones(raw, path, key, valid):
         assert where in msg
 
 
+def test_an_unknown_top_level_key_lists_agent_defaults_as_valid(raw):
+    raw["agent_default"] = {"Q": 1.0}
+    msg = error_of(raw)
+    valid = msg.split("valid keys: ")[1].split(", ")
+    assert "agent_defaults" in valid and "agents" in valid and "solver" in valid, msg
+
+
 def test_unknown_agent_default_key(raw):
     raw["agent_defaults"] = {"critic": {"eta": 1.0}}
     msg = error_of(raw)
@@ -130,6 +137,26 @@ def test_neighbour_cost_must_be_spd_and_a_neighbour():
     bad["agents"][5]["Q_neighbours"] = {4: 1.0}  # the table's "Q_54": 4 is no neighbour of 5
     msg = error_of(bad)
     assert "agents.5.Q_neighbours" in msg and "[2]" in msg
+
+
+def test_a_minimal_config_gets_the_five_agent_integration_probe_and_logging():
+    """Graph and agents alone resolve to configs/five_agents.yaml's settings for the seed's method
+    (issue 30 item 12): split_rk4 at its step with its startup layer, its duration, records,
+    chunks, probe and log. Read from the file, so that the two cannot drift apart."""
+    five = load_config(ROOT / "configs" / "five_agents.yaml")
+    minimal = from_dict(five_agent_raw())
+    for name in ("method", "step_size", "startup_duration", "startup_substeps", "duration",
+                 "record_every", "chunk"):
+        assert getattr(minimal.solver, name) == getattr(five.solver, name), name
+    # compile: the file says true; the default auto compiles where the run is long enough to
+    # repay it (30 s at 5e-4 is), and says so.
+    assert minimal.log == five.log
+    for name in ("decay", "off_after", "shift"):
+        assert getattr(minimal.probe, name) == getattr(five.probe, name), name
+    # One amplitude for every agent: the file's, but for agent 2 (gamma(0) = 5000 I), amplitude 1.
+    amplitudes = list(five.probe.amplitude)
+    assert minimal.probe.amplitude == max(set(amplitudes), key=amplitudes.count) == 0.3
+    assert amplitudes.count(0.3) == 4
 
 
 def five_agent_raw():
@@ -320,6 +347,11 @@ def test_bad_overrides(override, fragment):
     ([[0, 1], [1, 0]], [1, 0, 0], "graph.pinning: needs one gain a_i0 per agent (2"),
     ([[0, 1, 0], [1, 0, 0]], [1, 0], "graph.adjacency: must be a square N x N matrix"),
     ([[0, 1], [1, 0]], [float("inf"), 0], "graph.pinning: entries must be finite"),
+    # a ragged matrix names the rows that are not N long (issue 30 item 11)
+    ([[0, 1], [1]], [1, 0], "graph.adjacency: the rows differ in length (row 2 has 1 entry); a "
+                            "square N x N matrix of N = 2 rows needs 2 entries in each"),
+    ([[0, 1, 0], [1, 0]], [1, 0], "graph.adjacency: the rows differ in length (row 1 has 3 entries)"),
+    ([[0, 1], 1], [1, 0], "graph.adjacency: the rows differ in length (row 2 is 1, not a list)"),
 ])
 def test_bad_graph_entries_are_named_with_their_value(raw, adjacency, pinning, fragment):
     raw["graph"] = {"adjacency": adjacency, "pinning": pinning}

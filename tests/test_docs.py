@@ -52,6 +52,33 @@ def test_the_reference_lists_every_field_of_every_dataclass():
     assert MARKER in (DOCS / "config.md").read_text()
 
 
+def test_the_reference_renders_code_with_pipes_as_written():
+    """Python-Markdown's tables (MkDocs) split no cell at a pipe inside a code span and keep a
+    backslash there literally: an escaped pipe inside code showed as ``\\|x\\|`` (issue 30)."""
+    markdown = pytest.importorskip("markdown")
+    html = markdown.markdown(reference_markdown(aci.config), extensions=["tables"])
+    assert "\\|" not in html
+    for code in ("|x|", "||x_i(T)||", "||gamma|| &gt;= gamma_bar", "||Wa||"):
+        assert f"<code>{code}</code>" in html, code
+    rows = re.findall(r"<tr>(.*?)</tr>", html, re.S)
+    assert len(rows) > 100 and all(row.count("<td>") in (0, 4) for row in rows)
+
+
+def test_the_reference_lists_agent_defaults_among_the_top_level_keys():
+    top = reference_markdown(aci.config).split("### `top level`")[1].split("\n### ")[0]
+    assert "| `agent_defaults` | `dict` |" in top and "(#agents-n)" in top
+
+
+def test_log_every_says_the_step_is_simulated_time():
+    """The global step is simulated milliseconds (microseconds off the millisecond grid), not
+    the record index (issue 30)."""
+    from aci.logger import step_unit
+
+    assert step_unit(0.01) == 1e-3 and step_unit(2.5e-4) == 1e-6
+    doc = " ".join(field_docstrings(aci.config.LogConfig)["every"].split())
+    assert "milliseconds" in doc and "microseconds" in doc and "record index" not in doc
+
+
 def test_a_field_without_docstring_is_found(monkeypatch):
     # The check above can fail: a dataclass with an undocumented field is reported.
     @dataclasses.dataclass

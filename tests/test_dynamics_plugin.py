@@ -12,6 +12,7 @@ import copy
 import numpy as np
 import pytest
 import torch
+from conftest import rk4_config
 from user_dynamics import Pendulum
 
 from aci.config import ConfigError, from_dict
@@ -61,7 +62,7 @@ RHS = {"MIXED": [paper_rhs, linear_rhs, paper_rhs],
 
 @pytest.mark.parametrize("name", ["MIXED", "USER"])
 def test_the_network_model_matches_the_hand_written_right_hand_sides(name, rng):
-    cfg = from_dict({"MIXED": MIXED, "USER": USER}[name])
+    cfg = rk4_config({"MIXED": MIXED, "USER": USER}[name])
     model = network_dynamics(cfg)
     x = torch.as_tensor(rng.normal(size=(4, 3, 2)))
     u = torch.as_tensor(rng.normal(size=(4, 3, 1)))
@@ -76,7 +77,7 @@ def test_the_network_model_matches_the_hand_written_right_hand_sides(name, rng):
 @pytest.mark.parametrize("name", ["MIXED", "USER"])
 def test_the_closed_loop_drives_each_agent_by_its_own_model(name):
     """x' of the built loop = each agent's hand-written f_i + g_i u_i under the loop's policy."""
-    ex = build(from_dict({"MIXED": MIXED, "USER": USER}[name]))
+    ex = build(rk4_config({"MIXED": MIXED, "USER": USER}[name]))
     loop, y = ex.loop, ex.initial_state
     parts = loop.layout.unpack(y)
     with torch.no_grad():
@@ -92,7 +93,7 @@ def test_the_closed_loop_drives_each_agent_by_its_own_model(name):
 def test_linearisation_against_finite_differences(name):
     """A_i = df_i/dx(0), B_i = g_i(0) by autograd against central differences of the written
     right-hand side; step 1e-6: truncation ~1e-12 |f'''|, rounding ~1e-16 / 1e-6 = 1e-10."""
-    cfg = from_dict({"MIXED": MIXED, "USER": USER}[name])
+    cfg = rk4_config({"MIXED": MIXED, "USER": USER}[name])
     model = network_dynamics(cfg)
     members = getattr(model, "models", [model])
     groups = getattr(model, "groups", [[0, 1, 2]])
@@ -128,7 +129,7 @@ def test_regressors_reproduce_the_drift(rng):
 
 
 def test_the_grouped_regressor_puts_each_agent_in_place(rng):
-    cfg = from_dict(chain({"kind": "paper"},
+    cfg = rk4_config(chain({"kind": "paper"},
                           {2: {"kind": "linear", "A": A_LIN, "B": B_LIN}}))  # p = 4 for both
     model = network_dynamics(cfg)
     x = torch.as_tensor(rng.normal(size=(2, 3, 2)))
@@ -141,7 +142,7 @@ def test_the_grouped_regressor_puts_each_agent_in_place(rng):
 def test_a_class_added_to_the_registry_loads(monkeypatch):
     """Issue 16: a class added to aci.dynamics.DYNAMICS used to end in 'dynamics.A: missing'."""
     monkeypatch.setitem(DYNAMICS, "pendulum", Pendulum)
-    cfg = from_dict(chain({"kind": "pendulum", "options": {"length": 0.5}}, {}))
+    cfg = rk4_config(chain({"kind": "pendulum", "options": {"length": 0.5}}, {}))
     model = network_dynamics(cfg)
     assert isinstance(model, Pendulum) and model.length == 0.5
 
@@ -190,7 +191,7 @@ def test_the_concurrent_identifier_learns_a_user_model():
     the stack, whose ICL entries hold their identity to rounding (measured 1.5e-14)."""
     from aci.solver import run_simulation
 
-    cfg = from_dict(concurrent(PENDULUMS))
+    cfg = rk4_config(concurrent(PENDULUMS))
     exp = build(cfg)
     with torch.no_grad():
         result = run_simulation(exp.loop, exp.initial_state, duration=0.3, method="split_rk4",

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT
+from conftest import ROOT, rk4_config
 
 from aci.config import ConfigError, from_dict, load_config
 from aci.experiment import build
@@ -46,7 +48,7 @@ def test_policy_evaluation_of_a_linear_policy_matches_the_lyapunov_solution():
            "extrapolation": {"enabled": True, "n_points": 10, "box": 2.0, "ridge": 0.0},
            "agents": {1: {"x0": [1.0, -1.0], "basis": {"kind": "quadratic", "cross_terms": False},
                           "actor": {"initial_weights": [0.7, 1.3, 0.4]}}}}
-    ex = build(from_dict(raw))
+    ex = build(rk4_config(raw))
     parts = ex.loop.layout.unpack(ex.initial_state)
     wa = np.array([0.7, 1.3, 0.4])
     # u = -1/2 R^-1 B' dV/dx with V = wa . [x1^2, x2^2, x1 x2]: dV/dx = [[2 wa0, wa2], [wa2, 2 wa1]] x
@@ -120,7 +122,7 @@ def test_extrapolated_updates_are_local(kind, n, seed, update):
                       "Q_neighbours": {int(j) + 1: 0.3 for j in np.flatnonzero(A[i])}}
               for i in range(n)}
     method = "split_rk4" if update == "evaluation" else "rk4_fused"
-    cfg = from_dict({"graph": {"adjacency": A.tolist(), "pinning": pin.tolist()}, "seed": seed,
+    cfg = rk4_config({"graph": {"adjacency": A.tolist(), "pinning": pin.tolist()}, "seed": seed,
                      "solver": {"method": method}, "probe": {"amplitude": 0.0},
                      "extrapolation": {"enabled": True, "update": update, "n_points": 4},
                      # the points' terms are scaled by eta_c2: nonzero, or the test sees none
@@ -189,6 +191,23 @@ def test_bad_extrapolation_settings_are_rejected(change, fragment):
     with pytest.raises(ConfigError) as info:
         from_dict(raw)
     assert fragment in str(info.value), str(info.value)
+
+
+def test_gamma0_enters_the_rank_condition_of_the_evaluation_update():
+    """With ``update: evaluation`` gamma does not flow, so it stays gamma(0), but the logged rank
+    condition lambda_min((1/P) sum_k omega omega' / rho) holds it through rho = 1 + nu omega'
+    gamma omega; configs/five_agents_extrapolation.yaml must not call gamma(0) unused (issue 30)."""
+    path = ROOT / "configs" / "five_agents_extrapolation.yaml"
+    ranks = {}
+    for gain in (5000.0, 20.0):
+        ex = build(load_config(path, ["solver.compile=false",
+                                      f"agent_defaults.critic.initial_gain={gain}"]))
+        rates = ex.loop(torch.zeros(()), ex.initial_state)
+        assert not rates[..., ex.loop.layout.slices["critic_gain"]].any()  # gamma does not flow
+        ranks[gain] = ex.loop.extrapolation_diagnostics(ex.initial_state)["rank_condition"]
+    # rho grows with gamma(0): a larger gain gives a smaller rank condition, for every agent
+    assert (ranks[5000.0] < 0.5 * ranks[20.0]).all(), ranks
+    assert not re.search(r"gamma\(0\)[^\n]*not used", path.read_text())
 
 
 def test_model_based_curves_are_logged(tmp_path):

@@ -14,10 +14,10 @@ import math
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT
+from conftest import ROOT, rk4_config
 from test_oracle import CHAIN, CYCLE, linear_config, random_weights
 
-from aci.config import from_dict, load_config
+from aci.config import load_config
 from aci.experiment import build
 from aci.gauge import FrozenNetwork, GaugeSettings, ShootingGrid, format_table, gauge, main
 from aci.oracle import LinearNetwork
@@ -183,7 +183,7 @@ def tiny_run(tmp_path):
     """A finished two-second run of a linear single agent."""
     from aci.train import run
 
-    cfg = from_dict({
+    cfg = rk4_config({
         "graph": {"adjacency": [[0]], "pinning": [1]},
         "dynamics": {"kind": "linear", "A": A_DAMPED, "B": [[0.0], [1.0]]},
         "identifier": {"kind": "exact"},
@@ -245,7 +245,7 @@ def test_a_step_too_coarse_for_the_policies_is_flagged():
     0.005 s (lambda h = -0.2) by 3.4e-5. The report carries the check and the table warns."""
     from aci.gauge import STEP_TOLERANCE, Shooter, step_halving_change
 
-    ex = build(from_dict({
+    ex = build(rk4_config({
         "graph": {"adjacency": [[0]], "pinning": [1]},
         "dynamics": {"kind": "linear", "A": A_DAMPED, "B": [[0.0], [1.0]]},
         "identifier": {"kind": "exact"}, "probe": {"amplitude": 0.0},

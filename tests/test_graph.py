@@ -134,6 +134,7 @@ def test_reachability_iff_nonsingular(name):
     ([[0, 1], [1, 0]], [-1, 0], "non-negative"),
     ([[0, 1, 0]], [1], "square"),
     ([[0, 1], [1, 0]], [1, 0, 0], "one gain per agent"),
+    ([[0, 1], [1]], [1, 0], r"the rows differ in length \(row 2 has 1 entry\)"),
 ])
 def test_malformed_graphs_are_rejected(A, a0, fragment):
     with pytest.raises(GraphError, match=fragment):

@@ -3,8 +3,9 @@
 import numpy as np
 import pytest
 import torch
+from conftest import rk4_config
 
-from aci.config import from_dict, load_config
+from aci.config import load_config
 from aci.experiment import build
 
 
@@ -66,7 +67,7 @@ def _random_experiment(seed, n=7):
                       "critic": {"initial_weights": float(rng.uniform(0.2, 1.0))},
                       "actor": {"initial_weights": float(rng.uniform(0.2, 1.0))}}
               for i in range(n)}
-    cfg = from_dict({"graph": {"adjacency": A.tolist(), "pinning": pin.tolist()},
+    cfg = rk4_config({"graph": {"adjacency": A.tolist(), "pinning": pin.tolist()},
                      "seed": seed, "agents": agents})
     ex = build(cfg)
     # random, distinct weights so that no derivative vanishes by symmetry

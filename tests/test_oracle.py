@@ -7,9 +7,9 @@ import pytest
 import scipy.integrate
 import scipy.linalg
 import torch
+from conftest import rk4_config
 
 from aci.basis import QuadraticBasis
-from aci.config import from_dict
 from aci.experiment import build
 from aci.gauge import FrozenNetwork
 from aci.oracle import (
@@ -35,7 +35,7 @@ def linear_config(adjacency, pinning, A=A_STABLE, *, q_neighbour=0.5):
         nbrs = [j + 1 for j in range(N) if adjacency[i][j]]
         agents[i + 1] = {"x0": [1.0 - 0.5 * i, (-1.0) ** i], "Q": 1.0, "R": 1.0 + 0.5 * i,
                          "Q_neighbours": {j: q_neighbour for j in nbrs}}
-    return from_dict({
+    return rk4_config({
         "graph": {"adjacency": adjacency, "pinning": pinning},
         "dynamics": {"kind": "linear", "A": A, "B": B_MATRIX},
         "identifier": {"kind": "exact"},

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import scipy.linalg
 import torch
+from conftest import rk4_config
 
-from aci.config import from_dict
 from aci.experiment import build
 from aci.solver import simulate
 
@@ -33,7 +33,7 @@ def config(A, initial_weights, *, method="rk4", step_size=5e-2, duration=12.0):
     # gamma(0) = 20 I keeps the critic from over-fitting the first, poorly exciting data (with
     # gamma(0) = 100 I and eta_a = 5 the unstable system from x0 = [-2, 0.5] learns the other,
     # anti-stabilizing solution of the Riccati equation and diverges). The probe stays on.
-    return from_dict({
+    return rk4_config({
         "graph": {"adjacency": [[0]], "pinning": [1]},
         "dynamics": {"kind": "linear", "A": A, "B": B_MATRIX},
         "identifier": {"kind": "exact"},
@@ -122,7 +122,7 @@ def test_follower_learns_the_stacked_riccati_solution():
     pairs = QuadraticBasis.monomials(2, 2, cross_terms=True)
     w2_star = np.array([Pz[p, q] if p == q else 2 * Pz[p, q] for p, q in pairs])
     w1_star = riccati_weights(A.tolist())
-    cfg = from_dict({
+    cfg = rk4_config({
         "graph": {"adjacency": [[0, 0], [1, 0]], "pinning": [1, 0]},
         "dynamics": {"kind": "linear", "A": A.tolist(), "B": B_MATRIX},
         "identifier": {"kind": "exact"},

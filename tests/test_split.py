@@ -4,8 +4,8 @@ import math
 
 import pytest
 import torch
+from conftest import rk4_config
 
-from aci.config import from_dict
 from aci.experiment import build
 from aci.solver import Integrator
 from aci.split import NEWTON_ITERATIONS, SplitProblem, SplitRK4, critic_flow, log_growth
@@ -168,7 +168,7 @@ def test_split_stable_where_rk4_explodes_on_the_linear_problem():
 
 def _stiff_single_agent(method_free=True):
     """The single-agent benchmark with the stiff critic of the paper's agent 1 (nu = 5e-4)."""
-    return from_dict({
+    return rk4_config({
         "name": "stiff", "graph": {"adjacency": [[0]], "pinning": [1]},
         "identifier": {"kind": "exact"},
         "probe": {"amplitude": 1.0, "off_after": 16.0},
