@@ -60,6 +60,7 @@ nav:
   - Extending aci: extending.md
   - The concurrent identifier: concurrent_identifier.md
   - The optimality gauge: gauge.md
+  - The Nash oracle: nash.md
   - Sweeps: sweeps.md
   - Results:
       - The five-agent experiment: results/five-agents.md
