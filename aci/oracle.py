@@ -397,8 +397,8 @@ def graphical_game(A, B, adjacency, pinning, Q_own, Q_neighbour, R) -> LinearNet
     ``x_i' = A_i x_i + B_i u_i``; agent ``i`` pays ``r_i = e_i' Q_own_i e_i + sum_{j in N_i}
     a_ij e_j' Q_ij e_j + u_i' R_i u_i`` (docs/method.md#cost; the weight ``a_ij`` as written there).
 
-    Agents are 0-based; each matrix argument is one matrix for all agents or a list of one per
-    agent (a scalar, or a list of scalars, means times the identity):
+    Agents are 0-based and share ``n`` and ``m``; each matrix argument is one matrix for all
+    agents or a list of one per agent (a scalar, or a list of scalars, means times the identity):
 
     - ``A`` (n, n) and ``B`` (n, m): the agents' models;
     - ``adjacency`` (N, N), ``a_ij > 0`` iff ``i`` hears ``j``; ``pinning`` (N,), ``a_i0``;
@@ -597,6 +597,22 @@ def project_value(P: np.ndarray, agents, n_states: int, basis=None, *,
     missing = [(_monomial_name(rows[k], cols[k], n), float(left[rows[k], cols[k]])) for k in order]
     return Projection(agents, weights, float(np.linalg.norm(left) / total) if total > 0 else 0.0,
                       missing)
+
+
+def upstream_agents(graph: Graph, i: int) -> list[int]:
+    """Agent ``i`` and every agent with a directed path to it (0-based, sorted): the extended
+    neighbourhood of docs/nash.md.
+
+    Every Nash value reached from a start whose gains read only such sets lies on these errors
+    (``support(i)`` is a subset; docs/nash.md#support says why), so a basis over them can hold it.
+    """
+    seen, frontier = {i}, [i]
+    while frontier:
+        for j in graph.in_neighbours(frontier.pop()):
+            if j not in seen:
+                seen.add(j)
+                frontier.append(j)
+    return sorted(seen)
 
 
 def block_support(M: np.ndarray, n: int, tol: float = 1e-8, *, rows: bool = True) -> list[int]:

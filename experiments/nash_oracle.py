@@ -6,7 +6,8 @@ For each config: its agents linearised at the origin (aci.oracle.nash_of_loop), 
 reached from the cooperative regulator (scheme, iterations, the loop's largest real part, the
 best-response residual), and the same from the per-agent LQR start (``initial_weights: lqr``:
 ``u_i = -(d_i + a_i0) R_i^-1 B_i' P_i e_i``, ``P_i`` the LQR of ``(A_i, (d_i + a_i0) B_i)``). Then per
-agent: its neighbourhood ``E_i``, the support of its Nash value and of its Nash policy, and the
+agent: its neighbourhood ``E_i``, its upstream agents (itself and every agent with a path to
+it), the support of its Nash value and of its Nash policy, and the
 projection of the value onto the config's basis (the residual and the largest missing monomials).
 """
 
@@ -19,7 +20,7 @@ import scipy.linalg
 
 from aci.config import load_config
 from aci.experiment import build
-from aci.oracle import NashError, linearised_network, solve_nash
+from aci.oracle import NashError, linearised_network, solve_nash, upstream_agents
 
 
 def own_lqr_start(net) -> np.ndarray:
@@ -54,7 +55,7 @@ def report(path: str) -> None:
               f"{res.residual:.2g}" + (f"; failed first: {res.failures}" if res.failures else ""))
     res = solve_nash(net)
     bases = list(ex.loop.critic.basis.bases)
-    print(f"{'agent':>5}  {'E_i':<14} {'value support':<18} {'policy support':<18} "
+    print(f"{'agent':>5}  {'E_i':<14} {'upstream':<22} {'value support':<22} {'policy support':<18} "
           f"{'residual':>8}  largest missing monomials (coefficient)")
     for i in range(net.n_agents):
         hood = net.graph.neighbourhood(i)
@@ -64,8 +65,9 @@ def report(path: str) -> None:
             residual = f"{proj.residual:8.3f}"
         except NashError as err:  # a basis the projection does not read (mlp, user classes)
             residual, missing = "     n/a", str(err)
-        print(f"{i + 1:>5}  {str(one_based(hood)):<14} {str(one_based(res.support(i))):<18} "
-              f"{str(one_based(res.policy_support(i))):<18} {residual}  {missing}")
+        up = one_based(upstream_agents(net.graph, i))
+        print(f"{i + 1:>5}  {str(one_based(hood)):<14} {str(up):<22} {str(one_based(res.support(i))):<22} "
+              f"{str(one_based(res.policy_support(i))):<22} {residual}  {missing}")
 
 
 def main(argv=None) -> None:

@@ -12,7 +12,9 @@ import scipy.linalg
 import torch
 
 from aci.basis import PolynomialBasis, QuadraticBasis
+from aci.config import from_dict
 from aci.dynamics import PaperAgent
+from aci.experiment import build
 from aci.graph import Graph, GraphError
 from aci.oracle import (
     LinearNetwork,
@@ -26,6 +28,7 @@ from aci.oracle import (
     nash_of_loop,
     project_value,
     solve_nash,
+    upstream_agents,
 )
 
 # The paper's agent linearised at the origin (docs/method.md#agent): f = [-x1 + x2,
@@ -361,3 +364,52 @@ def test_projection_residual_of_a_value_outside_the_basis():
     assert [name for name, _ in own.missing] == ["e1_1 e3_1", "e1_1 e2_1"]
     with pytest.raises(NashError, match="2 blocks of 1 states; the projection is onto 3"):
         project_value(P, [0, 1, 2], n, QuadraticBasis(2, 1))
+
+
+SEVEN = [[0, 0, 0, 0, 0, 0, 0], [1, 0, 0, 0, 0, 0, 0], [1, 1, 0, 0, 0, 0, 0], [0, 0, 1, 0, 1, 0, 0],
+         [0, 0, 0, 1, 0, 0, 0], [0, 1, 0, 0, 0, 0, 0], [0, 0, 0, 0, 1, 1, 0]]  # configs/seven_agents.yaml
+
+
+def test_values_lie_on_the_upstream_agents():
+    """From the cooperative start every value and policy reads only the errors of agents with a
+    path to the agent (docs/nash.md#support); on the paper's and the seven-agent networks the value
+    needs all of them, beyond the neighbourhood for agent 4 (five) and agents 4-7 (seven)."""
+    seven = nash_equilibrium(PAPER_A, PAPER_B, SEVEN, [1, 0, 0, 0, 1, 1, 0], 1.0,
+                             {1: {0: 0.5}, 2: {0: 0.5, 1: 0.5}, 3: {2: 0.5, 4: 0.5}, 4: {3: 0.5},
+                              5: {1: 0.1}, 6: {4: 0.1, 5: 0.1}}, 1.0)
+    assert seven.residual < 1e-10
+    hetero, fallback = solve_nash(graphical_game(**HETERO_CYCLE)), nash_equilibrium(**FALLBACK)
+    for res in (paper_network(), seven, hetero, fallback):
+        for i in range(res.network.n_agents):
+            up = upstream_agents(res.network.graph, i)
+            assert set(res.support(i)) <= set(up) and set(res.policy_support(i)) <= set(up)
+    for res in (paper_network(), seven):
+        assert [res.support(i) == upstream_agents(res.network.graph, i)
+                for i in range(res.network.n_agents)] == [True] * res.network.n_agents
+    assert upstream_agents(seven.network.graph, 6) == list(range(7))
+    assert upstream_agents(seven.network.graph, 5) == [0, 1, 5]
+
+
+def test_nash_of_an_aci_loop_is_the_matrix_games():
+    """A linear aci experiment (edge weights 2 and 0.5, so the a_ij Q_ij convention shows): the
+    loop's oracle, linearised by autograd or read as linear, equals the plain-matrix one."""
+    A, Bm = [[0.0, 1.0], [-1.0, -0.5]], [[0.0], [1.0]]
+    adjacency, pinning = [[0, 0, 2], [1, 0, 0], [0, 0.5, 0]], [1, 0, 0]
+    cfg = from_dict({
+        "graph": {"adjacency": adjacency, "pinning": pinning},
+        "dynamics": {"kind": "linear", "A": A, "B": Bm},
+        "identifier": {"kind": "exact"},
+        "probe": {"amplitude": 0.0},
+        "solver": {"method": "rk4", "step_size": 0.05, "duration": 1.0, "record_every": 0.5, "chunk": 1.0},
+        "agent_defaults": {"basis": {"kind": "quadratic", "cross_terms": True}},
+        "agents": {1: {"x0": [1.0, 0.0], "Q": 1.0, "R": 1.0, "Q_neighbours": {3: 0.5}},
+                   2: {"x0": [0.0, 1.0], "Q": 2.0, "R": 0.5, "Q_neighbours": {1: 0.3}},
+                   3: {"x0": [1.0, 1.0], "Q": 1.0, "R": 2.0, "Q_neighbours": {2: 0.7}}},
+    })
+    ex = build(cfg)
+    plain = nash_equilibrium(A, Bm, adjacency, pinning, [1.0, 2.0, 1.0],
+                             {0: {2: 0.5}, 1: {0: 0.3}, 2: {1: 0.7}}, [1.0, 0.5, 2.0])
+    for res in (nash_of_loop(ex), nash_of_loop(ex.loop, linearise=False)):
+        np.testing.assert_allclose(res.P, plain.P, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(res.K, plain.K, rtol=0, atol=1e-12)
+    assert plain.residual < 1e-10
