@@ -260,6 +260,7 @@ def test_a_graph_without_spanning_tree_is_refused():
     (dict(Q_own=-1.0), "Q_own of agent 1 must be positive semidefinite"),
     (dict(B=np.zeros((3, 1))), "B: expected"),
     (dict(A=[PAPER_A]), "A: expected one 2 x 2 matrix, or a list of 2"),
+    (dict(B=[PAPER_B, np.zeros((2, 1))]), "agent 2's own LQR problem: .A, B. is not stabilisable.*start="),
 ])
 def test_bad_matrices_are_named(change, match):
     args = dict(A=PAPER_A, B=PAPER_B, adjacency=[[0, 0], [1, 0]], pinning=[1, 0], Q_own=1.0,
