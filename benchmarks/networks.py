@@ -2,7 +2,8 @@
 
 ``random_graph`` draws a digraph in which every agent is reachable from the leader (a random
 spanning tree rooted at one pinned agent), with in-degree at most ``max_in_degree``: each agent
-but the root hears its parent in the tree, and with probability ``extra_edge`` one more agent.
+but the root hears its parent in the tree, and with probability ``extra_edge`` one more agent
+(:func:`aci.random_graphs.random_graph`, which also bounds the depth and places cycles).
 ``network_config`` puts identical paper agents (docs/method.md#agent) on it, with quadratic bases over
 each neighbourhood (cross terms included) and the five-agent configuration's gains.
 """
@@ -11,24 +12,16 @@ from __future__ import annotations
 
 import numpy as np
 
+from aci import random_graphs
 from aci.config import from_dict
 
 
 def random_graph(rng: np.random.Generator, n_agents: int, *, max_in_degree: int = 2,
                  extra_edge: float = 0.5):
-    """``(adjacency, pinning)``: unit weights, one pinned root, a spanning tree, in-degree capped."""
-    order = rng.permutation(n_agents)
-    A = np.zeros((n_agents, n_agents))
-    pinning = np.zeros(n_agents)
-    pinning[order[0]] = 1.0
-    for pos in range(1, n_agents):
-        A[order[pos], order[rng.integers(0, pos)]] = 1.0  # the parent comes earlier: a tree
-    for i in range(n_agents):
-        if max_in_degree > 1 and rng.random() < extra_edge:
-            j = int(rng.integers(0, n_agents))
-            if j != i and (A[i] > 0).sum() < max_in_degree:
-                A[i, j] = 1.0
-    return A, pinning
+    """``(adjacency, pinning)``: unit weights, one pinned root, a spanning tree, in-degree capped
+    (:func:`aci.random_graphs.random_graph` with one pinned agent, depth and cycles free)."""
+    return random_graphs.random_graph(n_agents, seed=rng, max_in_degree=max_in_degree,
+                                      extra_edge=extra_edge)
 
 
 def network_config(n_agents: int, *, seed: int = 0, identifier: str = "dnn", overrides=None):
