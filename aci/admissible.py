@@ -1,4 +1,4 @@
-"""Initial critic and actor weights beyond a number or a list: ``lqr`` and the block shorthand.
+"""Initial critic and actor weights beyond a number or a list: ``lqr``, ``cooperative`` and the block shorthand.
 
 ``initial_weights: lqr`` (a deviation from the paper, whose weights start at one) gives agent i
 the value ``V_i0 = e_i' P_i e_i`` of the LQR problem
@@ -18,6 +18,42 @@ In a quadratic (or polynomial) basis ``V_i0`` is exact: the own-error block's mo
 the least-squares fit of ``V_i0`` on 2000 points uniform in ``[-3, 3]^D`` (the procedure of
 experiments/deeper_critic.py), with the smallest ridge that keeps ``||W|| <= max_norm``.
 
+``initial_weights: cooperative`` (also a deviation from the paper) is the cooperative regulator of
+Zhang, Lewis and Das, "Optimal design for synchronization of cooperative systems: state feedback,
+observer and output feedback", IEEE TAC 56(8), 2011 (SPEC 11.4). For identical linear agents
+``(A, B)``, take ``P`` from ``A'P + PA + Q - P B R^-1 B' P = 0`` and ``K = R^-1 B' P``; then
+``u_i = -c K e_i`` stabilises the network on every graph with a spanning tree when
+
+    c >= c_min = 1 / (2 min_k Re lambda_k(L + G)),
+
+because the network's loop ``I (x) A - c (L + G) (x) B K`` has the eigenvalues of
+``A - c lambda_k B K``, Hurwitz for ``Re(c lambda_k) >= 1/2`` by LQR's gain margin:
+``(A - s B K)* P + P (A - s B K) = -Q - (2 Re s - 1) K' R K < 0``. The actor's policy
+``u_i = -1/2 R_i^-1 g_i' L_sigma_i Wa_i`` (:mod:`aci.actor`) with only the own block of
+``Wa_i`` nonzero, ``Wa_i' sigma_i = e_i' P_w e_i``, has ``(d sigma_i / d e_i)' Wa_i = 2 P_w e_i``
+and ``(d sigma_i / d e_j)' Wa_i = 0`` for ``j != i``, so ``L_sigma_i Wa_i = 2 (d_i + a_i0) P_w e_i``
+and, near the origin (``g_i(x_i) = B_i + O(x)``),
+
+    u_i = -(d_i + a_i0) R_i^-1 B_i' P_w e_i.
+
+``u_i = -c K_i e_i`` therefore needs ``P_w = c / (d_i + a_i0) P_i``: the own block holds the
+Riccati solution scaled by ``c / (d_i + a_i0)``, every other weight 0, critic and actor alike.
+Because the actor's form carries the factor ``d_i + a_i0``, the own block ``P_w = s P`` with one
+scale ``s`` for every agent gives the loop ``I (x) A - s (D + G)(L + G) (x) B K``, governed by
+``(D + G)(L + G)`` (a nonsingular M-matrix as well), Hurwitz for
+``s >= 1 / (2 min_k Re lambda_k((D + G)(L + G)))``; :func:`coupling_gain` takes either matrix.
+``lqr`` is neither: it solves the Riccati equation with the input matrix ``(d_i + a_i0) B_i``, so
+with every ``d_i + a_i0 = s`` equal its loop is ``I (x) A - (D + G)^-1 (L + G) (x) s B K~``, and
+LQR's gain margin covers it only while ``min_k Re lambda_k((D + G)^-1 (L + G)) >= 1/2``: always on
+a graph without cycles (that matrix is then triangular with a unit diagonal), not on every cycle.
+``c = COUPLING_MARGIN c_min`` (1.05, as SPEC 11.5's study); any larger c works as well for
+identical agents. Heterogeneous agents get each agent's own ``(A_i, B_i)``, ``Q_ii``, ``R_i``
+Riccati solution with the graph's c, a heuristic: the network's linearised loop
+``blockdiag(A_i) - c blockdiag(B_i K_i) ((L + G) (x) I_n)`` (SPEC 11.1) is tested, and if it is
+not Hurwitz, c is doubled, up to ``2^MAX_DOUBLINGS`` times; if none is, the option is a clear
+error. The loop tested is the one ``python -m aci.check`` linearises for exact (quadratic,
+polynomial) bases; for other bases the value ``e_i' P_w e_i`` is fitted, as for ``lqr``.
+
 The shorthand ``{own: [w...], other: 0}`` sets the own-error block's quadratic monomials (in the
 basis' order: ``e_i1^2 .. e_in^2``, then ``e_ij e_ik`` for ``j < k``) and every other weight
 (default 0); e.g. ``{own: [0.5, 1, 0]}`` is the single-agent W* in the own block.
@@ -36,6 +72,12 @@ from .basis import QuadraticBasis
 SHORTHAND_KEYS = ("own", "other")
 FIT_POINTS = 2000
 FIT_BOX = 3.0
+COUPLING_MARGIN = 1.05
+"""``c = COUPLING_MARGIN / (2 min_k Re lambda_k(L + G))``: 5% above the cooperative regulator's
+bound, so that rounding cannot put an eigenvalue on the axis (SPEC 11.5's study used 1.05)."""
+MAX_DOUBLINGS = 6
+"""Heterogeneous agents: c is doubled at most this many times (to 64 c) until the linearised
+network is Hurwitz."""
 
 
 class InitialWeightsError(ValueError):
@@ -96,6 +138,123 @@ def agent_lqr(model, graph, i: int, Q: np.ndarray, R: np.ndarray) -> LQRSolution
     B = (graph.in_degree[i] + graph.pinning[i]) * g0
     P, eig = lqr(A, B, Q, R)
     return LQRSolution(A, B, P, eig)
+
+
+def coupling_gain(matrix: np.ndarray, margin: float = COUPLING_MARGIN) -> float:
+    """``c = margin / (2 min_k Re lambda_k(matrix))`` (Zhang, Lewis, Das 2011; SPEC 11.4).
+
+    ``matrix`` (N, N) is ``L + G`` for ``u_i = -c K e_i``, or ``(D + G)(L + G)`` for own blocks
+    ``s P`` in the actor's form (module docstring). ``margin = 1`` is the bound itself, at which
+    the identical-agent loop is still Hurwitz (Q > 0). Raises :class:`InitialWeightsError` when an
+    eigenvalue has ``Re <= 0``: the graph then has no spanning tree from the leader.
+    """
+    lam = np.linalg.eigvals(np.asarray(matrix, dtype=float))
+    smallest = float(lam.real.min())
+    if not smallest > 0:
+        raise InitialWeightsError(f"min Re lambda(L + G) = {smallest:.4g} <= 0: some agent is not "
+                                  f"reachable from the leader, and no coupling gain helps")
+    return margin / (2 * smallest)
+
+
+@dataclass(frozen=True)
+class CooperativeStart:
+    """The network's cooperative start (module docstring).
+
+    ``c``: the coupling gain used; ``c_min = 1 / (2 min_k Re lambda_k(L + G))``; ``riccati``:
+    each agent's :class:`LQRSolution` of ``(A_i, B_i = g_i(0), Q_ii, R_i)``, unscaled; ``tried``:
+    ``(c, largest real part of the linearised network)`` for each c tried, the last one ``c``'s.
+    """
+
+    c: float
+    c_min: float
+    riccati: tuple
+    tried: tuple
+
+    @property
+    def doublings(self) -> int:
+        return len(self.tried) - 1
+
+    @property
+    def largest_real_part(self) -> float:
+        return self.tried[-1][1]
+
+
+@dataclass(frozen=True)
+class CooperativeSolution:
+    """Agent i's share of the cooperative start: ``P = c / (d_i + a_i0) P_i`` (n, n), the value
+    its own block holds, which makes the actor's policy ``u_i = -c K_i e_i`` near the origin;
+    ``riccati`` its ``P_i``; ``network`` the :class:`CooperativeStart`."""
+
+    P: np.ndarray
+    riccati: LQRSolution
+    network: CooperativeStart
+
+
+def network_loop(A_blocks, BK_blocks, pinned_laplacian: np.ndarray, c: float) -> np.ndarray:
+    """``blockdiag(A_i) - c blockdiag(B_i K_i) ((L + G) (x) I_n)`` (N n, N n): the linearised
+    network under ``u_i = -c K_i e_i`` (SPEC 11.1, ``e = ((L + G) (x) I_n) x``)."""
+    from scipy.linalg import block_diag
+
+    n = A_blocks[0].shape[0]
+    return block_diag(*A_blocks) - c * block_diag(*BK_blocks) @ np.kron(pinned_laplacian, np.eye(n))
+
+
+_COOPERATIVE_CACHE: list = []  # (cfg, adjacency, pinning, CooperativeStart): one solve per config
+
+
+def cooperative_start(cfg, graph) -> CooperativeStart:
+    """The coupling gain and every agent's Riccati solution for ``cfg`` on ``graph``.
+
+    ``c = COUPLING_MARGIN c_min``, doubled (at most ``MAX_DOUBLINGS`` times) while the linearised
+    network :func:`network_loop` has an eigenvalue with ``Re >= 0``. Raises
+    :class:`InitialWeightsError` when none is Hurwitz or an agent's linearisation is not
+    stabilisable.
+    """
+    for entry in _COOPERATIVE_CACHE:
+        if (entry[0] is cfg and np.array_equal(entry[1], graph.adjacency)
+                and np.array_equal(entry[2], graph.pinning)):
+            return entry[3]
+    from .config import agent_dynamics, matrix
+    from .dynamics import build_dynamics, linearisation
+
+    riccati, input_feedback = [], []
+    for j, (agent, dyn) in enumerate(zip(cfg.agents, agent_dynamics(cfg), strict=True)):
+        model = build_dynamics(dyn)
+        A, B = (t.numpy() for t in linearisation(model))
+        Q = matrix(agent.Q, model.n_states, f"agents.{j + 1}.Q")
+        R = matrix(agent.R, model.n_inputs, f"agents.{j + 1}.R")
+        try:
+            P, eig = lqr(A, B, Q, R)
+        except InitialWeightsError as err:
+            raise InitialWeightsError(f"agent {j + 1}: {err}") from None
+        riccati.append(LQRSolution(A, B, P, eig))
+        input_feedback.append(B @ np.linalg.solve(R, B.T @ P))  # B_i K_i
+    c_min = coupling_gain(graph.pinned_laplacian, margin=1.0)
+    tried = []
+    for k in range(MAX_DOUBLINGS + 1):
+        c = COUPLING_MARGIN * c_min * 2**k
+        loop = network_loop([r.A for r in riccati], input_feedback, graph.pinned_laplacian, c)
+        tried.append((c, float(np.linalg.eigvals(loop).real.max())))
+        if tried[-1][1] < 0:
+            break
+    else:
+        listed = ", ".join(f"c = {c:.4g}: {re:+.4g}" for c, re in tried)
+        raise InitialWeightsError(
+            f"no coupling gain makes the linearised network Hurwitz (largest real parts {listed}); "
+            f"c >= c_min = 1 / (2 min Re lambda(L + G)) = {c_min:.4g} is a guarantee only for "
+            f"identical agents, and these agents' linearisations differ too much for one gain: "
+            f"give initial weights by hand and check them with python -m aci.check")
+    start = CooperativeStart(c, c_min, tuple(riccati), tuple(tried))
+    _COOPERATIVE_CACHE[:] = [(cfg, graph.adjacency.copy(), graph.pinning.copy(), start),
+                             *_COOPERATIVE_CACHE[:3]]
+    return start
+
+
+def agent_cooperative(cfg, graph, i: int) -> CooperativeSolution:
+    """Agent ``i``'s (0-based) :class:`CooperativeSolution`: its own block ``c / (d_i + a_i0) P_i``."""
+    start = cooperative_start(cfg, graph)
+    scale = start.c / (graph.in_degree[i] + graph.pinning[i])
+    return CooperativeSolution(scale * start.riccati[i].P, start.riccati[i], start)
 
 
 def quadratic_monomials(basis_cfg, n_blocks: int, n: int):
@@ -160,39 +319,48 @@ def bounded_least_squares(F: torch.Tensor, target: torch.Tensor, max_norm: float
 @dataclass(frozen=True)
 class InitialWeights:
     """Resolved initial weights of one agent and how they were made (``source``: ``given``,
-    ``shorthand`` or ``lqr``; ``fit_error``: the relative RMS error of a fitted LQR value)."""
+    ``shorthand``, ``lqr`` or ``cooperative``; ``fit_error``: the relative RMS error of a fitted
+    value; ``lqr``: the Riccati solution used, ``cooperative``: the cooperative start's share)."""
 
     weights: np.ndarray
     source: str
     lqr: LQRSolution | None = None
     fit_error: float = 0.0
+    cooperative: CooperativeSolution | None = None
 
 
 def resolve(value, *, where: str, size: int, basis_cfg, basis_module, n_blocks: int, n: int,
-            slot: int, lqr_solution=None, max_norm: float = math.inf) -> InitialWeights:
-    """The initial weights that ``value`` (a number, a list, ``lqr`` or the shorthand) means.
+            slot: int, lqr_solution=None, max_norm: float = math.inf,
+            cooperative_solution=None) -> InitialWeights:
+    """The initial weights that ``value`` (a number, a list, ``lqr``, ``cooperative`` or the
+    shorthand) means.
 
-    ``lqr_solution`` is a callable returning the agent's :class:`LQRSolution` (computed only
-    when asked). Raises :class:`aci.config.ConfigError` naming ``where``.
+    ``lqr_solution`` and ``cooperative_solution`` are callables returning the agent's
+    :class:`LQRSolution` and :class:`CooperativeSolution` (computed only when asked). Raises
+    :class:`aci.config.ConfigError` naming ``where``.
     """
     from .config import ConfigError, weights_vector
 
-    if isinstance(value, str) and value.strip().lower() == "lqr":
+    kind = value.strip().lower() if isinstance(value, str) else None
+    if kind in ("lqr", "cooperative"):
         try:
-            solution = lqr_solution()
+            solution = lqr_solution() if kind == "lqr" else cooperative_solution()
         except InitialWeightsError as err:
-            raise ConfigError(f"{where}: lqr: {err}") from None
+            raise ConfigError(f"{where}: {kind}: {err}") from None
         except ConfigError:
             raise
         except Exception as err:  # user model code that autograd cannot linearise
-            raise ConfigError(f"{where}: lqr: linearising the model at the origin by autograd "
+            raise ConfigError(f"{where}: {kind}: linearising the model at the origin by autograd "
                               f"failed: {type(err).__name__}: {err}; use torch operations in "
                               f"drift and input_gain, or give the weights by hand") from None
+        riccati = solution if kind == "lqr" else solution.riccati
+        cooperative = solution if kind == "cooperative" else None
         pairs = quadratic_monomials(basis_cfg, n_blocks, n)
         if pairs is not None:
-            return InitialWeights(value_weights(solution.P, pairs, slot, n, size), "lqr", solution)
+            return InitialWeights(value_weights(solution.P, pairs, slot, n, size), kind, riccati,
+                                  cooperative=cooperative)
         w, error = fitted_value_weights(basis_module, solution.P, slot, n, n_blocks, max_norm)
-        return InitialWeights(w, "lqr", solution, error)
+        return InitialWeights(w, kind, riccati, error, cooperative)
     if isinstance(value, dict):
         unknown = [k for k in value if k not in SHORTHAND_KEYS]
         if unknown or "own" not in value:
@@ -210,8 +378,8 @@ def resolve(value, *, where: str, size: int, basis_cfg, basis_module, n_blocks: 
             raise ConfigError(f"{where}.other: expected a finite number, got {other!r}")
         return InitialWeights(own_block_weights(own, pairs, slot, n, size, other), "shorthand")
     if isinstance(value, str) and not _is_number_text(value):
-        raise ConfigError(f"{where}: expected a number, a list of {size} weights, lqr or "
-                          f"{{own: [...]}}; got {value!r}")
+        raise ConfigError(f"{where}: expected a number, a list of {size} weights, lqr, cooperative "
+                          f"or {{own: [...]}}; got {value!r}")
     return InitialWeights(weights_vector(value, size, where), "given")
 
 
@@ -245,4 +413,5 @@ def agent_initial_weights(cfg, graph, i: int, part: str) -> InitialWeights:
                    basis_cfg=agent.basis, basis_module=basis, n_blocks=len(hood), n=n,
                    slot=hood.index(i), max_norm=agent.actor.bound / 2,
                    lqr_solution=lambda: agent_lqr(model, graph, i, matrix(agent.Q, n, "Q"),
-                                                  matrix(agent.R, m, "R")))
+                                                  matrix(agent.R, m, "R")),
+                   cooperative_solution=lambda: agent_cooperative(cfg, graph, i))

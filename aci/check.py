@@ -2,7 +2,8 @@
 
 Prints, per agent, the neighbourhood ``{i} | N_i`` and the two-hop set, the basis and its size
 ``M_i``, the weight layout (which weight multiplies which monomial, with the initial critic and
-actor weights), and, for ``initial_weights: lqr``, the LQR problem solved. Then the eigenvalues of
+actor weights), and, for ``initial_weights: lqr`` or ``cooperative``, the Riccati problem solved (and
+the coupling gain c). Then the eigenvalues of
 the closed loop linearised at the origin under the initial policies (no probe, no learning): a
 linearised test, so "locally admissible" at best, and warnings (a probe that outlasts the run, a
 fitted LQR value that fits badly, ...).
@@ -66,7 +67,13 @@ def weight_names(basis_cfg, hood, n: int, size: int) -> list[str]:
 
 
 def linearised_eigenvalues(cfg: ExperimentConfig) -> np.ndarray:
-    """Eigenvalues of ``d x' / d x`` at ``x = 0`` for the initial policies, no probe.
+    """Eigenvalues of ``d x' / d x`` at ``x = 0`` for the initial policies, no probe
+    (:func:`linearised_jacobian`)."""
+    return np.linalg.eigvals(linearised_jacobian(cfg))
+
+
+def linearised_jacobian(cfg: ExperimentConfig) -> np.ndarray:
+    """``d x' / d x`` (N n, N n) at ``x = 0`` for the initial policies, no probe.
 
     ``x' = f(x) + g(x) u(x)``, with ``u`` the actor's policy at its initial weights: the true
     plant under the initial policy (the identifier does not enter ``x'``).
@@ -85,7 +92,7 @@ def linearised_eigenvalues(cfg: ExperimentConfig) -> np.ndarray:
         return loop(torch.tensor(0.0, dtype=y.dtype), y)[:, sl]
 
     J = torch.autograd.functional.jacobian(xdot, torch.zeros(1, N * n, dtype=torch.float64))
-    return np.linalg.eigvals(J[0, :, 0, :].numpy())
+    return J[0, :, 0, :].numpy()
 
 
 def warnings_of(cfg: ExperimentConfig, graph: Graph, fit_errors: dict) -> list[str]:
@@ -127,7 +134,7 @@ def report(cfg: ExperimentConfig, out=None) -> bool:
     models = agent_dynamics(cfg)
     write = lambda text="": print(text, file=out)  # noqa: E731
     write(f"config {cfg.name!r}: {graph.n_agents} agents")
-    fit_errors, used_lqr = {}, False
+    fit_errors, used_lqr, cooperative = {}, False, None
     for i, agent in enumerate(cfg.agents):
         hood = graph.neighbourhood(i)
         n = len(agent.x0)
@@ -150,10 +157,17 @@ def report(cfg: ExperimentConfig, out=None) -> bool:
         for k, name in enumerate(names):
             write(f"  {k + 1:>3}  {name:<22} {critic.weights[k]:>10.4g} {actor.weights[k]:>10.4g}")
         for part, w in (("critic", critic), ("actor", actor)):
-            if w.source == "lqr":
-                used_lqr = True
+            if w.source in ("lqr", "cooperative"):
+                used_lqr = used_lqr or w.source == "lqr"
                 fit_errors[(i, part)] = w.fit_error
-        solution = critic.lqr or actor.lqr
+        share = critic.cooperative or actor.cooperative
+        if share is not None:
+            cooperative = share.network
+            r = share.riccati
+            write(f"  cooperative: Riccati of A = {np.round(r.A, 4).tolist()}, B = g(0) = "
+                  f"{np.round(r.B, 4).tolist()}: P = {np.round(r.P, 4).tolist()}; own block "
+                  f"c / (d + a_0) P = {np.round(share.P, 4).tolist()}, so u = -c K e near the origin")
+        solution = critic.lqr if critic.source == "lqr" else actor.lqr if actor.source == "lqr" else None
         if solution is not None:
             write(f"  lqr: e' = A e + (d + a_0) B u with A = {np.round(solution.A, 4).tolist()}, "
                   f"(d + a_0) B = {np.round(solution.B, 4).tolist()}; P = "
@@ -164,6 +178,12 @@ def report(cfg: ExperimentConfig, out=None) -> bool:
         write("initial weights from lqr: a deviation from the paper (whose weights start at 1). Each "
               "agent's LQR problem treats its neighbours as already at consensus; the coupled loop "
               "is tested below.")
+    if cooperative is not None:
+        doubled = (f", doubled {cooperative.doublings} times until the agents' linearised network was "
+                   f"Hurwitz" if cooperative.doublings else "")
+        write(f"initial weights from cooperative (Zhang, Lewis, Das 2011): a deviation from the paper (whose "
+              f"weights start at 1). Coupling gain c = {cooperative.c:.4g} = 1.05 c_min{doubled}, c_min = "
+              f"1 / (2 min Re lambda(L + G)) = {cooperative.c_min:.4g}; u_i = -c K_i e_i.")
     eig = linearised_eigenvalues(cfg)
     eig = eig[np.argsort(-eig.real)]
     worst = float(eig.real.max())
@@ -174,7 +194,7 @@ def report(cfg: ExperimentConfig, out=None) -> bool:
           + ("locally admissible (a linearised test: it says nothing of large errors)"
              if admissible else "NOT admissible: the initial policies do not stabilise the "
              "linearised network (policy iteration assumes they do); change the initial weights "
-             "(lqr, {own: [...]}), the pinning or the graph"))
+             "(cooperative, lqr, {own: [...]}), the pinning or the graph"))
     warnings = warnings_of(cfg, graph, fit_errors)
     for w in warnings:
         write(f"warning: {w}")

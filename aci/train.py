@@ -312,7 +312,7 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
 def start_notes(cfg, compile_reason: str, compiling: bool = False) -> list[str]:
     """The lines logged at the start of a run: the compile choice and its reason (and, when it
     compiles, what the first interval will cost), and the deviations from the paper that the
-    config asks for (``initial_weights: lqr``)."""
+    config asks for (``initial_weights: lqr`` or ``cooperative``)."""
     notes = [f"compile: {compile_reason}"]
     if compiling:
         # the first record interval is silent while it compiles: say how long that can be
@@ -320,13 +320,14 @@ def start_notes(cfg, compile_reason: str, compiling: bool = False) -> list[str]:
                      "seconds when inductor's cache holds them, ~15-40 s for the five-agent "
                      "network when it does not (a new machine, network shape or torch version; "
                      "docs/results/performance.md#cold-start)")
-    lqr = [i + 1 for i, a in enumerate(cfg.agents)
-           if any(isinstance(w, str) and w.strip().lower() == "lqr"
-                  for w in (a.critic.initial_weights, a.actor.initial_weights))]
-    if lqr:
-        notes.append(f"initial weights: lqr for agents {lqr}, a deviation from the paper (weights "
-                     f"at 1): each agent's LQR value at the origin, neighbours treated as at "
-                     f"consensus (python -m aci.check CONFIG shows them)")
+    for kind, what in (("lqr", "each agent's LQR value at the origin, neighbours treated as at consensus"),
+                       ("cooperative", "the cooperative regulator u_i = -c K_i e_i at the origin")):
+        agents = [i + 1 for i, a in enumerate(cfg.agents)
+                  if any(isinstance(w, str) and w.strip().lower() == kind
+                         for w in (a.critic.initial_weights, a.actor.initial_weights))]
+        if agents:
+            notes.append(f"initial weights: {kind} for agents {agents}, a deviation from the paper "
+                         f"(weights at 1): {what} (python -m aci.check CONFIG shows them)")
     return notes
 
 
