@@ -20,8 +20,8 @@ experiments/deeper_critic.py), with the smallest ridge that keeps ``||W|| <= max
 
 ``initial_weights: cooperative`` (also a deviation from the paper) is the cooperative regulator of
 Zhang, Lewis and Das, "Optimal design for synchronization of cooperative systems: state feedback,
-observer and output feedback", IEEE TAC 56(8), 2011 (SPEC 11.4). For identical linear agents
-``(A, B)``, take ``P`` from ``A'P + PA + Q - P B R^-1 B' P = 0`` and ``K = R^-1 B' P``; then
+observer and output feedback", IEEE TAC 56(8), 2011 (docs/extending.md#cooperative). For
+identical linear agents ``(A, B)``, take ``P`` from ``A'P + PA + Q - P B R^-1 B' P = 0`` and ``K = R^-1 B' P``; then
 ``u_i = -c K e_i`` stabilises the network on every graph with a spanning tree when
 
     c >= c_min = 1 / (2 min_k Re lambda_k(L + G)),
@@ -43,14 +43,15 @@ scale ``s`` for every agent gives the loop ``I (x) A - s (D + G)(L + G) (x) B K`
 ``(D + G)(L + G)`` (a nonsingular M-matrix as well), Hurwitz for
 ``s >= 1 / (2 min_k Re lambda_k((D + G)(L + G)))``; :func:`coupling_gain` takes either matrix.
 ``lqr`` is neither: it solves the Riccati equation with the input matrix ``(d_i + a_i0) B_i``, so
-with every ``d_i + a_i0 = s`` equal its loop is ``I (x) A - (D + G)^-1 (L + G) (x) s B K~``, and
+with every ``d_i + a_i0 = s`` equal its loop is ``I (x) A - (D + G)^-1 (L + G) (x) s B K~``
+(``K~ = R^-1 (s B)' P~``, ``P~`` its Riccati solution), and
 LQR's gain margin covers it only while ``min_k Re lambda_k((D + G)^-1 (L + G)) >= 1/2``: always on
 a graph without cycles (that matrix is then triangular with a unit diagonal), not on every cycle.
-``c = COUPLING_MARGIN c_min`` (1.05, as SPEC 11.5's study); any larger c works as well for
-identical agents. Heterogeneous agents get each agent's own ``(A_i, B_i)``, ``Q_ii``, ``R_i``
+``c = COUPLING_MARGIN c_min`` (1.05, as the independent study of the any-graph issue); any
+larger c works as well for identical agents. Heterogeneous agents get each agent's own ``(A_i, B_i)``, ``Q_ii``, ``R_i``
 Riccati solution with the graph's c, a heuristic: the network's linearised loop
-``blockdiag(A_i) - c blockdiag(B_i K_i) ((L + G) (x) I_n)`` (SPEC 11.1) is tested, and if it is
-not Hurwitz, c is doubled, up to ``2^MAX_DOUBLINGS`` times; if none is, the option is a clear
+``blockdiag(A_i) - c blockdiag(B_i K_i) ((L + G) (x) I_n)`` is tested, and if it is not
+Hurwitz, c is doubled, up to ``2^MAX_DOUBLINGS`` times; if none is, the option is a clear
 error. The loop tested is the one ``python -m aci.check`` linearises for exact (quadratic,
 polynomial) bases; for other bases the value ``e_i' P_w e_i`` is fitted, as for ``lqr``.
 
@@ -74,7 +75,7 @@ FIT_POINTS = 2000
 FIT_BOX = 3.0
 COUPLING_MARGIN = 1.05
 """``c = COUPLING_MARGIN / (2 min_k Re lambda_k(L + G))``: 5% above the cooperative regulator's
-bound, so that rounding cannot put an eigenvalue on the axis (SPEC 11.5's study used 1.05)."""
+bound, so that rounding cannot put an eigenvalue on the axis (the any-graph issue's independent study used 1.05)."""
 MAX_DOUBLINGS = 6
 """Heterogeneous agents: c is doubled at most this many times (to 64 c) until the linearised
 network is Hurwitz."""
@@ -141,7 +142,7 @@ def agent_lqr(model, graph, i: int, Q: np.ndarray, R: np.ndarray) -> LQRSolution
 
 
 def coupling_gain(matrix: np.ndarray, margin: float = COUPLING_MARGIN) -> float:
-    """``c = margin / (2 min_k Re lambda_k(matrix))`` (Zhang, Lewis, Das 2011; SPEC 11.4).
+    """``c = margin / (2 min_k Re lambda_k(matrix))`` (Zhang, Lewis, Das 2011; docs/extending.md#cooperative).
 
     ``matrix`` (N, N) is ``L + G`` for ``u_i = -c K e_i``, or ``(D + G)(L + G)`` for own blocks
     ``s P`` in the actor's form (module docstring). ``margin = 1`` is the bound itself, at which
@@ -192,7 +193,7 @@ class CooperativeSolution:
 
 def network_loop(A_blocks, BK_blocks, pinned_laplacian: np.ndarray, c: float) -> np.ndarray:
     """``blockdiag(A_i) - c blockdiag(B_i K_i) ((L + G) (x) I_n)`` (N n, N n): the linearised
-    network under ``u_i = -c K_i e_i`` (SPEC 11.1, ``e = ((L + G) (x) I_n) x``)."""
+    network under ``u_i = -c K_i e_i`` (``e = ((L + G) (x) I_n) x``, ``x_i' = A_i x_i + B_i u_i``)."""
     from scipy.linalg import block_diag
 
     n = A_blocks[0].shape[0]

@@ -16,7 +16,7 @@ config's ``graph:`` block (docs/method.md#graph). Its parameters:
 
 How: a random order of the agents; its first ``pinned`` agents are pinned, every later agent
 hears one earlier agent (its parent), so every agent is reachable from the leader along the tree
-(SPEC section 1). With ``depth = D`` the next ``D - 1`` agents form a chain from a pinned agent
+(docs/method.md#graph). With ``depth = D`` the next ``D - 1`` agents form a chain from a pinned agent
 (distances 2..D) and every other agent's parent is at a distance below D. Then each agent gets up
 to ``max_in_degree - 1`` extra in-neighbours, each with probability ``extra_edge``; an extra edge
 j -> i is kept only if it respects the bounds: ``dist_j >= dist_i - 1`` (it cannot shorten a

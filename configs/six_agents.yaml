@@ -1,5 +1,5 @@
 # A six-agent network of the paper's agent (docs/method.md#agent) that the per-agent LQR start cannot
-# handle and the cooperative start can (docs/extending.md#cooperative; SPEC 11.4). Check it before
+# handle and the cooperative start can (docs/extending.md#cooperative). Check it before
 # running: python -m aci.check configs/six_agents.yaml
 #
 # Graph (a_ij = 1 iff agent i hears agent j), only agent 1 pinned to the leader:
