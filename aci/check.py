@@ -179,8 +179,9 @@ def report(cfg: ExperimentConfig, out=None) -> bool:
               "agent's LQR problem treats its neighbours as already at consensus; the coupled loop "
               "is tested below.")
     if cooperative is not None:
-        doubled = (f", doubled {cooperative.doublings} times until the agents' linearised network was "
-                   f"Hurwitz" if cooperative.doublings else "")
+        k = cooperative.doublings
+        doubled = (f" x {2**k} (doubled {k} time{'s' * (k > 1)}: the agents differ, and the linearised network "
+                   f"was not Hurwitz below it)" if k else "")
         write(f"initial weights from cooperative (Zhang, Lewis, Das 2011): a deviation from the paper (whose "
               f"weights start at 1). Coupling gain c = {cooperative.c:.4g} = 1.05 c_min{doubled}, c_min = "
               f"1 / (2 min Re lambda(L + G)) = {cooperative.c_min:.4g}; u_i = -c K_i e_i.")

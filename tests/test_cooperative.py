@@ -156,7 +156,7 @@ def test_heterogeneous_agents_get_c_doubled_until_the_network_is_hurwitz(capsys,
     path = tmp_path / "pair.yaml"
     path.write_text(cfg.to_yaml())
     assert check_main([str(path)]) == 0
-    assert "doubled 1 times" in capsys.readouterr().out
+    assert "Coupling gain c = 2.749 = 1.05 c_min x 2 (doubled 1 time: the agents differ" in capsys.readouterr().out
 
 
 def test_agents_no_gain_stabilises_are_one_clear_error():
@@ -189,3 +189,30 @@ def test_cooperative_starts_of_identical_agents_pass_on_random_cyclic_graphs(see
     A, pin = random_graph(7, seed=seed, pinned=1, max_in_degree=3, cycles=True)
     cfg = from_dict(network_dict(A, pin, q_neighbours=0.5))
     assert linearised_eigenvalues(cfg).real.max() < 0
+
+
+def test_the_random_graph_study_on_four_graphs():
+    """experiments/cooperative_start.py, shortened: cooperative passes everywhere (identical
+    linearisations), lqr on the acyclic graphs (block-triangular loop with Hurwitz blocks)."""
+    import sys
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    from cooperative_start import compare
+
+    result = compare(4, seed=0)
+    assert [r["cycles"] for r in result["graphs"]] == [True, True, False, False]
+    assert all(r["cooperative"] < 0 for r in result["graphs"])
+    assert all(r["lqr"] < 0 for r in result["graphs"] if not r["cycles"])
+    assert result["summary"]["acyclic"]["lqr_passes"] == 1.0
+
+
+def test_cooperative_with_an_mlp_basis_is_a_bounded_fit():
+    data = {**linear_pair([[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0]], [[0.0, 1.0], [0.0, 0.0]], [[0.0], [1.0]])}
+    data["agent_defaults"] = {"basis": {"kind": "mlp", "hidden": [16], "activation": "softplus"},
+                              "critic": {"initial_weights": "cooperative"},
+                              "actor": {"initial_weights": "cooperative", "bound": 100.0}}
+    cfg = from_dict(data)
+    g = Graph(cfg.graph.adjacency, cfg.graph.pinning)
+    w = agent_initial_weights(cfg, g, 1, "actor")
+    assert w.source == "cooperative" and np.linalg.norm(w.weights) <= 50.0
+    assert 0 < w.fit_error < 1
