@@ -216,3 +216,16 @@ def test_cooperative_with_an_mlp_basis_is_a_bounded_fit():
     w = agent_initial_weights(cfg, g, 1, "actor")
     assert w.source == "cooperative" and np.linalg.norm(w.weights) <= 50.0
     assert 0 < w.fit_error < 1
+
+
+@pytest.mark.parametrize("pin, lqr_admissible", [(1.0, True), (0.2, False)])
+def test_lqr_on_a_ring_is_covered_by_the_gain_margin_only_when_pinned_enough(pin, lqr_admissible):
+    """A directed ring of 3 paper agents, every a_i0 = p, so every d_i + a_i0 = 1 + p: lqr's loop is
+    governed by (L + G) / (1 + p), whose smallest real part p / (1 + p) reaches 1/2 at p = 1 (the
+    gain margin's guarantee). At p = 0.2 (1/6) the lqr start is not admissible (+2.26); the
+    cooperative start is at both."""
+    A, pinning = np.roll(np.eye(3), 1, axis=1), np.full(3, pin)
+    worst = {w: linearised_eigenvalues(from_dict(network_dict(A, pinning, initial_weights=w))).real.max()
+             for w in ("lqr", "cooperative")}
+    assert (worst["lqr"] < 0) == lqr_admissible
+    assert worst["cooperative"] < 0
