@@ -58,7 +58,7 @@ def test_the_reference_renders_code_with_pipes_as_written():
     markdown = pytest.importorskip("markdown")
     html = markdown.markdown(reference_markdown(aci.config), extensions=["tables"])
     assert "\\|" not in html
-    for code in ("|x|", "||x_i(T)||", "||gamma|| &gt;= gamma_bar", "||Wa||"):
+    for code in ("|x|", "||x_i(T)||", "||gamma|| &gt; gamma_bar", "||Wa||"):
         assert f"<code>{code}</code>" in html, code
     rows = re.findall(r"<tr>(.*?)</tr>", html, re.S)
     assert len(rows) > 100 and all(row.count("<td>") in (0, 4) for row in rows)
