@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 from collections import Counter
 
@@ -26,8 +27,10 @@ from .config import (
     ConfigError,
     ExperimentConfig,
     agent_dynamics,
+    apply_overrides,
     format_config_error,
-    load_config,
+    from_dict,
+    load_raw,
     probe_amplitudes,
 )
 from .experiment import build
@@ -37,6 +40,12 @@ ADMISSIBLE_MARGIN = 0.0
 """A start is locally admissible when every eigenvalue's real part is below this."""
 FIT_WARNING = 0.05
 """Warn when a fitted LQR value's relative RMS error exceeds this."""
+STABILITY_INTERVAL = {"euler": 2.0, "midpoint": 2.0, "heun2": 2.0, "heun3": 2.5127,
+                      "rk4": 2.7853, "rk4_fused": 2.7853}
+"""Per explicit method, the length of its stability interval on the negative real axis: a linear
+mode of rate ``lambda`` stays stable only if ``h lambda`` is at most this (for these s-stage
+methods of order s, ``|1 + z + ... + z^s / s!| <= 1``). ``split_rk4`` integrates the critic
+exactly (:mod:`aci.split`) and is not listed."""
 
 
 def _agent(p: int, hood, n: int) -> str:
@@ -100,7 +109,8 @@ def warnings_of(cfg: ExperimentConfig, graph: Graph, fit_errors: dict) -> list[s
     if (amplitudes > 0).any() and p.decay > 0 and p.decay * min(p.off_after, s.duration) > 20:
         out.append(f"the probe's decay (rate {p.decay:g} /s) makes it negligible long before "
                    f"off_after = {p.off_after:g} s")
-    if all(a == 0 for a in amplitudes):
+    if all(a == 0 for a in amplitudes) and not cfg.extrapolation.enabled:
+        # with extrapolation the points, not a probe, excite the critics (SPEC section 9)
         out.append("probe.amplitude is 0: the critic learns only from the transient (no persistent "
                    "excitation)")
     for i, agent in enumerate(cfg.agents):
@@ -111,6 +121,7 @@ def warnings_of(cfg: ExperimentConfig, graph: Graph, fit_errors: dict) -> list[s
         if err > FIT_WARNING:
             out.append(f"agent {i + 1}: the {part}'s basis fits the LQR value with a relative RMS "
                        f"error of {err:.2g} (> {FIT_WARNING}); the start may not be the LQR policy")
+    out += stiffness_warnings(cfg)
     from .experiment import compile_choice
 
     chosen, reason = compile_choice(cfg)
@@ -119,21 +130,83 @@ def warnings_of(cfg: ExperimentConfig, graph: Graph, fit_errors: dict) -> list[s
     return out
 
 
-def report(cfg: ExperimentConfig, out=None) -> bool:
+def critic_rates(cfg: ExperimentConfig) -> list[float]:
+    """Per agent, the fastest rate (1/s) the critic's flow can reach: ``eta_c / nu`` (SPEC
+    section 8: ``Wc' = -eta_c gamma omega delta / (1 + nu omega' gamma omega)`` is linear in
+    ``Wc`` with rate ``eta_c s / (1 + nu s) < eta_c / nu`` along omega, ``s = omega' gamma
+    omega``), plus ``eta_c2 / nu`` for the points' term of extrapolation's ``flow`` update
+    (SPEC 9.3). 0 where the critic does not flow (extrapolation's ``evaluation`` update sets it by
+    least squares at the points)."""
+    e = cfg.extrapolation
+    if e.enabled and e.update == "evaluation":
+        return [0.0] * len(cfg.agents)
+    flow = e.enabled and e.update == "flow"
+    return [(a.critic.eta_c + (a.critic.eta_c2 if flow else 0.0)) / a.critic.nu
+            if a.critic.nu > 0 else math.inf for a in cfg.agents]
+
+
+def stiffness_warnings(cfg: ExperimentConfig) -> list[str]:
+    """A warning per agent whose critic's fastest rate ``lambda`` (:func:`critic_rates`) puts
+    ``h lambda`` outside the explicit method's stability interval (:data:`STABILITY_INTERVAL`):
+    the run then diverges or gives step-size artefacts once ``omega' gamma omega >> 1/nu``."""
+    s = cfg.solver
+    bound = STABILITY_INTERVAL.get(s.method)
+    if bound is None:
+        return []
+    e = cfg.extrapolation
+    flow = e.enabled and e.update == "flow"
+    name = "(eta_c + eta_c2) / nu" if flow else "eta_c / nu"
+    out = []
+    for i, rate in enumerate(critic_rates(cfg)):
+        if rate * s.step_size > bound:
+            out.append(f"agent {i + 1}: the critic's rate can reach {name} = {rate:.4g} /s "
+                       f"(docs/results/stiffness.md); at solver.step_size = {s.step_size:g} s, "
+                       f"h lambda = {rate * s.step_size:.3g} lies outside {s.method}'s stability "
+                       f"interval ({bound:g}): the run may diverge. Use solver.step_size <= "
+                       f"{bound / rate:.3g}" + ("" if flow else " or solver.method = split_rk4"))
+    return out
+
+
+def given_initial_weights(raw: dict, n_agents: int) -> set[tuple[int, str]]:
+    """The ``(agent, part)`` pairs (agent 0-based, part ``critic``/``actor``) whose
+    ``initial_weights`` the raw config data (after overrides) sets, in the agent's entry or in
+    ``agent_defaults``; the others take the default of :class:`aci.config.CriticConfig`."""
+    from .config import _agent_entries, _set_in
+
+    defaults = raw.get("agent_defaults") or {}
+    entries = _agent_entries(raw.get("agents"), n_agents)
+    return {(i, part) for i, entry in enumerate(entries) for part in ("critic", "actor")
+            if _set_in(entry or {}, [part, "initial_weights"])
+            or _set_in(defaults, [part, "initial_weights"])}
+
+
+def _source(w, given: bool | None, value) -> str:
+    """How the initial weights were made, for the report: ``default (1 each)`` where the config
+    does not set them (``given`` False), else :class:`aci.admissible.InitialWeights`' source."""
+    if w.source == "given" and given is False:
+        return f"default ({value:g} each)"
+    return w.source
+
+
+def report(cfg: ExperimentConfig, out=None, raw: dict | None = None) -> bool:
     """Print the check of ``cfg`` (to ``out``, default stdout); returns whether the start is
-    locally admissible."""
+    locally admissible. ``raw``: the config data ``cfg`` was built from (after overrides); with
+    it, weights the config does not set are reported as the default, not as given."""
     out = sys.stdout if out is None else out
     graph = Graph(cfg.graph.adjacency, cfg.graph.pinning)
     models = agent_dynamics(cfg)
     write = lambda text="": print(text, file=out)  # noqa: E731
     write(f"config {cfg.name!r}: {graph.n_agents} agents")
     fit_errors, used_lqr = {}, False
+    given = None if raw is None else given_initial_weights(raw, graph.n_agents)
     for i, agent in enumerate(cfg.agents):
         hood = graph.neighbourhood(i)
         n = len(agent.x0)
         critic = agent_initial_weights(cfg, graph, i, "critic")
         actor = agent_initial_weights(cfg, graph, i, "actor")
         names = weight_names(agent.basis, hood, n, len(critic.weights))
+        evaluated = (" (the critic's are replaced by the first evaluation at the points at t = 0)"
+                     if cfg.extrapolation.enabled and cfg.extrapolation.update == "evaluation" else "")
         pinned = f", pinned (a_{i + 1}0 = {graph.pinning[i]:g})" if graph.pinning[i] > 0 else ""
         write()
         write(f"agent {i + 1}: model {models[i].kind}{pinned}")
@@ -144,8 +217,11 @@ def report(cfg: ExperimentConfig, out=None) -> bool:
         if agent.basis.kind in ("quadratic", "polynomial"):
             cross = ", cross terms" if agent.basis.cross_terms else ", no cross terms"
         write(f"  basis {agent.basis.kind}{cross}"
-              f": M_{i + 1} = {len(names)}; initial weights critic: {critic.source}, actor: "
-              f"{actor.source}")
+              f": M_{i + 1} = {len(names)}; initial weights critic: "
+              + ", actor: ".join(_source(w, None if given is None else (i, part) in given,
+                                         getattr(agent, part).initial_weights)
+                                 for part, w in (("critic", critic), ("actor", actor)))
+              + evaluated)
         write(f"  {'k':>3}  {'monomial':<22} {'Wc(0)':>10} {'Wa(0)':>10}")
         for k, name in enumerate(names):
             write(f"  {k + 1:>3}  {name:<22} {critic.weights[k]:>10.4g} {actor.weights[k]:>10.4g}")
@@ -195,11 +271,12 @@ def main(argv=None) -> int:
                    help="override a config value, as for python -m aci.train (repeatable)")
     args = p.parse_args(argv)
     try:
-        cfg = load_config(args.config, args.overrides)
+        raw = apply_overrides(load_raw(args.config), args.overrides)
+        cfg = from_dict(raw)
     except ConfigError as err:
         print(format_config_error(err, "aci.check"), file=sys.stderr)
         return 2
-    return 0 if report(cfg) else 1
+    return 0 if report(cfg, raw=raw) else 1
 
 
 if __name__ == "__main__":

@@ -197,3 +197,63 @@ def test_check_on_an_invalid_config_exits_2_listing_every_error(capsys):
     err = capsys.readouterr().err
     assert "2 errors" in err and "solver.step_size" in err and "agents.2.x0" in err
     assert "Traceback" not in err
+
+
+EXTRAPOLATION_CONFIGS = [str(ROOT / "configs" / f"{name}.yaml")
+                         for name in ("five_agents_extrapolation", "single_agent_extrapolation")]
+
+
+@pytest.mark.parametrize("config", EXTRAPOLATION_CONFIGS)
+def test_check_does_not_ask_for_a_probe_when_the_points_excite_the_critics(config, capsys):
+    """SPEC section 9: with extrapolation the points replace the probe."""
+    check_main([config])
+    out = capsys.readouterr().out
+    assert "probe.amplitude is 0" not in out and "no warnings" in out
+    # its critic weights are set by the first evaluation, so the report says so
+    assert "replaced by the first evaluation at the points at t = 0" in out
+    check_main([config, "--set", "extrapolation.enabled=false"])
+    assert "warning: probe.amplitude is 0" in capsys.readouterr().out
+
+
+def test_check_warns_of_a_critic_too_stiff_for_the_explicit_method(capsys):
+    """The guide's divergence example (docs/guide.md#divergence): RK4 at 1e-3 on the five-agent
+    config. SPEC section 8: the critic's rate reaches eta_c / nu, 20 / 5e-4 = 4e4 /s for agent 1,
+    and RK4's real stability interval is 2.785, so the largest step that holds is 6.96e-5."""
+    check_main([FIVE, "--set", "solver.method=rk4", "--set", "solver.step_size=1e-3"])
+    out = capsys.readouterr().out
+    assert "no warnings" not in out
+    assert ("warning: agent 1: the critic's rate can reach eta_c / nu = 4e+04 /s" in out
+            and "h lambda = 40 lies outside rk4's stability interval (2.7853)" in out
+            and "solver.step_size <= 6.96e-05" in out)
+    assert "agent 2: the critic's rate can reach eta_c / nu = 4000 /s" in out  # h lambda = 4
+    # at RK4's accurate step (SPEC section 8: 5e-5) no agent is beyond the interval (h lambda = 2)
+    check_main([FIVE, "--set", "solver.method=rk4", "--set", "solver.step_size=5e-5"])
+    assert "critic's rate" not in capsys.readouterr().out
+    # 2 / 4e-4 = 5000 /s at 5e-4: h lambda = 2.5 holds for RK4 (2.785), not for Euler (2)
+    single = [str(ROOT / "configs" / "single_agent.yaml"), "--set", "agents.1.critic.nu=4e-4"]
+    check_main(single)
+    assert "critic's rate" not in capsys.readouterr().out
+    check_main([*single, "--set", "solver.method=euler"])
+    out = capsys.readouterr().out
+    assert "rate can reach eta_c / nu = 5000 /s" in out and "euler's stability interval (2)" in out
+    # split_rk4 integrates the critic exactly: no bound
+    check_main([FIVE, "--set", "solver.step_size=1e-3"])
+    assert "critic's rate" not in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("name", ["five_agents", "seven_agents", "single_agent"])
+def test_the_shipped_configs_check_without_warnings(name, capsys):
+    assert check_main([str(ROOT / "configs" / f"{name}.yaml")]) == 0
+    assert "no warnings" in capsys.readouterr().out
+
+
+def test_check_reports_initial_weights_the_config_does_not_set_as_the_default(tmp_path, capsys):
+    raw = load_raw(ROOT / "configs" / "single_agent.yaml")
+    del raw["agents"][1]["critic"]["initial_weights"]
+    path = tmp_path / "c.yaml"
+    path.write_text(yaml.safe_dump(raw))
+    check_main([str(path)])
+    assert "initial weights critic: default (1 each), actor: given" in capsys.readouterr().out
+    # set in agent_defaults: given
+    check_main([str(path), "--set", "agent_defaults.critic.initial_weights=1"])
+    assert "initial weights critic: given, actor: given" in capsys.readouterr().out
