@@ -6,6 +6,8 @@ import functools
 
 import torch
 
+from .console import quiet_inductor
+
 COMPILE_OPTIONS = {
     "cpp.simdlen": 1,
     "cpp.vec_isa_ok": False,
@@ -51,6 +53,7 @@ def compiled(fn):
     def call(*args, **kwargs):
         nonlocal made
         if made is None:
+            quiet_inductor()
             made = torch.compile(fn, dynamic=False, options=dict(COMPILE_OPTIONS))
         return made(*args, **kwargs)
 

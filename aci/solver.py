@@ -28,6 +28,7 @@ from torch.utils import _pytree as pytree
 
 from .closed_loop import StiffData
 from .compiling import COMPILE_OPTIONS, compiled, steady_state
+from .console import quiet_inductor
 from .events import Schedule
 from .split import SplitRK4, as_time, march
 
@@ -172,6 +173,7 @@ class MultiStep:
         fake_mode = FakeTensorMode(shape_env=ShapeEnv())
         example = [fake_mode.from_tensor(x, static_shapes=True)
                    for x in (*counts, h_like, *traced, *constants)]
+        quiet_inductor()
         fn = torch._inductor.compile(loop_graph, example, options=dict(COMPILE_OPTIONS))
         return fn, constants
 

@@ -58,6 +58,7 @@ except ImportError:
     _Callback = object
 
 from .config import ConfigError, apply_overrides, from_dict, load_raw
+from .console import quiet_ray
 
 
 class SweepError(ValueError):
@@ -663,6 +664,8 @@ def check_address(address: str, timeout: float = 5.0) -> None:
 
 def start_ray(address: str | None, cpus: int | None) -> None:
     import ray
+
+    quiet_ray()
 
     env = {"OMP_NUM_THREADS": "1"}
     try:

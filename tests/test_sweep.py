@@ -140,6 +140,11 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_trials(smoke, tmp_
     proc.send_signal(signal.SIGINT)  # Ctrl-C
     output, _ = proc.communicate(timeout=60)
     assert proc.returncode == 130, output[-3000:]
+    # aci's own advice, not Ray's (issue 30): no Tuner.restore(...), auth token or metrics lines
+    assert "rerun the same command to resume it" in output
+    for foreign in ("Tuner.restore", "Token authentication", "authentication token",
+                    "Failed to fetch metrics"):
+        assert foreign not in output, output[-3000:]
     finished_before = log_events(out, "end")
     assert 3 <= len(finished_before) < 8
     assert len(read_table(out)) < 8 or any(r["status"] != "complete" for r in read_table(out))
