@@ -160,10 +160,13 @@ class FrozenNetwork(nn.Module):
     """The network under frozen learnt policies: ``x' = f(x) + g(x) (u(x) + v)``, and ``r``.
 
     Batch element ``b`` is scenario ``scenario[b]`` with the correction added to agent
-    ``agent[b]`` (-1: to nobody). ``actor_weights`` (S, N, M) are per scenario.
+    ``agent[b]`` (-1: to nobody). ``actor_weights`` (S, N, M) are per scenario. ``active``
+    (B, N), optional: the agents whose states move in element ``b`` (the others' ``x'`` is 0;
+    with their states started at 0, a diverging agent outside an agent's :func:`upstream_closure`
+    cannot spoil that agent's cost through ``0 * inf``).
     """
 
-    def __init__(self, loop, actor_weights: torch.Tensor, scenario, agent):
+    def __init__(self, loop, actor_weights: torch.Tensor, scenario, agent, active=None):
         super().__init__()
         self.loop = loop
         N, n = loop.n_agents, loop.n_states
@@ -175,6 +178,8 @@ class FrozenNetwork(nn.Module):
         chosen = agent >= 0
         onehot[chosen, agent[chosen], 0] = 1.0
         self.register_buffer("correction_mask", onehot)  # (B, N, 1)
+        active = torch.ones(len(agent), N) if active is None else torch.as_tensor(active)
+        self.register_buffer("active", active.to(actor_weights.dtype)[..., None])  # (B, N, 1)
         self.register_buffer("gradient_matrix", self._linear_gradient())  # (B, N, n, N n) or empty
         self.linear = self.gradient_matrix.numel() > 0
 
@@ -228,7 +233,7 @@ class FrozenNetwork(nn.Module):
         u = -0.5 * (loop.input_weights_inv @ (g.transpose(-1, -2) @ grad[..., None]))[..., 0]
         if v is not None:
             u = u + self.correction_mask * v[:, None, :]
-        x_dot = loop.dynamics.drift(x) + (g @ u[..., None])[..., 0]
+        x_dot = (loop.dynamics.drift(x) + (g @ u[..., None])[..., 0]) * self.active
         E = loop.ops.gather_neighbourhood(loop.ops.upsilon(x))
         return x_dot, loop.running_cost(E, u)
 
@@ -306,9 +311,27 @@ class Shooter:
 
 
 # ----------------------------------------------------------------------------- tail and stability
-def linearised_tail(frozen: FrozenNetwork, element: int) -> tuple[np.ndarray, list, float]:
+def upstream_closure(graph, i: int) -> list[int]:
+    """The agents (0-based, sorted) whose states reach agent ``i``'s cost ``r_i(E_i, u_i)``:
+    its neighbourhood ``{i} | N_i`` and, recursively, their in-neighbours (``x_j'`` depends on
+    ``u_j(E_j)``). Closed under in-neighbours, so its states evolve on their own."""
+    closure, todo = set(), list(graph.neighbourhood(i))
+    while todo:
+        j = todo.pop()
+        if j not in closure:
+            closure.add(j)
+            todo += graph.in_neighbours(j)
+    return sorted(closure)
+
+
+def linearised_tail(frozen: FrozenNetwork, element: int,
+                    closures: list | None = None) -> tuple[np.ndarray, list, float, list]:
     """At the origin for batch element ``element``: ``A`` (N n, N n), per agent the ``P_i`` of the
-    tail ``x' P_i x`` (None if ``A`` is not Hurwitz), and ``max Re eig(A)``."""
+    tail ``x' P_i x`` (None if ``A`` is not Hurwitz), ``max Re eig(A)``, and per agent the
+    largest real part on its closure (``closures[i]``, :func:`upstream_closure`; default every
+    agent). ``A`` is block triangular with the closure's block on the diagonal (nothing outside
+    the closure enters it), so ``P_i`` solves the Lyapunov equation of that block (zero outside):
+    agent ``i``'s tail is finite when its closure is stable, whatever the other agents do."""
     N, n = frozen.n_agents, frozen.n_states
     D = N * n
     sub = _subnetwork(frozen, element)
@@ -325,14 +348,21 @@ def linearised_tail(frozen: FrozenNetwork, element: int) -> tuple[np.ndarray, li
         lambda xf: torch.autograd.functional.jacobian(cost, xf, create_graph=True), zero)
     Q = 0.5 * hess.numpy()  # (N, D, D)
     growth = float(np.linalg.eigvals(A).real.max())
-    P = []
+    P, growths = [], []
     for i in range(N):
-        if growth < 0:
-            Pi = scipy.linalg.solve_continuous_lyapunov(A.T, -0.5 * (Q[i] + Q[i].T))
+        rows = (np.arange(D) if closures is None else
+                np.concatenate([np.arange(j * n, (j + 1) * n) for j in closures[i]]))
+        A_i = A[np.ix_(rows, rows)]
+        growth_i = float(np.linalg.eigvals(A_i).real.max())
+        growths.append(growth_i)
+        if growth_i < 0:
+            Qi = 0.5 * (Q[i] + Q[i].T)[np.ix_(rows, rows)]
+            Pi = np.zeros((D, D))
+            Pi[np.ix_(rows, rows)] = scipy.linalg.solve_continuous_lyapunov(A_i.T, -Qi)
             P.append(0.5 * (Pi + Pi.T))
         else:
             P.append(None)
-    return A, P, growth
+    return A, P, growth, growths
 
 
 def _subnetwork(frozen: FrozenNetwork, element: int) -> FrozenNetwork:
@@ -343,6 +373,7 @@ def _subnetwork(frozen: FrozenNetwork, element: int) -> FrozenNetwork:
     sub.n_agents, sub.n_states, sub.n_inputs = frozen.n_agents, frozen.n_states, frozen.n_inputs
     sub.register_buffer("weights", frozen.weights[element:element + 1])
     sub.register_buffer("correction_mask", torch.zeros_like(frozen.correction_mask[:1]))
+    sub.register_buffer("active", torch.ones_like(frozen.active[:1]))
     sub.linear = frozen.linear
     sub.register_buffer("gradient_matrix", frozen.gradient_matrix[element:element + 1]
                         if frozen.linear else frozen.gradient_matrix)
@@ -497,21 +528,40 @@ def gauge(loop, x0: torch.Tensor, actor_weights: torch.Tensor, critic_weights: t
     actor_weights = actor_weights.detach().to(dtype)
     critic_weights = critic_weights.detach().to(dtype)
 
-    # 1. the learnt policies: J_i, the recorded trajectory, tail and stability
+    # 1. the learnt policies: the recorded trajectory of the whole network; then per (scenario,
+    # agent) J_i, the tail and stability on agent i's closure alone (FrozenNetwork's ``active``),
+    # so that an agent whose cost is finite is reported as such beside agents that diverge
     t = time.perf_counter()
     learnt = FrozenNetwork(loop, actor_weights, list(range(S)), [-1] * S)
     with torch.no_grad():
-        J, x_T, traj = Shooter(learnt, grid).rollout(x0, record=True)
-    J, x_T = J.numpy(), x_T.numpy()
-    step_change = step_halving_change(learnt, x0, grid, J)
-    lin = [linearised_tail(learnt, s) for s in range(S)]
-    stable = np.array([stabilised(x_T[s], lin[s][2]) for s in range(S)])
-    tails = np.stack([tail_costs(lin[s][1], x_T[s]) for s in range(S)])
+        _, _, traj = Shooter(learnt, grid).rollout(x0, record=True)
+    closures = [upstream_closure(loop.graph, i) for i in range(N)]
+    active = torch.zeros(N, N, dtype=dtype)
+    for i, closure in enumerate(closures):
+        active[i, closure] = 1.0
+    every = [(s, i) for s in range(S) for i in range(N)]
+    sc_all = torch.tensor([p[0] for p in every])
+    ag_all = torch.tensor([p[1] for p in every])
+    x0_own = x0[sc_all] * active[ag_all][..., None]  # states outside the closure start (and stay) at 0
+    own = FrozenNetwork(loop, actor_weights, sc_all, [-1] * len(every), active=active[ag_all])
+    with torch.no_grad():
+        J_own, x_T_own, _ = Shooter(own, grid).rollout(x0_own)
+    J = J_own[torch.arange(len(every)), ag_all].numpy().reshape(S, N)
+    x_T = x_T_own.numpy().reshape(S, N, N, n)  # (scenario, agent, ...): agent i's closure run
+    lin = [linearised_tail(learnt, s, closures) for s in range(S)]
+    agent_stable = np.array([[np.isfinite(J[s, i]) and stabilised(x_T[s, i], lin[s][3][i])
+                              for i in range(N)] for s in range(S)])
+    stable = agent_stable.all(1)
+    tails = np.stack([[tail_costs(lin[s][1], x_T[s, i])[i] for i in range(N)] for s in range(S)])
+    # only where J is finite: an infinite J needs no second step size to be known
+    change = step_halving_change(own, x0_own, grid, J_own.numpy())
+    step_change = np.where(agent_stable, change[torch.arange(len(every)), ag_all].reshape(S, N),
+                           math.nan)
     timing["learnt_rollout_s"] = time.perf_counter() - t
 
-    # 2. the best responses, one batch over (scenario, agent) of the stabilised scenarios
+    # 2. the best responses, one batch over the (scenario, agent) pairs whose J is finite
     t = time.perf_counter()
-    pairs = [(s, i) for s in range(S) if stable[s] for i in range(N)]
+    pairs = [(s, i) for s in range(S) for i in range(N) if agent_stable[s, i]]
     J_BR = np.full((S, N), math.nan)
     x_T_BR = np.full((S, N, N, n), math.nan)
     v_pieces = None
@@ -519,9 +569,10 @@ def gauge(loop, x0: torch.Tensor, actor_weights: torch.Tensor, critic_weights: t
     if pairs:
         sc = torch.tensor([p[0] for p in pairs])
         ag = torch.tensor([p[1] for p in pairs])
-        frozen = FrozenNetwork(loop, actor_weights, sc, ag)
+        x0_pairs = x0[sc] * active[ag][..., None]
+        frozen = FrozenNetwork(loop, actor_weights, sc, ag, active=active[ag])
         shooter = Shooter(frozen, grid, compile=settings.compile)
-        shoot = best_responses(shooter, x0[sc], ag, max_iterations=settings.max_iterations)
+        shoot = best_responses(shooter, x0_pairs, ag, max_iterations=settings.max_iterations)
         v_pieces = np.full((S, N, grid.n_pieces, loop.n_inputs), math.nan)
         for b, (s, i) in enumerate(pairs):
             # Both the learnt policy (v = 0) and the correction found are feasible policies: the
@@ -551,15 +602,17 @@ def gauge(loop, x0: torch.Tensor, actor_weights: torch.Tensor, critic_weights: t
     for s in range(S):
         agents = []
         for i in range(N):
-            Ji = float(J[s, i]) if stable[s] else math.inf
-            JBRi = float(J_BR[s, i]) if stable[s] else math.nan
-            gap = Ji - JBRi if stable[s] else math.nan
-            tail_br = (tail_costs(lin[s][1], x_T_BR[s, i])[i] if stable[s] else math.nan)
+            ok = bool(agent_stable[s, i])
+            Ji = float(J[s, i]) if ok else math.inf
+            JBRi = float(J_BR[s, i]) if ok else math.nan
+            gap = Ji - JBRi if ok else math.nan
+            tail_br = (tail_costs(lin[s][1], x_T_BR[s, i])[i] if ok else math.nan)
             entry = {
-                "agent": i + 1, "stabilised": bool(stable[s]), "J": Ji, "J_BR": JBRi,
-                "gap": gap, "relative_gap": gap / Ji if stable[s] and Ji > 0 else math.nan,
+                "agent": i + 1, "stabilised": ok, "closure": [j + 1 for j in closures[i]],
+                "J": Ji, "J_BR": JBRi,
+                "gap": gap, "relative_gap": gap / Ji if ok and Ji > 0 else math.nan,
                 "tail": float(tails[s, i]), "tail_fraction": float(tails[s, i] / J[s, i])
-                if stable[s] and J[s, i] > 0 else math.nan,
+                if ok and J[s, i] > 0 else math.nan,
                 "tail_BR": float(tail_br),
                 "hjb_residual_rms": float(hjb[s]["rms"][i]),
                 "hjb_residual_max": float(hjb[s]["max"][i]),
@@ -568,19 +621,26 @@ def gauge(loop, x0: torch.Tensor, actor_weights: torch.Tensor, critic_weights: t
             if oracle[s] is not None:
                 entry["oracle"] = oracle[s][i]
             agents.append(entry)
-        gaps = [a["gap"] for a in agents]
-        tail_fracs = [a["tail_fraction"] for a in agents] + [
-            a["tail_BR"] / a["J"] for a in agents if stable[s] and a["J"] > 0]
+        kept_agents = [a for a in agents if a["stabilised"]]
+        gaps = [a["gap"] for a in kept_agents]
+        tail_fracs = [a["tail_fraction"] for a in kept_agents] + [
+            a["tail_BR"] / a["J"] for a in kept_agents if a["J"] > 0]
+        worst_change = float(np.nanmax(step_change[s])) if kept_agents else math.nan
         report_scenarios.append({
             "scenario": scenarios[s], "x0": x0[s].tolist(), "stabilised": bool(stable[s]),
+            "failing_agents": [a["agent"] for a in agents if not a["stabilised"]],
             "linearised_max_real_part": lin[s][2],
+            # eps-Nash is a max over every agent: infinite while one agent's J is
             "eps_nash": float(max(gaps)) if stable[s] else math.inf,
             "gap_sum": float(sum(gaps)) if stable[s] else math.inf,
-            "max_tail_fraction": float(max(tail_fracs)) if stable[s] else math.nan,
-            "tail_below_tolerance": bool(stable[s] and max(tail_fracs) < TAIL_TOLERANCE),
-            "step_check": {"max_relative_change_of_J_at_half_step":
-                           float(step_change[s].max()), "tolerance": STEP_TOLERANCE,
-                           "ok": bool(step_change[s].max() < STEP_TOLERANCE)},
+            # the same over the agents whose J is finite (all of them when stabilised)
+            "eps_nash_finite_agents": float(max(gaps)) if gaps else math.nan,
+            "max_tail_fraction": float(max(tail_fracs)) if tail_fracs else math.nan,
+            "tail_below_tolerance": bool(tail_fracs and max(tail_fracs) < TAIL_TOLERANCE),
+            "step_check": {"max_relative_change_of_J_at_half_step": worst_change,
+                           "over": "the agents whose J is finite",
+                           "tolerance": STEP_TOLERANCE,
+                           "ok": bool(not kept_agents or worst_change < STEP_TOLERANCE)},
             "agents": agents,
         })
         if oracle[s] is not None:
@@ -597,7 +657,11 @@ def gauge(loop, x0: torch.Tensor, actor_weights: torch.Tensor, critic_weights: t
                      "tail_tolerance": TAIL_TOLERANCE,
                      "policy_evaluation": "linear (G x)" if learnt.linear else "policy_terms"},
         "costs": "integral of r_i (docs/method.md#cost)",
-        "eps_nash": max((r["eps_nash"] for r in kept), default=math.nan),
+        # the max over every scenario, as each scenario's is over every agent
+        "eps_nash": max(r["eps_nash"] for r in report_scenarios),
+        "eps_nash_stabilised_scenarios": max((r["eps_nash"] for r in kept), default=math.nan),
+        "failing_agents": {str(r["scenario"]): r["failing_agents"] for r in report_scenarios
+                           if r["failing_agents"]},
         "n_stabilised": len(kept), "n_scenarios": S,
         "scenarios": report_scenarios,
         "optimiser": None if shoot is None else {
@@ -788,10 +852,16 @@ def log_tensorboard(run_dir: Path, report: dict) -> None:
 def format_table(report: dict) -> str:
     lines = []
     for sc in report["scenarios"]:
+        failing = sc.get("failing_agents", [])
+        finite = [a["agent"] for a in sc["agents"] if a["agent"] not in failing]
         lines.append(f"scenario {sc['scenario']}: " + (
             f"eps-Nash = {sc['eps_nash']:.6g}, sum of gaps = {sc['gap_sum']:.6g}, max tail "
             f"fraction = {sc['max_tail_fraction']:.2g}" if sc["stabilised"] else
-            "the frozen policies do not stabilise (J = inf)"))
+            f"eps-Nash = inf: the frozen policies of agent{'s' if len(failing) > 1 else ''} "
+            f"{', '.join(map(str, failing)) or '?'} do not stabilise their own costs (J = inf)"
+            + (f"; over agent{'s' if len(finite) > 1 else ''} {', '.join(map(str, finite))}, "
+               f"whose J is finite, the largest gap is {sc['eps_nash_finite_agents']:.6g}"
+               if finite else "")))
         check = sc.get("step_check")
         if check is not None and not check["ok"]:
             lines.append(f"WARNING: halving the RK4 step changes J by up to "

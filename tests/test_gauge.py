@@ -19,7 +19,7 @@ from test_oracle import CHAIN, CYCLE, linear_config, random_weights
 
 from aci.config import from_dict, load_config
 from aci.experiment import build
-from aci.gauge import FrozenNetwork, GaugeSettings, ShootingGrid, format_table, gauge, main
+from aci.gauge import FrozenNetwork, GaugeSettings, ShootingGrid, _json_safe, format_table, gauge, main
 from aci.oracle import LinearNetwork
 
 # The single agent's closed loop at W* decays at rate ~1 (tail fraction ~1e-13 at 12 s); RK4 at
@@ -266,3 +266,42 @@ def test_a_step_too_coarse_for_the_policies_is_flagged():
                              "step_check": {"max_relative_change_of_J_at_half_step": change[0.05],
                                             "tolerance": STEP_TOLERANCE, "ok": False}}]}
     assert "WARNING: halving the RK4 step changes J by up to 2" in format_table(report)
+
+
+@pytest.mark.slow
+def test_a_partly_failed_run_reports_each_agent_whose_cost_is_finite():
+    """SPEC section 8: under the paper's all-ones weights the pair 1 <-> 3 is unstable (+3.1) and
+    agent 4 follows agent 1, while agents 2 and 5 reach the origin. Agent 2 (pinned, no
+    neighbours) is then the single agent of configs/single_agent.yaml at W = 1 from [3, -1]:
+    the same J (to rounding, the same RK4 of the same equations). eps-Nash is infinite at every
+    level, the agents that fail are named, and the step check ignores their infinite J. ~50 s on
+    2 busy cores (eager shooting)."""
+    ones = [f"agents.{i}.{part}.initial_weights=1" for i in range(1, 6) for part in ("critic", "actor")]
+    ex = build(load_config(ROOT / "configs" / "five_agents.yaml", ["solver.compile=false", *ones]))
+    x0 = ex.loop.layout.unpack(ex.initial_state)["x"]
+    W = ex.loop.layout.unpack(ex.initial_state)["actor_weights"]
+    grid = ShootingGrid(8.0, 0.05, 2.0, 0.2)
+    settings = GaugeSettings(grid, max_iterations=3, cloud_points=20, compile=False)
+    report = gauge(ex.loop, x0, W, W, settings)
+    sc = report["scenarios"][0]
+    assert sc["failing_agents"] == [1, 3, 4] and report["failing_agents"] == {"0": [1, 3, 4]}
+    assert sc["eps_nash"] == math.inf and report["eps_nash"] == math.inf
+    assert math.isfinite(sc["eps_nash_finite_agents"]) and sc["step_check"]["ok"]
+    by_agent = {a["agent"]: a for a in sc["agents"]}
+    for i in (1, 3, 4):
+        assert by_agent[i]["J"] == math.inf and not by_agent[i]["stabilised"]
+    for i in (2, 5):
+        assert by_agent[i]["stabilised"] and math.isfinite(by_agent[i]["J"])
+        assert 0 <= by_agent[i]["gap"] < by_agent[i]["J"]
+    assert by_agent[5]["closure"] == [2, 5]
+
+    single = build(load_config(ROOT / "configs" / "single_agent.yaml", ["solver.compile=false"]))
+    alone = gauge(single.loop, x0[:, 1:2], torch.ones(1, 1, 3, dtype=torch.float64),
+                  torch.ones(1, 1, 3, dtype=torch.float64), settings)["scenarios"][0]["agents"][0]
+    assert abs(by_agent[2]["J"] - alone["J"]) < 1e-12 * alone["J"], (by_agent[2]["J"], alone["J"])
+
+    table = format_table(report)
+    assert "agents 1, 3, 4 do not stabilise their own costs (J = inf)" in table
+    assert "over agents 2, 5, whose J is finite" in table and "halving" not in table
+    safe = _json_safe({k: v for k, v in report.items() if k != "_arrays"})
+    assert safe["eps_nash"] == safe["scenarios"][0]["eps_nash"] == "inf"  # gauge.json: consistent
