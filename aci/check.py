@@ -110,7 +110,7 @@ def warnings_of(cfg: ExperimentConfig, graph: Graph, fit_errors: dict) -> list[s
         out.append(f"the probe's decay (rate {p.decay:g} /s) makes it negligible long before "
                    f"off_after = {p.off_after:g} s")
     if all(a == 0 for a in amplitudes) and not cfg.extrapolation.enabled:
-        # with extrapolation the points, not a probe, excite the critics (SPEC section 9)
+        # with extrapolation the points, not a probe, excite the critics (docs/method.md#extrapolation)
         out.append("probe.amplitude is 0: the critic learns only from the transient (no persistent "
                    "excitation)")
     for i, agent in enumerate(cfg.agents):
@@ -131,12 +131,12 @@ def warnings_of(cfg: ExperimentConfig, graph: Graph, fit_errors: dict) -> list[s
 
 
 def critic_rates(cfg: ExperimentConfig) -> list[float]:
-    """Per agent, the fastest rate (1/s) the critic's flow can reach: ``eta_c / nu`` (SPEC
-    section 8: ``Wc' = -eta_c gamma omega delta / (1 + nu omega' gamma omega)`` is linear in
-    ``Wc`` with rate ``eta_c s / (1 + nu s) < eta_c / nu`` along omega, ``s = omega' gamma
-    omega``), plus ``eta_c2 / nu`` for the points' term of extrapolation's ``flow`` update
-    (SPEC 9.3). 0 where the critic does not flow (extrapolation's ``evaluation`` update sets it by
-    least squares at the points)."""
+    """Per agent, the fastest rate (1/s) the critic's flow can reach: ``eta_c / nu``
+    (docs/method.md#numerics: ``Wc' = -eta_c gamma omega delta / (1 + nu omega' gamma omega)``
+    is linear in ``Wc`` with rate ``eta_c s / (1 + nu s) < eta_c / nu`` along omega, ``s =
+    omega' gamma omega``), plus ``eta_c2 / nu`` for the points' term of extrapolation's
+    ``flow`` update (docs/method.md#extrapolation). 0 where the critic does not flow
+    (extrapolation's ``evaluation`` update sets it by least squares at the points)."""
     e = cfg.extrapolation
     if e.enabled and e.update == "evaluation":
         return [0.0] * len(cfg.agents)
