@@ -67,9 +67,12 @@ def test_the_known_ray_log_lines_are_filtered_and_no_others(logger, message, fil
 
 
 @pytest.mark.slow
-def test_a_compiled_call_prints_no_inductor_notes(capfd):
+def test_a_compiled_call_prints_no_inductor_notes(capfd, monkeypatch, tmp_path):
     """End to end: a function whose compile (cpp_wrapper) hits both notes (``linalg.solve`` has no
-    C shim; ``diagonal``'s lowering calls the deprecated check). ~20-50 s on 2 busy cores."""
+    C shim; ``diagonal``'s lowering calls the deprecated check), on an empty inductor cache so that
+    it is lowered. ~20-50 s on 2 busy cores. Without the filters both notes appear (seen)."""
+    monkeypatch.setenv("TORCHINDUCTOR_CACHE_DIR", str(tmp_path))
+    torch._dynamo.reset()
     a = torch.eye(3, dtype=torch.float64) * 2
     b = torch.ones(3, 1, dtype=torch.float64)
     with warnings.catch_warnings(record=True) as caught:
