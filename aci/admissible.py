@@ -234,7 +234,7 @@ def agent_initial_weights(cfg, graph, i: int, part: str) -> InitialWeights:
     from .dynamics import build_dynamics
 
     agent = cfg.agents[i]
-    hood = graph.neighbourhood(i)
+    hood = graph.support(i)  # the basis slots; the own block sits at i's slot
     model = build_dynamics(agent_dynamics(cfg)[i])
     n, m = model.n_states, model.n_inputs
     basis = build_basis(agent.basis, len(hood), n)

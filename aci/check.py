@@ -1,6 +1,6 @@
 """Check a config before running it: ``python -m aci.check CONFIG [--set a.b=value ...]``.
 
-Prints, per agent, the neighbourhood ``{i} | N_i`` and the two-hop set, the basis and its size
+Prints, per agent, the neighbourhood ``{i} | N_i`` (or the critic support) and the two-hop set, the basis and its size
 ``M_i``, the weight layout (which weight multiplies which monomial, with the initial critic and
 actor weights), and, for ``initial_weights: lqr``, the LQR problem solved. Then the eigenvalues of
 the closed loop linearised at the origin under the initial policies (no probe, no learning): a
@@ -88,8 +88,9 @@ def linearised_eigenvalues(cfg: ExperimentConfig) -> np.ndarray:
     return np.linalg.eigvals(J[0, :, 0, :].numpy())
 
 
-def warnings_of(cfg: ExperimentConfig, graph: Graph, fit_errors: dict) -> list[str]:
-    """Things that are valid but probably not what the user wants."""
+def warnings_of(cfg: ExperimentConfig, graph: Graph, fit_errors: dict,
+                basis_sizes: list[int] | None = None) -> list[str]:
+    """Things that are valid but probably not what the user wants; ``basis_sizes``: ``M_i``."""
     out = []
     s, p = cfg.solver, cfg.probe
     amplitudes = probe_amplitudes(p.amplitude, graph.n_agents)
@@ -107,6 +108,12 @@ def warnings_of(cfg: ExperimentConfig, graph: Graph, fit_errors: dict) -> list[s
         if np.allclose(agent.x0, 0.0):
             out.append(f"agent {i + 1}: x0 = 0 is already at the leader; nothing to learn from its "
                        f"own transient")
+    ex = cfg.extrapolation
+    if ex.enabled and basis_sizes and ex.n_points <= max(basis_sizes):
+        i = int(np.argmax(basis_sizes))
+        out.append(f"extrapolation.n_points = {ex.n_points} does not exceed agent {i + 1}'s "
+                   f"{basis_sizes[i]} critic features: the evaluation at the points needs more points "
+                   f"than features (docs/method.md#critic-support); use more than {max(basis_sizes)}")
     for (i, part), err in fit_errors.items():
         if err > FIT_WARNING:
             out.append(f"agent {i + 1}: the {part}'s basis fits the LQR value with a relative RMS "
@@ -123,22 +130,25 @@ def report(cfg: ExperimentConfig, out=None) -> bool:
     """Print the check of ``cfg`` (to ``out``, default stdout); returns whether the start is
     locally admissible."""
     out = sys.stdout if out is None else out
-    graph = Graph(cfg.graph.adjacency, cfg.graph.pinning)
+    graph = Graph.from_config(cfg)
     models = agent_dynamics(cfg)
     write = lambda text="": print(text, file=out)  # noqa: E731
     write(f"config {cfg.name!r}: {graph.n_agents} agents")
-    fit_errors, used_lqr = {}, False
+    fit_errors, used_lqr, basis_sizes = {}, False, []
     for i, agent in enumerate(cfg.agents):
-        hood = graph.neighbourhood(i)
+        hood = graph.support(i)
         n = len(agent.x0)
         critic = agent_initial_weights(cfg, graph, i, "critic")
         actor = agent_initial_weights(cfg, graph, i, "actor")
         names = weight_names(agent.basis, hood, n, len(critic.weights))
+        basis_sizes.append(len(critic.weights))
         pinned = f", pinned (a_{i + 1}0 = {graph.pinning[i]:g})" if graph.pinning[i] > 0 else ""
         write()
         write(f"agent {i + 1}: model {models[i].kind}{pinned}")
-        write(f"  in-neighbours N_{i + 1} = {[j + 1 for j in graph.in_neighbours(i)]}; neighbourhood "
-              f"{[j + 1 for j in hood]} (E_{i + 1} in this order); two-hop set "
+        spec = graph.support_specs[i]
+        write(f"  in-neighbours N_{i + 1} = {[j + 1 for j in graph.in_neighbours(i)]}; "
+              + ("neighbourhood " if spec == "neighbourhood" else f"support ({spec}) ")
+              + f"{[j + 1 for j in hood]} (E_{i + 1} in this order); two-hop set "
               f"{[j + 1 for j in graph.two_hop(i)]}")
         cross = ""
         if agent.basis.kind in ("quadratic", "polynomial"):
@@ -175,7 +185,7 @@ def report(cfg: ExperimentConfig, out=None) -> bool:
              if admissible else "NOT admissible: the initial policies do not stabilise the "
              "linearised network (policy iteration assumes they do); change the initial weights "
              "(lqr, {own: [...]}), the pinning or the graph"))
-    warnings = warnings_of(cfg, graph, fit_errors)
+    warnings = warnings_of(cfg, graph, fit_errors, basis_sizes)
     for w in warnings:
         write(f"warning: {w}")
     if not warnings:

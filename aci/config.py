@@ -183,6 +183,11 @@ class BasisConfig:
     """``mlp``: seeds the fixed hidden layers (default 0; the same for every agent)."""
     options: dict | None = None
     """User class: keyword arguments, ``Class(n_blocks, n_states, **options)``."""
+    support: Any = "neighbourhood"
+    """The agents whose errors make up ``E_i`` (docs/method.md#critic-support): ``neighbourhood``
+    (``{i} | N_i``, the paper's), ``extended`` (every agent with a directed path to ``i``, and
+    ``i``) or a number of hops ``h >= 1`` (the agents within ``h`` hops upstream; 1 is the
+    neighbourhood)."""
 
 
 @dataclass(frozen=True)
@@ -967,6 +972,18 @@ def validate(cfg: ExperimentConfig) -> None:
             graph = Graph(adjacency, pinning)
         except GraphError as err:
             raise ConfigError(f"graph: {err}") from None
+    if graph is not None and len(cfg.agents) == graph.n_agents:
+        before = len(errors.messages)
+        for i, agent in enumerate(cfg.agents):
+            with errors.check():
+                try:
+                    graph.support_of(i, agent.basis.support)
+                except GraphError as err:
+                    raise ConfigError(f"agents.{i + 1}.basis.{err}") from None
+        if len(errors.messages) > before:
+            graph = None
+        else:
+            graph = Graph(adjacency, pinning, supports=[a.basis.support for a in cfg.agents])
     with errors.check():
         if cfg.dtype not in ("float64", "float32"):
             raise ConfigError(f"dtype: must be float64 or float32, got {cfg.dtype!r}")
@@ -1011,7 +1028,7 @@ def validate(cfg: ExperimentConfig) -> None:
     for i, agent in enumerate(cfg.agents):
         _validate_agent(cfg, i, agent, graph, n, m, errors)
     errors.raise_any()
-    basis_sizes = [basis_size(a.basis, len(graph.neighbourhood(i)), n, f"agents.{i + 1}.basis")
+    basis_sizes = [basis_size(a.basis, len(graph.support(i)), n, f"agents.{i + 1}.basis")
                    for i, a in enumerate(cfg.agents)]
     _validate_extrapolation(cfg, basis_sizes)
 
@@ -1177,7 +1194,7 @@ def _validate_agent(cfg, i, agent, graph, n, m, errors: _Errors) -> None:
             )
     n_basis = None
     with errors.check():
-        n_basis = basis_size(agent.basis, len(graph.neighbourhood(i)), n, f"{where}.basis")
+        n_basis = basis_size(agent.basis, len(graph.support(i)), n, f"{where}.basis")
     if n_basis is None:
         return
     from .admissible import agent_initial_weights

@@ -150,7 +150,7 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
     """
     device = _available_device(cfg.device)
     dtype = getattr(torch, cfg.dtype)
-    graph = Graph(cfg.graph.adjacency, cfg.graph.pinning)
+    graph = Graph.from_config(cfg)
     N = graph.n_agents
     dynamics = network_dynamics(cfg, dtype)
     n, m = dynamics.n_states, dynamics.n_inputs
@@ -194,7 +194,8 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
     K, M = graph.max_neighbourhood, basis.n_basis
     state_weights = torch.zeros(N, K, n, n, dtype=dtype)
     for i, a in enumerate(agents):
-        for slot, j in enumerate(graph.neighbourhood(i)):
+        # r_i weighs {i} | N_i only (docs/method.md#cost); a wider support's other slots stay 0.
+        for slot, j in enumerate(graph.support(i)):
             if j == i:
                 state_weights[i, slot] = torch.as_tensor(matrix(a.Q, n, "Q"))
             elif (j + 1) in a.Q_neighbours:

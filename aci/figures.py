@@ -89,7 +89,7 @@ def feature_names(cfg, graph) -> list[list[str]]:
     wide = graph.n_agents >= 10 or n >= 10
     names = []
     for i, agent in enumerate(cfg.agents):
-        hood = graph.neighbourhood(i)
+        hood = graph.support(i)
         b = agent.basis
         if b.kind == "quadratic":
             tuples = QuadraticBasis.monomials(len(hood), n, b.cross_terms)

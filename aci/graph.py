@@ -9,10 +9,17 @@ loop or a dense ``N x N`` product:
 
 - ``in_index``/``in_weight`` (N, K_in): the in-neighbours ``j`` of ``i`` and ``a_ij`` (padding has
   weight 0), for ``Upsilon``.
-- ``neighbourhood_index`` (N, K): ``sorted({i} | N_i)``, padded with ``N`` (a zero row appended to
-  the gathered tensor), the slot order of ``E_i``.
+- ``neighbourhood_index`` (N, K): agent ``i``'s critic support ``S_i`` (by default
+  ``sorted({i} | N_i)``), padded with ``N`` (a zero row appended to the gathered tensor), the slot
+  order of ``E_i``.
 - ``policy_coefficients`` (N, K): the coefficients of ``L_sigma_i`` per slot: ``a_i0 + d_i`` at the
-  slot of ``i`` and ``-a_ji`` at the slot of ``j`` in ``N_i``.
+  slot of ``i`` and ``-a_ji`` at the slot of every other ``j`` in ``S_i``.
+
+The critic support ``S_i`` (docs/method.md#critic-support) is the set of agents whose errors make
+up ``E_i``. It always contains ``{i} | N_i``, the agents of ``r_i``; ``support: extended`` widens
+it to every agent upstream of ``i`` (with a directed path to ``i``), ``support: h`` to the agents
+within ``h`` hops upstream. Outside ``{i} | N_i`` a slot carries no cost weight; it lets the
+critic represent a value that depends on more errors, such as the LQ graphical game's.
 """
 
 from __future__ import annotations
@@ -27,6 +34,10 @@ class GraphError(ValueError):
     """A graph that violates docs/method.md#graph (self-loops, negative weights, unreachable agents)."""
 
 
+SUPPORTS = ("neighbourhood", "extended")
+"""The named critic supports; an integer ``h >= 1`` is the ``h``-hop upstream set."""
+
+
 class Graph:
     """A pinned digraph with its Laplacian, neighbourhoods and the ``Upsilon`` operator.
 
@@ -36,9 +47,13 @@ class Graph:
         ``a_ij >= 0``, zero diagonal.
     pinning : array (N,)
         Pinning gains ``a_i0 >= 0``.
+    supports : sequence of N, or one, support specs, optional
+        Agent ``i``'s critic support ``S_i`` (:meth:`support_of`): ``neighbourhood`` (the
+        default, ``sorted({i} | N_i)``), ``extended`` (:meth:`upstream`) or an integer number of
+        hops ``h >= 1``. A single spec applies to every agent.
     """
 
-    def __init__(self, adjacency, pinning):
+    def __init__(self, adjacency, pinning, supports=None):
         A = np.asarray(adjacency, dtype=float)
         a0 = np.asarray(pinning, dtype=float).reshape(-1)
         if A.ndim != 2 or A.shape[0] != A.shape[1]:
@@ -64,7 +79,21 @@ class Graph:
                 f"{unreachable} (numbered from 1) are not. Pin one of them (pinning > 0) or add an "
                 "edge into them from a reachable agent."
             )
+        if supports is None or isinstance(supports, (str, int)):
+            supports = [supports] * n
+        supports = list(supports)
+        if len(supports) != n:
+            raise GraphError(f"supports: expected one support per agent ({n}), got {len(supports)}")
+        self.support_specs = ["neighbourhood" if s is None else s for s in supports]
+        self.supports = [self.support_of(i, s) for i, s in enumerate(self.support_specs)]
         self._build_tables()
+
+    @classmethod
+    def from_config(cls, cfg) -> Graph:
+        """The graph of an :class:`~aci.config.ExperimentConfig`, with each agent's
+        ``basis.support``."""
+        return cls(cfg.graph.adjacency, cfg.graph.pinning,
+                   supports=[a.basis.support for a in cfg.agents] if cfg.agents else None)
 
     # ----------------------------------------------------------------- textbook quantities
     @property
@@ -93,6 +122,38 @@ class Graph:
     def neighbourhood(self, i: int) -> list[int]:
         """``sorted({i} | N_i)``: the agents whose errors make up ``E_i``."""
         return sorted({i, *self.in_neighbours(i)})
+
+    def upstream(self, i: int, hops: int | None = None) -> list[int]:
+        """``i`` and the agents with a directed path to ``i`` of at most ``hops`` edges (every
+        path when ``hops`` is None: the extended neighbourhood), sorted (0-based).
+
+        ``upstream(i, 1) == neighbourhood(i)``; ``upstream(i, 2)`` adds the in-neighbours of
+        ``N_i``, the agents of :meth:`two_hop`.
+        """
+        seen, frontier, depth = {i}, [i], 0
+        while frontier and (hops is None or depth < hops):
+            frontier = [j for k in frontier for j in self.in_neighbours(k) if j not in seen]
+            seen.update(frontier)
+            depth += 1
+        return sorted(seen)
+
+    def support_of(self, i: int, spec) -> list[int]:
+        """The critic support ``S_i`` of a spec: ``neighbourhood``, ``extended`` or hops ``h >= 1``.
+
+        Raises :class:`GraphError` naming the bad spec.
+        """
+        if spec == "neighbourhood":
+            return self.neighbourhood(i)
+        if spec == "extended":
+            return self.upstream(i)
+        if isinstance(spec, int) and not isinstance(spec, bool) and spec >= 1:
+            return self.upstream(i, spec)
+        raise GraphError(f"support: expected neighbourhood, extended or a number of hops >= 1 "
+                         f"(1 is the neighbourhood), got {spec!r}")
+
+    def support(self, i: int) -> list[int]:
+        """``S_i``: the agents whose errors make up ``E_i``, sorted (the slots of the basis)."""
+        return self.supports[i]
 
     def two_hop(self, i: int) -> list[int]:
         """Agents whose information agent ``i`` may use: ``{i} | N_i | N_j for j in N_i``."""
@@ -128,7 +189,7 @@ class Graph:
         for i, js in enumerate(nbrs):
             in_index[i, : len(js)] = js
             in_weight[i, : len(js)] = self.adjacency[i, js]
-        hoods = [self.neighbourhood(i) for i in range(n)]
+        hoods = self.supports
         k = max(len(h) for h in hoods)
         hood_index = np.full((n, k), n, dtype=np.int64)
         coeff = np.zeros((n, k))
@@ -151,7 +212,7 @@ class Graph:
 
     @property
     def max_neighbourhood(self) -> int:
-        """``K = max_i |{i} | N_i|``, the number of slots of the padded ``E_i``."""
+        """``K = max_i |S_i|`` (``|{i} | N_i|`` by default), the number of slots of the padded ``E_i``."""
         return self.neighbourhood_index.shape[1]
 
     def operators(self, dtype=torch.float64) -> GraphOperators:
@@ -196,6 +257,7 @@ class GraphOperators(torch.nn.Module):
         return self.diagonal[:, None] * y - (self.in_weight[..., None] * neighbours).sum(-2)
 
     def gather_neighbourhood(self, y: torch.Tensor) -> torch.Tensor:
-        """``y_k`` for ``k`` in ``sorted({i} | N_i)``: (..., N, n) -> (..., N, K, n), zero-padded."""
+        """``y_k`` for ``k`` in the support ``S_i`` (by default ``sorted({i} | N_i)``): (..., N, n) ->
+        (..., N, K, n), zero-padded."""
         y_ext = torch.cat([y, torch.zeros_like(y[..., :1, :])], dim=-2)
         return y_ext[..., self.neighbourhood_index, :]

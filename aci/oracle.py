@@ -93,9 +93,10 @@ class LinearNetwork:
         return np.kron(self.graph.pinned_laplacian, np.eye(self.n_states))
 
     def neighbourhood_selector(self, i: int) -> np.ndarray:
-        """``S_i`` (K_i n, N n): ``E_i = S_i e``, blocks in ``sorted({i} | N_i)`` order."""
+        """``S_i`` (K_i n, N n): ``E_i = S_i e``, blocks in the critic support's order
+        (``Graph.support``, by default ``sorted({i} | N_i)``)."""
         n, N = self.n_states, self.n_agents
-        hood = self.graph.neighbourhood(i)
+        hood = self.graph.support(i)
         S = np.zeros((len(hood) * n, N * n))
         for slot, k in enumerate(hood):
             S[slot * n:(slot + 1) * n, k * n:(k + 1) * n] = np.eye(n)
@@ -103,7 +104,7 @@ class LinearNetwork:
 
     def state_cost(self, i: int) -> np.ndarray:
         """``Qx_i`` (N n, N n): the state part of ``r_i`` as a quadratic form of ``x``."""
-        hood = self.graph.neighbourhood(i)
+        hood = self.graph.support(i)
         W = scipy.linalg.block_diag(*[self.state_weights[i, s] for s in range(len(hood))])
         T = self.neighbourhood_selector(i) @ self.upsilon()
         return T.T @ W @ T
@@ -137,7 +138,7 @@ class LinearNetwork:
             C = basis.coefficients.detach().cpu().numpy()
             w = np.asarray(actor_weights[j], float)[: C.shape[0]]
             P = np.einsum("m,mde->de", w, C)
-            hood = self.graph.neighbourhood(j)
+            hood = self.graph.support(j)
             grad = sum(coeff[j, slot] * P[slot * n:(slot + 1) * n] for slot in range(len(hood)))
             K[j] = np.linalg.solve(self.R[j], self.B[j].T @ grad
                                    @ self.neighbourhood_selector(j) @ ups)

@@ -75,7 +75,7 @@ def main(argv=None) -> int:
         return 2
     out = Path(args.out) if args.out else run_dir
     out.mkdir(parents=True, exist_ok=True)
-    graph = Graph(cfg.graph.adjacency, cfg.graph.pinning)
+    graph = Graph.from_config(cfg)
     for path in save_figures(traj, graph, out, scenario=args.scenario,
                              diverged_at=_diverged_at(run_dir, B), **figure_options(cfg, graph)):
         print(path)

@@ -100,11 +100,11 @@ def with_basis(raw: dict, spec) -> tuple[dict, float]:
     and the largest relative RMS error of a fitted initial value."""
     raw = copy.deepcopy(raw)
     cfg = from_dict(raw)
-    graph = Graph(cfg.graph.adjacency, cfg.graph.pinning)
+    graph = Graph.from_config(cfg)
     defaults = raw.get("agent_defaults") or {}
     fit_errors = []
     for i, agent_cfg in enumerate(cfg.agents):
-        k = len(graph.neighbourhood(i))
+        k = len(graph.support(i))
         entry = raw["agents"].setdefault(i + 1, {}) or {}
         raw["agents"][i + 1] = entry
         quad_cfg = {**(defaults.get("basis") or {}), **(entry.get("basis") or {})}
