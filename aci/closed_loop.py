@@ -4,12 +4,14 @@
 identifiers, the critics (Wc, gamma), the actors (Wa) and the accumulated cost. One evaluation,
 for all scenarios and agents at once, is:
 
-1. ``e = Upsilon(x)``; ``E_i`` gathered over ``sorted({i} | N_i)``.
+1. ``e = Upsilon(x)``; ``E_i`` gathered over the critic support ``S_i``, by default
+   ``sorted({i} | N_i)`` (docs/method.md#critic-support).
 2. ``sigma_i(E_i)`` and ``d sigma_i / d e_k`` by autograd (:class:`~aci.basis.NetworkBasis`).
 3. ``L_sigma_i`` and the policy ``u_i``; the applied input ``u_i + probe_i(t)``.
 4. The identifier's ``Fhat_i`` (under ``u_i``, no probe) and its own state derivatives.
 5. ``omega_i = sum_k sigma_{i,e_k} Upsilon_k(Fhat)``: ``Upsilon_k`` needs ``Fhat`` of ``k``'s
-   in-neighbours, so agent ``i`` uses data of its two-hop neighbourhood and nothing else.
+   in-neighbours, so agent ``i`` uses data of its two-hop neighbourhood and nothing else (with
+   the default support; a wider one reaches one hop beyond ``S_i``).
 6. ``r_i``, ``delta_i = r_i + Wc_i' omega_i`` and the critic and actor updates.
 
 Nothing here logs or mutates: it is called at Runge-Kutta stage times.
@@ -86,7 +88,8 @@ class ClosedLoop(nn.Module):
     critic : Critic
     actor : Actor
     state_weights : tensor (N, K, n, n)
-        Per neighbourhood slot: ``Q_ii`` at the slot of ``i``, ``a_ij Q_ij`` at the slot of ``j``.
+        Per support slot: ``Q_ii`` at the slot of ``i``, ``a_ij Q_ij`` at the slot of ``j`` in
+        ``N_i``, zero elsewhere.
     input_weights : tensor (N, m, m)
         ``R_i``.
     probe : Probe
@@ -152,7 +155,7 @@ class ClosedLoop(nn.Module):
 
     # ------------------------------------------------------------------ evaluation
     def policy_terms(self, e: torch.Tensor, x: torch.Tensor, actor_weights: torch.Tensor):
-        """Agent ``i``'s policy from its own state and the errors ``e_k``, ``k in {i} | N_i``.
+        """Agent ``i``'s policy from its own state and the errors ``e_k``, ``k`` in its support ``S_i``.
 
         Returns ``E`` (B, N, K, n), ``sigma`` (B, N, M), ``d sigma / d e_k`` (B, N, M, K, n),
         ``L_sigma`` (B, N, n, M), ``g(x)`` (B, N, n, m) and ``u`` (B, N, m).
