@@ -148,7 +148,7 @@ class Graph:
             return self.upstream(i)
         if isinstance(spec, int) and not isinstance(spec, bool) and spec >= 1:
             return self.upstream(i, spec)
-        raise GraphError(f"support: expected neighbourhood, extended or a number of hops >= 1 "
+        raise GraphError(f"support: expected {', '.join(SUPPORTS)} or a number of hops >= 1 "
                          f"(1 is the neighbourhood), got {spec!r}")
 
     def support(self, i: int) -> list[int]:
