@@ -3,10 +3,10 @@
 Prints, per agent, the neighbourhood ``{i} | N_i`` (or the critic support) and the two-hop set,
 the basis and its size ``M_i``, the weight layout (which weight multiplies which monomial, with
 the initial critic and actor weights), and, for ``initial_weights: lqr``, the LQR problem
-solved. Then the eigenvalues of
-the closed loop linearised at the origin under the initial policies (no probe, no learning): a
-linearised test, so "locally admissible" at best, and warnings (a probe that outlasts the run, a
-fitted LQR value that fits badly, ...).
+solved. Then the eigenvalues of the closed loop linearised at the origin under the initial
+policies (no probe, no learning): a linearised test, so "locally admissible" at best, and
+warnings (a probe that outlasts the run, a fitted LQR value that fits badly, too few
+extrapolation points for the features, ...).
 
 Exit status: 0 the start is locally admissible; 1 it is not (an eigenvalue with a non-negative
 real part); 2 the config is invalid (one error per line, no traceback).
