@@ -1,12 +1,12 @@
 """Check a config before running it: ``python -m aci.check CONFIG [--set a.b=value ...]``.
 
-Prints, per agent, the neighbourhood ``{i} | N_i`` and the two-hop set, the basis and its size
-``M_i``, the weight layout (which weight multiplies which monomial, with the initial critic and
-actor weights), and, for ``initial_weights: lqr`` or ``cooperative``, the Riccati problem solved (and
-the coupling gain c). Then the eigenvalues of
-the closed loop linearised at the origin under the initial policies (no probe, no learning): a
-linearised test, so "locally admissible" at best, and warnings (a probe that outlasts the run, a
-fitted LQR value that fits badly, ...).
+Prints, per agent, the neighbourhood ``{i} | N_i`` (or the critic support) and the two-hop set,
+the basis and its size ``M_i``, the weight layout (which weight multiplies which monomial, with
+the initial critic and actor weights), and, for ``initial_weights: lqr`` or ``cooperative``, the
+Riccati problem solved (and the coupling gain c). Then the eigenvalues of the closed loop
+linearised at the origin under the initial policies (no probe, no learning): a linearised test, so
+"locally admissible" at best, and warnings (a probe that outlasts the run, a fitted LQR value that
+fits badly, too few extrapolation points for the features, ...).
 
 Exit status: 0 the start is locally admissible; 1 it is not (an eigenvalue with a non-negative
 real part); 2 the config is invalid (one error per line, no traceback).
@@ -104,8 +104,9 @@ def linearised_jacobian(cfg: ExperimentConfig) -> np.ndarray:
     return J[0, :, 0, :].numpy()
 
 
-def warnings_of(cfg: ExperimentConfig, graph: Graph, fit_errors: dict) -> list[str]:
-    """Things that are valid but probably not what the user wants."""
+def warnings_of(cfg: ExperimentConfig, graph: Graph, fit_errors: dict,
+                basis_sizes: list[int] | None = None) -> list[str]:
+    """Things that are valid but probably not what the user wants; ``basis_sizes``: ``M_i``."""
     out = []
     s, p = cfg.solver, cfg.probe
     amplitudes = probe_amplitudes(p.amplitude, graph.n_agents)
@@ -124,6 +125,12 @@ def warnings_of(cfg: ExperimentConfig, graph: Graph, fit_errors: dict) -> list[s
         if np.allclose(agent.x0, 0.0):
             out.append(f"agent {i + 1}: x0 = 0 is already at the leader; nothing to learn from its "
                        f"own transient")
+    ex = cfg.extrapolation
+    if ex.enabled and basis_sizes and ex.n_points <= max(basis_sizes):
+        i = int(np.argmax(basis_sizes))
+        out.append(f"extrapolation.n_points = {ex.n_points} does not exceed agent {i + 1}'s "
+                   f"{basis_sizes[i]} critic features: the evaluation at the points needs more points "
+                   f"than features (docs/method.md#critic-support); use more than {max(basis_sizes)}")
     for (i, part), err in fit_errors.items():
         if err > FIT_WARNING:
             out.append(f"agent {i + 1}: the {part}'s basis fits the LQR value with a relative RMS "
@@ -200,25 +207,28 @@ def report(cfg: ExperimentConfig, out=None, raw: dict | None = None) -> bool:
     locally admissible. ``raw``: the config data ``cfg`` was built from (after overrides); with
     it, weights the config does not set are reported as the default, not as given."""
     out = sys.stdout if out is None else out
-    graph = Graph(cfg.graph.adjacency, cfg.graph.pinning)
+    graph = Graph.from_config(cfg)
     models = agent_dynamics(cfg)
     write = lambda text="": print(text, file=out)  # noqa: E731
     write(f"config {cfg.name!r}: {graph.n_agents} agents")
-    fit_errors, used_lqr, cooperative = {}, False, None
+    fit_errors, used_lqr, cooperative, basis_sizes = {}, False, None, []
     given = None if raw is None else given_initial_weights(raw, graph.n_agents)
     for i, agent in enumerate(cfg.agents):
-        hood = graph.neighbourhood(i)
+        hood = graph.support(i)
         n = len(agent.x0)
         critic = agent_initial_weights(cfg, graph, i, "critic")
         actor = agent_initial_weights(cfg, graph, i, "actor")
         names = weight_names(agent.basis, hood, n, len(critic.weights))
         evaluated = (" (the critic's are replaced by the first evaluation at the points at t = 0)"
                      if cfg.extrapolation.enabled and cfg.extrapolation.update == "evaluation" else "")
+        basis_sizes.append(len(critic.weights))
         pinned = f", pinned (a_{i + 1}0 = {graph.pinning[i]:g})" if graph.pinning[i] > 0 else ""
         write()
         write(f"agent {i + 1}: model {models[i].kind}{pinned}")
-        write(f"  in-neighbours N_{i + 1} = {[j + 1 for j in graph.in_neighbours(i)]}; neighbourhood "
-              f"{[j + 1 for j in hood]} (E_{i + 1} in this order); two-hop set "
+        spec = graph.support_specs[i]
+        write(f"  in-neighbours N_{i + 1} = {[j + 1 for j in graph.in_neighbours(i)]}; "
+              + ("neighbourhood " if spec == "neighbourhood" else f"support ({spec}) ")
+              + f"{[j + 1 for j in hood]} (E_{i + 1} in this order); two-hop set "
               f"{[j + 1 for j in graph.two_hop(i)]}")
         cross = ""
         if agent.basis.kind in ("quadratic", "polynomial"):
@@ -272,7 +282,7 @@ def report(cfg: ExperimentConfig, out=None, raw: dict | None = None) -> bool:
              if admissible else "NOT admissible: the initial policies do not stabilise the "
              "linearised network (policy iteration assumes they do); change the initial weights "
              "(cooperative, lqr, {own: [...]}), the pinning or the graph"))
-    warnings = warnings_of(cfg, graph, fit_errors)
+    warnings = warnings_of(cfg, graph, fit_errors, basis_sizes)
     for w in warnings:
         write(f"warning: {w}")
     if not warnings:
