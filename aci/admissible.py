@@ -69,6 +69,7 @@ import numpy as np
 import torch
 
 from .basis import QuadraticBasis
+from .values import ConfigError, matrix, weights_vector
 
 SHORTHAND_KEYS = ("own", "other")
 FIT_POINTS = 2000
@@ -215,11 +216,10 @@ def cooperative_start(cfg, graph) -> CooperativeStart:
         if (entry[0] is cfg and np.array_equal(entry[1], graph.adjacency)
                 and np.array_equal(entry[2], graph.pinning)):
             return entry[3]
-    from .config import agent_dynamics, matrix
     from .dynamics import build_dynamics, linearisation
 
     riccati, input_feedback = [], []
-    for j, (agent, dyn) in enumerate(zip(cfg.agents, agent_dynamics(cfg), strict=True)):
+    for j, (agent, dyn) in enumerate(zip(cfg.agents, cfg.agent_dynamics(), strict=True)):
         model = build_dynamics(dyn)
         A, B = (t.numpy() for t in linearisation(model))
         Q = matrix(agent.Q, model.n_states, f"agents.{j + 1}.Q")
@@ -340,8 +340,6 @@ def resolve(value, *, where: str, size: int, basis_cfg, basis_module, n_blocks: 
     :class:`LQRSolution` and :class:`CooperativeSolution` (computed only when asked). Raises
     :class:`aci.config.ConfigError` naming ``where``.
     """
-    from .config import ConfigError, weights_vector
-
     kind = value.strip().lower() if isinstance(value, str) else None
     if kind in ("lqr", "cooperative"):
         try:
@@ -399,12 +397,11 @@ def agent_initial_weights(cfg, graph, i: int, part: str) -> InitialWeights:
     projection ball with room to move (experiments/deeper_critic.py's choice).
     """
     from .basis import build_basis
-    from .config import agent_dynamics, matrix
     from .dynamics import build_dynamics
 
     agent = cfg.agents[i]
     hood = graph.support(i)  # the basis slots; the own block sits at i's slot
-    model = build_dynamics(agent_dynamics(cfg)[i])
+    model = build_dynamics(cfg.agent_dynamics()[i])
     n, m = model.n_states, model.n_inputs
     basis = build_basis(agent.basis, len(hood), n)
     with torch.no_grad():
@@ -416,3 +413,19 @@ def agent_initial_weights(cfg, graph, i: int, part: str) -> InitialWeights:
                    lqr_solution=lambda: agent_lqr(model, graph, i, matrix(agent.Q, n, "Q"),
                                                   matrix(agent.R, m, "R")),
                    cooperative_solution=lambda: agent_cooperative(cfg, graph, i))
+
+
+def check_initial_weights(cfg, graph, i: int, errors) -> None:
+    """Agent ``i``'s ``critic.initial_weights`` and ``actor.initial_weights`` (0-based ``i``):
+    each resolves (:func:`agent_initial_weights`), and ``Wa(0)`` lies in the actor's projection
+    ball. Each error goes to ``errors`` (:class:`aci.values.Errors`)."""
+    where, bound = f"agents.{i + 1}", cfg.agents[i].actor.bound
+    with errors.check():
+        agent_initial_weights(cfg, graph, i, "critic")
+    with errors.check():
+        wa = agent_initial_weights(cfg, graph, i, "actor").weights
+        if np.linalg.norm(wa) > bound:
+            raise ConfigError(
+                f"{where}.actor.initial_weights: ||Wa(0)|| = {np.linalg.norm(wa):.4g} lies outside "
+                f"the projection ball ||Wa|| <= actor.bound = {bound:g}; start inside it"
+            )

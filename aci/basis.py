@@ -30,6 +30,7 @@ from torch import nn
 
 from .autodiff import value_and_jacobian
 from .plugins import import_user_class
+from .values import ConfigError
 
 
 class BasisError(ValueError):
@@ -541,3 +542,84 @@ def build_basis(cfg, n_blocks: int, n_states: int, dtype=torch.float64) -> nn.Mo
         raise BasisError("kind", f"unknown {kind!r}; valid: {', '.join(BASES)}, or a user class "
                                  f"'module:Class'")
     return BASES[kind](cfg, n_blocks, n_states, dtype)
+
+
+# ---------------------------------------------------------------------------- config checks
+BASIS_SAMPLES = 64
+"""At least this many random points ``E ~ N(0, I)`` for the load-time checks of a basis."""
+
+
+BASIS_RANK_RTOL = 1e-12
+"""A singular value of the sampled features below this fraction of the largest counts as zero:
+exactly dependent features leave ~1e-16 (rounding); genuinely independent ones, far more."""
+
+
+def basis_size(basis, n_blocks: int, n: int, where: str) -> int:
+    """``M_i`` of an agent's basis, after checking what the theory needs of it.
+
+    The critic ``Vhat_i = Wc_i' sigma_i(E_i)`` must vanish at the origin (``sigma(0) = 0``, so
+    ``V_i(0) = 0``), its policy ``u_i = -1/2 R^-1 g' grad Vhat_i`` must vanish there too
+    (``d sigma / d E (0) = 0``: the origin stays an equilibrium), ``sigma`` must be
+    differentiable by forward-mode autograd (the actor and the regressor use its jacobian),
+    act row by row on batches, and its features must be linearly independent (otherwise the
+    least-squares critic has a direction no data can excite). The points are drawn from a fixed
+    generator: the check is deterministic and leaves the global RNG alone.
+    """
+    try:
+        module = build_basis(basis, n_blocks, n, torch.float64)
+    except BasisError as err:
+        raise ConfigError(f"{where}.{err.field}: {err}") from None
+    kind = basis.kind
+    D = n_blocks * n
+    with torch.no_grad():
+        try:
+            at_zero, jac_zero = value_and_jacobian(module, torch.zeros(D, dtype=torch.float64))
+            at_zero = module(torch.zeros(D, dtype=torch.float64))
+        except Exception as err:
+            raise ConfigError(f"{where}.kind: the basis {kind!r} cannot be evaluated with its jacobian "
+                              f"by forward-mode autograd on E_i of size {D}: {type(err).__name__}: "
+                              f"{err}") from None
+    if at_zero.ndim != 1 or at_zero.shape[0] < 1:
+        raise ConfigError(f"{where}.kind: {kind!r} must map E_i to a non-empty vector of "
+                          f"features, got shape {tuple(at_zero.shape)}")
+    M = at_zero.shape[0]
+    # A feature that is not zero at e = 0 gives V_i(0) != 0 for generic weights, and Wc' omega
+    # never sees a constant; 1e-12 is far above the rounding of any basis evaluated at exact zeros.
+    if not bool((at_zero.abs() <= 1e-12).all()):
+        raise ConfigError(
+            f"{where}.kind: the basis {kind!r} is not zero at the origin: sigma(0) = "
+            f"{at_zero.tolist()}; every feature must vanish at E_i = 0 so that V_i(0) = 0"
+        )
+    if not bool((jac_zero.abs() <= 1e-12).all()):
+        raise ConfigError(
+            f"{where}.kind: the basis {kind!r} has a non-zero gradient at the origin (max |d sigma / "
+            f"d E (0)| = {jac_zero.abs().max().item():.3g}); then u_i(0) != 0 for generic weights and "
+            f"e = 0 is not an equilibrium: remove the linear part (aci.basis.Centered)"
+        )
+    gen = torch.Generator().manual_seed(0)
+    points = torch.randn(max(BASIS_SAMPLES, 2 * M), D, generator=gen, dtype=torch.float64)
+    with torch.no_grad():
+        try:
+            sampled = module(points)
+            rows = torch.stack([module(p) for p in points[:3]])
+            nested = module(points[:6].reshape(2, 3, D))
+        except Exception as err:
+            raise ConfigError(f"{where}.kind: the basis {kind!r} fails on a batch of E_i of shape "
+                              f"(..., {D}): {type(err).__name__}: {err}") from None
+    if sampled.shape != (points.shape[0], M) or nested.shape != (2, 3, M) or not torch.allclose(
+            sampled[:3], rows, rtol=1e-10, atol=1e-12) or not torch.allclose(
+            nested.reshape(6, M), sampled[:6], rtol=1e-10, atol=1e-12):
+        raise ConfigError(f"{where}.kind: the basis {kind!r} must act on the last axis, row by row: "
+                          f"(..., {D}) -> (..., {M}), the same for a row alone as in a batch")
+    if not bool(torch.isfinite(sampled).all()):
+        raise ConfigError(f"{where}.kind: the basis {kind!r} is not finite at E_i ~ N(0, I)")
+    s = torch.linalg.svdvals(sampled)
+    rank = int((s > BASIS_RANK_RTOL * s[0]).sum()) if s[0] > 0 else 0
+    if rank < M:
+        raise ConfigError(
+            f"{where}.kind: the basis {kind!r} has linearly dependent features: rank {rank} of "
+            f"{M} on {points.shape[0]} random points E_i ~ N(0, I) (smallest singular value "
+            f"{(s[-1] / s[0]).item() if s[0] > 0 else 0.0:.2e} of the largest); the least-squares "
+            f"critic cannot tell them apart: drop features or make them independent"
+        )
+    return M

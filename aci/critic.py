@@ -26,6 +26,7 @@ from .basis import NetworkBasis
 from .identifier import _per_agent
 from .linalg import spectral_norm
 from .split import critic_flow
+from .values import ConfigError, positive
 
 GAIN_LAWS = ("seed", "scaled_forgetting", "authors_2016", "authors_2018")
 """``critic.gain_law`` with extrapolation's ``flow`` update (:meth:`Critic.extrapolated_derivatives`)."""
@@ -206,3 +207,37 @@ class Critic(nn.Module):
         # gamma(0) = c I on the real block: its smallest eigenvalue is c, exactly
         smallest = torch.where(reset, self.initial_gain.expand_as(smallest), smallest)
         return torch.where(reset[..., None, None], fresh, gain), reset, smallest
+
+
+# ---------------------------------------------------------------------------- config checks
+RENAMED_GAIN_LAWS = {"bounded_forgetting": "scaled_forgetting"}
+"""Old ``critic.gain_law`` names and what they became: ``bounded_forgetting`` was the specification's line,
+which is not the authors' code (their laws are ``authors_2016`` and ``authors_2018``)."""
+
+
+def check_gain_config(cfg, c, a, where: str) -> None:
+    """The critic ``c`` and actor ``a`` gains of agent ``where`` (``agents.i``) that the gain laws use."""
+    positive(c.eta_c2, f"{where}.critic.eta_c2", allow_zero=True)
+    positive(c.beta, f"{where}.critic.beta", allow_zero=True)
+    positive(c.gamma_bar, f"{where}.critic.gamma_bar", allow_inf=True)
+    positive(a.eta_a2, f"{where}.actor.eta_a2", allow_zero=True)
+    if c.gain_law in RENAMED_GAIN_LAWS:
+        raise ConfigError(f"{where}.critic.gain_law: {c.gain_law!r} is now called "
+                          f"{RENAMED_GAIN_LAWS[c.gain_law]!r} (the same law: the specification's line with eta_c and "
+                          f"eta_c2 factors, which is not the authors' code); the authors' laws are "
+                          f"'authors_2016' and 'authors_2018'")
+    if c.gain_law not in GAIN_LAWS:
+        raise ConfigError(f"{where}.critic.gain_law: must be one of {', '.join(GAIN_LAWS)}, got "
+                          f"{c.gain_law!r}")
+    flow = cfg.extrapolation.enabled and cfg.extrapolation.update == "flow"
+    if not flow:
+        for name, value, default in (("critic.eta_c2", c.eta_c2, 0.0),
+                                     ("critic.gain_law", c.gain_law, "seed"),
+                                     ("actor.eta_a2", a.eta_a2, 0.0)):
+            if value != default:
+                raise ConfigError(f"{where}.{name}: only used by extrapolation's flow update "
+                                  f"(extrapolation.enabled: true, extrapolation.update: flow); "
+                                  f"got {value!r}")
+    if c.gain_law != "seed" and c.reset_floor > 0:
+        raise ConfigError(f"{where}.critic.reset_floor: the {c.gain_law} gain law is bounded by "
+                          f"gamma_bar and needs no reset; set reset_floor: 0 (got {c.reset_floor:g})")

@@ -21,6 +21,7 @@ import torch
 from torch import nn
 
 from .plugins import import_user_class
+from .values import ConfigError, as_array
 
 
 class DynamicsError(ValueError):
@@ -372,3 +373,42 @@ class GroupedDynamics(ControlAffine):
     @property
     def n_parameters(self) -> int:
         return int(self.theta.shape[-1])
+
+
+# ---------------------------------------------------------------------------- config checks
+def dynamics_dimensions(d, where: str = "dynamics") -> tuple[int, int]:
+    """``(n, m)`` of the configured model, after building and checking it
+    (:func:`build_dynamics`, :func:`check_dynamics`)."""
+    if d.kind == "linear":
+        A = as_array(d.A, f"{where}.A", ndim=2)
+        B = as_array(d.B, f"{where}.B", ndim=2)
+        if A.shape[0] != A.shape[1] or A.shape[0] == 0:
+            raise ConfigError(f"{where}.A: must be square n x n with n >= 1, got shape {A.shape}")
+        if B.shape[0] != A.shape[0]:
+            raise ConfigError(f"{where}.B: must have {A.shape[0]} rows (n, as A), got {B.shape}")
+        if B.shape[1] == 0:
+            raise ConfigError(f"{where}.B: needs at least one column (one input), got {B.shape}")
+    elif d.A is not None or d.B is not None:
+        raise ConfigError(f"{where}: A and B are only for kind: linear; give the parameters of "
+                          f"{d.kind!r} under options")
+    try:
+        return check_dynamics(build_dynamics(d), d.kind)
+    except DynamicsError as err:
+        raise ConfigError(f"{where}.{err.field}: {err}") from None
+
+
+def regressor_size(cfg) -> int:
+    """``p`` of every agent's model regressor (:func:`check_regressor`), one for
+    the network; a ConfigError where a model has none, a malformed one, or sizes differ."""
+    sizes = {}
+    for i, d in enumerate(cfg.agent_dynamics()):
+        where = "dynamics" if d is cfg.dynamics else f"agents.{i + 1}.dynamics"
+        try:
+            sizes.setdefault(check_regressor(build_dynamics(d), d.kind), where)
+        except DynamicsError as err:
+            raise ConfigError(f"identifier.kind: concurrent needs a regressor Y(x) for every "
+                              f"agent's model ({where}.{err.field}: {err})") from None
+    if len(sizes) > 1:
+        raise ConfigError(f"identifier.kind: concurrent needs one regressor size p for the "
+                          f"network, got {', '.join(f'p = {p} ({w})' for p, w in sizes.items())}")
+    return next(iter(sizes))

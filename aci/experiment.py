@@ -11,13 +11,7 @@ from .actor import Actor
 from .admissible import agent_initial_weights
 from .basis import NetworkBasis, build_basis
 from .closed_loop import ClosedLoop
-from .config import (
-    ConfigError,
-    ExperimentConfig,
-    agent_dynamics,
-    matrix,
-    probe_amplitudes,
-)
+from .config import ExperimentConfig
 from .critic import Critic
 from .dynamics import ControlAffine, GroupedDynamics, build_dynamics
 from .extrapolation import Extrapolation
@@ -25,6 +19,7 @@ from .graph import Graph
 from .identifier import ConcurrentIdentifier, DynamicNeuralIdentifier, ExactIdentifier
 from .probe import Probe
 from .solver import SimulationResult, run_simulation
+from .values import ConfigError, matrix, probe_amplitudes
 
 COMPILE_THRESHOLD_STEPS = 2_500
 """``solver.compile: auto`` compiles a run of more steps than this (after the startup
@@ -96,7 +91,7 @@ class Experiment:
 def _available_device(name: str) -> torch.device:
     """The config's device, or a ConfigError where this machine has no such device.
 
-    Not part of :func:`aci.config.validate`: a config written on a GPU machine stays valid (and
+    Not part of :func:`aci.validate.validate`: a config written on a GPU machine stays valid (and
     plottable) on a CPU one.
     """
     device = torch.device(name)
@@ -128,7 +123,7 @@ def network_dynamics(cfg: ExperimentConfig, dtype=torch.float64) -> ControlAffin
     """The network's plant: one model, or a :class:`~aci.dynamics.GroupedDynamics` of the
     distinct models of the agents' ``dynamics`` blocks (agents with equal blocks share one)."""
     models, groups, index = [], [], {}
-    for i, d in enumerate(agent_dynamics(cfg)):
+    for i, d in enumerate(cfg.agent_dynamics()):
         key = repr(d)
         if key not in index:
             index[key] = len(models)

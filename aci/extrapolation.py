@@ -51,6 +51,7 @@ import torch
 from torch import nn
 
 from .linalg import eigvalsh, solve
+from .values import ConfigError, positive
 
 POINT_SETS = ("fixed", "around_state", "grid")
 UPDATES = ("evaluation", "flow")
@@ -181,3 +182,41 @@ def grid_nodes(n_points: int, n_components: int) -> int:
                          f"{n_components} components of the network state, g >= 2), got {n_points}; "
                          f"e.g. {below}, {g ** n_components} or {above}")
     return g
+
+
+# ---------------------------------------------------------------------------- config checks
+def check_extrapolation_config(cfg, basis_sizes: list[int], n_states: int) -> None:
+    """The ``extrapolation`` section of ``cfg``, against the agents' basis sizes ``M_i`` and ``n``."""
+    e = cfg.extrapolation
+    if not e.enabled:
+        return
+    if e.points not in POINT_SETS:
+        raise ConfigError(f"extrapolation.points: must be one of {', '.join(POINT_SETS)}, got "
+                          f"{e.points!r}")
+    if e.update not in UPDATES:
+        raise ConfigError(f"extrapolation.update: must be one of {', '.join(UPDATES)}, got "
+                          f"{e.update!r}")
+    if isinstance(e.n_points, bool) or not isinstance(e.n_points, int) or e.n_points < 1:
+        raise ConfigError(f"extrapolation.n_points: must be a positive integer, got {e.n_points!r}")
+    positive(e.box, "extrapolation.box")
+    positive(e.ridge, "extrapolation.ridge", allow_zero=True)
+    positive(e.redraw_every, "extrapolation.redraw_every")
+    ratio = e.redraw_every / cfg.solver.step_size
+    if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+        raise ConfigError(f"extrapolation.redraw_every: must be a whole multiple of "
+                          f"solver.step_size ({cfg.solver.step_size:g}), got {e.redraw_every:g}")
+    if e.points == "grid":
+        try:
+            grid_nodes(e.n_points, len(basis_sizes) * n_states)
+        except ValueError as err:
+            raise ConfigError(f"extrapolation.n_points: {err}") from None
+    if e.points in ("fixed", "grid"):
+        for i, size in enumerate(basis_sizes):
+            if e.n_points < size:
+                raise ConfigError(
+                    f"extrapolation.n_points: {e.n_points} fixed points can never satisfy the "
+                    f"rank condition of agent {i + 1}, which has {size} features; use at least "
+                    f"{max(basis_sizes)} points, or around_state points")
+    if e.update == "flow" and cfg.solver.method == "split_rk4":
+        raise ConfigError("solver.method: split_rk4 integrates one rank-one critic term exactly; "
+                          "extrapolation's flow update needs rk4_fused (or another RK4 method)")

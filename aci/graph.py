@@ -29,6 +29,8 @@ from collections import deque
 import numpy as np
 import torch
 
+from .values import ConfigError, as_array
+
 
 class GraphError(ValueError):
     """A graph that violates docs/method.md#graph (self-loops, negative weights, unreachable agents)."""
@@ -284,3 +286,47 @@ class GraphOperators(torch.nn.Module):
         (..., N, K, n), zero-padded."""
         y_ext = torch.cat([y, torch.zeros_like(y[..., :1, :])], dim=-2)
         return y_ext[..., self.neighbourhood_index, :]
+
+
+# ---------------------------------------------------------------------------- config checks
+def graph_arrays(g) -> tuple[np.ndarray, np.ndarray]:
+    """``(adjacency (N, N), pinning (N,))`` with shapes, signs and the diagonal checked.
+
+    Reachability from the leader is checked by :class:`Graph` in :func:`aci.validate.validate`.
+    """
+    ragged = ragged_rows(g.adjacency)
+    if ragged:
+        raise ConfigError(f"graph.adjacency: {ragged}")
+    A = as_array(g.adjacency, "graph.adjacency", 2)
+    if A.shape[0] != A.shape[1] or A.shape[0] == 0:
+        raise ConfigError(
+            f"graph.adjacency: must be a square N x N matrix with N >= 1 (a_ij: agent i hears "
+            f"agent j), got shape {A.shape}"
+        )
+    a0 = as_array(g.pinning, "graph.pinning", 1)
+    if a0.shape != (A.shape[0],):
+        raise ConfigError(
+            f"graph.pinning: needs one gain a_i0 per agent ({A.shape[0]}, the size of "
+            f"graph.adjacency), got {a0.size}: {a0.tolist()}"
+        )
+    loops = [(i + 1, A[i, i]) for i in range(A.shape[0]) if A[i, i] != 0]
+    if loops:
+        listed = ", ".join(f"a_{i}{i} = {w:g}" for i, w in loops)
+        raise ConfigError(
+            f"graph.adjacency: self-loops are not allowed ({listed}); the diagonal must be zero"
+        )
+    negative = np.argwhere(A < 0)
+    if negative.size:
+        listed = ", ".join(f"a_{i + 1}{j + 1} = {A[i, j]:g}" for i, j in negative)
+        raise ConfigError(
+            f"graph.adjacency: edge weights must be non-negative (> 0: an edge, 0: none); got "
+            f"{listed}"
+        )
+    negative = np.flatnonzero(a0 < 0)
+    if negative.size:
+        listed = ", ".join(f"a_{i + 1}0 = {a0[i]:g}" for i in negative)
+        raise ConfigError(
+            f"graph.pinning: pinning gains must be non-negative (> 0: hears the leader); got "
+            f"{listed}"
+        )
+    return A, a0

@@ -22,9 +22,10 @@ import torch
 from torch import nn
 
 from .autodiff import value_and_derivative, value_and_jacobian
-from .dynamics import ControlAffine
+from .dynamics import ControlAffine, regressor_size
 from .events import Event
 from .linalg import eigh, eigvalsh
+from .values import ConfigError, as_array, positive
 
 PARAMETER_UPDATES = ("gradient", "least_squares", "authors")
 """How :class:`ConcurrentIdentifier` learns ``theta_hat`` from its stack."""
@@ -450,3 +451,72 @@ class ConcurrentIdentifier(nn.Module):
         ``layout`` (the closed loop's). It changes the rate of ``theta_hat``."""
         return [Event("concurrent_stack", self.window,
                       lambda y, due, k: self.update_stack(layout, y, due))]
+
+
+# ---------------------------------------------------------------------------- config checks
+MAX_HIDDEN = 1000
+"""Hidden units per identifier: far beyond any use for these agents, and far below sizes that
+exhaust memory or overflow torch's size arguments."""
+
+
+def identifier_initial_norm(ident, n: int) -> float:
+    """The largest Frobenius norm an initial identifier weight matrix can have.
+
+    ``What_f`` is (M_f + 1) x n and ``Vhat_f`` is n x M_f, entries uniform in
+    ``[-init_range, init_range]``: the worst draw, every entry at +-init_range, has norm
+    ``sqrt((M_f + 1) n) init_range`` (``What_f``, the larger).
+    """
+    return math.sqrt((ident.n_hidden + 1) * n) * ident.init_range
+
+
+def check_concurrent_config(ident, cfg, n: int,
+                         step_size: float) -> None:
+    """The ``concurrent`` identifier's fields (docs/method.md#extrapolation)."""
+    p = regressor_size(cfg)
+    for name in ("gain", "gamma_theta", "k_theta", "window"):
+        positive(getattr(ident, name), f"identifier.{name}")
+    positive(ident.ready_eigenvalue, "identifier.ready_eigenvalue", allow_zero=True)
+    if ident.parameter_update not in PARAMETER_UPDATES:
+        raise ConfigError(f"identifier.parameter_update: expected one of "
+                          f"{', '.join(PARAMETER_UPDATES)}, got {ident.parameter_update!r}")
+    if ident.stack_size < 1:
+        raise ConfigError(f"identifier.stack_size: must be an integer >= 1, got "
+                          f"{ident.stack_size}")
+    ratio = ident.window / step_size
+    if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+        raise ConfigError(f"identifier.window: must be a whole multiple of solver.step_size "
+                          f"({step_size:g}), got {ident.window:g}")
+    theta0 = as_array(ident.initial_parameters, "identifier.initial_parameters", 1) \
+        if isinstance(ident.initial_parameters, (list, tuple)) \
+        else as_array(ident.initial_parameters, "identifier.initial_parameters", 0)
+    if theta0.ndim == 1 and theta0.size != p:
+        raise ConfigError(f"identifier.initial_parameters: expected a scalar or {p} numbers (the "
+                          f"parameters of Y(x) for dynamics {cfg.dynamics.kind}), got {theta0.size}")
+
+
+def check_identifier_config(cfg, n: int | None) -> None:
+    """The ``identifier`` section of ``cfg``; ``n`` is the state size (None: the model is invalid)."""
+    ident = cfg.identifier
+    if ident.kind not in ("dnn", "exact", "concurrent"):
+        raise ConfigError(f"identifier.kind: must be dnn, exact or concurrent, got {ident.kind!r}")
+    if ident.kind == "concurrent" and n is not None:
+        check_concurrent_config(ident, cfg, n, cfg.solver.step_size)
+    if not 1 <= ident.n_hidden <= MAX_HIDDEN:
+        raise ConfigError(f"identifier.n_hidden: must lie in [1, {MAX_HIDDEN}], got "
+                          f"{ident.n_hidden}")
+    for name in ("k_f", "alpha_f", "gamma_f", "beta_1f", "gamma_wf", "gamma_vf"):
+        positive(getattr(ident, name), f"identifier.{name}")
+    positive(ident.weight_bound, "identifier.weight_bound", allow_inf=True)
+    positive(ident.init_range, "identifier.init_range", allow_zero=True)
+    if ident.kind == "dnn" and n is not None:
+        # The projection keeps ||W||_F <= bound only from inside the ball: a draw that starts
+        # outside it is never brought back (its outward rate is removed, the rest is not).
+        worst = identifier_initial_norm(ident, n)
+        if ident.weight_bound < worst:
+            raise ConfigError(
+                f"identifier.weight_bound: {ident.weight_bound:g} is below the largest Frobenius "
+                f"norm of an initial weight matrix, sqrt((n_hidden + 1) n) init_range = "
+                f"sqrt({ident.n_hidden + 1} * {n}) * {ident.init_range:g} = {worst:.4g}; the "
+                f"projection would start outside its ball. Raise weight_bound to >= {worst:.4g} "
+                f"or lower init_range"
+            )

@@ -31,6 +31,7 @@ from .compiling import COMPILE_OPTIONS, compiled, steady_state
 from .console import quiet_inductor
 from .events import Schedule
 from .split import SplitRK4, as_time, march
+from .values import ConfigError, Errors, positive
 
 TORCHDIFFEQ_METHODS = ("rk4", "euler", "midpoint", "heun2", "heun3")
 METHODS = ("split_rk4", "rk4_fused", *TORCHDIFFEQ_METHODS)
@@ -849,3 +850,52 @@ def simulate(loop, y0: torch.Tensor, **kwargs):
     """:func:`run_simulation`, returning only ``(times (T,), states (T, B, D))``."""
     result = run_simulation(loop, y0, **kwargs)
     return result.times, result.states
+
+
+# ---------------------------------------------------------------------------- config checks
+def check_solver_config(s) -> None:
+    """The ``solver`` section: positive times on one grid, a known method."""
+    errors = Errors()
+    for name, allow_inf in (("step_size", False), ("duration", False), ("record_every", False),
+                            ("chunk", False), ("divergence_bound", True)):
+        with errors.check():
+            positive(getattr(s, name), f"solver.{name}", allow_inf=allow_inf)
+    errors.raise_any()
+    for name, value, unit in (("record_every", s.record_every, s.step_size),
+                              ("chunk", s.chunk, s.record_every),
+                              ("duration", s.duration, s.record_every)):
+        ratio = value / unit
+        with errors.check():
+            if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
+                raise ConfigError(
+                    f"solver.{name}: must be a whole multiple of "
+                    f"{'step_size' if name == 'record_every' else 'record_every'} ({unit:g}), "
+                    f"got {value:g}"
+                )
+    with errors.check():
+        positive(s.startup_duration, "solver.startup_duration", allow_zero=True)
+        if s.startup_duration > s.duration:
+            raise ConfigError(f"solver.startup_duration: must not exceed duration ({s.duration:g}), "
+                              f"got {s.startup_duration:g}")
+        ratio = s.startup_duration / s.step_size
+        if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
+            raise ConfigError(f"solver.startup_duration: must be a whole multiple of step_size "
+                              f"({s.step_size:g}), got {s.startup_duration:g}")
+    with errors.check():
+        if not 1 <= s.startup_substeps <= 1_000_000:
+            raise ConfigError(f"solver.startup_substeps: must be an integer in [1, 1e6] (1: the "
+                              f"normal step), got {s.startup_substeps}")
+    with errors.check():
+        if s.checkpoint_every < 0:
+            raise ConfigError(
+                f"solver.checkpoint_every: must be a number of chunks >= 0 (0: only at the end), "
+                f"got {s.checkpoint_every}"
+            )
+    with errors.check():
+        if not (s.compile is True or s.compile is False or s.compile == "auto"):
+            raise ConfigError(f"solver.compile: must be true, false or auto (compile when the run "
+                              f"is long enough to repay it), got {s.compile!r}")
+    with errors.check():
+        if s.method not in METHODS:
+            raise ConfigError(f"solver.method: unknown {s.method!r}; valid: {', '.join(METHODS)}")
+    errors.raise_any()

@@ -12,13 +12,14 @@ from conftest import ROOT
 from test_resume import assert_same_trajectory, stop_after
 
 from aci.checkpoint import CHECKPOINT, Checkpoint
-from aci.config import ConfigError, load_config, validate
+from aci.config import ConfigError, load_config
 from aci.dynamics import ControlAffine, LinearAgent, PaperAgent
 from aci.experiment import build
 from aci.identifier import ConcurrentIdentifier
 from aci.solver import run_simulation
 from aci.train import run
 from aci.trajectory import Trajectory
+from aci.validate import validate
 
 SINGLE = str(ROOT / "configs" / "single_agent.yaml")
 CONCURRENT = ["identifier.kind=concurrent"]

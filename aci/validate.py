@@ -1,0 +1,204 @@
+"""The one pass that checks a loaded config: its values, then each concept's own checks.
+
+:func:`aci.config.from_dict` calls :func:`validate` on the config it built. The checks of a value
+alone (a seed, a name, a gain's sign) are here; those that need a concept's code are that
+concept's, next to it: :func:`aci.graph.graph_arrays`, :func:`aci.dynamics.dynamics_dimensions`,
+:func:`aci.identifier.check_identifier_config`, :func:`aci.basis.basis_size`,
+:func:`aci.admissible.check_initial_weights`, :func:`aci.critic.check_gain_config`,
+:func:`aci.extrapolation.check_extrapolation_config`, :func:`aci.solver.check_solver_config`.
+Each raises :class:`aci.values.ConfigError` with the key path; this pass collects every
+independent error (:class:`aci.values.Errors`) and raises them as one.
+"""
+
+from __future__ import annotations
+
+from .admissible import check_initial_weights
+from .basis import basis_size
+from .critic import check_gain_config
+from .dynamics import dynamics_dimensions
+from .extrapolation import check_extrapolation_config
+from .graph import Graph, GraphError, graph_arrays
+from .identifier import check_identifier_config
+from .solver import check_solver_config
+from .values import ConfigError, Errors, as_array, finite, is_number, positive, probe_amplitudes, spd_matrix
+
+MAX_SCENARIOS = 1_000_000
+"""Scenarios per batch: a bound that catches a typo before it allocates the batch."""
+
+
+SCENARIO_DRAWS = ("perturb", "uniform")
+"""``scenarios.initial_state``: how the scenarios after the first draw x(0)."""
+
+
+def validate(cfg) -> None:
+    """Every check of a config; raises one :class:`ConfigError` with every independent error.
+
+    Checks that need the graph (N) or the dynamics (n, m) are skipped when those are invalid:
+    their errors would only repeat the first one.
+    """
+    errors = Errors()
+    n = m = graph = None
+    with errors.check():
+        n, m = dynamics_dimensions(cfg.dynamics)
+    with errors.check():
+        adjacency, pinning = graph_arrays(cfg.graph)
+        try:
+            graph = Graph(adjacency, pinning)
+        except GraphError as err:
+            raise ConfigError(f"graph: {err}") from None
+    if graph is not None and len(cfg.agents) == graph.n_agents:
+        before = len(errors.messages)
+        for i, agent in enumerate(cfg.agents):
+            with errors.check():
+                try:
+                    graph.support_of(i, agent.basis.support)
+                except GraphError as err:
+                    raise ConfigError(f"agents.{i + 1}.basis.{err}") from None
+        if len(errors.messages) > before:
+            graph = None
+        else:
+            graph = Graph(adjacency, pinning, supports=[a.basis.support for a in cfg.agents])
+    with errors.check():
+        if cfg.dtype not in ("float64", "float32"):
+            raise ConfigError(f"dtype: must be float64 or float32, got {cfg.dtype!r}")
+    with errors.check():
+        _validate_run_fields(cfg)
+    with errors.check():
+        check_solver_config(cfg.solver)
+    with errors.check():
+        _validate_scenarios(cfg)
+    with errors.check():
+        check_identifier_config(cfg, n)
+    if graph is not None:
+        with errors.check():
+            p = cfg.probe
+            amplitudes = probe_amplitudes(p.amplitude, graph.n_agents)
+            if (amplitudes < 0).any():
+                raise ConfigError(f"probe.amplitude: must be non-negative, got {p.amplitude!r}")
+    with errors.check():
+        positive(cfg.probe.decay, "probe.decay", allow_zero=True)
+    with errors.check():
+        finite(cfg.probe.shift, "probe.shift")
+    if graph is None or n is None:
+        errors.raise_any()
+        return
+    checked, before = {}, len(errors.messages)
+    for i, agent in enumerate(cfg.agents):
+        if agent.dynamics is None:
+            continue
+        with errors.check():
+            key = repr(agent.dynamics)
+            if key not in checked:
+                checked[key] = dynamics_dimensions(agent.dynamics, f"agents.{i + 1}.dynamics")
+            if checked[key] != (n, m):
+                raise ConfigError(
+                    f"agents.{i + 1}.dynamics: {agent.dynamics.kind!r} has n = {checked[key][0]} "
+                    f"states and m = {checked[key][1]} inputs, the network's model "
+                    f"{cfg.dynamics.kind!r} n = {n}, m = {m}; every agent of a network needs the "
+                    f"same n and m"
+                )
+    if len(errors.messages) > before:  # the agents' other checks assume one n and m
+        errors.raise_any()
+    for i, agent in enumerate(cfg.agents):
+        _validate_agent(cfg, i, agent, graph, n, m, errors)
+    errors.raise_any()
+    basis_sizes = [basis_size(a.basis, len(graph.support(i)), n, f"agents.{i + 1}.basis")
+                   for i, a in enumerate(cfg.agents)]
+    check_extrapolation_config(cfg, basis_sizes, n)
+
+
+def _validate_run_fields(cfg) -> None:
+    if not 0 <= cfg.seed < 2**64:
+        raise ConfigError(f"seed: must be an integer in [0, 2**64), got {cfg.seed}")
+    if not cfg.name or any(c in cfg.name for c in "/\\") or cfg.name in (".", ".."):
+        raise ConfigError(
+            f"name: must be a non-empty file name without path separators (it names the run "
+            f"directory), got {cfg.name!r}"
+        )
+    import torch
+
+    try:
+        torch.device(cfg.device)
+    except (RuntimeError, ValueError):
+        raise ConfigError(f"device: not a torch device, got {cfg.device!r}; e.g. cpu, cuda, "
+                          f"cuda:1") from None
+
+
+def _validate_scenarios(cfg) -> None:
+    if cfg.log.every < 1:
+        raise ConfigError(f"log.every: must be a number of records >= 1, got {cfg.log.every}")
+    sc = cfg.scenarios
+    if not 1 <= sc.count <= MAX_SCENARIOS:
+        raise ConfigError(f"scenarios.count: must lie in [1, {MAX_SCENARIOS}] (1: the configured "
+                          f"scenario alone), got {sc.count}")
+    if sc.initial_state not in SCENARIO_DRAWS:
+        raise ConfigError(f"scenarios.initial_state: unknown {sc.initial_state!r}; valid: "
+                          f"{', '.join(SCENARIO_DRAWS)}")
+    positive(sc.spread, "scenarios.spread", allow_zero=True)
+    if sc.seed < 0:
+        raise ConfigError(f"scenarios.seed: must be a non-negative integer, got {sc.seed}")
+    if cfg.seed + sc.count - 1 >= 2**64:
+        raise ConfigError(f"scenarios.count: the identifier seeds seed + b of scenarios "
+                          f"b < {sc.count} must stay below 2**64; lower seed ({cfg.seed})")
+    positive(sc.consensus_tolerance, "scenarios.consensus_tolerance")
+
+
+def _validate_agent(cfg, i, agent, graph, n, m, errors: Errors) -> None:
+    where = f"agents.{i + 1}"
+    with errors.check():
+        x0 = as_array(agent.x0, f"{where}.x0", 1)
+        if x0.shape != (n,):
+            raise ConfigError(f"{where}.x0: expected {n} entries (the state size), got {x0.size}")
+    with errors.check():
+        spd_matrix(agent.Q, n, f"{where}.Q")
+    with errors.check():
+        spd_matrix(agent.R, m, f"{where}.R")
+    with errors.check():
+        if not isinstance(agent.Q_neighbours, dict):
+            raise ConfigError(f"{where}.Q_neighbours: expected a mapping agent -> matrix, got "
+                              f"{agent.Q_neighbours!r}")
+        hood = [j + 1 for j in graph.in_neighbours(i)]
+        for j, q in agent.Q_neighbours.items():
+            with errors.check():
+                if isinstance(j, bool) or not isinstance(j, int) or j not in hood:
+                    raise ConfigError(
+                        f"{where}.Q_neighbours: key {j!r} is not an in-neighbour of agent "
+                        f"{i + 1}; its in-neighbours are {hood}"
+                    )
+                spd_matrix(q, n, f"{where}.Q_neighbours.{j}")
+    c, a = agent.critic, agent.actor
+    for value, name, kw in ((c.eta_c, "critic.eta_c", {}), (c.nu, "critic.nu", {}),
+                            (c.initial_gain, "critic.initial_gain", {}),
+                            (c.reset_floor, "critic.reset_floor", {"allow_zero": True}),
+                            (a.eta_a, "actor.eta_a", {}),
+                            (a.eta_a1, "actor.eta_a1", {"allow_zero": True}),
+                            (a.bound, "actor.bound", {"allow_inf": True})):
+        with errors.check():
+            positive(value, f"{where}.{name}", **kw)
+    with errors.check():
+        if not 0 <= c.forgetting < 1:
+            raise ConfigError(f"{where}.critic.forgetting: must lie in [0, 1), got {c.forgetting}")
+    with errors.check():
+        positive(c.reset_every, f"{where}.critic.reset_every")
+        step = cfg.solver.step_size
+        ratio = c.reset_every / step if is_number(step) and step > 0 else 1.0
+        # only a reset that can happen needs the step grid
+        if c.reset_floor > 0 and (abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio)
+                                  or round(ratio) < 1):
+            raise ConfigError(
+                f"{where}.critic.reset_every: must be a whole multiple of solver.step_size "
+                f"({cfg.solver.step_size:g}), got {c.reset_every:g}; the reset runs on the step "
+                f"grid")
+    with errors.check():
+        check_gain_config(cfg, c, a, where)
+    with errors.check():
+        if c.reset_floor >= c.initial_gain:
+            raise ConfigError(
+                f"{where}.critic.reset_floor: must be below initial_gain ({c.initial_gain:g}), "
+                f"got {c.reset_floor:g}"
+            )
+    n_basis = None
+    with errors.check():
+        n_basis = basis_size(agent.basis, len(graph.support(i)), n, f"{where}.basis")
+    if n_basis is not None:
+        check_initial_weights(cfg, graph, i, errors)
