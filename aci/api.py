@@ -12,15 +12,18 @@ solver: ``aci.build(cfg).simulate()`` (:meth:`aci.experiment.Experiment.simulate
 
 from __future__ import annotations
 
-import datetime as dt
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from os import PathLike
 from pathlib import Path
 from typing import Any
 
 from .config import ExperimentConfig, apply_settings, from_dict, load_raw
+from .rundir import RunDirectoryError, claim_run_dir, default_run_dir
+from .runner import run_experiment
 from .trajectory import Trajectory
+
+__all__ = ["RunDirectoryError", "RunResult", "default_run_dir", "resolve_config", "run"]
 
 
 @dataclass(frozen=True)
@@ -64,64 +67,19 @@ def resolve_config(config_or_path: ExperimentConfig | Mapping | str | PathLike,
     return from_dict(apply_settings(data, overrides))
 
 
-def default_run_dir(cfg: ExperimentConfig, root: str | PathLike = "runs") -> Path:
-    """``runs/<name>__<seed>__<time>``, the CLI's default."""
-    stamp = dt.datetime.now().strftime("%Y%m%d-%H%M%S")
-    return Path(root) / f"{cfg.name}__{cfg.seed}__{stamp}"
-
-
-class RunDirectoryError(FileExistsError):
-    """A run directory that already holds a run, given without ``overwrite``."""
-
-
-RUN_FILES = ("config.yaml", "trajectory.npz", "summary.json", "checkpoint.pt")
-"""The files that make a directory a run directory (with the TensorBoard event files)."""
-
-
-def earlier_run_files(run_dir: str | PathLike) -> list[Path]:
-    """The files an earlier run left in ``run_dir``: :data:`RUN_FILES`, TensorBoard event
-    files and (only where one of those is there) the figures, ``*.png``. Empty for a missing or
-    empty directory, or one of other files."""
-    run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        return []
-    found = [run_dir / name for name in RUN_FILES if (run_dir / name).is_file()]
-    found += sorted(run_dir.glob("events.out.tfevents.*"))
-    return found + sorted(run_dir.glob("*.png")) if found else []
-
-
-def claim_run_dir(run_dir: str | PathLike, *, overwrite: bool = False,
-                  keep_config: bool = False) -> None:
-    """Make ``run_dir`` ready for a run from t = 0.
-
-    A directory that holds an earlier run (:func:`earlier_run_files`) raises
-    :class:`RunDirectoryError` unless ``overwrite``; with it, that run's files are removed
-    first, so that its TensorBoard event file does not show beside the new one as one run.
-    ``keep_config`` keeps its ``config.yaml`` (a run restarted from t = 0 with its own config).
-    """
-    found = earlier_run_files(run_dir)
-    if found and not overwrite:
-        names = ", ".join(p.name for p in found[:4]) + (", ..." if len(found) > 4 else "")
-        raise RunDirectoryError(
-            f"{str(run_dir)!r} already holds a run ({names}); writing into it would mix the two. "
-            f"Give another directory, or replace that run with --overwrite (aci.run: "
-            f"overwrite=True), or continue it with python -m aci.train --resume {run_dir}")
-    for path in found:
-        if not (keep_config and path.name == "config.yaml"):
-            path.unlink()
-
-
 def run(config_or_path: ExperimentConfig | Mapping | str | PathLike,
         out_dir: str | PathLike | None = None, overrides: Mapping[str, Any] | None = None, *,
-        quiet: bool = True, figures: bool = True, overwrite: bool = False) -> RunResult:
-    """Run an experiment as ``python -m aci.train`` does and return its :class:`RunResult`.
+        quiet: bool = True, figures: bool = True, overwrite: bool = False, resume: bool = False,
+        stop: Callable[[], bool] | None = None) -> RunResult:
+    """Run an experiment and return its :class:`RunResult`; ``python -m aci.train`` calls this.
 
     Parameters
     ----------
     config_or_path : ExperimentConfig, mapping or path
         A config, raw config data (the YAML file's structure) or a YAML file.
     out_dir : path, optional
-        The run directory (default ``runs/<name>__<seed>__<time>``).
+        The run directory (default :func:`aci.rundir.default_run_dir`,
+        ``runs/<name>__<seed>__<time>``).
     overrides : mapping, optional
         Dotted keys to values, e.g. ``{"solver.duration": 2.0, "agents.2.critic.eta_c": 1.0}``.
     quiet : bool
@@ -130,15 +88,21 @@ def run(config_or_path: ExperimentConfig | Mapping | str | PathLike,
         Write the figures (PNG and TensorBoard).
     overwrite : bool
         Replace a run already in ``out_dir`` (its files are removed first).
+    resume : bool
+        Continue the interrupted run in ``out_dir`` from its checkpoint (the config must be the
+        one it was written with); the result equals the uninterrupted run bitwise.
+    stop : callable, optional
+        Checked at every record, like Ctrl-C: a true value stops the run with a checkpoint
+        (``status == "interrupted"``).
 
     Raises :class:`aci.config.ConfigError` (every independent error at once) for an invalid
-    config, and :class:`RunDirectoryError` when ``out_dir`` holds a run and ``overwrite`` is
-    not given. A diverged run is a result (``status == "diverged"``), not an exception.
+    config, :class:`RunDirectoryError` when ``out_dir`` holds a run and neither ``overwrite``
+    nor ``resume`` is given, and :class:`aci.checkpoint.CheckpointError` when ``resume`` finds
+    nothing to continue. A diverged run is a result (``status == "diverged"``), not an exception.
     """
-    from .train import run as train_run
-
     cfg = resolve_config(config_or_path, overrides)
     run_dir = default_run_dir(cfg) if out_dir is None else Path(out_dir)
-    claim_run_dir(run_dir, overwrite=overwrite)
-    summary = train_run(cfg, run_dir, quiet=quiet, figures=figures)
+    if not resume:
+        claim_run_dir(run_dir, overwrite=overwrite)
+    summary = run_experiment(cfg, run_dir, quiet=quiet, figures=figures, resume=resume, stop=stop)
     return RunResult(cfg, run_dir, summary, Trajectory.load(run_dir / "trajectory.npz"))

@@ -185,13 +185,14 @@ def given_initial_weights(raw: dict, n_agents: int) -> set[tuple[int, str]]:
     """The ``(agent, part)`` pairs (agent 0-based, part ``critic``/``actor``) whose
     ``initial_weights`` the raw config data (after overrides) sets, in the agent's entry or in
     ``agent_defaults``; the others take the default of :class:`aci.config.CriticConfig`."""
-    from .config import _agent_entries, _set_in
+    from .config import _agent_entries
+    from .raw import set_in
 
     defaults = raw.get("agent_defaults") or {}
     entries = _agent_entries(raw.get("agents"), n_agents)
     return {(i, part) for i, entry in enumerate(entries) for part in ("critic", "actor")
-            if _set_in(entry or {}, [part, "initial_weights"])
-            or _set_in(defaults, [part, "initial_weights"])}
+            if set_in(entry or {}, [part, "initial_weights"])
+            or set_in(defaults, [part, "initial_weights"])}
 
 
 def _source(w, given: bool | None, value) -> str:

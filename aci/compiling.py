@@ -15,7 +15,7 @@ COMPILE_OPTIONS = {
     "cpp_wrapper_build_separate": True,
     "unsafe_marked_cacheable_functions": {"torch.ops.higher_order.while_loop": torch.__version__},
 }
-"""Inductor options of ``compile`` and of :class:`~aci.solver.MultiStep`, measured on a 2-core CPU:
+"""Inductor options of ``compile`` and of :class:`~aci.multistep.MultiStep`, measured on a 2-core CPU:
 
 - scalar C++ (``cpp.simdlen`` 1) for CPU kernels: the closed loop's innermost axes are tiny
   (n = 2, M <= 21), where masked vector loops lose; scalar kernels were 1.5x faster (five

@@ -18,14 +18,12 @@ import copy
 import dataclasses
 import math
 import re
-import typing
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
-import numpy as np
 import yaml
 
+from .raw import apply_overrides, apply_settings, build_dataclass, load_raw, merge, set_in, to_plain
 from .values import ConfigError, format_config_error, matrix, probe_amplitudes, spd_matrix, weights_vector
 from .values import Errors as _Errors
 
@@ -395,7 +393,7 @@ class ExperimentConfig:
 
     def to_dict(self) -> dict:
         """Plain data (for YAML); ``agents`` as a mapping from agent number."""
-        d = _to_plain(self)
+        d = to_plain(self)
         d["agents"] = {i + 1: a for i, a in enumerate(d["agents"])}
         return d
 
@@ -404,122 +402,6 @@ class ExperimentConfig:
 
 
 # ---------------------------------------------------------------------------- loading
-def _to_plain(obj):
-    if dataclasses.is_dataclass(obj):
-        return {f.name: _to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, (list, tuple)):
-        return [_to_plain(v) for v in obj]
-    if isinstance(obj, dict):
-        return {k: _to_plain(v) for k, v in obj.items()}
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, float) and math.isinf(obj):
-        return ".inf" if obj > 0 else "-.inf"
-    return obj
-
-
-def _is_dataclass_type(tp) -> bool:
-    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
-
-
-def _coerce(value, tp, where):
-    """Convert a YAML scalar to the declared type, or raise ConfigError."""
-    if tp is bool:
-        if isinstance(value, bool):
-            return value
-        raise ConfigError(f"{where}: expected true or false, got {value!r}")
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, str) and value.strip().lower() in (".inf", "inf", "infinity"):
-            return math.inf
-        if isinstance(value, str):
-            # PyYAML follows YAML 1.1, which reads 1e-3 (no dot) as a string.
-            try:
-                value = float(value)
-            except ValueError:
-                raise ConfigError(f"{where}: expected a number, got {value!r}") from None
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
-        try:
-            value = float(value)
-        except OverflowError:  # an integer beyond the float range
-            raise ConfigError(f"{where}: {value} is too large for a float") from None
-        if math.isnan(value):
-            raise ConfigError(f"{where}: NaN is not a valid value")
-        return value
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
-        return value
-    return value
-
-
-def _build(cls, data, where, errors: _Errors | None = None):
-    """``cls`` from a mapping, each value coerced to its field's type.
-
-    With ``errors``, the messages go there and the result keeps the defaults of the fields in
-    error (so that the rest can still be validated); without, they are raised together.
-    """
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        message = f"{where or 'config'}: expected a mapping, got {data!r}"
-        if errors is None:
-            raise ConfigError(message)
-        errors.messages.append(message)
-        return cls()
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    collect = errors is not None
-    errors = _Errors() if errors is None else errors
-    # agent_defaults is read by from_dict before the rest reaches here, but is valid all the same
-    valid = [*fields, "agent_defaults"] if cls is ExperimentConfig else list(fields)
-    errors.messages += [f"unknown key {k!r} in {where or 'the config'}; valid keys: "
-                        f"{', '.join(valid)}" for k in data if k not in fields]
-    hints = typing.get_type_hints(cls)
-    kwargs = {}
-    for name, value in data.items():
-        if name not in fields:
-            continue
-        tp = hints[name]
-        sub = f"{where}.{name}" if where else name
-        optional = _optional_dataclass(tp)
-        with errors.check():
-            if _is_dataclass_type(tp):
-                kwargs[name] = _build(tp, value, sub, errors if collect else None)
-            elif optional is not None and value is not None:
-                kwargs[name] = _build(optional, value, sub, errors if collect else None)
-            elif tp in (bool, int, float, str):
-                kwargs[name] = _coerce(value, tp, sub)
-            else:
-                kwargs[name] = copy.deepcopy(value)
-    if not collect:
-        errors.raise_any()
-    return cls(**kwargs)
-
-
-def _optional_dataclass(tp):
-    """``D`` for a field typed ``D | None`` with ``D`` a dataclass, else None."""
-    args = typing.get_args(tp)
-    if len(args) == 2 and type(None) in args:
-        inner = next(a for a in args if a is not type(None))
-        if _is_dataclass_type(inner):
-            return inner
-    return None
-
-
-def _merge(base: dict, over: dict) -> dict:
-    out = copy.deepcopy(base)
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict) and k != "Q_neighbours":
-            out[k] = _merge(out[k], v)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
-
-
 def from_dict(data: dict) -> ExperimentConfig:
     """Build and validate an :class:`ExperimentConfig` from plain data.
 
@@ -536,8 +418,8 @@ def from_dict(data: dict) -> ExperimentConfig:
     if not isinstance(defaults, dict):
         errors.messages.append(f"agent_defaults: expected a mapping, got {defaults!r}")
         defaults = {}
-    _build(AgentConfig, defaults, "agent_defaults", errors)
-    cfg = _build(ExperimentConfig, data, "", errors)
+    build_dataclass(AgentConfig, defaults, "agent_defaults", errors)
+    cfg = build_dataclass(ExperimentConfig, data, "", errors, extra_keys=("agent_defaults",))
     from .graph import graph_arrays
 
     n = None
@@ -555,15 +437,15 @@ def from_dict(data: dict) -> ExperimentConfig:
                                    f"got {raw!r}")
             agents = None  # nothing to validate the others against
             continue
-        _build(AgentConfig, raw, f"agents.{i + 1}", errors)  # the agent's own keys, as its own
-        merged = _merge(defaults, raw)
+        build_dataclass(AgentConfig, raw, f"agents.{i + 1}", errors)  # the agent's own keys, as its own
+        merged = merge(defaults, raw)
         own_model = merged.get("dynamics")
         if isinstance(own_model, dict) and "kind" not in own_model:
             network_model = data.get("dynamics") or {}
-            merged["dynamics"] = _merge(network_model if isinstance(network_model, dict) else {},
+            merged["dynamics"] = merge(network_model if isinstance(network_model, dict) else {},
                                         own_model)
         # The merged entry's errors are those above or agent_defaults' (reported as such).
-        built.append(_build(AgentConfig, merged, f"agents.{i + 1}", _Errors()))
+        built.append(build_dataclass(AgentConfig, merged, f"agents.{i + 1}", _Errors()))
     if agents is None:
         errors.raise_any()
     cfg = dataclasses.replace(cfg, agents=tuple(built))
@@ -581,19 +463,6 @@ def from_dict(data: dict) -> ExperimentConfig:
 _AGENT_FIELD = re.compile(r"^agents\.(\d+)\.([\w.]+)(:.*)$", re.S)
 
 
-def _set_in(raw, parts) -> bool:
-    """Whether the dotted path ``parts`` (or a leaf on its way) is set in the raw mapping."""
-    node = raw
-    for p in parts:
-        if not isinstance(node, dict):
-            return True  # a leaf value on the way: the path's value comes from here
-        key = _key(node, p)
-        if key not in node:
-            return False
-        node = node[key]
-    return True
-
-
 def _attribute_to_defaults(messages, agents, defaults) -> list[str]:
     """Messages about ``agents.i.path`` whose value agent i inherits from ``agent_defaults``,
     rewritten as ``agent_defaults.path (used by agents ...)``, once for all those agents."""
@@ -603,7 +472,7 @@ def _attribute_to_defaults(messages, agents, defaults) -> list[str]:
         if match and agents is not None:
             i, path, rest = int(match[1]), match[2], match[3]
             parts = path.split(".")
-            if not _set_in(agents[i - 1], parts) and _set_in(defaults, parts):
+            if not set_in(agents[i - 1], parts) and set_in(defaults, parts):
                 out.setdefault(f"agent_defaults.{path}{{used}}{rest}", []).append(i)
                 continue
         out.setdefault(msg, [])
@@ -636,118 +505,6 @@ def _agent_entries(raw, n):
         )
     by_number = {int(k): v if v is not None else {} for k, v in raw.items()}
     return [by_number[i] for i in range(1, n + 1)]
-
-
-def apply_overrides(data: dict, overrides: list[str]) -> dict:
-    """Apply ``a.b.c=value`` overrides (value parsed as YAML) to raw config data.
-
-    Every malformed override is reported, together, as a :class:`ConfigError`.
-    """
-    errors = _Errors()
-    settings = []
-    for item in overrides:
-        with errors.check():
-            if "=" not in item:
-                raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. solver.step_size=1e-3")
-            key, text = item.split("=", 1)
-            try:
-                value = yaml.safe_load(text)
-            except yaml.YAMLError as err:
-                raise ConfigError(f"--set {item!r}: the value {text!r} is not valid YAML "
-                                  f"({_yaml_problem(err)}); quote a string, close brackets: "
-                                  f"e.g. [1, 2]") from None
-            settings.append((key, value))
-    errors.raise_any()
-    return apply_settings(data, settings)
-
-
-def apply_settings(data: dict, settings) -> dict:
-    """Set dotted keys to values (``{"solver.duration": 2.0}`` or pairs) in raw config data.
-
-    The Python form of ``--set``: values are Python objects, not YAML text. A new key that is a
-    number (``agents.5.Q_neighbours.2``) is the integer, as YAML would read it in a file.
-    """
-    data = copy.deepcopy(data)
-    items = settings.items() if isinstance(settings, dict) else settings
-    errors = _Errors()
-    for key, value in items:
-        with errors.check():
-            if not isinstance(key, str) or not key.strip():
-                raise ConfigError(f"override {key!r}: expected a dotted key such as solver.step_size")
-            node = data
-            parts = key.strip().split(".")
-            for part in parts[:-1]:
-                k = _key(node, part)
-                if node.get(k) is None:
-                    node[k] = {}
-                node = node[k]
-                if not isinstance(node, dict):
-                    raise ConfigError(f"--set {key}: {part!r} is not a section")
-            node[_key(node, parts[-1])] = copy.deepcopy(value)
-    errors.raise_any()
-    return data
-
-
-def _key(node, part):
-    """The key of ``node`` that the dotted-path part ``part`` names: an existing key as written,
-    else a whole number as an int (YAML reads the key ``2:`` of a file as the integer 2)."""
-    if part in node:
-        return part
-    if part.isdigit():
-        return int(part)
-    return part
-
-
-def _yaml_problem(err: yaml.YAMLError) -> str:
-    """PyYAML's error without its ``"<unicode string>"`` source lines: the problem and where."""
-    mark = getattr(err, "problem_mark", None)
-    problem = getattr(err, "problem", None) or str(err).splitlines()[0]
-    context = getattr(err, "context", None)
-    text = f"{context}, {problem}" if context else problem
-    if mark is not None:
-        text += f" at line {mark.line + 1}, column {mark.column + 1}"
-    return text
-
-
-class _UniqueKeyLoader(yaml.SafeLoader):
-    """PyYAML's safe loader, except that a key given twice in one mapping is an error.
-
-    PyYAML keeps the last value silently, so a setting edited in one place and left in another
-    would quietly lose the edit.
-    """
-
-    def construct_mapping(self, node, deep=False):
-        seen = {}
-        for key_node, _ in node.value:
-            if key_node.tag == "tag:yaml.org,2002:merge":  # `<<: *anchor`, expanded by PyYAML
-                continue
-            key = self.construct_object(key_node, deep=deep)
-            try:
-                duplicate = key in seen
-            except TypeError:  # an unhashable key: construct_mapping reports it
-                break
-            if duplicate:
-                raise ConfigError(
-                    f"line {key_node.start_mark.line + 1}: the key {key!r} appears twice in one "
-                    f"mapping (first on line {seen[key] + 1}); keep one"
-                )
-            seen[key] = key_node.start_mark.line
-        return super().construct_mapping(node, deep=deep)
-
-
-def load_raw(path) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"config file {str(path)!r} does not exist")
-    try:
-        data = yaml.load(path.read_text(), Loader=_UniqueKeyLoader)  # noqa: S506 - a safe loader
-    except ConfigError as err:
-        raise ConfigError(f"{path}: {err}") from None
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        at = f":{mark.line + 1}:{mark.column + 1}" if mark is not None else ""
-        raise ConfigError(f"{path}{at}: not valid YAML: {_yaml_problem(err)}") from None
-    return data or {}
 
 
 def load_config(path, overrides: list[str] | None = None) -> ExperimentConfig:

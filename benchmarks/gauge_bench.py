@@ -24,9 +24,9 @@ from pathlib import Path
 
 import torch
 
+from aci.api import run
 from aci.config import load_config
 from aci.gauge import FrozenNetwork, GaugeSettings, Shooter, format_table, gauge, gauge_run, load_run
-from aci.train import run
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -18,7 +18,7 @@ runs the same comparison CPU against CPU, a dry run of the script). Otherwise it
 3. times the run for one scenario and for ``--batch`` scenarios on both devices;
 4. with ``--compile``: runs the device's integration interval once with the many-steps path
    (the default: the steps between two events as one compiled ``while_loop``,
-   ``aci.solver.MultiStep``) and once with ``multistep=False`` (one compiled call per step),
+   ``aci.multistep.MultiStep``) and once with ``multistep=False`` (one compiled call per step),
    checks that they agree bit for bit (they do on the CPU, tests/test_multistep.py), and times
    both. The loop reads its stop condition on the host every iteration, so on a GPU it is
    expected to synchronise once per step; check 2 is run on the per-step path for that reason

@@ -9,7 +9,7 @@ A case is ``method:B``: ``split`` (split_rk4 at the config's step 5e-4) or ``fus
 (no startup layer) with ``B`` scenarios. For each case two compiled integrators of the same
 closed loop are built: the per-step path (``Integrator(..., multistep=False)``: one compiled
 call per step, the step loop in Python) and the multi-step path (the steps between two events
-as one compiled ``while_loop``, :class:`aci.solver.MultiStep`). Each is compiled by its first
+as one compiled ``while_loop``, :class:`aci.multistep.MultiStep`). Each is compiled by its first
 call; that call's wall time is printed as its compile time.
 
 Then, repeat by repeat, every integrator in turn integrates 100 steps from t = 0 in five calls of

@@ -541,7 +541,7 @@ def section_jax(rep: Report, args):
     n_batch = 10 if args.quick else 50
     fns["jax batch"], compile_s["jax batch"] = jax_steps(sb, "split_rk4", h_split, n_batch, True)
 
-    # many steps per compiled call (aci.solver.MultiStep): one call integrates n_steps steps
+    # many steps per compiled call (aci.multistep.MultiStep): one call integrates n_steps steps
     # in a compiled while_loop, no events (events=False), as between two events of a run
     for name, method, h in (("aci rk4 loop", "rk4_fused", h_rk4), ("aci split loop", "split_rk4",
                                                                     h_split)):

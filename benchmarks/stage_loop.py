@@ -3,7 +3,7 @@
 Inductor's compile of the multi-step loop grows with the body's graph, and the split step's body
 holds four evaluations of the closed loop's non-stiff part (~380 ATen operations each) and two
 exact critic flows. This builds, each in a fresh process on an inductor cache that holds none of
-them (the precompiled headers aside), three :class:`aci.solver.MultiStep` loops of the default
+them (the precompiled headers aside), three :class:`aci.multistep.MultiStep` loops of the default
 config:
 
 - ``stage``: one Runge-Kutta stage per iteration (advance, one evaluation): the smallest body;
@@ -36,7 +36,7 @@ VARIANTS = ("stage", "split step", "staged split step")
 
 
 def staged_split_step(loop, example):
-    """``step(t, h, carry)`` for :class:`~aci.solver.MultiStep`, ``carry = (state, rate, aux)``
+    """``step(t, h, carry)`` for :class:`~aci.multistep.MultiStep`, ``carry = (state, rate, aux)``
     as :meth:`~aci.split.SplitRK4.step` takes it, with the step's four evaluations as one
     inner ``while_loop`` over a graph of one evaluation.
 
@@ -51,7 +51,7 @@ def staged_split_step(loop, example):
     from torch.fx.experimental.proxy_tensor import make_fx
 
     from aci.closed_loop import StiffData
-    from aci.solver import _lift_constants, drop_identity_views, merge_common_subexpressions
+    from aci.multistep import _lift_constants, drop_identity_views, merge_common_subexpressions
 
     def stage(s, k, acc, rest, critic, t, h):
         c = torch.where(s < 2, 0.5, 1.0).to(h.dtype)
@@ -125,7 +125,7 @@ def _body(which, loop, split, carry):
 def measure(which: str) -> None:
     import torch
 
-    from aci.solver import MultiStep
+    from aci.multistep import MultiStep
 
     loop, split, carry, h = _problem()
     with torch.no_grad():
@@ -142,9 +142,9 @@ def measure(which: str) -> None:
 
 
 def split_loops():
-    """The default config's split step and staged split step as :class:`~aci.solver.MultiStep`
+    """The default config's split step and staged split step as :class:`~aci.multistep.MultiStep`
     loops, their carry at the start and the step size."""
-    from aci.solver import MultiStep
+    from aci.multistep import MultiStep
 
     loop, split, carry, h = _problem()
     return {w: MultiStep(_body(w, loop, split, carry)) for w in VARIANTS[1:]}, carry, h

@@ -35,8 +35,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from aci.api import run  # noqa: E402
 from aci.config import load_config  # noqa: E402
-from aci.train import run  # noqa: E402
 from aci.trajectory import Trajectory  # noqa: E402
 
 W_STAR = np.array([0.5, 1.0, 0.0])
@@ -73,7 +73,7 @@ def evaluate(name: str, config: str, overrides: list[str], args) -> dict:
     cfg = load_config(ROOT / config, sets)
     out = args.out / name.replace(", ", "_").replace(" ", "_")
     start = time.perf_counter()
-    summary = run(cfg, out, quiet=True, figures=False)
+    summary = run(cfg, out, quiet=True, figures=False).summary
     wall = time.perf_counter() - start
     traj = Trajectory.load(out / "trajectory.npz")
     stats = summary["scenarios"]

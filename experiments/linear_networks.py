@@ -30,10 +30,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from aci.api import run  # noqa: E402
 from aci.config import from_dict  # noqa: E402
 from aci.experiment import build  # noqa: E402
 from aci.oracle import LinearNetwork, known_answer_weights  # noqa: E402
-from aci.train import run  # noqa: E402
 
 A = [[0.0, 1.0], [-1.0, 0.5]]
 B = [[0.0], [1.0]]
@@ -73,7 +73,7 @@ def network_config(adjacency, pinning, method: str, duration: float) -> dict:
 def evaluate(name, adjacency, pinning, method, args) -> dict:
     cfg = from_dict(network_config(adjacency, pinning, method, args.duration))
     out = args.out / f"{name.replace(' ', '_')}_{method}"
-    summary = run(cfg, out, quiet=True, figures=False)
+    summary = run(cfg, out, quiet=True, figures=False).summary
     ex = build(cfg)
     net = LinearNetwork.from_loop(ex.loop)
     errors = []

@@ -2,7 +2,7 @@
 
     PYTHONPATH=. python experiments/nash_oracle.py configs/five_agents.yaml configs/seven_agents.yaml
 
-For each config: its agents linearised at the origin (aci.oracle.nash_of_loop), the equilibrium
+For each config: its agents linearised at the origin (aci.nash.nash_of_loop), the equilibrium
 reached from the cooperative regulator (scheme, iterations, the loop's largest real part, the
 best-response residual), and the same from the per-agent LQR start (``initial_weights: lqr``:
 ``u_i = -(d_i + a_i0) R_i^-1 B_i' P_i e_i``, ``P_i`` the LQR of ``(A_i, (d_i + a_i0) B_i)``). Then per
@@ -20,7 +20,7 @@ import scipy.linalg
 
 from aci.config import load_config
 from aci.experiment import build
-from aci.oracle import NashError, linearised_network, solve_nash, upstream_agents
+from aci.nash import NashError, linearised_network, solve_nash, upstream_agents
 
 
 def own_lqr_start(net) -> np.ndarray:

@@ -105,7 +105,7 @@ def test_console_prints_the_run_directory_first_and_a_verdict_last(tmp_path, cap
 
 
 def test_a_compiling_run_says_what_its_first_interval_costs():
-    from aci.train import start_notes
+    from aci.runner import start_notes
 
     cfg = load_config(SINGLE)
     assert not any("first record interval" in line for line in start_notes(cfg, "r"))

@@ -11,13 +11,13 @@ import torch
 from conftest import ROOT
 from test_resume import assert_same_trajectory, stop_after
 
+from aci.api import run
 from aci.checkpoint import CHECKPOINT, Checkpoint
 from aci.config import ConfigError, load_config
 from aci.dynamics import ControlAffine, LinearAgent, PaperAgent
 from aci.experiment import build
 from aci.identifier import ConcurrentIdentifier
 from aci.solver import run_simulation
-from aci.train import run
 from aci.trajectory import Trajectory
 from aci.validate import validate
 
@@ -330,10 +330,10 @@ def test_interrupted_and_resumed_equals_uninterrupted_with_the_concurrent_identi
                                "solver.compile=false"])
     whole, part = tmp_path / "whole", tmp_path / "part"
     run(cfg, whole, quiet=True, figures=False)
-    summary = run(cfg, part, quiet=True, figures=False, stop=stop_after(5))
+    summary = run(cfg, part, quiet=True, figures=False, stop=stop_after(5)).summary
     assert summary["status"] == "interrupted"
     assert Checkpoint.load(part / CHECKPOINT).record_index == 5
-    summary = run(cfg, part, quiet=True, figures=False, resume=True)
+    summary = run(cfg, part, quiet=True, figures=False, resume=True).summary
     assert summary["status"] == "complete"
     assert_same_trajectory(whole, part)
 
@@ -432,7 +432,7 @@ def test_theta_hat_and_its_error_are_in_the_summary_and_the_trajectory(tmp_path)
                                "identifier.parameter_update=least_squares",
                                "solver.duration=0.1", "solver.step_size=1e-3",
                                "solver.compile=false", "log.tensorboard=false"])
-    summary = run(cfg, tmp_path / "run", quiet=True, figures=False)
+    summary = run(cfg, tmp_path / "run", quiet=True, figures=False).summary
     traj = Trajectory.load(tmp_path / "run" / "trajectory.npz")
     loop = build(cfg).loop
     final = loop.layout.unpack(Checkpoint.load(tmp_path / "run" / CHECKPOINT).state)["theta_hat"]
@@ -450,7 +450,7 @@ def test_theta_hat_and_its_error_are_in_the_summary_and_the_trajectory(tmp_path)
 
     exact = run(load_config(SINGLE, ["solver.duration=0.02", "solver.compile=false",
                                      "log.tensorboard=false"]),
-                tmp_path / "exact", quiet=True, figures=False)
+                tmp_path / "exact", quiet=True, figures=False).summary
     assert "theta_hat" not in exact["agents"][0] and "parameter_error" not in exact["agents"][0]
     with np.load(tmp_path / "exact" / "trajectory.npz") as data:
         assert "theta_hat" not in data.files and "parameter_error" not in data.files

@@ -29,7 +29,7 @@ from aci.check import main as check_main
 from aci.config import ConfigError, from_dict, load_config
 from aci.graph import Graph
 from aci.random_graphs import network_dict, random_graph
-from aci.train import start_notes
+from aci.runner import start_notes
 
 SIX = str(ROOT / "configs" / "six_agents.yaml")
 PAPER_A = np.array([[-1.0, 1.0], [-0.5, 4.0]])  # df/dx(0) of SPEC 5's agent: (cos 0 + 2)^2 = 9

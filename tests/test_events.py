@@ -14,10 +14,10 @@ import pytest
 import torch
 from conftest import ROOT
 
+from aci.api import run
 from aci.config import load_config
 from aci.experiment import build
 from aci.solver import Integrator, run_simulation, steps_taken
-from aci.train import run
 
 SINGLE = str(ROOT / "configs" / "single_agent.yaml")
 FIVE = str(ROOT / "configs" / "five_agents.yaml")
@@ -118,7 +118,7 @@ def test_summary_n_steps_includes_the_startup_layer(tmp_path):
                                "solver.compile=false", "solver.chunk=0.02",
                                "solver.startup_duration=0.02", "solver.startup_substeps=4",
                                "log.tensorboard=false"])
-    summary = run(cfg, tmp_path / "run", quiet=True, figures=False)
+    summary = run(cfg, tmp_path / "run", quiet=True, figures=False).summary
     assert summary["n_steps"] == 80 + 20
 
 

@@ -267,7 +267,7 @@ def test_model_based_curves_are_logged(tmp_path):
     rank condition goes from 0 to positive as the model is learnt."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    from aci.train import run
+    from aci.api import run
 
     cfg = load_config(SINGLE, ["solver.compile=false", "identifier.kind=concurrent",
                                "solver.duration=0.3", "solver.chunk=0.1"])

@@ -181,7 +181,7 @@ def test_grid_validation():
 # ----------------------------------------------------------------------------- CLI
 def tiny_run(tmp_path):
     """A finished two-second run of a linear single agent."""
-    from aci.train import run
+    from aci.api import run
 
     cfg = rk4_config({
         "graph": {"adjacency": [[0]], "pinning": [1]},

@@ -12,9 +12,10 @@ from tensorboard.backend.event_processing.event_accumulator import EventAccumula
 from tensorboard.plugins.hparams import plugin_data_pb2
 from tensorboard.util import tensor_util
 
+from aci.api import run
 from aci.config import load_config
 from aci.logger import _png_summary, custom_scalars_layout, step_unit, whole_records_end
-from aci.train import Progress, run
+from aci.runner import Progress
 from aci.trajectory import Trajectory
 
 SINGLE = str(ROOT / "configs" / "single_agent.yaml")

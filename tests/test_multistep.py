@@ -1,4 +1,4 @@
-"""Many steps per compiled call (aci.solver.MultiStep): the same numbers as one call per step.
+"""Many steps per compiled call (aci.multistep.MultiStep): the same numbers as one call per step.
 
 The multi-step path runs the steps between two events as one ``while_loop`` whose body is the
 traced step, at the times ``k.to(float64) * h``: the same floating-point operations as the
@@ -16,7 +16,8 @@ from aci import autodiff
 from aci.compiling import compiled
 from aci.config import load_config
 from aci.experiment import build
-from aci.solver import Integrator, MultiStep, drop_identity_views, merge_common_subexpressions, run_simulation
+from aci.multistep import MultiStep, drop_identity_views, merge_common_subexpressions
+from aci.solver import Integrator, run_simulation
 from aci.split import as_time
 
 H = 1e-3

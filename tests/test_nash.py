@@ -1,4 +1,4 @@
-"""The Nash oracle of the LQ graphical game (aci.oracle.solve_nash; docs/nash.md) against closed
+"""The Nash oracle of the LQ graphical game (aci.nash.solve_nash; docs/nash.md) against closed
 forms, Riccati answers and independent constructions on the error state; support and projection."""
 
 from __future__ import annotations
@@ -16,13 +16,11 @@ from aci.config import from_dict
 from aci.dynamics import PaperAgent
 from aci.experiment import build
 from aci.graph import Graph, GraphError
-from aci.oracle import (
-    LinearNetwork,
+from aci.nash import (
     NashError,
     block_support,
     cooperative_start,
     graphical_game,
-    known_answer_weights,
     linearised_network,
     nash_equilibrium,
     nash_of_loop,
@@ -30,6 +28,7 @@ from aci.oracle import (
     solve_nash,
     upstream_agents,
 )
+from aci.oracle import LinearNetwork, known_answer_weights
 
 # The paper's agent linearised at the origin (docs/method.md#agent): f = [-x1 + x2,
 # -0.5 x1 - 0.5 x2 (1 - (cos 2x1 + 2)^2)] has df/dx(0) = [[-1, 1], [-0.5, -0.5 (1 - 9)]] and

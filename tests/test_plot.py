@@ -4,9 +4,9 @@ from __future__ import annotations
 
 from conftest import ROOT
 
+from aci.api import run
 from aci.config import load_config
 from aci.plot import main
-from aci.train import run
 
 SINGLE = str(ROOT / "configs" / "single_agent.yaml")
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"

@@ -21,9 +21,10 @@ import pytest
 from conftest import ROOT
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
+from aci.api import run
 from aci.checkpoint import CHECKPOINT, Checkpoint, CheckpointError
 from aci.config import load_config
-from aci.train import main, run
+from aci.train import main
 from aci.trajectory import Trajectory
 
 SINGLE = str(ROOT / "configs" / "single_agent.yaml")
@@ -69,11 +70,11 @@ def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, method, extra):
     cfg = load_config(SINGLE, [*SHORT, f"solver.method={method}", *extra])
     whole, part = tmp_path / "whole", tmp_path / "part"
     run(cfg, whole, quiet=True, figures=False)
-    summary = run(cfg, part, quiet=True, figures=False, stop=stop_after(5))
+    summary = run(cfg, part, quiet=True, figures=False, stop=stop_after(5)).summary
     assert summary["status"] == "interrupted" and summary["interrupted"] is True
     ckpt = Checkpoint.load(part / CHECKPOINT)
     assert ckpt.status == "interrupted" and ckpt.record_index == 5  # between two chunks
-    summary = run(cfg, part, quiet=True, figures=False, resume=True)
+    summary = run(cfg, part, quiet=True, figures=False, resume=True).summary
     assert summary["status"] == "complete"
     assert Checkpoint.load(part / CHECKPOINT).status == "complete"
     assert_same_trajectory(whole, part)
@@ -311,14 +312,14 @@ def test_ctrl_c_once_the_config_is_written_exits_130_and_resumes(tmp_path, capsy
 def test_resume_without_a_checkpoint_starts_from_0_and_says_so(tmp_path, capsys, monkeypatch):
     # Ctrl-C while the experiment is built (before the run loop): the directory holds the
     # config and the start's event file, no checkpoint.
-    import aci.train
+    import aci.runner
 
     def interrupted(cfg):
         raise KeyboardInterrupt
 
     out = tmp_path / "run"
     with monkeypatch.context() as m:
-        m.setattr(aci.train, "build", interrupted)
+        m.setattr(aci.runner, "build", interrupted)
         assert main(["--config", SINGLE, *sum((["--set", o] for o in SHORT), []), "--out",
                      str(out), "--quiet"]) == 128 + signal.SIGINT
     err = capsys.readouterr().err
