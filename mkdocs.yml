@@ -58,6 +58,7 @@ nav:
   - Config reference: config.md
   - The method: method.md
   - Extending aci: extending.md
+  - Architecture: architecture.md
   - The concurrent identifier: concurrent_identifier.md
   - The optimality gauge: gauge.md
   - The Nash oracle: nash.md

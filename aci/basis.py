@@ -29,16 +29,9 @@ import torch
 from torch import nn
 
 from .autodiff import value_and_jacobian
+from .bases import BasisError
 from .plugins import import_user_class
 from .values import ConfigError
-
-
-class BasisError(ValueError):
-    """A basis that cannot be built from its config; ``field`` names the BasisConfig field."""
-
-    def __init__(self, field: str, message: str):
-        super().__init__(message)
-        self.field = field
 
 
 class QuadraticBasis(nn.Module):
@@ -524,8 +517,14 @@ def user_basis(cfg, n_blocks: int, n_states: int, dtype) -> nn.Module:
     return Centered(basis, D, dtype)
 
 
-BASES = {"quadratic": quadratic_basis, "polynomial": polynomial_basis, "mlp": mlp_basis}
-"""Registered basis kinds: ``name -> builder(BasisConfig, n_blocks, n_states, dtype) -> nn.Module``.
+BASES = {
+    "quadratic": quadratic_basis,
+    "polynomial": polynomial_basis,
+    "mlp": mlp_basis,
+}
+"""Registered basis kinds: ``name -> builder(BasisConfig, n_blocks, n_states, dtype) -> nn.Module``,
+or ``name -> "aci.bases.FILE:builder"``, a builder in its own file under ``aci/bases/``, imported
+when a config names it (docs/architecture.md#add-a-basis).
 
 A ``kind`` containing ``:`` is a user class instead (:func:`user_basis`)."""
 
@@ -541,7 +540,11 @@ def build_basis(cfg, n_blocks: int, n_states: int, dtype=torch.float64) -> nn.Mo
     if kind not in BASES:
         raise BasisError("kind", f"unknown {kind!r}; valid: {', '.join(BASES)}, or a user class "
                                  f"'module:Class'")
-    return BASES[kind](cfg, n_blocks, n_states, dtype)
+    builder = BASES[kind]
+    if isinstance(builder, str):  # a registered file of aci/bases/, imported on first use
+        builder = import_user_class(builder, error=BasisError, noun="registered basis", label="basis",
+                                    example="aci.bases.even_powers:even_powers_basis")
+    return builder(cfg, n_blocks, n_states, dtype)
 
 
 # ---------------------------------------------------------------------------- config checks

@@ -20,56 +20,13 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from .control_affine import ControlAffine, DynamicsError
 from .plugins import import_user_class
 from .values import ConfigError, as_array
 
-
-class DynamicsError(ValueError):
-    """An invalid model in a config; ``field`` names the config field (``kind``, ``options``)."""
-
-    def __init__(self, field: str, message: str):
-        super().__init__(message)
-        self.field = field
-
-
-class ControlAffine(nn.Module):
-    """Base class: control-affine dynamics with ``drift`` (f) and ``input_gain`` (g).
-
-    A subclass sets ``n_states`` (n) and ``n_inputs`` (m) and implements ``drift`` and
-    ``input_gain`` on the last axes, row by row, for any leading shape (..., N, n). Both must be
-    differentiable by autograd (``initial_weights: lqr`` linearises them at the origin) and
-    ``drift(0) = 0``: the leader sits at the origin, which must be an equilibrium.
-    """
-
-    n_states: int
-    n_inputs: int
-
-    def drift(self, x: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
-        raise NotImplementedError
-
-    def input_gain(self, x: torch.Tensor) -> torch.Tensor:  # pragma: no cover - abstract
-        raise NotImplementedError
-
-    def regressor(self, x: torch.Tensor) -> torch.Tensor:
-        """``Y(x)`` (..., N, n, p) with ``f(x) = Y(x) theta*`` (docs/method.md#extrapolation): the drift, linear in
-        its ``p`` unknown parameters. A model that has none raises ``NotImplementedError``."""
-        raise NotImplementedError(
-            f"{type(self).__name__} offers no regressor; the concurrent identifier and "
-            f"extrapolation with it need one")
-
-    def true_parameters(self) -> torch.Tensor:
-        """``theta*`` (p,), or (N, p) for per-agent parameters: ``drift(x) == Y(x) @ theta*``;
-        by default the model's ``theta`` attribute."""
-        theta = getattr(self, "theta", None)
-        if isinstance(theta, torch.Tensor):
-            return theta
-        raise NotImplementedError(
-            f"{type(self).__name__} offers no regressor; the concurrent identifier and "
-            f"extrapolation with it need one")
-
-    def forward(self, x: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """``f(x) + g(x) u`` with ``u`` of shape (..., N, m)."""
-        return self.drift(x) + (self.input_gain(x) @ u[..., None])[..., 0]
+__all__ = ["DYNAMICS", "ControlAffine", "DynamicsError", "GroupedDynamics", "LinearAgent", "PaperAgent",
+           "build_dynamics", "check_dynamics", "check_regressor", "dynamics_dimensions", "linearisation",
+           "regressor_size"]
 
 
 class PaperAgent(ControlAffine):
@@ -159,9 +116,14 @@ class LinearAgent(ControlAffine):
         return self.A.flatten(-2)
 
 
-DYNAMICS = {"paper": PaperAgent, "linear": LinearAgent}
-"""Registered models: ``name -> class``, built as ``Class(**options)`` (``linear``: from the
-config's ``A`` and ``B``). A ``kind`` containing ``:`` is a user class ``"module:Class"``."""
+DYNAMICS = {
+    "paper": PaperAgent,
+    "linear": LinearAgent,
+}
+"""Registered models: ``name -> class``, or ``name -> "aci.models.FILE:Class"``, a model in its own
+file under ``aci/models/``, imported when a config names it (docs/architecture.md#add-a-dynamics-model);
+built as ``Class(**options)`` (``linear``: from the config's ``A`` and ``B``). A ``kind``
+containing ``:`` is a user class ``"module:Class"``."""
 
 
 def build_dynamics(cfg, dtype=torch.float64) -> ControlAffine:
@@ -188,6 +150,9 @@ def build_dynamics(cfg, dtype=torch.float64) -> ControlAffine:
                                     label="model", example="mypkg.models:Pendulum")
         elif kind in DYNAMICS:
             cls = DYNAMICS[kind]
+            if isinstance(cls, str):  # a registered file of aci/models/, imported on first use
+                cls = import_user_class(cls, error=DynamicsError, noun="registered model", label="model",
+                                        example="aci.models.van_der_pol:VanDerPol")
         else:
             raise DynamicsError("kind", f"unknown {kind!r}; valid: {', '.join(DYNAMICS)}, or a user "
                                         f"class 'module:Class'")

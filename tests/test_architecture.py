@@ -2,13 +2,15 @@
 
 The import graph is read from the source with ``ast``, every import counted: those at the top of
 a module and those inside functions (a lazy import is still an edge of the graph), relative or
-absolute, ``import aci.x`` and ``from aci import x`` alike. ``python tests/test_architecture.py``
-prints the graph.
+absolute, ``import aci.x`` and ``from aci import x`` alike, and the registry entries that name a
+module as a string, ``"aci.bases.FILE:builder"`` (imported when a config names it).
+``python tests/test_architecture.py`` prints the graph.
 """
 
 from __future__ import annotations
 
 import ast
+import re
 from pathlib import Path
 
 from conftest import ROOT
@@ -23,6 +25,9 @@ LONG_FILES = {
                 "~90 lines); the check reads best next to the bases it guards",
 }
 """Files allowed past :data:`LINE_LIMIT`, each with the reason it must be one file."""
+
+REGISTERED = re.compile(r"^aci\.([\w.]+):\w+$")
+"""A registry entry that names its module: ``"aci.models.van_der_pol:VanDerPol"``."""
 
 
 def module_names(package: Path = PACKAGE) -> dict[str, Path]:
@@ -49,7 +54,9 @@ def imports_of(module: str, path: Path, modules: dict) -> set[str]:
     found = set()
     for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
         targets = []
-        if isinstance(node, ast.Import):
+        if isinstance(node, ast.Constant) and isinstance(node.value, str) and REGISTERED.match(node.value):
+            targets = [REGISTERED.match(node.value).group(1)]
+        elif isinstance(node, ast.Import):
             targets = [a.name[len("aci."):] for a in node.names if a.name.startswith("aci.")]
         elif isinstance(node, ast.ImportFrom):
             if node.level:
@@ -127,9 +134,10 @@ def test_the_cycle_finder_finds_cycles(tmp_path):
     (tmp_path / "sub" / "__init__.py").write_text("")
     (tmp_path / "sub" / "leaf.py").write_text("import aci.a\n")
     (tmp_path / "c.py").write_text("from aci import b\n")
+    (tmp_path / "d.py").write_text('REGISTRY = {"x": "aci.c:builder"}\n')
     graph = import_graph(tmp_path)
     assert graph["a"] == ["b"] and graph["b"] == ["sub", "sub.leaf"] and graph["sub.leaf"] == ["a"]
-    assert graph["c"] == ["b"]
+    assert graph["c"] == ["b"] and graph["d"] == ["c"]
     assert cycles(graph) == [["a", "b", "sub.leaf"]]
     assert cycles({"x": ["y"], "y": []}) == []
 
