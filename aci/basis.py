@@ -521,6 +521,7 @@ BASES = {
     "quadratic": quadratic_basis,
     "polynomial": polynomial_basis,
     "mlp": mlp_basis,
+    "even_powers": "aci.bases.even_powers:even_powers_basis",
 }
 """Registered basis kinds: ``name -> builder(BasisConfig, n_blocks, n_states, dtype) -> nn.Module``,
 or ``name -> "aci.bases.FILE:builder"``, a builder in its own file under ``aci/bases/``, imported

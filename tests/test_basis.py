@@ -204,6 +204,7 @@ REGISTERED = [
     dict(kind="mlp", hidden=[5, 4]),
     dict(kind="user_basis:LogCosh", options={"n_features": 6}),
     dict(kind="user_basis:GaussianBumps"),
+    dict(kind="even_powers"),
 ]
 
 
@@ -263,6 +264,8 @@ def _width(spec, k):
         return count if spec.get("cross_terms", True) else k * count
     if kind == "mlp":
         return spec["hidden"][-1]
+    if kind == "even_powers":  # the square and the fourth power of each of the 2k components
+        return 2 * 2 * k
     return {"user_basis:LogCosh": 6, "user_basis:GaussianBumps": 5}[kind]
 
 
@@ -355,3 +358,29 @@ def test_identical_mlp_bases_share_one_evaluation(five_agent_graph):
     sizes = five_agent_graph.neighbourhood_sizes  # [2, 1, 2, 2, 2]
     net = NetworkBasis([build_basis(_cfg(kind="mlp", hidden=[6]), int(k), 2) for k in sizes], sizes, 2)
     assert sorted(map(sorted, net.groups)) == [[0, 2, 3, 4], [1]]
+
+
+def test_the_even_powers_basis_added_by_its_file_and_one_registry_line():
+    # docs/architecture.md#add-a-basis: aci/bases/even_powers.py and one line of BASES
+    import copy
+
+    from conftest import ROOT
+
+    from aci.basis import build_basis
+    from aci.config import ConfigError, from_dict, load_raw
+
+    E = torch.tensor([[0.5, -2.0, 3.0]], dtype=torch.float64)
+    sigma = build_basis(_cfg(kind="even_powers"), 3, 1)(E)
+    assert sigma.tolist() == [[0.25, 4.0, 9.0, 0.0625, 16.0, 81.0]]  # exact in binary
+    raw = load_raw(ROOT / "configs" / "single_agent.yaml")
+    agent = raw["agents"][1]
+    agent["basis"] = {"kind": "even_powers"}
+    agent["critic"]["initial_weights"] = [0.5] * 3  # the basis has 2 n = 4 features
+    with pytest.raises(ConfigError, match="the basis has 4 functions"):
+        from_dict(raw)
+    agent["critic"]["initial_weights"] = agent["actor"]["initial_weights"] = 0.5
+    from_dict(raw)  # sized by evaluation: independent, zero with a zero gradient at the origin
+    bad = copy.deepcopy(raw)
+    bad["agents"][1]["basis"]["degree"] = 4
+    with pytest.raises(ConfigError, match=r"basis\.degree: not used by basis kind 'even_powers'"):
+        from_dict(bad)
