@@ -119,6 +119,7 @@ class LinearAgent(ControlAffine):
 DYNAMICS = {
     "paper": PaperAgent,
     "linear": LinearAgent,
+    "van_der_pol": "aci.models.van_der_pol:VanDerPol",
 }
 """Registered models: ``name -> class``, or ``name -> "aci.models.FILE:Class"``, a model in its own
 file under ``aci/models/``, imported when a config names it (docs/architecture.md#add-a-dynamics-model);

@@ -230,3 +230,28 @@ def test_bad_models_exit_2_without_traceback(tmp_path, capsys):
         err = capsys.readouterr().err
         assert "Traceback" not in err and "dynamics" in err
         assert not (tmp_path / "run").exists()
+
+
+def test_the_van_der_pol_model_added_by_its_file_and_one_registry_line():
+    # docs/architecture.md#add-a-dynamics-model: aci/models/van_der_pol.py and one line of DYNAMICS
+    from conftest import ROOT
+
+    from aci.config import load_raw
+    from aci.dynamics import build_dynamics, check_dynamics, check_regressor
+    from aci.validate import validate
+
+    raw = load_raw(ROOT / "configs" / "single_agent.yaml")
+    raw["dynamics"] = {"kind": "van_der_pol", "options": {"mu": 0.5}}
+    cfg = from_dict(raw)
+    model = build_dynamics(cfg.dynamics)
+    assert check_dynamics(model, "van_der_pol") == (2, 1)
+    assert check_regressor(model, "van_der_pol") == 3  # Y(x) theta* is its drift, checked there
+    x = torch.tensor([[[2.0, 3.0]]], dtype=torch.float64)
+    # x2' = mu (1 - x1^2) x2 - x1 = 0.5 (1 - 4) 3 - 2 = -6.5
+    assert model.drift(x).tolist() == [[[3.0, -6.5]]]
+    assert model.input_gain(x).tolist() == [[[[0.0], [1.0]]]]
+    validate(cfg)
+    raw["dynamics"]["options"]["mu"] = -1.0
+    with pytest.raises(ConfigError, match=r"^dynamics\.options: VanDerPol\(\*\*\{'mu': -1\.0\}\) failed: "
+                                          r"ValueError: mu must be a number >= 0"):
+        from_dict(raw)
