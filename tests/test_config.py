@@ -385,8 +385,8 @@ def test_bad_graph_entries_are_named_with_their_value(raw, adjacency, pinning, f
     ("name=''", "name: must be a non-empty file name"),
     ("device=gpu0", "device: not a torch device, got 'gpu0'"),
     ("identifier.k_f=" + "9" * 400, "identifier.k_f: " + "9" * 400 + " is too large"),
-    ("agents.1.basis.kind=cubic", "agents.1.basis.kind: unknown 'cubic'; valid: quadratic, polynomial, mlp, or a user "
-                                  "class 'module:Class'"),
+    ("agents.1.basis.kind=cubic", "agents.1.basis.kind: unknown 'cubic'; valid: quadratic, polynomial, mlp, "
+                                  "even_powers, or a user class 'module:Class'"),
     ("identifier.n_hidden=" + "1" * 30, "identifier.n_hidden: must lie in [1, 1000], got 111"),
     ("identifier.n_hidden=0", "identifier.n_hidden: must lie in [1, 1000], got 0"),
 ])
