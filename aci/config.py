@@ -7,76 +7,29 @@ a scalar meaning that multiple of the identity.
 
 Every check happens in :func:`load_config` / :func:`from_dict`; an error is a :class:`ConfigError`
 that names the field, the bad value and what would be valid. Code after the boundary assumes a
-valid config.
+valid config. This module holds the schema and the loading; the checks that need a concept's
+code (a graph, a model, a basis) are that concept's, run in one pass by :func:`aci.validate.validate`
+(docs/architecture.md).
 """
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import dataclasses
 import math
 import re
-import typing
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any
 
-import numpy as np
 import yaml
 
+from .raw import apply_overrides, apply_settings, build_dataclass, load_raw, merge, set_in, to_plain
+from .values import ConfigError, format_config_error, matrix, probe_amplitudes, spd_matrix, weights_vector
+from .values import Errors as _Errors
 
-class ConfigError(ValueError):
-    """An invalid configuration. Each message names the field and what is wrong.
-
-    One error carries one message; a config with several independent errors raises one
-    ``ConfigError`` whose ``messages`` lists them all (its text is one message per line), so that
-    a user fixes them in one round, not one per run.
-    """
-
-    def __init__(self, *messages: str):
-        self.messages = [m for msg in messages for m in str(msg).split("\n") if m]
-        super().__init__("\n".join(self.messages))
-
-
-def format_config_error(err: ConfigError, prog: str) -> str:
-    """``prog: invalid config: ...``, one line per independent error."""
-    if len(err.messages) == 1:
-        return f"{prog}: invalid config: {err.messages[0]}"
-    return f"{prog}: invalid config ({len(err.messages)} errors):\n" + "\n".join(
-        f"  {m}" for m in err.messages)
-
-
-class _Errors:
-    """Collects the :class:`ConfigError` messages of independent checks.
-
-    ``with errors.check(): ...`` runs one check and keeps its messages; later checks still run.
-    ``raise_any()`` raises them all as one :class:`ConfigError`.
-    """
-
-    def __init__(self):
-        self.messages: list[str] = []
-
-    @contextlib.contextmanager
-    def check(self):
-        try:
-            yield
-        except ConfigError as err:
-            self.messages.extend(m for m in err.messages if m not in self.messages)
-
-    def __bool__(self) -> bool:
-        return bool(self.messages)
-
-    def raise_any(self) -> None:
-        if self.messages:
-            raise ConfigError(*self.messages)
-
-
-MAX_SCENARIOS = 1_000_000
-"""Scenarios per batch: a bound that catches a typo before it allocates the batch."""
-MAX_HIDDEN = 1000
-"""Hidden units per identifier: far beyond any use for these agents, and far below sizes that
-exhaust memory or overflow torch's size arguments."""
+__all__ = ["ConfigError", "ExperimentConfig", "apply_overrides", "apply_settings", "format_config_error",
+           "from_dict", "load_config", "load_raw", "matrix", "probe_amplitudes", "spd_matrix",
+           "weights_vector"]
 
 
 # ---------------------------------------------------------------------------- the dataclasses
@@ -376,9 +329,6 @@ class ExtrapolationConfig:
     """Relative ridge of the least-squares fit (times ``trace / M_i``)."""
 
 
-SCENARIO_DRAWS = ("perturb", "uniform")
-
-
 @dataclass(frozen=True)
 class ScenariosConfig:
     """A batch of ``count`` independent scenarios, integrated together as one (B, D) state.
@@ -437,9 +387,13 @@ class ExperimentConfig:
     def n_agents(self) -> int:
         return len(self.agents)
 
+    def agent_dynamics(self) -> list[DynamicsConfig]:
+        """Each agent's model: its own ``dynamics`` block, else the network's."""
+        return [a.dynamics if a.dynamics is not None else self.dynamics for a in self.agents]
+
     def to_dict(self) -> dict:
         """Plain data (for YAML); ``agents`` as a mapping from agent number."""
-        d = _to_plain(self)
+        d = to_plain(self)
         d["agents"] = {i + 1: a for i, a in enumerate(d["agents"])}
         return d
 
@@ -448,122 +402,6 @@ class ExperimentConfig:
 
 
 # ---------------------------------------------------------------------------- loading
-def _to_plain(obj):
-    if dataclasses.is_dataclass(obj):
-        return {f.name: _to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, (list, tuple)):
-        return [_to_plain(v) for v in obj]
-    if isinstance(obj, dict):
-        return {k: _to_plain(v) for k, v in obj.items()}
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, float) and math.isinf(obj):
-        return ".inf" if obj > 0 else "-.inf"
-    return obj
-
-
-def _is_dataclass_type(tp) -> bool:
-    return isinstance(tp, type) and dataclasses.is_dataclass(tp)
-
-
-def _coerce(value, tp, where):
-    """Convert a YAML scalar to the declared type, or raise ConfigError."""
-    if tp is bool:
-        if isinstance(value, bool):
-            return value
-        raise ConfigError(f"{where}: expected true or false, got {value!r}")
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise ConfigError(f"{where}: expected an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, str) and value.strip().lower() in (".inf", "inf", "infinity"):
-            return math.inf
-        if isinstance(value, str):
-            # PyYAML follows YAML 1.1, which reads 1e-3 (no dot) as a string.
-            try:
-                value = float(value)
-            except ValueError:
-                raise ConfigError(f"{where}: expected a number, got {value!r}") from None
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{where}: expected a number, got {value!r}")
-        try:
-            value = float(value)
-        except OverflowError:  # an integer beyond the float range
-            raise ConfigError(f"{where}: {value} is too large for a float") from None
-        if math.isnan(value):
-            raise ConfigError(f"{where}: NaN is not a valid value")
-        return value
-    if tp is str:
-        if not isinstance(value, str):
-            raise ConfigError(f"{where}: expected a string, got {value!r}")
-        return value
-    return value
-
-
-def _build(cls, data, where, errors: _Errors | None = None):
-    """``cls`` from a mapping, each value coerced to its field's type.
-
-    With ``errors``, the messages go there and the result keeps the defaults of the fields in
-    error (so that the rest can still be validated); without, they are raised together.
-    """
-    if data is None:
-        data = {}
-    if not isinstance(data, dict):
-        message = f"{where or 'config'}: expected a mapping, got {data!r}"
-        if errors is None:
-            raise ConfigError(message)
-        errors.messages.append(message)
-        return cls()
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    collect = errors is not None
-    errors = _Errors() if errors is None else errors
-    # agent_defaults is read by from_dict before the rest reaches here, but is valid all the same
-    valid = [*fields, "agent_defaults"] if cls is ExperimentConfig else list(fields)
-    errors.messages += [f"unknown key {k!r} in {where or 'the config'}; valid keys: "
-                        f"{', '.join(valid)}" for k in data if k not in fields]
-    hints = typing.get_type_hints(cls)
-    kwargs = {}
-    for name, value in data.items():
-        if name not in fields:
-            continue
-        tp = hints[name]
-        sub = f"{where}.{name}" if where else name
-        optional = _optional_dataclass(tp)
-        with errors.check():
-            if _is_dataclass_type(tp):
-                kwargs[name] = _build(tp, value, sub, errors if collect else None)
-            elif optional is not None and value is not None:
-                kwargs[name] = _build(optional, value, sub, errors if collect else None)
-            elif tp in (bool, int, float, str):
-                kwargs[name] = _coerce(value, tp, sub)
-            else:
-                kwargs[name] = copy.deepcopy(value)
-    if not collect:
-        errors.raise_any()
-    return cls(**kwargs)
-
-
-def _optional_dataclass(tp):
-    """``D`` for a field typed ``D | None`` with ``D`` a dataclass, else None."""
-    args = typing.get_args(tp)
-    if len(args) == 2 and type(None) in args:
-        inner = next(a for a in args if a is not type(None))
-        if _is_dataclass_type(inner):
-            return inner
-    return None
-
-
-def _merge(base: dict, over: dict) -> dict:
-    out = copy.deepcopy(base)
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict) and k != "Q_neighbours":
-            out[k] = _merge(out[k], v)
-        else:
-            out[k] = copy.deepcopy(v)
-    return out
-
-
 def from_dict(data: dict) -> ExperimentConfig:
     """Build and validate an :class:`ExperimentConfig` from plain data.
 
@@ -580,8 +418,10 @@ def from_dict(data: dict) -> ExperimentConfig:
     if not isinstance(defaults, dict):
         errors.messages.append(f"agent_defaults: expected a mapping, got {defaults!r}")
         defaults = {}
-    _build(AgentConfig, defaults, "agent_defaults", errors)
-    cfg = _build(ExperimentConfig, data, "", errors)
+    build_dataclass(AgentConfig, defaults, "agent_defaults", errors)
+    cfg = build_dataclass(ExperimentConfig, data, "", errors, extra_keys=("agent_defaults",))
+    from .graph import graph_arrays
+
     n = None
     with errors.check():
         # The graph fixes N, so its shapes are checked before the agents are matched against it.
@@ -597,18 +437,20 @@ def from_dict(data: dict) -> ExperimentConfig:
                                    f"got {raw!r}")
             agents = None  # nothing to validate the others against
             continue
-        _build(AgentConfig, raw, f"agents.{i + 1}", errors)  # the agent's own keys, as its own
-        merged = _merge(defaults, raw)
+        build_dataclass(AgentConfig, raw, f"agents.{i + 1}", errors)  # the agent's own keys, as its own
+        merged = merge(defaults, raw)
         own_model = merged.get("dynamics")
         if isinstance(own_model, dict) and "kind" not in own_model:
             network_model = data.get("dynamics") or {}
-            merged["dynamics"] = _merge(network_model if isinstance(network_model, dict) else {},
+            merged["dynamics"] = merge(network_model if isinstance(network_model, dict) else {},
                                         own_model)
         # The merged entry's errors are those above or agent_defaults' (reported as such).
-        built.append(_build(AgentConfig, merged, f"agents.{i + 1}", _Errors()))
+        built.append(build_dataclass(AgentConfig, merged, f"agents.{i + 1}", _Errors()))
     if agents is None:
         errors.raise_any()
     cfg = dataclasses.replace(cfg, agents=tuple(built))
+    from .validate import validate  # the pass over the concept modules, which import torch
+
     try:
         validate(cfg)
     except ConfigError as err:
@@ -621,19 +463,6 @@ def from_dict(data: dict) -> ExperimentConfig:
 _AGENT_FIELD = re.compile(r"^agents\.(\d+)\.([\w.]+)(:.*)$", re.S)
 
 
-def _set_in(raw, parts) -> bool:
-    """Whether the dotted path ``parts`` (or a leaf on its way) is set in the raw mapping."""
-    node = raw
-    for p in parts:
-        if not isinstance(node, dict):
-            return True  # a leaf value on the way: the path's value comes from here
-        key = _key(node, p)
-        if key not in node:
-            return False
-        node = node[key]
-    return True
-
-
 def _attribute_to_defaults(messages, agents, defaults) -> list[str]:
     """Messages about ``agents.i.path`` whose value agent i inherits from ``agent_defaults``,
     rewritten as ``agent_defaults.path (used by agents ...)``, once for all those agents."""
@@ -643,7 +472,7 @@ def _attribute_to_defaults(messages, agents, defaults) -> list[str]:
         if match and agents is not None:
             i, path, rest = int(match[1]), match[2], match[3]
             parts = path.split(".")
-            if not _set_in(agents[i - 1], parts) and _set_in(defaults, parts):
+            if not set_in(agents[i - 1], parts) and set_in(defaults, parts):
                 out.setdefault(f"agent_defaults.{path}{{used}}{rest}", []).append(i)
                 continue
         out.setdefault(msg, [])
@@ -678,765 +507,15 @@ def _agent_entries(raw, n):
     return [by_number[i] for i in range(1, n + 1)]
 
 
-def apply_overrides(data: dict, overrides: list[str]) -> dict:
-    """Apply ``a.b.c=value`` overrides (value parsed as YAML) to raw config data.
-
-    Every malformed override is reported, together, as a :class:`ConfigError`.
-    """
-    errors = _Errors()
-    settings = []
-    for item in overrides:
-        with errors.check():
-            if "=" not in item:
-                raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. solver.step_size=1e-3")
-            key, text = item.split("=", 1)
-            try:
-                value = yaml.safe_load(text)
-            except yaml.YAMLError as err:
-                raise ConfigError(f"--set {item!r}: the value {text!r} is not valid YAML "
-                                  f"({_yaml_problem(err)}); quote a string, close brackets: "
-                                  f"e.g. [1, 2]") from None
-            settings.append((key, value))
-    errors.raise_any()
-    return apply_settings(data, settings)
-
-
-def apply_settings(data: dict, settings) -> dict:
-    """Set dotted keys to values (``{"solver.duration": 2.0}`` or pairs) in raw config data.
-
-    The Python form of ``--set``: values are Python objects, not YAML text. A new key that is a
-    number (``agents.5.Q_neighbours.2``) is the integer, as YAML would read it in a file.
-    """
-    data = copy.deepcopy(data)
-    items = settings.items() if isinstance(settings, dict) else settings
-    errors = _Errors()
-    for key, value in items:
-        with errors.check():
-            if not isinstance(key, str) or not key.strip():
-                raise ConfigError(f"override {key!r}: expected a dotted key such as solver.step_size")
-            node = data
-            parts = key.strip().split(".")
-            for part in parts[:-1]:
-                k = _key(node, part)
-                if node.get(k) is None:
-                    node[k] = {}
-                node = node[k]
-                if not isinstance(node, dict):
-                    raise ConfigError(f"--set {key}: {part!r} is not a section")
-            node[_key(node, parts[-1])] = copy.deepcopy(value)
-    errors.raise_any()
-    return data
-
-
-def _key(node, part):
-    """The key of ``node`` that the dotted-path part ``part`` names: an existing key as written,
-    else a whole number as an int (YAML reads the key ``2:`` of a file as the integer 2)."""
-    if part in node:
-        return part
-    if part.isdigit():
-        return int(part)
-    return part
-
-
-def _yaml_problem(err: yaml.YAMLError) -> str:
-    """PyYAML's error without its ``"<unicode string>"`` source lines: the problem and where."""
-    mark = getattr(err, "problem_mark", None)
-    problem = getattr(err, "problem", None) or str(err).splitlines()[0]
-    context = getattr(err, "context", None)
-    text = f"{context}, {problem}" if context else problem
-    if mark is not None:
-        text += f" at line {mark.line + 1}, column {mark.column + 1}"
-    return text
-
-
-class _UniqueKeyLoader(yaml.SafeLoader):
-    """PyYAML's safe loader, except that a key given twice in one mapping is an error.
-
-    PyYAML keeps the last value silently, so a setting edited in one place and left in another
-    would quietly lose the edit.
-    """
-
-    def construct_mapping(self, node, deep=False):
-        seen = {}
-        for key_node, _ in node.value:
-            if key_node.tag == "tag:yaml.org,2002:merge":  # `<<: *anchor`, expanded by PyYAML
-                continue
-            key = self.construct_object(key_node, deep=deep)
-            try:
-                duplicate = key in seen
-            except TypeError:  # an unhashable key: construct_mapping reports it
-                break
-            if duplicate:
-                raise ConfigError(
-                    f"line {key_node.start_mark.line + 1}: the key {key!r} appears twice in one "
-                    f"mapping (first on line {seen[key] + 1}); keep one"
-                )
-            seen[key] = key_node.start_mark.line
-        return super().construct_mapping(node, deep=deep)
-
-
-def load_raw(path) -> dict:
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"config file {str(path)!r} does not exist")
-    try:
-        data = yaml.load(path.read_text(), Loader=_UniqueKeyLoader)  # noqa: S506 - a safe loader
-    except ConfigError as err:
-        raise ConfigError(f"{path}: {err}") from None
-    except yaml.YAMLError as err:
-        mark = getattr(err, "problem_mark", None)
-        at = f":{mark.line + 1}:{mark.column + 1}" if mark is not None else ""
-        raise ConfigError(f"{path}{at}: not valid YAML: {_yaml_problem(err)}") from None
-    return data or {}
-
-
 def load_config(path, overrides: list[str] | None = None) -> ExperimentConfig:
     """Load, override and validate a YAML config."""
     return from_dict(apply_overrides(load_raw(path), overrides or []))
 
 
 # ---------------------------------------------------------------------------- validation
-def dynamics_dimensions(d: DynamicsConfig, where: str = "dynamics") -> tuple[int, int]:
-    """``(n, m)`` of the configured model, after building and checking it
-    (:func:`aci.dynamics.build_dynamics`, :func:`aci.dynamics.check_dynamics`)."""
-    from .dynamics import DynamicsError, build_dynamics, check_dynamics
-
-    if d.kind == "linear":
-        A = _array(d.A, f"{where}.A", ndim=2)
-        B = _array(d.B, f"{where}.B", ndim=2)
-        if A.shape[0] != A.shape[1] or A.shape[0] == 0:
-            raise ConfigError(f"{where}.A: must be square n x n with n >= 1, got shape {A.shape}")
-        if B.shape[0] != A.shape[0]:
-            raise ConfigError(f"{where}.B: must have {A.shape[0]} rows (n, as A), got {B.shape}")
-        if B.shape[1] == 0:
-            raise ConfigError(f"{where}.B: needs at least one column (one input), got {B.shape}")
-    elif d.A is not None or d.B is not None:
-        raise ConfigError(f"{where}: A and B are only for kind: linear; give the parameters of "
-                          f"{d.kind!r} under options")
-    try:
-        return check_dynamics(build_dynamics(d), d.kind)
-    except DynamicsError as err:
-        raise ConfigError(f"{where}.{err.field}: {err}") from None
-
-
 def agent_dynamics(cfg: ExperimentConfig) -> list[DynamicsConfig]:
-    """Each agent's model: its own ``dynamics`` block, else the network's."""
-    return [a.dynamics if a.dynamics is not None else cfg.dynamics for a in cfg.agents]
+    """Each agent's model: its own ``dynamics`` block, else the network's
+    (:meth:`ExperimentConfig.agent_dynamics`)."""
+    return cfg.agent_dynamics()
 
 
-def _array(value, where, ndim):
-    if value is None:
-        raise ConfigError(f"{where}: missing")
-    try:
-        a = np.asarray(value, dtype=float)
-    except (TypeError, ValueError, OverflowError):
-        raise ConfigError(f"{where}: expected a matrix of numbers, got {value!r}") from None
-    if a.ndim != ndim:
-        raise ConfigError(f"{where}: expected a {ndim}-d array, got shape {a.shape}")
-    if not np.all(np.isfinite(a)):
-        raise ConfigError(f"{where}: entries must be finite, got {value!r}")
-    return a
-
-
-def _is_number(value) -> bool:
-    return isinstance(value, (int, float)) and not isinstance(value, bool)
-
-
-def _number_text(value):
-    """``"1e-3"`` as 0.001: PyYAML (YAML 1.1) reads a number without a dot as a string."""
-    if isinstance(value, str):
-        try:
-            return float(value)
-        except ValueError:
-            return value
-    return value
-
-
-def matrix(value, size: int, where: str) -> np.ndarray:
-    """A scalar (times the identity) or a nested list, as a (size, size) array."""
-    value = _number_text(value)
-    if _is_number(value):
-        if not math.isfinite(value):
-            raise ConfigError(f"{where}: must be finite, got {value!r}")
-        a = float(value) * np.eye(size)
-    else:
-        a = _array(value, where, 2)
-    if a.shape != (size, size):
-        raise ConfigError(f"{where}: expected a {size} x {size} matrix, got shape {a.shape}")
-    return a
-
-
-def spd_matrix(value, size: int, where: str) -> np.ndarray:
-    a = matrix(value, size, where)
-    if not np.allclose(a, a.T, rtol=0, atol=1e-12 * max(1.0, np.abs(a).max())):
-        raise ConfigError(f"{where}: must be symmetric, got {a.tolist()}")
-    eig = np.linalg.eigvalsh(a)
-    if eig.min() <= 0:
-        raise ConfigError(
-            f"{where}: must be positive definite; got {a.tolist()}, whose smallest eigenvalue is "
-            f"{eig.min():.4g}"
-        )
-    return a
-
-
-def _positive(value, where, allow_zero=False, allow_inf=False):
-    """``value > 0`` (or ``>= 0``), finite unless ``allow_inf``: gains the theory needs positive."""
-    need = "non-negative" if allow_zero else "positive"
-    if not allow_inf and math.isinf(value):
-        raise ConfigError(f"{where}: must be finite and {need}, got {value!r}")
-    if not (value > 0 or (allow_zero and value == 0)) or math.isnan(value):
-        raise ConfigError(f"{where}: must be {need}, got {value!r}")
-
-
-def _finite(value, where):
-    if not math.isfinite(value):
-        raise ConfigError(f"{where}: must be finite, got {value!r}")
-
-
-def graph_arrays(g: GraphConfig) -> tuple[np.ndarray, np.ndarray]:
-    """``(adjacency (N, N), pinning (N,))`` with shapes, signs and the diagonal checked.
-
-    Reachability from the leader is checked by :class:`aci.graph.Graph` in :func:`validate`.
-    """
-    from .graph import ragged_rows
-
-    ragged = ragged_rows(g.adjacency)
-    if ragged:
-        raise ConfigError(f"graph.adjacency: {ragged}")
-    A = _array(g.adjacency, "graph.adjacency", 2)
-    if A.shape[0] != A.shape[1] or A.shape[0] == 0:
-        raise ConfigError(
-            f"graph.adjacency: must be a square N x N matrix with N >= 1 (a_ij: agent i hears "
-            f"agent j), got shape {A.shape}"
-        )
-    a0 = _array(g.pinning, "graph.pinning", 1)
-    if a0.shape != (A.shape[0],):
-        raise ConfigError(
-            f"graph.pinning: needs one gain a_i0 per agent ({A.shape[0]}, the size of "
-            f"graph.adjacency), got {a0.size}: {a0.tolist()}"
-        )
-    loops = [(i + 1, A[i, i]) for i in range(A.shape[0]) if A[i, i] != 0]
-    if loops:
-        listed = ", ".join(f"a_{i}{i} = {w:g}" for i, w in loops)
-        raise ConfigError(
-            f"graph.adjacency: self-loops are not allowed ({listed}); the diagonal must be zero"
-        )
-    negative = np.argwhere(A < 0)
-    if negative.size:
-        listed = ", ".join(f"a_{i + 1}{j + 1} = {A[i, j]:g}" for i, j in negative)
-        raise ConfigError(
-            f"graph.adjacency: edge weights must be non-negative (> 0: an edge, 0: none); got "
-            f"{listed}"
-        )
-    negative = np.flatnonzero(a0 < 0)
-    if negative.size:
-        listed = ", ".join(f"a_{i + 1}0 = {a0[i]:g}" for i in negative)
-        raise ConfigError(
-            f"graph.pinning: pinning gains must be non-negative (> 0: hears the leader); got "
-            f"{listed}"
-        )
-    return A, a0
-
-
-def _regressor_size(cfg: ExperimentConfig) -> int:
-    """``p`` of every agent's model regressor (:func:`aci.dynamics.check_regressor`), one for
-    the network; a ConfigError where a model has none, a malformed one, or sizes differ."""
-    from .dynamics import DynamicsError, build_dynamics, check_regressor
-
-    sizes = {}
-    for i, d in enumerate(agent_dynamics(cfg)):
-        where = "dynamics" if d is cfg.dynamics else f"agents.{i + 1}.dynamics"
-        try:
-            sizes.setdefault(check_regressor(build_dynamics(d), d.kind), where)
-        except DynamicsError as err:
-            raise ConfigError(f"identifier.kind: concurrent needs a regressor Y(x) for every "
-                              f"agent's model ({where}.{err.field}: {err})") from None
-    if len(sizes) > 1:
-        raise ConfigError(f"identifier.kind: concurrent needs one regressor size p for the "
-                          f"network, got {', '.join(f'p = {p} ({w})' for p, w in sizes.items())}")
-    return next(iter(sizes))
-
-
-def _validate_concurrent(ident: IdentifierConfig, cfg: ExperimentConfig, n: int,
-                         step_size: float) -> None:
-    """The ``concurrent`` identifier's fields (docs/method.md#extrapolation)."""
-    from .identifier import PARAMETER_UPDATES
-
-    p = _regressor_size(cfg)
-    for name in ("gain", "gamma_theta", "k_theta", "window"):
-        _positive(getattr(ident, name), f"identifier.{name}")
-    _positive(ident.ready_eigenvalue, "identifier.ready_eigenvalue", allow_zero=True)
-    if ident.parameter_update not in PARAMETER_UPDATES:
-        raise ConfigError(f"identifier.parameter_update: expected one of "
-                          f"{', '.join(PARAMETER_UPDATES)}, got {ident.parameter_update!r}")
-    if ident.stack_size < 1:
-        raise ConfigError(f"identifier.stack_size: must be an integer >= 1, got "
-                          f"{ident.stack_size}")
-    ratio = ident.window / step_size
-    if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
-        raise ConfigError(f"identifier.window: must be a whole multiple of solver.step_size "
-                          f"({step_size:g}), got {ident.window:g}")
-    theta0 = _array(ident.initial_parameters, "identifier.initial_parameters", 1) \
-        if isinstance(ident.initial_parameters, (list, tuple)) \
-        else _array(ident.initial_parameters, "identifier.initial_parameters", 0)
-    if theta0.ndim == 1 and theta0.size != p:
-        raise ConfigError(f"identifier.initial_parameters: expected a scalar or {p} numbers (the "
-                          f"parameters of Y(x) for dynamics {cfg.dynamics.kind}), got {theta0.size}")
-
-
-def validate(cfg: ExperimentConfig) -> None:
-    """Every check of a config; raises one :class:`ConfigError` with every independent error.
-
-    Checks that need the graph (N) or the dynamics (n, m) are skipped when those are invalid:
-    their errors would only repeat the first one.
-    """
-    from .graph import Graph, GraphError
-
-    errors = _Errors()
-    n = m = graph = None
-    with errors.check():
-        n, m = dynamics_dimensions(cfg.dynamics)
-    with errors.check():
-        adjacency, pinning = graph_arrays(cfg.graph)
-        try:
-            graph = Graph(adjacency, pinning)
-        except GraphError as err:
-            raise ConfigError(f"graph: {err}") from None
-    if graph is not None and len(cfg.agents) == graph.n_agents:
-        before = len(errors.messages)
-        for i, agent in enumerate(cfg.agents):
-            with errors.check():
-                try:
-                    graph.support_of(i, agent.basis.support)
-                except GraphError as err:
-                    raise ConfigError(f"agents.{i + 1}.basis.{err}") from None
-        if len(errors.messages) > before:
-            graph = None
-        else:
-            graph = Graph(adjacency, pinning, supports=[a.basis.support for a in cfg.agents])
-    with errors.check():
-        if cfg.dtype not in ("float64", "float32"):
-            raise ConfigError(f"dtype: must be float64 or float32, got {cfg.dtype!r}")
-    with errors.check():
-        _validate_run_fields(cfg)
-    with errors.check():
-        _validate_solver(cfg.solver)
-    with errors.check():
-        _validate_scenarios(cfg)
-    with errors.check():
-        _validate_identifier(cfg, n)
-    if graph is not None:
-        with errors.check():
-            p = cfg.probe
-            amplitudes = probe_amplitudes(p.amplitude, graph.n_agents)
-            if (amplitudes < 0).any():
-                raise ConfigError(f"probe.amplitude: must be non-negative, got {p.amplitude!r}")
-    with errors.check():
-        _positive(cfg.probe.decay, "probe.decay", allow_zero=True)
-    with errors.check():
-        _finite(cfg.probe.shift, "probe.shift")
-    if graph is None or n is None:
-        errors.raise_any()
-        return
-    checked, before = {}, len(errors.messages)
-    for i, agent in enumerate(cfg.agents):
-        if agent.dynamics is None:
-            continue
-        with errors.check():
-            key = repr(agent.dynamics)
-            if key not in checked:
-                checked[key] = dynamics_dimensions(agent.dynamics, f"agents.{i + 1}.dynamics")
-            if checked[key] != (n, m):
-                raise ConfigError(
-                    f"agents.{i + 1}.dynamics: {agent.dynamics.kind!r} has n = {checked[key][0]} "
-                    f"states and m = {checked[key][1]} inputs, the network's model "
-                    f"{cfg.dynamics.kind!r} n = {n}, m = {m}; every agent of a network needs the "
-                    f"same n and m"
-                )
-    if len(errors.messages) > before:  # the agents' other checks assume one n and m
-        errors.raise_any()
-    for i, agent in enumerate(cfg.agents):
-        _validate_agent(cfg, i, agent, graph, n, m, errors)
-    errors.raise_any()
-    basis_sizes = [basis_size(a.basis, len(graph.support(i)), n, f"agents.{i + 1}.basis")
-                   for i, a in enumerate(cfg.agents)]
-    _validate_extrapolation(cfg, basis_sizes, n)
-
-
-def _validate_solver(s: SolverConfig) -> None:
-    errors = _Errors()
-    for name, allow_inf in (("step_size", False), ("duration", False), ("record_every", False),
-                            ("chunk", False), ("divergence_bound", True)):
-        with errors.check():
-            _positive(getattr(s, name), f"solver.{name}", allow_inf=allow_inf)
-    errors.raise_any()
-    for name, value, unit in (("record_every", s.record_every, s.step_size),
-                              ("chunk", s.chunk, s.record_every),
-                              ("duration", s.duration, s.record_every)):
-        ratio = value / unit
-        with errors.check():
-            if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
-                raise ConfigError(
-                    f"solver.{name}: must be a whole multiple of "
-                    f"{'step_size' if name == 'record_every' else 'record_every'} ({unit:g}), "
-                    f"got {value:g}"
-                )
-    with errors.check():
-        _positive(s.startup_duration, "solver.startup_duration", allow_zero=True)
-        if s.startup_duration > s.duration:
-            raise ConfigError(f"solver.startup_duration: must not exceed duration ({s.duration:g}), "
-                              f"got {s.startup_duration:g}")
-        ratio = s.startup_duration / s.step_size
-        if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
-            raise ConfigError(f"solver.startup_duration: must be a whole multiple of step_size "
-                              f"({s.step_size:g}), got {s.startup_duration:g}")
-    with errors.check():
-        if not 1 <= s.startup_substeps <= 1_000_000:
-            raise ConfigError(f"solver.startup_substeps: must be an integer in [1, 1e6] (1: the "
-                              f"normal step), got {s.startup_substeps}")
-    with errors.check():
-        if s.checkpoint_every < 0:
-            raise ConfigError(
-                f"solver.checkpoint_every: must be a number of chunks >= 0 (0: only at the end), "
-                f"got {s.checkpoint_every}"
-            )
-    with errors.check():
-        if not (s.compile is True or s.compile is False or s.compile == "auto"):
-            raise ConfigError(f"solver.compile: must be true, false or auto (compile when the run "
-                              f"is long enough to repay it), got {s.compile!r}")
-    with errors.check():
-        from .solver import METHODS
-
-        if s.method not in METHODS:
-            raise ConfigError(f"solver.method: unknown {s.method!r}; valid: {', '.join(METHODS)}")
-    errors.raise_any()
-
-
-def _validate_scenarios(cfg: ExperimentConfig) -> None:
-    if cfg.log.every < 1:
-        raise ConfigError(f"log.every: must be a number of records >= 1, got {cfg.log.every}")
-    sc = cfg.scenarios
-    if not 1 <= sc.count <= MAX_SCENARIOS:
-        raise ConfigError(f"scenarios.count: must lie in [1, {MAX_SCENARIOS}] (1: the configured "
-                          f"scenario alone), got {sc.count}")
-    if sc.initial_state not in SCENARIO_DRAWS:
-        raise ConfigError(f"scenarios.initial_state: unknown {sc.initial_state!r}; valid: "
-                          f"{', '.join(SCENARIO_DRAWS)}")
-    _positive(sc.spread, "scenarios.spread", allow_zero=True)
-    if sc.seed < 0:
-        raise ConfigError(f"scenarios.seed: must be a non-negative integer, got {sc.seed}")
-    if cfg.seed + sc.count - 1 >= 2**64:
-        raise ConfigError(f"scenarios.count: the identifier seeds seed + b of scenarios "
-                          f"b < {sc.count} must stay below 2**64; lower seed ({cfg.seed})")
-    _positive(sc.consensus_tolerance, "scenarios.consensus_tolerance")
-
-
-def identifier_initial_norm(ident: IdentifierConfig, n: int) -> float:
-    """The largest Frobenius norm an initial identifier weight matrix can have.
-
-    ``What_f`` is (M_f + 1) x n and ``Vhat_f`` is n x M_f, entries uniform in
-    ``[-init_range, init_range]``: the worst draw, every entry at +-init_range, has norm
-    ``sqrt((M_f + 1) n) init_range`` (``What_f``, the larger).
-    """
-    return math.sqrt((ident.n_hidden + 1) * n) * ident.init_range
-
-
-def _validate_identifier(cfg: ExperimentConfig, n: int | None) -> None:
-    ident = cfg.identifier
-    if ident.kind not in ("dnn", "exact", "concurrent"):
-        raise ConfigError(f"identifier.kind: must be dnn, exact or concurrent, got {ident.kind!r}")
-    if ident.kind == "concurrent" and n is not None:
-        _validate_concurrent(ident, cfg, n, cfg.solver.step_size)
-    if not 1 <= ident.n_hidden <= MAX_HIDDEN:
-        raise ConfigError(f"identifier.n_hidden: must lie in [1, {MAX_HIDDEN}], got "
-                          f"{ident.n_hidden}")
-    for name in ("k_f", "alpha_f", "gamma_f", "beta_1f", "gamma_wf", "gamma_vf"):
-        _positive(getattr(ident, name), f"identifier.{name}")
-    _positive(ident.weight_bound, "identifier.weight_bound", allow_inf=True)
-    _positive(ident.init_range, "identifier.init_range", allow_zero=True)
-    if ident.kind == "dnn" and n is not None:
-        # The projection keeps ||W||_F <= bound only from inside the ball: a draw that starts
-        # outside it is never brought back (its outward rate is removed, the rest is not).
-        worst = identifier_initial_norm(ident, n)
-        if ident.weight_bound < worst:
-            raise ConfigError(
-                f"identifier.weight_bound: {ident.weight_bound:g} is below the largest Frobenius "
-                f"norm of an initial weight matrix, sqrt((n_hidden + 1) n) init_range = "
-                f"sqrt({ident.n_hidden + 1} * {n}) * {ident.init_range:g} = {worst:.4g}; the "
-                f"projection would start outside its ball. Raise weight_bound to >= {worst:.4g} "
-                f"or lower init_range"
-            )
-
-
-def _validate_agent(cfg, i, agent, graph, n, m, errors: _Errors) -> None:
-    where = f"agents.{i + 1}"
-    with errors.check():
-        x0 = _array(agent.x0, f"{where}.x0", 1)
-        if x0.shape != (n,):
-            raise ConfigError(f"{where}.x0: expected {n} entries (the state size), got {x0.size}")
-    with errors.check():
-        spd_matrix(agent.Q, n, f"{where}.Q")
-    with errors.check():
-        spd_matrix(agent.R, m, f"{where}.R")
-    with errors.check():
-        if not isinstance(agent.Q_neighbours, dict):
-            raise ConfigError(f"{where}.Q_neighbours: expected a mapping agent -> matrix, got "
-                              f"{agent.Q_neighbours!r}")
-        hood = [j + 1 for j in graph.in_neighbours(i)]
-        for j, q in agent.Q_neighbours.items():
-            with errors.check():
-                if isinstance(j, bool) or not isinstance(j, int) or j not in hood:
-                    raise ConfigError(
-                        f"{where}.Q_neighbours: key {j!r} is not an in-neighbour of agent "
-                        f"{i + 1}; its in-neighbours are {hood}"
-                    )
-                spd_matrix(q, n, f"{where}.Q_neighbours.{j}")
-    c, a = agent.critic, agent.actor
-    for value, name, kw in ((c.eta_c, "critic.eta_c", {}), (c.nu, "critic.nu", {}),
-                            (c.initial_gain, "critic.initial_gain", {}),
-                            (c.reset_floor, "critic.reset_floor", {"allow_zero": True}),
-                            (a.eta_a, "actor.eta_a", {}),
-                            (a.eta_a1, "actor.eta_a1", {"allow_zero": True}),
-                            (a.bound, "actor.bound", {"allow_inf": True})):
-        with errors.check():
-            _positive(value, f"{where}.{name}", **kw)
-    with errors.check():
-        if not 0 <= c.forgetting < 1:
-            raise ConfigError(f"{where}.critic.forgetting: must lie in [0, 1), got {c.forgetting}")
-    with errors.check():
-        _positive(c.reset_every, f"{where}.critic.reset_every")
-        step = cfg.solver.step_size
-        ratio = c.reset_every / step if _is_number(step) and step > 0 else 1.0
-        # only a reset that can happen needs the step grid
-        if c.reset_floor > 0 and (abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio)
-                                  or round(ratio) < 1):
-            raise ConfigError(
-                f"{where}.critic.reset_every: must be a whole multiple of solver.step_size "
-                f"({cfg.solver.step_size:g}), got {c.reset_every:g}; the reset runs on the step "
-                f"grid")
-    with errors.check():
-        _validate_extrapolation_gains(cfg, c, a, where)
-    with errors.check():
-        if c.reset_floor >= c.initial_gain:
-            raise ConfigError(
-                f"{where}.critic.reset_floor: must be below initial_gain ({c.initial_gain:g}), "
-                f"got {c.reset_floor:g}"
-            )
-    n_basis = None
-    with errors.check():
-        n_basis = basis_size(agent.basis, len(graph.support(i)), n, f"{where}.basis")
-    if n_basis is None:
-        return
-    from .admissible import agent_initial_weights
-
-    with errors.check():
-        agent_initial_weights(cfg, graph, i, "critic")
-    with errors.check():
-        wa = agent_initial_weights(cfg, graph, i, "actor").weights
-        if np.linalg.norm(wa) > a.bound:
-            raise ConfigError(
-                f"{where}.actor.initial_weights: ||Wa(0)|| = {np.linalg.norm(wa):.4g} lies outside "
-                f"the projection ball ||Wa|| <= actor.bound = {a.bound:g}; start inside it"
-            )
-
-
-RENAMED_GAIN_LAWS = {"bounded_forgetting": "scaled_forgetting"}
-"""Old ``critic.gain_law`` names and what they became: ``bounded_forgetting`` was the specification's line,
-which is not the authors' code (their laws are ``authors_2016`` and ``authors_2018``)."""
-
-
-def _validate_extrapolation_gains(cfg: ExperimentConfig, c: CriticConfig, a: ActorConfig,
-                                  where: str) -> None:
-    from .critic import GAIN_LAWS
-
-    _positive(c.eta_c2, f"{where}.critic.eta_c2", allow_zero=True)
-    _positive(c.beta, f"{where}.critic.beta", allow_zero=True)
-    _positive(c.gamma_bar, f"{where}.critic.gamma_bar", allow_inf=True)
-    _positive(a.eta_a2, f"{where}.actor.eta_a2", allow_zero=True)
-    if c.gain_law in RENAMED_GAIN_LAWS:
-        raise ConfigError(f"{where}.critic.gain_law: {c.gain_law!r} is now called "
-                          f"{RENAMED_GAIN_LAWS[c.gain_law]!r} (the same law: the specification's line with eta_c and "
-                          f"eta_c2 factors, which is not the authors' code); the authors' laws are "
-                          f"'authors_2016' and 'authors_2018'")
-    if c.gain_law not in GAIN_LAWS:
-        raise ConfigError(f"{where}.critic.gain_law: must be one of {', '.join(GAIN_LAWS)}, got "
-                          f"{c.gain_law!r}")
-    flow = cfg.extrapolation.enabled and cfg.extrapolation.update == "flow"
-    if not flow:
-        for name, value, default in (("critic.eta_c2", c.eta_c2, 0.0),
-                                     ("critic.gain_law", c.gain_law, "seed"),
-                                     ("actor.eta_a2", a.eta_a2, 0.0)):
-            if value != default:
-                raise ConfigError(f"{where}.{name}: only used by extrapolation's flow update "
-                                  f"(extrapolation.enabled: true, extrapolation.update: flow); "
-                                  f"got {value!r}")
-    if c.gain_law != "seed" and c.reset_floor > 0:
-        raise ConfigError(f"{where}.critic.reset_floor: the {c.gain_law} gain law is bounded by "
-                          f"gamma_bar and needs no reset; set reset_floor: 0 (got {c.reset_floor:g})")
-
-
-def _validate_extrapolation(cfg: ExperimentConfig, basis_sizes: list[int], n_states: int) -> None:
-    from .extrapolation import POINT_SETS, UPDATES, grid_nodes
-
-    e = cfg.extrapolation
-    if not e.enabled:
-        return
-    if e.points not in POINT_SETS:
-        raise ConfigError(f"extrapolation.points: must be one of {', '.join(POINT_SETS)}, got "
-                          f"{e.points!r}")
-    if e.update not in UPDATES:
-        raise ConfigError(f"extrapolation.update: must be one of {', '.join(UPDATES)}, got "
-                          f"{e.update!r}")
-    if isinstance(e.n_points, bool) or not isinstance(e.n_points, int) or e.n_points < 1:
-        raise ConfigError(f"extrapolation.n_points: must be a positive integer, got {e.n_points!r}")
-    _positive(e.box, "extrapolation.box")
-    _positive(e.ridge, "extrapolation.ridge", allow_zero=True)
-    _positive(e.redraw_every, "extrapolation.redraw_every")
-    ratio = e.redraw_every / cfg.solver.step_size
-    if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
-        raise ConfigError(f"extrapolation.redraw_every: must be a whole multiple of "
-                          f"solver.step_size ({cfg.solver.step_size:g}), got {e.redraw_every:g}")
-    if e.points == "grid":
-        try:
-            grid_nodes(e.n_points, len(basis_sizes) * n_states)
-        except ValueError as err:
-            raise ConfigError(f"extrapolation.n_points: {err}") from None
-    if e.points in ("fixed", "grid"):
-        for i, size in enumerate(basis_sizes):
-            if e.n_points < size:
-                raise ConfigError(
-                    f"extrapolation.n_points: {e.n_points} fixed points can never satisfy the "
-                    f"rank condition of agent {i + 1}, which has {size} features; use at least "
-                    f"{max(basis_sizes)} points, or around_state points")
-    if e.update == "flow" and cfg.solver.method == "split_rk4":
-        raise ConfigError("solver.method: split_rk4 integrates one rank-one critic term exactly; "
-                          "extrapolation's flow update needs rk4_fused (or another RK4 method)")
-
-
-def _validate_run_fields(cfg: ExperimentConfig) -> None:
-    if not 0 <= cfg.seed < 2**64:
-        raise ConfigError(f"seed: must be an integer in [0, 2**64), got {cfg.seed}")
-    if not cfg.name or any(c in cfg.name for c in "/\\") or cfg.name in (".", ".."):
-        raise ConfigError(
-            f"name: must be a non-empty file name without path separators (it names the run "
-            f"directory), got {cfg.name!r}"
-        )
-    import torch
-
-    try:
-        torch.device(cfg.device)
-    except (RuntimeError, ValueError):
-        raise ConfigError(f"device: not a torch device, got {cfg.device!r}; e.g. cpu, cuda, "
-                          f"cuda:1") from None
-
-
-BASIS_SAMPLES = 64
-"""At least this many random points ``E ~ N(0, I)`` for the load-time checks of a basis."""
-BASIS_RANK_RTOL = 1e-12
-"""A singular value of the sampled features below this fraction of the largest counts as zero:
-exactly dependent features leave ~1e-16 (rounding); genuinely independent ones, far more."""
-
-
-def basis_size(basis: BasisConfig, n_blocks: int, n: int, where: str) -> int:
-    """``M_i`` of an agent's basis, after checking what the theory needs of it.
-
-    The critic ``Vhat_i = Wc_i' sigma_i(E_i)`` must vanish at the origin (``sigma(0) = 0``, so
-    ``V_i(0) = 0``), its policy ``u_i = -1/2 R^-1 g' grad Vhat_i`` must vanish there too
-    (``d sigma / d E (0) = 0``: the origin stays an equilibrium), ``sigma`` must be
-    differentiable by forward-mode autograd (the actor and the regressor use its jacobian),
-    act row by row on batches, and its features must be linearly independent (otherwise the
-    least-squares critic has a direction no data can excite). The points are drawn from a fixed
-    generator: the check is deterministic and leaves the global RNG alone.
-    """
-    import torch
-
-    from .autodiff import value_and_jacobian
-    from .basis import BasisError, build_basis
-
-    try:
-        module = build_basis(basis, n_blocks, n, torch.float64)
-    except BasisError as err:
-        raise ConfigError(f"{where}.{err.field}: {err}") from None
-    kind = basis.kind
-    D = n_blocks * n
-    with torch.no_grad():
-        try:
-            at_zero, jac_zero = value_and_jacobian(module, torch.zeros(D, dtype=torch.float64))
-            at_zero = module(torch.zeros(D, dtype=torch.float64))
-        except Exception as err:
-            raise ConfigError(f"{where}.kind: the basis {kind!r} cannot be evaluated with its jacobian "
-                              f"by forward-mode autograd on E_i of size {D}: {type(err).__name__}: "
-                              f"{err}") from None
-    if at_zero.ndim != 1 or at_zero.shape[0] < 1:
-        raise ConfigError(f"{where}.kind: {kind!r} must map E_i to a non-empty vector of "
-                          f"features, got shape {tuple(at_zero.shape)}")
-    M = at_zero.shape[0]
-    # A feature that is not zero at e = 0 gives V_i(0) != 0 for generic weights, and Wc' omega
-    # never sees a constant; 1e-12 is far above the rounding of any basis evaluated at exact zeros.
-    if not bool((at_zero.abs() <= 1e-12).all()):
-        raise ConfigError(
-            f"{where}.kind: the basis {kind!r} is not zero at the origin: sigma(0) = "
-            f"{at_zero.tolist()}; every feature must vanish at E_i = 0 so that V_i(0) = 0"
-        )
-    if not bool((jac_zero.abs() <= 1e-12).all()):
-        raise ConfigError(
-            f"{where}.kind: the basis {kind!r} has a non-zero gradient at the origin (max |d sigma / "
-            f"d E (0)| = {jac_zero.abs().max().item():.3g}); then u_i(0) != 0 for generic weights and "
-            f"e = 0 is not an equilibrium: remove the linear part (aci.basis.Centered)"
-        )
-    gen = torch.Generator().manual_seed(0)
-    points = torch.randn(max(BASIS_SAMPLES, 2 * M), D, generator=gen, dtype=torch.float64)
-    with torch.no_grad():
-        try:
-            sampled = module(points)
-            rows = torch.stack([module(p) for p in points[:3]])
-            nested = module(points[:6].reshape(2, 3, D))
-        except Exception as err:
-            raise ConfigError(f"{where}.kind: the basis {kind!r} fails on a batch of E_i of shape "
-                              f"(..., {D}): {type(err).__name__}: {err}") from None
-    if sampled.shape != (points.shape[0], M) or nested.shape != (2, 3, M) or not torch.allclose(
-            sampled[:3], rows, rtol=1e-10, atol=1e-12) or not torch.allclose(
-            nested.reshape(6, M), sampled[:6], rtol=1e-10, atol=1e-12):
-        raise ConfigError(f"{where}.kind: the basis {kind!r} must act on the last axis, row by row: "
-                          f"(..., {D}) -> (..., {M}), the same for a row alone as in a batch")
-    if not bool(torch.isfinite(sampled).all()):
-        raise ConfigError(f"{where}.kind: the basis {kind!r} is not finite at E_i ~ N(0, I)")
-    s = torch.linalg.svdvals(sampled)
-    rank = int((s > BASIS_RANK_RTOL * s[0]).sum()) if s[0] > 0 else 0
-    if rank < M:
-        raise ConfigError(
-            f"{where}.kind: the basis {kind!r} has linearly dependent features: rank {rank} of "
-            f"{M} on {points.shape[0]} random points E_i ~ N(0, I) (smallest singular value "
-            f"{(s[-1] / s[0]).item() if s[0] > 0 else 0.0:.2e} of the largest); the least-squares "
-            f"critic cannot tell them apart: drop features or make them independent"
-        )
-    return M
-
-
-def probe_amplitudes(value, n_agents: int) -> np.ndarray:
-    """``probe.amplitude`` as one amplitude per agent (a scalar applies to every agent)."""
-    if isinstance(value, (int, float)) and not isinstance(value, bool):
-        a = np.full(n_agents, float(value))
-    else:
-        a = _array(value, "probe.amplitude", 1)
-        if a.shape != (n_agents,):
-            raise ConfigError(f"probe.amplitude: give one scalar or {n_agents} amplitudes (one per "
-                              f"agent), got {a.size}")
-    if not np.all(np.isfinite(a)):
-        raise ConfigError(f"probe.amplitude: must be finite, got {value!r}")
-    return a
-
-
-def weights_vector(value, size: int, where: str) -> np.ndarray:
-    """A scalar (every entry) or a list of exactly ``size`` numbers."""
-    value = _number_text(value)
-    if _is_number(value):
-        _finite(value, where)
-        return np.full(size, float(value))
-    a = _array(value, where, 1)
-    if a.shape != (size,):
-        raise ConfigError(
-            f"{where}: the basis has {size} functions, so give {size} weights or one scalar; "
-            f"got {a.size}"
-        )
-    return a
