@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import dataclasses
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -512,13 +513,17 @@ def check_solver_config(s) -> None:
                 )
     with errors.check():
         positive(s.startup_duration, "solver.startup_duration", allow_zero=True)
+        # A config that never wrote the key meets the default's 20 ms layer here: say so.
+        default = next(f.default for f in dataclasses.fields(s) if f.name == "startup_duration")
+        hint = (" (the default startup layer, that of configs/five_agents.yaml; set "
+                "solver.startup_duration: 0 to run without it)" if s.startup_duration == default else "")
         if s.startup_duration > s.duration:
             raise ConfigError(f"solver.startup_duration: must not exceed duration ({s.duration:g}), "
-                              f"got {s.startup_duration:g}")
+                              f"got {s.startup_duration:g}{hint}")
         ratio = s.startup_duration / s.step_size
         if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio):
             raise ConfigError(f"solver.startup_duration: must be a whole multiple of step_size "
-                              f"({s.step_size:g}), got {s.startup_duration:g}")
+                              f"({s.step_size:g}), got {s.startup_duration:g}{hint}")
     with errors.check():
         if not 1 <= s.startup_substeps <= 1_000_000:
             raise ConfigError(f"solver.startup_substeps: must be an integer in [1, 1e6] (1: the "

@@ -159,6 +159,24 @@ def test_a_minimal_config_gets_the_five_agent_integration_probe_and_logging():
     assert amplitudes.count(0.3) == 4
 
 
+def test_the_default_startup_layer_that_does_not_fit_says_it_is_the_default():
+    """A config that never writes solver.startup_duration meets the default's 20 ms layer when its
+    step does not divide it: the error names the default and the way out (issue 30 item 12)."""
+    raw = five_agent_raw()
+    raw["solver"] = {"step_size": 0.05, "record_every": 0.05, "chunk": 0.05, "duration": 1.0}
+    with pytest.raises(ConfigError) as err:
+        from_dict(raw)
+    message = next(m for m in err.value.messages if m.startswith("solver.startup_duration"))
+    assert "the default startup layer" in message and "solver.startup_duration: 0" in message
+    raw["solver"]["startup_duration"] = 0.07  # written by the user: no claim that it is the default
+    with pytest.raises(ConfigError) as err:
+        from_dict(raw)
+    message = next(m for m in err.value.messages if m.startswith("solver.startup_duration"))
+    assert "default" not in message
+    raw["solver"]["startup_duration"] = 0.0
+    assert from_dict(raw).solver.startup_duration == 0.0
+
+
 def five_agent_raw():
     agents = {i: {"x0": [0.0, 0.0]} for i in range(1, 6)}
     agents[1]["Q_neighbours"] = {3: 0.5}
