@@ -1,4 +1,5 @@
-"""Initial critic and actor weights beyond a number or a list: ``lqr``, ``cooperative`` and the block shorthand.
+"""Initial critic and actor weights beyond a number or a list: ``lqr``, ``cooperative``, ``nash`` and the block
+shorthand.
 
 ``initial_weights: lqr`` (a deviation from the paper, whose weights start at one) gives agent i
 the value ``V_i0 = e_i' P_i e_i`` of the LQR problem
@@ -54,6 +55,20 @@ Riccati solution with the graph's c, a heuristic: the network's linearised loop
 Hurwitz, c is doubled, up to ``2^MAX_DOUBLINGS`` times; if none is, the option is a clear
 error. The loop tested is the one ``python -m aci.check`` linearises for exact (quadratic,
 polynomial) bases; for other bases the value ``e_i' P_w e_i`` is fitted, as for ``lqr``.
+
+``initial_weights: nash`` (a deviation from the paper, like the two above) starts every agent at
+its value in the feedback Nash equilibrium of the network's LQ graphical game, linearised at the
+origin (:func:`aci.oracle.solve_nash` on ``A_i = df_i/dx (0)``, ``B_i = g_i(0)`` and the config's
+``Q_ii``, ``a_ij Q_ij``, ``R_i``; docs/nash.md), projected onto the agent's basis: ``V_i = e' P_i e``
+with ``e' P_i e = sum_{p <= q} c_pq e_p e_q`` gets the weight ``c_pq`` at each of the basis'
+monomials ``E_p E_q`` (:func:`aci.oracle.project_value`), and the monomials the basis lacks are
+dropped (the projection's residual says how much of the value that is). Where the basis covers the
+value's support (``basis.support: extended`` always does) the start is the Nash equilibrium of
+the linearised network itself: the actor's policy is ``u_i = -K_i e`` near the origin. Where it
+does not, the projected policies are a different feedback, which need not stabilise:
+``python -m aci.check`` reports each residual and the projected start's linearised loop. Only
+bases with the quadratic monomials can hold the value (quadratic, polynomial; higher monomials
+get 0); the agents must share ``n`` and ``m``.
 
 The shorthand ``{own: [w...], other: 0}`` sets the own-error block's quadratic monomials (in the
 basis' order: ``e_i1^2 .. e_in^2``, then ``e_ij e_ik`` for ``j < k``) and every other weight
@@ -258,6 +273,86 @@ def agent_cooperative(cfg, graph, i: int) -> CooperativeSolution:
     return CooperativeSolution(scale * start.riccati[i].P, start.riccati[i], start)
 
 
+def linear_network(cfg, graph):
+    """The config's network linearised at the origin, as an :class:`aci.oracle.LinearNetwork`:
+    ``A_i = df_i/dx (0)``, ``B_i = g_i(0)`` per agent (:func:`aci.dynamics.linearisation`), the
+    state weights per critic-support slot as :func:`aci.experiment.build` lays them out (``Q_ii``
+    at ``i``'s slot, ``a_ij Q_ij`` at an in-neighbour's, 0 at a wider support's other slots) and
+    ``R_i``. Raises :class:`InitialWeightsError` when the agents differ in ``n`` or ``m``."""
+    from .config import agent_dynamics, matrix
+    from .dynamics import build_dynamics, linearisation
+    from .oracle import LinearNetwork
+
+    A, B, R = [], [], []
+    for dyn in agent_dynamics(cfg):
+        a, b = (t.numpy() for t in linearisation(build_dynamics(dyn)))
+        A.append(a)
+        B.append(b)
+    if len({a.shape for a in A}) > 1 or len({b.shape for b in B}) > 1:
+        raise InitialWeightsError(f"the Nash oracle needs agents of one size; these have (n, m) = "
+                                  f"{[b.shape for b in B]}: give initial weights by hand")
+    n, m = B[0].shape
+    weights = np.zeros((graph.n_agents, graph.max_neighbourhood, n, n))
+    for i, agent in enumerate(cfg.agents):
+        for slot, j in enumerate(graph.support(i)):
+            if j == i:
+                weights[i, slot] = matrix(agent.Q, n, f"agents.{i + 1}.Q")
+            elif (j + 1) in agent.Q_neighbours:
+                weights[i, slot] = graph.adjacency[i, j] * matrix(
+                    agent.Q_neighbours[j + 1], n, f"agents.{i + 1}.Q_neighbours")
+        R.append(matrix(agent.R, m, f"agents.{i + 1}.R"))
+    return LinearNetwork(graph, np.stack(A), np.stack(B), weights, np.stack(R))
+
+
+@dataclass(frozen=True)
+class NashSolution:
+    """Agent ``agent``'s (0-based) share of the Nash start: ``projection``
+    (:class:`aci.oracle.Projection`) of its Nash value onto its basis over ``E_i``, and ``network``
+    the :class:`aci.oracle.NashResult` of the linearised network (scheme, iterations, loop
+    eigenvalues, best-response residual)."""
+
+    agent: int
+    projection: object
+    network: object
+
+    @property
+    def P(self) -> np.ndarray:
+        """The Nash value's matrix ``P_i`` on the network's error ``e`` (N n, N n)."""
+        return self.network.P[self.agent]
+
+
+_NASH_CACHE: list = []  # (cfg, adjacency, pinning, supports, NashResult): one solve per config
+
+
+def nash_start(cfg, graph):
+    """The feedback Nash equilibrium of ``cfg``'s network linearised at the origin
+    (:func:`linear_network`, then :func:`aci.oracle.solve_nash` from the cooperative regulator).
+    Raises :class:`InitialWeightsError` with the oracle's reason when it finds none."""
+    for entry in _NASH_CACHE:
+        if (entry[0] is cfg and np.array_equal(entry[1], graph.adjacency)
+                and np.array_equal(entry[2], graph.pinning) and entry[3] == graph.supports):
+            return entry[4]
+    from .oracle import NashError, solve_nash
+
+    try:
+        result = solve_nash(linear_network(cfg, graph))
+    except NashError as err:
+        raise InitialWeightsError(f"the Nash oracle found no equilibrium of the network "
+                                  f"linearised at the origin: {err}") from None
+    _NASH_CACHE[:] = [(cfg, graph.adjacency.copy(), graph.pinning.copy(), list(graph.supports), result),
+                      *_NASH_CACHE[:3]]
+    return result
+
+
+def agent_nash(cfg, graph, i: int, basis) -> NashSolution:
+    """Agent ``i``'s (0-based) Nash value projected onto ``basis`` over ``graph.support(i)``."""
+    from .oracle import project_value
+
+    result = nash_start(cfg, graph)
+    projection = project_value(result.P[i], graph.support(i), result.network.n_states, basis)
+    return NashSolution(i, projection, result)
+
+
 def quadratic_monomials(basis_cfg, n_blocks: int, n: int):
     """The ``(p, q)`` index pairs of the basis' quadratic monomials ``E_p E_q`` (its first
     weights), or None for a basis without them (mlp, user classes)."""
@@ -320,29 +415,50 @@ def bounded_least_squares(F: torch.Tensor, target: torch.Tensor, max_norm: float
 @dataclass(frozen=True)
 class InitialWeights:
     """Resolved initial weights of one agent and how they were made (``source``: ``given``,
-    ``shorthand``, ``lqr`` or ``cooperative``; ``fit_error``: the relative RMS error of a fitted
-    value; ``lqr``: the Riccati solution used, ``cooperative``: the cooperative start's share)."""
+    ``shorthand``, ``lqr``, ``cooperative`` or ``nash``; ``fit_error``: the relative RMS error of a
+    fitted value; ``lqr``: the Riccati solution used, ``cooperative``: the cooperative start's
+    share, ``nash``: the Nash start's share)."""
 
     weights: np.ndarray
     source: str
     lqr: LQRSolution | None = None
     fit_error: float = 0.0
     cooperative: CooperativeSolution | None = None
+    nash: NashSolution | None = None
 
 
 def resolve(value, *, where: str, size: int, basis_cfg, basis_module, n_blocks: int, n: int,
             slot: int, lqr_solution=None, max_norm: float = math.inf,
-            cooperative_solution=None) -> InitialWeights:
-    """The initial weights that ``value`` (a number, a list, ``lqr``, ``cooperative`` or the
-    shorthand) means.
+            cooperative_solution=None, nash_solution=None) -> InitialWeights:
+    """The initial weights that ``value`` (a number, a list, ``lqr``, ``cooperative``, ``nash`` or
+    the shorthand) means.
 
-    ``lqr_solution`` and ``cooperative_solution`` are callables returning the agent's
-    :class:`LQRSolution` and :class:`CooperativeSolution` (computed only when asked). Raises
+    ``lqr_solution``, ``cooperative_solution`` and ``nash_solution`` are callables returning the
+    agent's :class:`LQRSolution`, :class:`CooperativeSolution` and :class:`NashSolution`
+    (``nash_solution(basis_module)``; computed only when asked). Raises
     :class:`aci.config.ConfigError` naming ``where``.
     """
     from .config import ConfigError, weights_vector
 
     kind = value.strip().lower() if isinstance(value, str) else None
+    if kind == "nash":
+        if quadratic_monomials(basis_cfg, n_blocks, n) is None:
+            raise ConfigError(f"{where}: nash: the Nash value of the linearised network is a quadratic "
+                              f"form, which only a basis with the quadratic monomials holds (quadratic "
+                              f"or polynomial); this basis is {basis_cfg.kind!r}: use a quadratic basis "
+                              f"(basis.support: extended holds the value exactly), or lqr or "
+                              f"cooperative, whose value is fitted to any basis")
+        try:
+            solution = nash_solution(basis_module)
+        except InitialWeightsError as err:
+            raise ConfigError(f"{where}: nash: {err}") from None
+        except ConfigError:
+            raise
+        except Exception as err:  # user model code that autograd cannot linearise
+            raise ConfigError(f"{where}: nash: linearising the model at the origin by autograd "
+                              f"failed: {type(err).__name__}: {err}; use torch operations in "
+                              f"drift and input_gain, or give the weights by hand") from None
+        return InitialWeights(np.asarray(solution.projection.weights, float), "nash", nash=solution)
     if kind in ("lqr", "cooperative"):
         try:
             solution = lqr_solution() if kind == "lqr" else cooperative_solution()
@@ -379,8 +495,8 @@ def resolve(value, *, where: str, size: int, basis_cfg, basis_module, n_blocks: 
             raise ConfigError(f"{where}.other: expected a finite number, got {other!r}")
         return InitialWeights(own_block_weights(own, pairs, slot, n, size, other), "shorthand")
     if isinstance(value, str) and not _is_number_text(value):
-        raise ConfigError(f"{where}: expected a number, a list of {size} weights, lqr, cooperative "
-                          f"or {{own: [...]}}; got {value!r}")
+        raise ConfigError(f"{where}: expected a number, a list of {size} weights, lqr, cooperative, "
+                          f"nash or {{own: [...]}}; got {value!r}")
     return InitialWeights(weights_vector(value, size, where), "given")
 
 
@@ -415,4 +531,5 @@ def agent_initial_weights(cfg, graph, i: int, part: str) -> InitialWeights:
                    slot=hood.index(i), max_norm=agent.actor.bound / 2,
                    lqr_solution=lambda: agent_lqr(model, graph, i, matrix(agent.Q, n, "Q"),
                                                   matrix(agent.R, m, "R")),
-                   cooperative_solution=lambda: agent_cooperative(cfg, graph, i))
+                   cooperative_solution=lambda: agent_cooperative(cfg, graph, i),
+                   nash_solution=lambda module: agent_nash(cfg, graph, i, module))

@@ -3,10 +3,11 @@
 Prints, per agent, the neighbourhood ``{i} | N_i`` (or the critic support) and the two-hop set,
 the basis and its size ``M_i``, the weight layout (which weight multiplies which monomial, with
 the initial critic and actor weights), and, for ``initial_weights: lqr`` or ``cooperative``, the
-Riccati problem solved (and the coupling gain c). Then the eigenvalues of the closed loop
-linearised at the origin under the initial policies (no probe, no learning): a linearised test, so
-"locally admissible" at best, and warnings (a probe that outlasts the run, a fitted LQR value that
-fits badly, too few extrapolation points for the features, ...).
+Riccati problem solved (and the coupling gain c); for ``nash``, each value's support, its
+projection residual onto the basis, and whether the projected start is admissible. Then the
+eigenvalues of the closed loop linearised at the origin under the initial policies (no probe, no
+learning): a linearised test, so "locally admissible" at best, and warnings (a probe that outlasts
+the run, a fitted LQR value that fits badly, too few extrapolation points for the features, ...).
 
 Exit status: 0 the start is locally admissible; 1 it is not (an eigenvalue with a non-negative
 real part); 2 the config is invalid (one error per line, no traceback).
@@ -212,6 +213,7 @@ def report(cfg: ExperimentConfig, out=None, raw: dict | None = None) -> bool:
     write = lambda text="": print(text, file=out)  # noqa: E731
     write(f"config {cfg.name!r}: {graph.n_agents} agents")
     fit_errors, used_lqr, cooperative, basis_sizes = {}, False, None, []
+    nash = None
     given = None if raw is None else given_initial_weights(raw, graph.n_agents)
     for i, agent in enumerate(cfg.agents):
         hood = graph.support(i)
@@ -253,6 +255,16 @@ def report(cfg: ExperimentConfig, out=None, raw: dict | None = None) -> bool:
             write(f"  cooperative: Riccati of A = {np.round(r.A, 4).tolist()}, B = g(0) = "
                   f"{np.round(r.B, 4).tolist()}: P = {np.round(r.P, 4).tolist()}; own block "
                   f"c / (d + a_0) P = {np.round(share.P, 4).tolist()}, so u = -c K e near the origin")
+        nash_share = critic.nash or actor.nash
+        if nash_share is not None:
+            nash = nash_share.network
+            proj = nash_share.projection
+            lost = ", ".join(f"{name} {c:+.4g}" for name, c in proj.missing[:3])
+            write(f"  nash: value support {[k + 1 for k in nash.support(i)]} (its errors), policy "
+                  f"support {[k + 1 for k in nash.policy_support(i)]}; projection onto this basis: "
+                  f"residual {proj.residual:.3g}"
+                  + (" (the basis holds the value exactly)" if not proj.missing else
+                     f", largest missing {lost}: the start is not the Nash policy"))
         solution = critic.lqr if critic.source == "lqr" else actor.lqr if actor.source == "lqr" else None
         if solution is not None:
             write(f"  lqr: e' = A e + (d + a_0) B u with A = {np.round(solution.A, 4).tolist()}, "
@@ -275,6 +287,16 @@ def report(cfg: ExperimentConfig, out=None, raw: dict | None = None) -> bool:
     eig = eig[np.argsort(-eig.real)]
     worst = float(eig.real.max())
     admissible = worst < ADMISSIBLE_MARGIN
+    if nash is not None:
+        write(f"initial weights from nash: a deviation from the paper (whose weights start at 1). The "
+              f"feedback Nash equilibrium of the network linearised at the origin ({nash.scheme}, "
+              f"{nash.iterations} iterations from the cooperative regulator c = {nash.coupling:.4g}; "
+              f"best-response residual {nash.residual:.2g}; its loop's largest real part "
+              f"{nash.max_real_part:+.4g}), each value projected onto the agent's basis. The projected "
+              f"start's linearised loop has largest real part {worst:+.4g}: "
+              + ("admissible" if admissible else "NOT admissible: the projection onto these bases "
+                 "loses what keeps the Nash loop stable (the residuals above); cover the values' "
+                 "support (basis.support: extended) or use cooperative"))
     write(f"linearised closed loop at the origin under the initial policies (no probe, no "
           f"learning): eigenvalues {_fmt(eig)}")
     write(f"largest real part {worst:+.4g}: "

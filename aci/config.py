@@ -215,8 +215,10 @@ class CriticConfig:
     initial_weights: Any = 1.0
     """``Wc(0)``: a scalar for every entry, a list of length ``M_i``, ``lqr`` (the value of the
     agent's LQR problem at the origin, a deviation from the paper), ``cooperative`` (the cooperative
-    regulator's ``c / (d_i + a_i0) P_i``, also a deviation) or ``{own: [...]}`` (the
-    own-error block's quadratic weights, the rest 0): :mod:`aci.admissible`."""
+    regulator's ``c / (d_i + a_i0) P_i``, also a deviation), ``nash`` (the agent's value in the Nash
+    equilibrium of the network linearised at the origin, projected onto its basis; quadratic or
+    polynomial bases; also a deviation) or ``{own: [...]}`` (the own-error block's quadratic
+    weights, the rest 0): :mod:`aci.admissible`."""
     eta_c2: float = 0.0
     """Extrapolation's ``flow`` update: gain of the points' term (the authors' ``eta_c2``)."""
     gain_law: str = "seed"

@@ -335,7 +335,7 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
 def start_notes(cfg, compile_reason: str, compiling: bool = False) -> list[str]:
     """The lines logged at the start of a run: the compile choice and its reason (and, when it
     compiles, what the first interval will cost), and the deviations from the paper that the
-    config asks for (``initial_weights: lqr`` or ``cooperative``)."""
+    config asks for (``initial_weights: lqr``, ``cooperative`` or ``nash``)."""
     notes = [f"compile: {compile_reason}"]
     if compiling:
         # the first record interval is silent while it compiles: say how long that can be
@@ -344,7 +344,9 @@ def start_notes(cfg, compile_reason: str, compiling: bool = False) -> list[str]:
                      "network when it does not (a new machine, network shape or torch version; "
                      "docs/results/performance.md#cold-start)")
     for kind, what in (("lqr", "each agent's LQR value at the origin, neighbours treated as at consensus"),
-                       ("cooperative", "the cooperative regulator u_i = -c K_i e_i at the origin")):
+                       ("cooperative", "the cooperative regulator u_i = -c K_i e_i at the origin"),
+                       ("nash", "each agent's Nash value of the network linearised at the origin, "
+                                "projected onto its basis")):
         agents = [i + 1 for i, a in enumerate(cfg.agents)
                   if any(isinstance(w, str) and w.strip().lower() == kind
                          for w in (a.critic.initial_weights, a.actor.initial_weights))]

@@ -125,7 +125,7 @@ def test_the_block_shorthand_is_the_configured_own_block_start():
 @pytest.mark.parametrize("value, fragment", [
     ("{own: [1, 2]}", "agents.3.critic.initial_weights.own: the basis has 3 functions"),
     ("{mine: [1, 2, 3]}", "the block shorthand is {own: [...], other: 0}"),
-    ("lqrr", "expected a number, a list of 10 weights, lqr, cooperative or {own: [...]}"),
+    ("lqrr", "expected a number, a list of 10 weights, lqr, cooperative, nash or {own: [...]}"),
 ])
 def test_bad_initial_weights(value, fragment):
     with pytest.raises(ConfigError) as info:
