@@ -22,6 +22,11 @@ contains the quadratic monomials), so that all bases start from (nearly) the sam
 
     python experiments/deeper_critic.py [--bases quadratic,polynomial,mlp] [--out runs/deeper_critic]
         [--single-duration 40] [--network-duration 30] [--quick]
+    python experiments/deeper_critic.py --agent4 [--agent4-bases baseline,quadratic_extended,...]
+        [--out runs/deeper_critic_agent4]
+
+``--agent4``: agent 4's basis on configs/five_agents_extrapolation.yaml, each run gauged
+(:func:`agent4_study`; docs/results/deeper-critics.md#agent-4).
 
 ``--quick`` (the test suite): 0.1 s runs, eager, a 4-unit MLP and degree 3.
 """
@@ -343,5 +348,66 @@ def main(argv=None):
     return text
 
 
+# ----------------------------------------------------------------------------- agent 4 on the extrapolation network
+# `python experiments/deeper_critic.py --agent4 [--agent4-bases baseline,quadratic_extended,...]`: the
+# paper's network learnt with extrapolation (configs/five_agents_extrapolation.yaml), agent 4's basis
+# swapped, each run gauged at the gauge's default grid (python -m aci.gauge). Agent 4's Nash value
+# depends on e_3 (docs/nash.md#findings), which its neighbourhood basis sigma_4(e_1, e_4) cannot hold.
+# Agent 4's actor starts at `lqr` in every variant: exactly the config's own block W* = [0.5, 1, 0] in
+# a quadratic or polynomial basis (d_4 + a_40 = 1), its least-squares fit in an MLP.
+EXTRAPOLATION_NETWORK = "configs/five_agents_extrapolation.yaml"
+AGENT4_BASES = {
+    "baseline": [],
+    "quadratic_extended": ["agents.4.actor.initial_weights=lqr", "agents.4.basis.support=extended"],
+    # 65 features over E_4 = (e_1, e_4): more points than features (the default 50 are fewer)
+    "polynomial4": ["agents.4.actor.initial_weights=lqr", "agents.4.basis.kind=polynomial",
+                    "agents.4.basis.degree=4", "extrapolation.n_points=150"],
+    "mlp32": ["agents.4.actor.initial_weights=lqr", "agents.4.basis.kind=mlp", "agents.4.basis.hidden=[32]"],
+}
+
+
+def agent4_study(names, out: Path) -> list:
+    """Train and gauge each variant (subprocesses: the runs' own CLIs); per variant the gauge's
+    ``J_i``, ``gap_i`` and relative gap of every agent (scenario 0)."""
+    import json
+    import subprocess
+
+    rows = []
+    for name in names:
+        run_dir = out / name
+        sets = [a for s in AGENT4_BASES[name] for a in ("--set", s)]
+        subprocess.run([sys.executable, "-m", "aci.train", "--config", EXTRAPOLATION_NETWORK, "--out",
+                        str(run_dir), "--overwrite", "--quiet", "--no-figures", *sets], check=True, cwd=ROOT)
+        subprocess.run([sys.executable, "-m", "aci.gauge", str(run_dir), "--no-figure"], check=True, cwd=ROOT)
+        report = json.loads((run_dir / "gauge.json").read_text())
+        agents = report["scenarios"][0]["agents"]
+        rows.append({"basis": name, "overrides": AGENT4_BASES[name],
+                     "J": [a["J"] for a in agents], "gap": [a["gap"] for a in agents],
+                     "relative_gap": [a["relative_gap"] for a in agents]})
+        print(f"agent 4 {name}: relative gaps {[f'{g:.3%}' for g in rows[-1]['relative_gap']]}", flush=True)
+    return rows
+
+
+def agent4_table(rows) -> str:
+    lines = ["| agent 4's basis | " + " | ".join(f"agent {i} rel. gap" for i in range(1, 6)) + " | agent 4 J | gap |",
+             "|---" * 8 + "|"]
+    for r in rows:
+        lines.append(f"| {r['basis']} | " + " | ".join(f"{g:.2%}" for g in r["relative_gap"])
+                     + f" | {r['J'][3]:.4f} | {r['gap'][3]:.4g} |")
+    return "\n".join(lines)
+
+
+def agent4_main(argv=None):
+    p = argparse.ArgumentParser(description="agent 4's basis on the extrapolation network, gauged")
+    p.add_argument("--agent4", action="store_true", required=True)
+    p.add_argument("--agent4-bases", default=",".join(AGENT4_BASES))
+    p.add_argument("--out", default="runs/deeper_critic_agent4")
+    args = p.parse_args(argv)
+    rows = agent4_study(args.agent4_bases.split(","), Path(args.out))
+    write(Path(args.out) / "results.md", agent4_table(rows) + "\n", rows)
+    print(agent4_table(rows))
+    return rows
+
+
 if __name__ == "__main__":
-    main()
+    agent4_main() if "--agent4" in sys.argv else main()
