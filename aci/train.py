@@ -304,6 +304,8 @@ def run(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True, resume
                                   s.startup_substeps)
             summary = summarize(traj, wall_time_s=final.wall_time_s, n_steps=n_steps,
                                 step_size=s.step_size, method=s.method, name=cfg.name,
+                                consensus_tolerance=cfg.scenarios.consensus_tolerance,
+                                scenario_diverged=bool(torch.isfinite(diverged_at[0])),
                                 status=status, diverged=result.any_diverged,
                                 divergence=[divergence[b] for b in sorted(divergence)],
                                 interrupted=status == "interrupted", signal=request.name)

@@ -211,9 +211,22 @@ def atomic_write(path: Path, write, *, binary: bool = False) -> None:
         raise
 
 
+def failed_agents(final_x: np.ndarray, tolerance: float) -> list[int]:
+    """The agents (1-based) whose ``||x_i(T)||`` is not below ``tolerance`` (NaN counts as failed);
+    ``final_x`` (N, n)."""
+    norms = np.linalg.norm(final_x, axis=-1)
+    return [i + 1 for i in range(len(norms)) if not norms[i] < tolerance]
+
+
 def summarize(traj: Trajectory, *, wall_time_s: float, n_steps: int, step_size: float,
-              method: str, scenario: int = 0, **extra) -> dict:
-    """The ``summary.json`` of a run (format in docs/guide.md#run-directory)."""
+              method: str, scenario: int = 0, consensus_tolerance: float | None = None,
+              scenario_diverged: bool = False, **extra) -> dict:
+    """The ``summary.json`` of a run (format in docs/guide.md#run-directory).
+
+    With ``consensus_tolerance``, it holds ``consensus`` (``scenario`` never diverged, flagged by
+    ``scenario_diverged``, and every ``||x_i(T)|| < consensus_tolerance``) and ``failed_agents``
+    (:func:`failed_agents`).
+    """
     agents = []
     for i, m in enumerate(traj.n_basis):
         agent = {
@@ -229,7 +242,11 @@ def summarize(traj: Trajectory, *, wall_time_s: float, n_steps: int, step_size: 
         if traj.parameter_error is not None:
             agent["parameter_error"] = float(traj.parameter_error[-1, scenario, i])
         agents.append(agent)
-    return {"agents": agents, "wall_time_s": wall_time_s, "n_steps": n_steps,
+    verdict = {}
+    if consensus_tolerance is not None:
+        failed = failed_agents(traj.x[-1, scenario], consensus_tolerance)
+        verdict = {"consensus": not scenario_diverged and not failed, "failed_agents": failed}
+    return {"agents": agents, **verdict, "wall_time_s": wall_time_s, "n_steps": n_steps,
             "step_size": step_size, "method": method, "duration": float(traj.times[-1]),
             **extra}
 
@@ -275,6 +292,7 @@ def scenario_statistics(traj: Trajectory, diverged_at, *, tolerance: float, seed
                      "x0": traj.x[0, b].tolist(), "diverged": bool(diverged[b]),
                      "diverged_at": float(diverged_at[b]) if diverged[b] else None,
                      "consensus": bool(consensus[b]),
+                     "failed_agents": failed_agents(traj.x[-1, b], tolerance),
                      "max_final_state_norm": float(norms[b].max())}
                     for b in range(len(diverged_at))]
     return {"count": len(diverged_at), "consensus_tolerance": tolerance,

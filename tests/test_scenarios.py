@@ -138,3 +138,24 @@ def test_a_batch_diverges_when_every_scenario_does(tmp_path):
     assert code == 3 and summary["status"] == "diverged"
     assert summary["scenarios"]["diverged_fraction"] == 1.0
     assert all(a["critic_weights"] is None for a in summary["scenarios"]["agents"])
+
+
+@pytest.mark.parametrize("tolerance", [2.5, 10.0])
+def test_summary_says_consensus_and_names_the_agents_that_fail(tmp_path, capsys, tolerance):
+    # 0.02 s of the five-agent network barely moves x(0) (norms 1.4, 3.2, 2.2, 2.8, 2.2): at
+    # tolerance 2.5 agents 2 and 4 fail, at 10 none does. The exit status is 0 either way.
+    out = tmp_path / "run"
+    code = main(["--config", FIVE, "--set", "solver.duration=0.02", "--set", "solver.compile=false",
+                 "--set", "scenarios.count=3", "--set", "scenarios.spread=0.5",
+                 "--set", f"scenarios.consensus_tolerance={tolerance}", "--out", str(out),
+                 "--no-figures", "--quiet"])
+    assert code == 0
+    summary = json.loads((out / "summary.json").read_text())
+    traj = Trajectory.load(out / "trajectory.npz")
+    norms = np.linalg.norm(traj.x[-1], axis=-1)  # (B, N)
+    expected = [[i + 1 for i in range(5) if not norms[b, i] < tolerance] for b in range(3)]
+    assert (expected[0] == [2, 4]) == (tolerance == 2.5) and (expected[0] == []) == (tolerance == 10.0)
+    assert summary["failed_agents"] == expected[0]
+    assert summary["consensus"] is (not expected[0])
+    for b, s in enumerate(summary["scenarios"]["per_scenario"]):
+        assert s["failed_agents"] == expected[b] and s["consensus"] is (not expected[b])
