@@ -72,4 +72,5 @@ nav:
       - Performance: results/performance.md
       - The JAX baseline: jax_baseline.md
       - Learning without a probe: results/extrapolation.md
+      - Random graphs: results/random-graphs.md
   - API reference: api.md

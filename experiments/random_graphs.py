@@ -108,7 +108,7 @@ def config_dict(g: dict, method: str, *, starts: int, duration: float, step: flo
         cfg["probe"]["amplitude"] = 0.3
         if step is not None:
             cfg["solver"]["step_size"] = step
-    cfg["solver"].update(duration=duration, record_every=record_every)
+    cfg["solver"].update(duration=duration, record_every=record_every, chunk=5.0)
     cfg["log"] = {"tensorboard": False}
     cfg["scenarios"] = {"count": starts, "initial_state": "uniform", "spread": 3.0, "seed": 1000 + g["graph"]}
     return cfg
@@ -150,6 +150,8 @@ def run_graph(k: int, args) -> dict:
     t0 = time.perf_counter()
     summary = run(cfg, out, quiet=True, figures=False)
     wall = time.perf_counter() - t0
+    if summary["status"] == "interrupted":  # SIGTERM or SIGINT: stop here, the graph's file unwritten
+        raise SystemExit(f"graph {k}: interrupted at t = {summary['duration']:.2f} s; run again to redo it")
     traj = Trajectory.load(out / "trajectory.npz")
     per = summary["scenarios"]["per_scenario"] if "scenarios" in summary else None
     norms = np.linalg.norm(traj.x, axis=-1)  # (T, B, N)
@@ -228,7 +230,8 @@ def parse_args(argv=None):
     p.add_argument("--window", type=float, default=30.0, help="lasting consensus over [window, T]")
     p.add_argument("--method", choices=sorted(METHODS), default="extrapolation")
     p.add_argument("--step", type=float, default=None, help="RK4 step (default: the method's config)")
-    p.add_argument("--record-every", type=float, default=0.05)
+    p.add_argument("--record-every", type=float, default=0.1)
+    p.add_argument("--report", action="store_true", help="only tabulate the graphs' files in OUT")
     p.add_argument("--keep-trajectories", type=int, default=10)
     return p.parse_args(argv)
 
@@ -236,7 +239,7 @@ def parse_args(argv=None):
 def main(argv=None) -> int:
     args = parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    todo = args.only if args.only else list(range(args.first, args.graphs))
+    todo = [] if args.report else args.only if args.only else list(range(args.first, args.graphs))
     for k in todo:
         path = args.out / f"graph_{k:02d}.json"
         if path.exists():
