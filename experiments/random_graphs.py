@@ -195,7 +195,7 @@ def table(results: list[dict], method: str, window: float) -> str:
              f"{lasting}/{n} ({lasting / n:.1%})",
              f"- diverged: {diverged}/{n}",
              f"- final linearised max real part <= -0.05: {stable}/{n}; largest "
-             f"{max((s['final_max_real_part'] for s in pairs), default=math.nan):.3f}",
+             f"{np.nanmax([s['final_max_real_part'] for s in pairs] + [-math.inf]):.3f} (diverged starts have none)",
              f"- start (cooperative) linearised max real part: largest "
              f"{max(r['start_max_real_part'] for r in results):.3f} (aci.check accepts it below 0)",
              f"- time to consensus (s): median {np.median(ttc) if ttc else math.nan:.2f}, "
