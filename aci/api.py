@@ -95,10 +95,16 @@ def run(config_or_path: ExperimentConfig | Mapping | str | PathLike,
         Checked at every record, like Ctrl-C: a true value stops the run with a checkpoint
         (``status == "interrupted"``).
 
-    Raises :class:`aci.config.ConfigError` (every independent error at once) for an invalid
-    config, :class:`RunDirectoryError` when ``out_dir`` holds a run and neither ``overwrite``
-    nor ``resume`` is given, and :class:`aci.checkpoint.CheckpointError` when ``resume`` finds
-    nothing to continue. A diverged run is a result (``status == "diverged"``), not an exception.
+    Raises
+    ------
+    aci.config.ConfigError
+        An invalid config (every independent error at once).
+    RunDirectoryError
+        ``out_dir`` holds a run and neither ``overwrite`` nor ``resume`` is given.
+    aci.checkpoint.CheckpointError
+        ``resume`` finds nothing to continue.
+
+    A diverged run is a result (``status == "diverged"``), not an exception.
     """
     cfg = resolve_config(config_or_path, overrides)
     run_dir = default_run_dir(cfg) if out_dir is None else Path(out_dir)
