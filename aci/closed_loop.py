@@ -366,7 +366,7 @@ class ClosedLoop(nn.Module):
             events.append(Event("gain_reset", tuple(float(v) for v in self.critic.reset_every),
                                 self.reset_gains, changes_rates=False))
         ex = self.extrapolation
-        if ex is not None and (ex.evaluates or ex.points_kind == "around_state"):
+        if ex is not None and (ex.evaluates or ex.point_set.redraws):
             # host-side draws keyed by the redraw index: never compiled
             events.append(Event("extrapolation", (ex.redraw_every,) * self.n_agents,
                                 self.redraw_points, changes_rates=True))

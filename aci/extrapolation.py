@@ -46,14 +46,28 @@ hops upstream of ``i``) and on the models and actor weights of ``H_2(i)``; with
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 from torch import nn
 
 from .linalg import eigvalsh, solve
 from .values import ConfigError, positive
 
-POINT_SETS = ("fixed", "around_state", "grid")
+POINT_SETS = {
+    "fixed": "aci.points.fixed:FixedPoints",
+    "around_state": "aci.points.around_state:AroundStatePoints",
+    "grid": "aci.points.grid:GridPoints",
+}
+"""Registered point sets (``extrapolation.points``): ``name -> "aci.points.FILE:Class"``, a
+:class:`aci.points.PointSet` in its own file, imported when a config names it
+(docs/architecture.md#add-a-point-set)."""
+
+
+def point_set_class(name: str):
+    """The :class:`aci.points.PointSet` subclass registered as ``name`` in :data:`POINT_SETS`."""
+    import importlib
+
+    module, _, attr = POINT_SETS[name].partition(":")
+    return getattr(importlib.import_module(module), attr)
 UPDATES = ("evaluation", "flow")
 
 
@@ -92,8 +106,7 @@ class Extrapolation(nn.Module):
         self.box, self.points_kind, self.update = float(box), points, update
         self.redraw_every, self.seed, self.ridge = float(redraw_every), int(seed), float(ridge)
         self.dtype = dtype
-        if points == "grid":
-            self.grid_nodes = grid_nodes(n_points, n_agents * n_states)
+        self.point_set = point_set_class(points)(n_points, n_agents, n_states, self.seed)
         self.state_shapes = {"extrapolation_offsets": (n_points, n_states)}
 
     @property
@@ -109,15 +122,8 @@ class Extrapolation(nn.Module):
     def draw(self, scenario: int, index: int, device=None) -> torch.Tensor:
         """``xi`` for one scenario: (N, P, n), uniform in ``[-1, 1]``, keyed by
         ``(seed, scenario, index)`` (the same numbers on every machine and every resume); the
-        grid's nodes for ``grid`` points, whatever the key."""
-        if self.points_kind == "grid":
-            nodes = np.linspace(-1.0, 1.0, self.grid_nodes)
-            # every combination of the N n components, the network state flattened agent by agent
-            xi = np.stack(np.meshgrid(*[nodes] * (self.n_agents * self.n_states), indexing="ij"), -1)
-            xi = xi.reshape(self.n_points, self.n_agents, self.n_states)
-        else:
-            rng = np.random.default_rng([self.seed, int(scenario), int(index)])
-            xi = rng.uniform(-1.0, 1.0, size=(self.n_points, self.n_agents, self.n_states))
+        grid's nodes for ``grid`` points, whatever the key (:attr:`point_set`)."""
+        xi = self.point_set.offsets(scenario, index)
         return torch.as_tensor(xi.transpose(1, 0, 2).copy(), dtype=self.dtype, device=device)
 
     def draws(self, batch: int, index: int, first_scenario: int = 0, device=None) -> torch.Tensor:
@@ -134,13 +140,13 @@ class Extrapolation(nn.Module):
     def points(self, x: torch.Tensor, offsets: torch.Tensor) -> torch.Tensor:
         """``X^k`` (B, P, N, n) from the state ``x`` (B, N, n) and the offsets (B, N, P, n)."""
         X = self.box * offsets.transpose(1, 2)
-        return X + x[:, None] if self.points_kind == "around_state" else X
+        return X + x[:, None] if self.point_set.follows_state else X
 
     def redraw(self, offsets: torch.Tensor, index: int, first_scenario: int = 0) -> torch.Tensor:
         """New offsets (``around_state``) for the rows of ``offsets``, the run's whole batch
         (row ``b`` is scenario ``first_scenario + b``, as in :meth:`initial_state`); ``fixed``
         and ``grid`` points stay."""
-        if self.points_kind != "around_state":
+        if not self.point_set.redraws:
             return offsets
         return self.draws(offsets.shape[0], index, first_scenario, offsets.device)
 
@@ -170,19 +176,6 @@ class Extrapolation(nn.Module):
         return eigvalsh(A)[..., 0]
 
 
-def grid_nodes(n_points: int, n_components: int) -> int:
-    """``g`` with ``g^n_components = n_points``, ``g >= 2``: the grid's nodes per component.
-
-    Raises ValueError, naming the nearest valid counts, when ``n_points`` is not such a power.
-    """
-    g = max(2, round(n_points ** (1.0 / n_components)))
-    if g ** n_components != n_points:
-        below, above = max(2, g - 1) ** n_components, (g + 1) ** n_components
-        raise ValueError(f"grid points need n_points = g^{n_components} (g nodes in each of the "
-                         f"{n_components} components of the network state, g >= 2), got {n_points}; "
-                         f"e.g. {below}, {g ** n_components} or {above}")
-    return g
-
 
 # ---------------------------------------------------------------------------- config checks
 def check_extrapolation_config(cfg, basis_sizes: list[int], n_states: int) -> None:
@@ -205,12 +198,12 @@ def check_extrapolation_config(cfg, basis_sizes: list[int], n_states: int) -> No
     if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
         raise ConfigError(f"extrapolation.redraw_every: must be a whole multiple of "
                           f"solver.step_size ({cfg.solver.step_size:g}), got {e.redraw_every:g}")
-    if e.points == "grid":
-        try:
-            grid_nodes(e.n_points, len(basis_sizes) * n_states)
-        except ValueError as err:
-            raise ConfigError(f"extrapolation.n_points: {err}") from None
-    if e.points in ("fixed", "grid"):
+    point_set = point_set_class(e.points)
+    try:
+        point_set.check(e.n_points, len(basis_sizes) * n_states)
+    except ValueError as err:
+        raise ConfigError(f"extrapolation.n_points: {err}") from None
+    if not point_set.redraws:
         for i, size in enumerate(basis_sizes):
             if e.n_points < size:
                 raise ConfigError(

@@ -418,3 +418,29 @@ def test_authors_single_agent_setting_reaches_the_optimum_at_random_points_by_3_
     """The same with 25 fixed random points in the box [-2, 2]^2: within 1e-3 by 3 s (measured
     7.7e-5; scaled_forgetting, with its eta factors, ends 0.45 away on these points)."""
     assert _authors_error(3.0, ["solver.step_size=5e-3", "extrapolation.points=fixed"]) <= 1e-3
+
+
+def test_every_registered_point_set_keeps_the_contract():
+    """Each file of aci/points registered in POINT_SETS (docs/architecture.md#add-a-point-set):
+    a PointSet whose offsets are (P, N, n) in [-1, 1], the same for the same key, and whose
+    ``redraws``/``follows_state`` drive the Extrapolation as the point sets did by name."""
+    from aci.extrapolation import POINT_SETS, Extrapolation, point_set_class
+    from aci.points import PointSet
+
+    assert set(POINT_SETS) >= {"fixed", "around_state", "grid"}
+    for name in POINT_SETS:
+        cls = point_set_class(name)
+        assert issubclass(cls, PointSet), name
+        n_points = 16 if name == "grid" else 7  # grid: 2^4 nodes for N n = 4 components
+        ps = cls(n_points, 2, 2, seed=3)
+        xi = ps.offsets(1, 5)
+        assert xi.shape == (n_points, 2, 2) and np.abs(xi).max() <= 1.0, name
+        assert np.array_equal(xi, ps.offsets(1, 5)), name
+        ext = Extrapolation(2, 2, n_points=n_points, box=0.5, points=name, seed=3)
+        x = torch.ones(1, 2, 2, dtype=torch.float64)
+        offsets = ext.draws(1, 0)
+        X = ext.points(x, offsets)
+        assert torch.allclose(X - (x[:, None] if cls.follows_state else 0), 0.5 * offsets.transpose(1, 2))
+        assert (ext.redraw(offsets, 1) is offsets) == (not cls.redraws), name
+    assert point_set_class("around_state").redraws and point_set_class("around_state").follows_state
+    assert not point_set_class("fixed").redraws and not point_set_class("grid").follows_state
