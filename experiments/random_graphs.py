@@ -54,11 +54,11 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from aci.api import run  # noqa: E402
 from aci.check import linearised_eigenvalues  # noqa: E402
 from aci.config import from_dict  # noqa: E402
 from aci.graph import Graph  # noqa: E402
 from aci.random_graphs import has_cycle, network_dict, random_graph  # noqa: E402
-from aci.api import run  # noqa: E402
 from aci.trajectory import Trajectory  # noqa: E402
 
 TOLERANCE = 0.01
