@@ -136,7 +136,9 @@ def test_interrupted_sweep_resumes_without_rerunning_finished_trials(smoke, tmp_
         if (out / "trials.log").is_file() and len(log_events(out, "end")) >= 3:
             break
         time.sleep(0.2)
-    assert proc.poll() is None, "the sweep ended before it could be interrupted"
+    if proc.poll() is not None:  # say why: seen once (rc 1) in a run of the whole file, not reproduced
+        pytest.fail(f"the sweep ended (rc {proc.returncode}) before it could be interrupted:\n"
+                    f"{proc.stdout.read()[-4000:]}")
     proc.send_signal(signal.SIGINT)  # Ctrl-C
     output, _ = proc.communicate(timeout=60)
     assert proc.returncode == 130, output[-3000:]
