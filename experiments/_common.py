@@ -55,3 +55,16 @@ def write(path: Path, text: str, data=None):
     path.write_text(text)
     if data is not None:
         path.with_suffix(".json").write_text(json.dumps(data, indent=2))
+
+
+def time_to_consensus(traj: Trajectory, tolerance: float = CONSENSUS_TOL) -> np.ndarray:
+    """(B,) the first record time after which max_i ||x_i|| stays below ``tolerance`` (inf: never)."""
+    worst = np.linalg.norm(traj.x, axis=-1).max(axis=-1)  # (T, B)
+    out = np.full(worst.shape[1], np.inf)
+    for b in range(worst.shape[1]):
+        above = np.flatnonzero(~(worst[:, b] < tolerance))
+        if len(above) == 0:
+            out[b] = traj.times[0]
+        elif above[-1] + 1 < len(traj.times):
+            out[b] = traj.times[above[-1] + 1]
+    return out

@@ -35,6 +35,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from _common import time_to_consensus  # noqa: E402
+
 from aci.api import run  # noqa: E402
 from aci.config import load_config  # noqa: E402
 from aci.trajectory import Trajectory  # noqa: E402
@@ -51,19 +53,6 @@ VARIANTS = {
                            ["identifier.kind=dnn", "solver.method=split_rk4",
                             "solver.step_size=5e-4", "solver.startup_duration=0.02"]),
 }
-
-
-def time_to_consensus(traj: Trajectory, tolerance: float = TOLERANCE) -> np.ndarray:
-    """(B,) the first record time after which max_i ||x_i|| stays below ``tolerance`` (inf: never)."""
-    worst = np.linalg.norm(traj.x, axis=-1).max(axis=-1)  # (T, B)
-    out = np.full(worst.shape[1], np.inf)
-    for b in range(worst.shape[1]):
-        above = np.flatnonzero(~(worst[:, b] < tolerance))
-        if len(above) == 0:
-            out[b] = traj.times[0]
-        elif above[-1] + 1 < len(traj.times):
-            out[b] = traj.times[above[-1] + 1]
-    return out
 
 
 def evaluate(name: str, config: str, overrides: list[str], args) -> dict:

@@ -54,6 +54,8 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from _common import time_to_consensus  # noqa: E402
+
 from aci.api import run  # noqa: E402
 from aci.check import linearised_eigenvalues  # noqa: E402
 from aci.config import from_dict  # noqa: E402
@@ -125,19 +127,6 @@ def final_max_real_part(cfg_dict: dict, traj: Trajectory, scenario: int) -> floa
         agent["actor"] = {"initial_weights": w}
         agent["critic"] = {"initial_weights": w}
     return float(linearised_eigenvalues(from_dict(d)).real.max())
-
-
-def time_to_consensus(traj: Trajectory, tolerance: float = TOLERANCE) -> np.ndarray:
-    """(B,) the first record time after which max_i ||x_i|| stays below ``tolerance`` (inf: never)."""
-    worst = np.linalg.norm(traj.x, axis=-1).max(axis=-1)  # (T, B)
-    out = np.full(worst.shape[1], np.inf)
-    for b in range(worst.shape[1]):
-        above = np.flatnonzero(~(worst[:, b] < tolerance))
-        if len(above) == 0:
-            out[b] = traj.times[0]
-        elif above[-1] + 1 < len(traj.times):
-            out[b] = traj.times[above[-1] + 1]
-    return out
 
 
 def run_graph(k: int, args) -> dict:
