@@ -426,6 +426,21 @@ class InitialWeights:
     nash: NashSolution | None = None
 
 
+def _solved(solve, where: str, kind: str):
+    """``solve()`` of an initial-weights design (``lqr``, ``cooperative``, ``nash``), its failures
+    as one :class:`ConfigError` naming ``where`` and ``kind``."""
+    try:
+        return solve()
+    except InitialWeightsError as err:
+        raise ConfigError(f"{where}: {kind}: {err}") from None
+    except ConfigError:
+        raise
+    except Exception as err:  # user model code that autograd cannot linearise
+        raise ConfigError(f"{where}: {kind}: linearising the model at the origin by autograd "
+                          f"failed: {type(err).__name__}: {err}; use torch operations in "
+                          f"drift and input_gain, or give the weights by hand") from None
+
+
 def resolve(value, *, where: str, size: int, basis_cfg, basis_module, n_blocks: int, n: int,
             slot: int, lqr_solution=None, max_norm: float = math.inf,
             cooperative_solution=None, nash_solution=None) -> InitialWeights:
@@ -445,28 +460,10 @@ def resolve(value, *, where: str, size: int, basis_cfg, basis_module, n_blocks: 
                               f"or polynomial); this basis is {basis_cfg.kind!r}: use a quadratic basis "
                               f"(basis.support: extended holds the value exactly), or lqr or "
                               f"cooperative, whose value is fitted to any basis")
-        try:
-            solution = nash_solution(basis_module)
-        except InitialWeightsError as err:
-            raise ConfigError(f"{where}: nash: {err}") from None
-        except ConfigError:
-            raise
-        except Exception as err:  # user model code that autograd cannot linearise
-            raise ConfigError(f"{where}: nash: linearising the model at the origin by autograd "
-                              f"failed: {type(err).__name__}: {err}; use torch operations in "
-                              f"drift and input_gain, or give the weights by hand") from None
+        solution = _solved(lambda: nash_solution(basis_module), where, kind)
         return InitialWeights(np.asarray(solution.projection.weights, float), "nash", nash=solution)
     if kind in ("lqr", "cooperative"):
-        try:
-            solution = lqr_solution() if kind == "lqr" else cooperative_solution()
-        except InitialWeightsError as err:
-            raise ConfigError(f"{where}: {kind}: {err}") from None
-        except ConfigError:
-            raise
-        except Exception as err:  # user model code that autograd cannot linearise
-            raise ConfigError(f"{where}: {kind}: linearising the model at the origin by autograd "
-                              f"failed: {type(err).__name__}: {err}; use torch operations in "
-                              f"drift and input_gain, or give the weights by hand") from None
+        solution = _solved(lqr_solution if kind == "lqr" else cooperative_solution, where, kind)
         riccati = solution if kind == "lqr" else solution.riccati
         cooperative = solution if kind == "cooperative" else None
         pairs = quadratic_monomials(basis_cfg, n_blocks, n)
