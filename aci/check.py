@@ -37,19 +37,12 @@ from .config import (
 )
 from .experiment import build
 from .graph import Graph
+from .solver import method_class
 
 ADMISSIBLE_MARGIN = 0.0
 """A start is locally admissible when every eigenvalue's real part is below this."""
 FIT_WARNING = 0.05
 """Warn when a fitted LQR value's relative RMS error exceeds this."""
-STABILITY_INTERVAL = {"euler": 2.0, "midpoint": 2.0, "heun2": 2.0, "heun3": 2.5127,
-                      "rk4": 2.7853, "rk4_fused": 2.7853}
-"""Per explicit method, the length of its stability interval on the negative real axis: a linear
-mode of rate ``lambda`` stays stable only if ``h lambda`` is at most this (for these s-stage
-methods of order s, ``|1 + z + ... + z^s / s!| <= 1``). ``split_rk4`` integrates the critic
-exactly (:mod:`aci.split`) and is not listed."""
-
-
 def _agent(p: int, hood, n: int) -> str:
     """The flattened-E index ``p`` as ``e<agent>_<component>`` (agent numbers from 1)."""
     return f"e{hood[p // n] + 1}_{p % n + 1}"
@@ -162,10 +155,11 @@ def critic_rates(cfg: ExperimentConfig) -> list[float]:
 
 def stiffness_warnings(cfg: ExperimentConfig) -> list[str]:
     """A warning per agent whose critic's fastest rate ``lambda`` (:func:`critic_rates`) puts
-    ``h lambda`` outside the explicit method's stability interval (:data:`STABILITY_INTERVAL`):
-    the run then diverges or gives step-size artefacts once ``omega' gamma omega >> 1/nu``."""
+    ``h lambda`` outside the explicit method's stability interval (its class's
+    :attr:`aci.solvers.Method.stability_interval`; ``split_rk4`` integrates the critic exactly
+    and has none): the run then diverges or gives step-size artefacts once ``omega' gamma omega >> 1/nu``."""
     s = cfg.solver
-    bound = STABILITY_INTERVAL.get(s.method)
+    bound = method_class(s.method).stability_interval
     if bound is None:
         return []
     e = cfg.extrapolation

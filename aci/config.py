@@ -256,7 +256,7 @@ class SolverConfig:
 
     method: str = "split_rk4"
     """``split_rk4`` (:mod:`aci.split`), ``rk4_fused`` (torchdiffeq's ``rk4`` as one compiled
-    step, :class:`aci.solver.FusedRK4`) or a fixed-grid torchdiffeq method (``rk4``, ...)."""
+    step, :class:`aci.solvers.rk4_fused.FusedRK4`) or a fixed-grid torchdiffeq method (``rk4``, ...)."""
     step_size: float = 5e-4
     """``dt``, the fixed integration step, s."""
     duration: float = 30.0

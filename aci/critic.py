@@ -19,6 +19,8 @@ It is a discrete event on the integration step grid, every ``reset_every`` secon
 
 from __future__ import annotations
 
+import importlib
+
 import torch
 from torch import nn
 
@@ -28,8 +30,25 @@ from .linalg import spectral_norm
 from .split import critic_flow
 from .values import ConfigError, positive
 
-GAIN_LAWS = ("seed", "scaled_forgetting", "authors_2016", "authors_2018")
-"""``critic.gain_law`` with extrapolation's ``flow`` update (:meth:`Critic.extrapolated_derivatives`)."""
+GAIN_LAWS = {
+    "seed": "aci.gain_laws.seed:Seed",
+    "scaled_forgetting": "aci.gain_laws.scaled_forgetting:ScaledForgetting",
+    "authors_2016": "aci.gain_laws.authors_2016:Authors2016",
+    "authors_2018": "aci.gain_laws.authors_2018:Authors2018",
+}
+"""Registered gain laws (``critic.gain_law``, with extrapolation's ``flow`` update):
+``name -> "aci.gain_laws.FILE:Class"``, an :class:`aci.gain_laws.GainLaw` in its own file,
+imported when a config names it (or the class itself; docs/architecture.md#add-a-critic-update)."""
+
+
+def gain_law_class(name: str):
+    """The :class:`aci.gain_laws.GainLaw` subclass registered as ``name`` in :data:`GAIN_LAWS`."""
+    entry = GAIN_LAWS[name]
+    if not isinstance(entry, str):
+        return entry
+    module, _, attr = entry.partition(":")
+    return getattr(importlib.import_module(module), attr)
+
 
 INDEFINITE_TOLERANCE = 1e-9
 """``gamma_i``'s smallest eigenvalue may round to slightly below 0 once the least-squares flow
@@ -69,11 +88,17 @@ class Critic(nn.Module):
         unknown = sorted(set(laws) - set(GAIN_LAWS))
         if unknown:
             raise ValueError(f"unknown gain law {unknown[0]!r}; valid: {', '.join(GAIN_LAWS)}")
-        # per agent, 1 where its gain follows that law (docs/method.md#extrapolation); all 0: the seed's
-        for law in GAIN_LAWS[1:]:
-            self.register_buffer(law, torch.tensor([v == law for v in laws], dtype=dtype))
-        self.has_bounded_gain = any(v != "seed" for v in laws)
-        """Whether some agent's gain freezes above ``gamma_bar`` (every law but the seed's)."""
+        names = list(dict.fromkeys(laws))  # the laws in use, in agent order
+        self.gain_laws = tuple(gain_law_class(name) for name in names)
+        """The :class:`aci.gain_laws.GainLaw` classes in use; agent i follows
+        ``gain_laws[gain_law_index[i]]``."""
+        self.register_buffer("gain_law_index", torch.tensor([names.index(v) for v in laws]))
+        self.register_buffer("squared_normaliser", torch.tensor([self.gain_laws[names.index(v)].squared
+                                                                 for v in laws]))
+        self.register_buffer("bounded_gain", torch.tensor([self.gain_laws[names.index(v)].bounded
+                                                           for v in laws]))
+        self.has_bounded_gain = bool(self.bounded_gain.any())
+        """Whether some agent's gain freezes above ``gamma_bar``."""
         self.flows = bool(flows)
         """False when the critic is set by least squares at events (extrapolation's
         ``evaluation`` update): then it has no rate between them."""
@@ -114,21 +139,22 @@ class Critic(nn.Module):
         """``Wc'``, ``gamma'`` with the extrapolated terms (docs/method.md#extrapolation).
 
         ``Wc' = -gamma [eta_c omega delta / rho + (eta_c2 / P) sum_k omega^k delta^k / rho^k]``
-        for every law. The gain follows, per agent (``critic.gain_law``):
+        for every law. The gain follows, per agent, its law (``critic.gain_law``, an
+        :class:`aci.gain_laws.GainLaw` of :data:`GAIN_LAWS`):
+        ``gamma' = g gamma - gamma [a omega omega' / rho^p + (b / P) sum_k omega^k omega^k' /
+        (rho^k)^p] gamma`` with the law's ``a``, ``b``, ``g`` and ``p``:
 
-        - ``seed``: section 4's law with the points' term added, ``gamma' = eta_c lambda gamma -
-          gamma [eta_c omega omega' / rho + (eta_c2 / P) sum_k omega^k omega^k' / rho^k] gamma``;
-        - ``scaled_forgetting`` (the specification's first line, not the authors' code): ``gamma' = beta
-          gamma - gamma [eta_c omega omega' / rho^2 + (eta_c2 / P) sum_k omega^k omega^k' /
-          (rho^k)^2] gamma``;
-        - ``authors_2016`` (their single-agent code): ``gamma' = beta gamma - gamma (omega omega'
-          / rho^2) gamma``, no points' term and no gain factor;
-        - ``authors_2018`` (their network code): ``gamma' = beta gamma - gamma (omega omega' /
-          rho^2) gamma - (1/P) sum_k gamma (omega^k omega^k' / (rho^k)^2) gamma``.
+        - ``seed``: section 4's law with the points' term added, ``a = eta_c``, ``b = eta_c2``,
+          ``g = eta_c lambda``, ``p = 1``;
+        - ``scaled_forgetting`` (the specification's first line, not the authors' code):
+          ``a = eta_c``, ``b = eta_c2``, ``g = beta``, ``p = 2``;
+        - ``authors_2016`` (their single-agent code): ``a = 1``, ``b = 0`` (no points' term),
+          ``g = beta``, ``p = 2``;
+        - ``authors_2018`` (their network code): ``a = b = 1``, ``g = beta``, ``p = 2``.
 
-        Every law but the seed's freezes the gain (``gamma' = 0``) while its spectral norm
-        exceeds ``gamma_bar``. ``omega`` (B, N, M), ``delta`` (B, N); ``point_omega`` (B, P, N,
-        M), ``point_delta`` (B, P, N). Returns ``Wc'``, ``gamma'`` and the normalisers ``rho``
+        A bounded law (every one but the seed's) freezes the gain (``gamma' = 0``) while its
+        spectral norm exceeds ``gamma_bar``. ``omega`` (B, N, M), ``delta`` (B, N);
+        ``point_omega`` (B, P, N, M), ``point_delta`` (B, P, N). Returns ``Wc'``, ``gamma'`` and the normalisers ``rho``
         (B, N) and ``rho^k`` (B, P, N), which the actor's law reads too.
         """
         P = point_omega.shape[1]
@@ -139,23 +165,37 @@ class Critic(nn.Module):
         c, c2 = self.eta_c, self.eta_c2
         w_dot = -(c * delta / rho)[..., None] * g_omega \
             - torch.einsum("bpn,bpnm->bnm", c2 * point_delta / rho_pts, g_pts) / P
-        a16, a18 = self.authors_2016, self.authors_2018
-        authors = a16 + a18
-        bounded = self.scaled_forgetting + authors  # the laws normalised by rho^2, rate beta
-        # the authors' laws carry no eta factor; their 2016 law has no points' term
-        own_scale = c * (1 - authors) + authors
-        pts_scale = c2 * (1 - authors) + a18
-        own = (own_scale / rho) * (1 - bounded) + (own_scale / rho**2) * bounded
-        pts = (pts_scale / rho_pts) * (1 - bounded) + (pts_scale / rho_pts**2) * bounded
+        own_scale, pts_scale, rate = self._gain_coefficients()
+        own = self._normalised(own_scale, rho)
+        pts = self._normalised(pts_scale, rho_pts)
         collapse = own[..., None, None] * (g_omega[..., :, None] * g_omega[..., None, :]) \
             + torch.einsum("bpn,bpnm,bpnl->bnml", pts, g_pts, g_pts) / P
-        growth = ((c * self.forgetting) * (1 - bounded) + self.beta * bounded)[:, None, None] * gain
+        growth = rate[:, None, None] * gain
         gain_dot = growth - collapse
         if self.has_bounded_gain:
             norm = spectral_norm(gain)  # (B, N); NaN, not an error, for a diverged gain
-            frozen = (bounded > 0) & (norm > self.gamma_bar)
+            frozen = self.bounded_gain & (norm > self.gamma_bar)
             gain_dot = torch.where(frozen[..., None, None], torch.zeros_like(gain_dot), gain_dot)
         return w_dot, gain_dot, rho, rho_pts
+
+    def _gain_coefficients(self):
+        """The laws' ``(a, b, g)`` per agent, (N,) each: each agent's from its own law."""
+        out = None
+        for j, law in enumerate(self.gain_laws):
+            values = [torch.as_tensor(v, dtype=self.eta_c.dtype, device=self.eta_c.device)
+                      .expand_as(self.eta_c) for v in law.coefficients(self)]
+            if out is None:
+                out = values
+            else:
+                mine = self.gain_law_index == j
+                out = [torch.where(mine, new, old) for new, old in zip(values, out, strict=True)]
+        return out
+
+    def _normalised(self, scale, rho):
+        """``scale / rho^p`` with each agent's ``p``; ``scale`` (N,), ``rho`` (..., N)."""
+        if len(self.gain_laws) == 1:  # a Python flag: no tensor read on the host in the step
+            return scale / rho**2 if self.gain_laws[0].squared else scale / rho
+        return torch.where(self.squared_normaliser, scale / rho**2, scale / rho)
 
     def exact_flow(self, weights, gain, omega, r, h):
         """The flow of ``(Wc, gamma)`` over time ``h`` with ``omega`` and ``r`` held.
@@ -238,6 +278,4 @@ def check_gain_config(cfg, c, a, where: str) -> None:
                 raise ConfigError(f"{where}.{name}: only used by extrapolation's flow update "
                                   f"(extrapolation.enabled: true, extrapolation.update: flow); "
                                   f"got {value!r}")
-    if c.gain_law != "seed" and c.reset_floor > 0:
-        raise ConfigError(f"{where}.critic.reset_floor: the {c.gain_law} gain law is bounded by "
-                          f"gamma_bar and needs no reset; set reset_floor: 0 (got {c.reset_floor:g})")
+    gain_law_class(c.gain_law).check(c.gain_law, c, where)

@@ -1,4 +1,4 @@
-"""Time integration of the closed loop: torchdiffeq's fixed-grid methods or the split scheme.
+"""Time integration of the closed loop: the step grid, the events, and the methods' registry.
 
 :class:`Integrator` advances the state with a fixed step and applies the closed loop's discrete
 events (the critic's gain reset) on the step grid, between steps, never at Runge-Kutta stage
@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import copy
 import dataclasses
+import importlib
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -25,78 +26,48 @@ import torch
 from .closed_loop import StiffData
 from .compiling import compiled, steady_state
 from .events import Schedule
-from .multistep import MultiStep, dense, dense_tree
-from .split import SplitRK4, as_time, march
+from .multistep import MultiStep
 from .values import ConfigError, Errors, positive
 
-TORCHDIFFEQ_METHODS = ("rk4", "euler", "midpoint", "heun2", "heun3")
-METHODS = ("split_rk4", "rk4_fused", *TORCHDIFFEQ_METHODS)
-
-def _grid(k0: int, n_steps: int, h: float):
-    """A torchdiffeq grid constructor: the step grid ``(k0 + j) h``, ``j = 0..n_steps``.
-
-    Each time is a function of its global step index alone, so the grid (and the result) does
-    not depend on how the run is cut into intervals.
-    """
-
-    def construct(func, y0, t):
-        return torch.tensor([(k0 + j) * h for j in range(n_steps + 1)], dtype=t.dtype,
-                            device=t.device)
-
-    return construct
+METHODS = {
+    "split_rk4": "aci.solvers.split_rk4:SplitRK4Method",
+    "rk4_fused": "aci.solvers.rk4_fused:FusedRK4",
+    "rk4": "aci.solvers.torchdiffeq:RK4",
+    "euler": "aci.solvers.torchdiffeq:Euler",
+    "midpoint": "aci.solvers.torchdiffeq:Midpoint",
+    "heun2": "aci.solvers.torchdiffeq:Heun2",
+    "heun3": "aci.solvers.torchdiffeq:Heun3",
+}
+"""Registered integration methods (``solver.method``): ``name -> "aci.solvers.FILE:Class"``, an
+:class:`aci.solvers.Method` in its own file, imported when a config names it (or the class
+itself; docs/architecture.md#add-a-solver-method)."""
 
 
-_ONE_THIRD, _TWO_THIRDS = 1 / 3, 2 / 3  # torchdiffeq's constants, for the same rounding
+def method_class(name: str):
+    """The :class:`aci.solvers.Method` subclass registered as ``name`` in :data:`METHODS`."""
+    entry = METHODS[name]
+    if not isinstance(entry, str):
+        return entry
+    module, _, attr = entry.partition(":")
+    return getattr(importlib.import_module(module), attr)
 
 
-class FusedRK4:
-    """torchdiffeq's ``rk4`` (the 3/8 rule, fourth order) as one step function.
-
-    The same arithmetic as ``torchdiffeq._impl.rk_common.rk4_alt_step_func``, stage for stage, so
-    the two agree to rounding (tests/test_solver.py). What differs is the cost: torchdiffeq runs
-    each step's bookkeeping in Python and compiles only the right-hand side, four calls a step;
-    here the whole step is one function, so ``torch.compile`` fuses the four stages into one call.
-    At RK4's accurate step for the paper's gains (2.5e-5, 1.2 M steps for 30 s) that overhead is
-    most of the cost.
-    """
-
-    order = 4
-
-    def __init__(self, rhs, *, compile: bool = False):
-        self.rhs = rhs
-        self._step = compiled(self.step) if compile else self.step
-
-    def step(self, t, y, h: float):
-        """One step of size ``h`` from ``y`` at time ``t`` (a 0-d tensor)."""
-        f = self.rhs
-        k1 = f(t, y)
-        k2 = f(t + h * _ONE_THIRD, y + h * k1 * _ONE_THIRD)
-        k3 = f(t + h * _TWO_THIRDS, y + h * (k2 - k1 * _ONE_THIRD))
-        k4 = f(t + h, y + h * (k1 - k2 + k3))
-        return y + (k1 + 3 * (k2 + k3) + k4) * h * 0.125
-
-    def integrate(self, t0, y, h, n_steps):
-        """Advance ``y`` from ``t0`` by ``n_steps`` steps of size ``h`` (no events)."""
-        return march(self._step, t0, y, h, n_steps, like=y)
-
-
-# A higher-order operator's subgraph arguments, and the argument of the operands that its
-# subgraphs take as their trailing inputs.
 class Integrator:
     """Advances the closed loop with a fixed step, applying its discrete events on the step grid.
 
-    ``method`` is ``split_rk4`` (:class:`~aci.split.SplitRK4`), ``rk4_fused``
-    (:class:`FusedRK4`, torchdiffeq's ``rk4`` in one step function) or a fixed-grid torchdiffeq
-    method. With ``compile`` the right-hand side (or the step, and the events) go through
-    ``torch.compile``.
+    ``method`` names an :class:`aci.solvers.Method` in :data:`METHODS`: ``split_rk4``
+    (:class:`~aci.split.SplitRK4`), ``rk4_fused`` (torchdiffeq's ``rk4`` in one step function)
+    or a fixed-grid torchdiffeq method. The method integrates between two events; the grid and
+    the events are the integrator's. With ``compile`` the right-hand side (or the step, and the
+    events) go through ``torch.compile``.
 
     Step ``k`` (counted from ``t = 0``) starts at ``t = k * step_size``; after it the events of
     ``loop.events()`` whose interval divides ``k`` are applied (:mod:`aci.events`). Both depend
     on ``k`` alone, so integrating ``[t0, t1]`` in one call or in many gives the same numbers,
     bit for bit. ``events=False`` integrates without them.
 
-    Compiled, ``split_rk4`` and ``rk4_fused`` run the steps between two events as one compiled
-    call (:class:`MultiStep`) where gradients are off (``torch.no_grad``, as in
+    Compiled, a method that allows it (``many_steps``: ``split_rk4``, ``rk4_fused``) runs the
+    steps between two events as one compiled call (:class:`MultiStep`) where gradients are off (``torch.no_grad``, as in
     :func:`run_simulation`); ``multistep=False``, or gradients on, calls the compiled step once
     per step instead (the same numbers, bit for bit; slower for small batches).
     """
@@ -108,15 +79,10 @@ class Integrator:
         self.loop, self.method, self.step_size = loop, method, step_size
         self.compile = compile
         self._warm: set = set()  # (shape, dtype, device) already integrated once
-        if method == "split_rk4":
-            self._stepper = SplitRK4(loop, compile=compile)
-        elif method == "rk4_fused":
-            self._stepper = FusedRK4(loop, compile=compile)
-        else:
-            self._rhs = compiled(loop) if compile else loop
+        self._stepper = method_class(method)(loop, compile=compile)
         self._multistep = None
-        if compile and multistep and method in ("split_rk4", "rk4_fused"):
-            self._multistep = MultiStep(self._one_step)
+        if compile and multistep and self._stepper.many_steps:
+            self._multistep = MultiStep(self._stepper.one_step)
         self.schedule = Schedule(loop.events() if events else [], step_size)
         if compile and hasattr(loop, "compile_events"):
             loop.compile_events()
@@ -167,7 +133,7 @@ class Integrator:
 
         ``cache`` is what an earlier call returned for the state it returned (``None``: start
         afresh). A caller that changes the state in a way the right-hand side reads must pass
-        ``None``. Other methods return ``None``.
+        ``None``. Methods that carry nothing return ``None``.
         """
         n_steps = self.steps_between(t0, t1)
         k, end = self.step_index(t0), self.step_index(t0) + n_steps
@@ -175,8 +141,7 @@ class Integrator:
         fast = self.compile and key in self._warm
         if self.schedule.device != y.device:
             self.schedule = Schedule(self.schedule.events, self.step_size, device=y.device)
-        split = self.method == "split_rk4"
-        state = self._stepper._split_state(y) if split else y
+        state = self._stepper.split_state(y)
         while k < end:
             event_at = self.schedule.next_after(k)
             stop = end if event_at is None else min(end, event_at)
@@ -187,63 +152,23 @@ class Integrator:
             k = stop
             if k == event_at:
                 state, cache = self._events(state, k, cache)
-        out = self._stepper._merge_state(state) if split else state
+        out = self._stepper.merge_state(state)
         self._warm.add(key)
         return out, cache
 
-    def _one_step(self, t, h, carry):
-        """One step as :class:`MultiStep` takes it: ``carry`` is ``y`` (``rk4_fused``) or
-        ``(state, rate, aux)`` (``split_rk4``)."""
-        if self.method == "split_rk4":
-            state, rate, aux = carry
-            return self._stepper.step(t, state, h, rate, aux)
-        return self._stepper.step(t, carry, h)
-
     def _march(self, state, k0: int, n_steps: int, cache):
-        h = self.step_size
-        like = state[0] if isinstance(state, tuple) else state
-        if self.method == "split_rk4":
-            stepper = self._stepper
-            rate, aux = stepper.start(as_time(k0 * h, like=like), state) if cache is None \
-                else cache
-            if self._multistep is not None and not torch.is_grad_enabled():
-                state, rate, aux = self._multistep(k0, n_steps, h, (state, rate, aux))
-                return state, (rate, aux)
-            # row-major, as the compiled step returns them: the guards that steady_state keeps
-            # tell compiled versions apart, so a state whose strides no earlier call had (a
-            # critic sliced out of the flat state after an eager event) must not reach it
-            state, rate, aux = dense_tree((state, rate, aux))
-            for k in range(k0, k0 + n_steps):
-                # the configured step itself, not a difference of times: that float differs in
-                # its last bits from step to step, and torch.compile would recompile for each
-                state, rate, aux = stepper._step(as_time(k * h, like=like), state, h, rate, aux)
-            return state, (rate, aux)
-        if self.method == "rk4_fused":
-            if self._multistep is not None and not torch.is_grad_enabled():
-                return self._multistep(k0, n_steps, h, state), None
-            state = dense(state)
-            for k in range(k0, k0 + n_steps):
-                state = self._stepper._step(as_time(k * h, like=like), state, h)
-            return state, None
-        # imported here: torchdiffeq imports scipy.integrate (~0.4 s), which the split and fused
-        # methods, the main job's included, never use
-        from torchdiffeq import odeint
-
-        t = torch.tensor([k0 * h, (k0 + n_steps) * h], dtype=state.dtype, device=state.device)
-        out = odeint(self._rhs, state, t, method=self.method,
-                     options={"grid_constructor": _grid(k0, n_steps, self.step_size)})[-1]
-        return out, None
+        multistep = self._multistep if not torch.is_grad_enabled() else None
+        return self._stepper.march(state, k0, n_steps, self.step_size, cache, multistep)
 
     def _events(self, state, k: int, cache):
-        split = self.method == "split_rk4"
-        y = self._stepper._merge_state(state) if split else state
+        y = self._stepper.merge_state(state)
         for event, due in self.schedule.due(k):
             y, info = self._apply[event.name](y, due, k * self.step_size)
             if info is not None:
                 self.last_event_info = (k, info)
             if event.changes_rates:
                 cache = None
-        return (self._stepper._split_state(y) if split else y), cache
+        return self._stepper.split_state(y), cache
 
 
 def steps_taken(duration: float, step_size: float, startup_duration: float = 0.0,

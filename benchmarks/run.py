@@ -47,7 +47,8 @@ import torch  # noqa: E402
 from aci.compiling import compiled, steady_state  # noqa: E402
 from aci.config import load_config  # noqa: E402
 from aci.experiment import build  # noqa: E402
-from aci.solver import FusedRK4, Integrator, run_simulation  # noqa: E402
+from aci.solver import Integrator, run_simulation  # noqa: E402
+from aci.solvers.rk4_fused import FusedRK4  # noqa: E402
 from aci.split import SplitRK4  # noqa: E402
 
 from .agreement import baseline_of, trajectory_difference  # noqa: E402

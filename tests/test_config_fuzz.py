@@ -84,7 +84,7 @@ def raw_configs(draw):
     raw["probe"] = {"amplitude": draw(st.sampled_from([0.0, 0.3, 1.0])),
                     "shift": draw(st.sampled_from([0.0, 1.0]))}
     h = draw(st.sampled_from([1e-3, 5e-4, 2e-3]))
-    raw["solver"] = {"method": draw(st.sampled_from(METHODS)), "step_size": h,
+    raw["solver"] = {"method": draw(st.sampled_from(tuple(METHODS))), "step_size": h,
                      "record_every": 10 * h, "chunk": 20 * h, "duration": 40 * h,
                      "compile": False}
     agents = {}

@@ -8,7 +8,8 @@ from conftest import ROOT
 
 from aci.config import load_config
 from aci.experiment import build
-from aci.solver import FusedRK4, Integrator, run_simulation
+from aci.solver import Integrator, run_simulation
+from aci.solvers.rk4_fused import FusedRK4
 
 
 def _five_agents():
