@@ -4,7 +4,7 @@ The public surface (docs/extending.md):
 
 - :func:`run` runs a config (a file, raw data or an :class:`ExperimentConfig`) as
   ``python -m aci.train`` does and returns a :class:`RunResult` (trajectory, summary, run
-  directory);
+  directory), and :class:`Controller` the learnt policies and values of a run, as an object;
 - :func:`load_config` / :func:`from_dict` validate a config; :func:`build` makes the
   :class:`Experiment`, whose :meth:`Experiment.simulate` integrates with the config's solver;
 - the pieces: :class:`Graph`, :class:`ClosedLoop`, :class:`ControlAffine` (write your own
@@ -16,12 +16,12 @@ The public surface (docs/extending.md):
 # The names load on first use (PEP 562): ``python -m aci.train`` imports this package before
 # its own code runs, and a Ctrl-C during seconds of eager imports here (torch) would escape it
 # as a traceback, before the run directory exists.
-_EXPORTS = {"RunResult": "api", "run": "api", "ClosedLoop": "closed_loop",
+_EXPORTS = {"RunResult": "api", "run": "api", "ClosedLoop": "closed_loop", "Controller": "controller",
             "ConfigError": "config", "ExperimentConfig": "config", "from_dict": "config",
             "load_config": "config", "ControlAffine": "dynamics", "Experiment": "experiment",
             "build": "experiment", "Graph": "graph", "simulate": "solver"}
 
-__all__ = ["ClosedLoop", "ConfigError", "ControlAffine", "Experiment", "ExperimentConfig", "Graph",
+__all__ = ["ClosedLoop", "ConfigError", "ControlAffine", "Controller", "Experiment", "ExperimentConfig", "Graph",
            "RunResult", "build", "from_dict", "load_config", "run", "simulate"]
 
 

@@ -5,6 +5,7 @@
     result.trajectory.x          # (T, B, N, n), as in trajectory.npz
     result.summary["agents"]     # as in summary.json
     result.run_dir               # config.yaml, trajectory.npz, summary.json, figures, TensorBoard
+    result.controller.policy(x)  # the learnt policies at network states x (..., N, n)
 
 For a run without a run directory, build the experiment and simulate it with the config's
 solver: ``aci.build(cfg).simulate()`` (:meth:`aci.experiment.Experiment.simulate`).
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from functools import cached_property
 from os import PathLike
 from pathlib import Path
 from typing import Any
@@ -43,6 +45,15 @@ class RunResult:
     def status(self) -> str:
         """``complete``, ``diverged`` or ``interrupted``."""
         return self.summary["status"]
+
+    @cached_property
+    def controller(self):
+        """The learnt controller of scenario 0 (:class:`aci.controller.Controller`): every
+        agent's policy and value at any network state; ``Controller.from_run(run_dir,
+        scenario=b)`` for another scenario."""
+        from .controller import Controller
+
+        return Controller.from_result(self)
 
     def consensus(self, tolerance: float | None = None) -> list[bool]:
         """Per agent, whether ``||x_i(T)|| < tolerance`` (default ``scenarios.consensus_tolerance``)

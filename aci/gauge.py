@@ -39,6 +39,7 @@ import math
 import sys
 import time
 from dataclasses import asdict, dataclass
+from os import PathLike
 from pathlib import Path
 
 import numpy as np
@@ -342,12 +343,22 @@ class LoadedRun:
     summary: dict
 
 
-def load_run(run_dir: Path) -> LoadedRun:
-    """Read a finished run; :class:`GaugeError` for anything the gauge cannot use."""
+def load_run(run_dir) -> LoadedRun:
+    """Read a finished run, or a :class:`aci.controller.Controller` (the object or its file);
+    :class:`GaugeError` for anything the gauge cannot use."""
     from .config import ConfigError, load_config
+    from .controller import Controller, ControllerError
     from .experiment import build
     from .trajectory import Trajectory
 
+    if not isinstance(run_dir, Controller) and Path(run_dir).is_file():
+        try:
+            run_dir = Controller.load(run_dir)
+        except (ControllerError, ConfigError) as err:
+            raise GaugeError(str(err)) from None
+    if isinstance(run_dir, Controller):
+        loop, x0, actor, critic = run_dir.gauge_inputs()
+        return LoadedRun(loop, x0, actor, critic, [run_dir.source.scenario], [], {})
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise GaugeError(f"{run_dir} is not a directory; give the run directory that "
@@ -389,30 +400,40 @@ def load_run(run_dir: Path) -> LoadedRun:
 def gauge_run(run_dir, settings: GaugeSettings = GaugeSettings(), *, figure: bool = True,
               tensorboard: bool = True) -> dict:
     """Gauge the run in ``run_dir``; writes ``gauge.json``, ``gauge.png`` and TensorBoard
-    scalars under ``gauge/`` there, and returns the report."""
-    run_dir = Path(run_dir)
+    scalars under ``gauge/`` there, and returns the report.
+
+    ``run_dir`` may also be a :class:`aci.controller.Controller`, gauged from its ``x(0)`` and
+    written nowhere, or its file (``Controller.save``), whose report goes to ``FILE.gauge.json``
+    and ``FILE.gauge.png`` beside it (no TensorBoard)."""
+    from .trajectory import atomic_write, write_json
+
     clock = time.perf_counter()
     run = load_run(run_dir)
     report = gauge(run.loop, run.x0, run.actor_weights, run.critic_weights, settings,
                    scenarios=run.scenarios)
     arrays = report.pop("_arrays")
-    report["run_dir"] = str(run_dir)
-    report["diverged_scenarios_skipped"] = run.skipped
-    report["main_job_wall_s"] = run.summary.get("wall_time_s")
+    if run.summary:  # a run directory
+        run_dir = Path(run_dir)
+        out = lambda name: run_dir / name  # noqa: E731
+        report.update(run_dir=str(run_dir), diverged_scenarios_skipped=run.skipped,
+                      main_job_wall_s=run.summary.get("wall_time_s"))
+    elif isinstance(run_dir, (str, PathLike)):  # a controller's file: FILE.gauge.json beside it
+        path, tensorboard = Path(run_dir), False
+        out = lambda name: path.with_name(f"{path.name}.{name}")  # noqa: E731
+        report["controller"] = str(path)
+    else:  # a controller object: the report only
+        report["timing"]["wall_s"] = time.perf_counter() - clock
+        return report
     report["timing"]["wall_s"] = time.perf_counter() - clock
     if figure and report["scenarios"][0]["stabilised"]:
         t = time.perf_counter()
-        from .trajectory import atomic_write
-
         fig = plot_gauge(report, arrays, run, settings.grid)
-        atomic_write(run_dir / "gauge.png", lambda f: fig.savefig(f, format="png", dpi=110),
+        atomic_write(out("gauge.png"), lambda f: fig.savefig(f, format="png", dpi=110),
                      binary=True)
         report["timing"]["figure_s"] = time.perf_counter() - t
     if tensorboard:
         log_tensorboard(run_dir, report)
-    from .trajectory import write_json
-
-    write_json(run_dir / "gauge.json", _json_safe(report))
+    write_json(out("gauge.json"), _json_safe(report))
     return report
 
 
@@ -524,7 +545,8 @@ def format_table(report: dict) -> str:
 def parse_args(argv=None):
     d, g = GaugeSettings(), ShootingGrid()
     p = argparse.ArgumentParser(prog="python -m aci.gauge", description=__doc__.splitlines()[0])
-    p.add_argument("run_dir", help="a finished run directory (python -m aci.train --out DIR)")
+    p.add_argument("run_dir", help="a finished run directory (python -m aci.train --out DIR), or "
+                                   "a controller file (aci.Controller.save)")
     p.add_argument("--horizon", type=float, default=g.horizon, help="T (s): costs over [0, T]")
     p.add_argument("--step", type=float, default=g.step, help="RK4 step (s); divides everything")
     p.add_argument("--control-horizon", type=float, default=g.control_horizon,
@@ -555,8 +577,10 @@ def main(argv=None) -> int:
         return 2
     print(format_table(report))
     t = report["timing"]
+    path = Path(args.run_dir)
+    written = path.with_name(path.name + ".gauge.json") if path.is_file() else path / "gauge.json"
     print(f"gauge wall time {t['wall_s']:.1f} s (best responses {t['best_responses_s']:.1f} s); "
-          f"written {Path(args.run_dir) / 'gauge.json'}")
+          f"written {written}")
     return 0
 
 
