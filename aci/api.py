@@ -25,7 +25,7 @@ from .rundir import RunDirectoryError, claim_run_dir, default_run_dir
 from .runner import run_experiment
 from .trajectory import Trajectory
 
-__all__ = ["RunDirectoryError", "RunResult", "default_run_dir", "resolve_config", "run"]
+__all__ = ["RunDirectoryError", "RunResult", "default_run_dir", "extend", "extended_config", "resolve_config", "run"]
 
 
 @dataclass(frozen=True)
@@ -81,7 +81,8 @@ def resolve_config(config_or_path: ExperimentConfig | Mapping | str | PathLike,
 def run(config_or_path: ExperimentConfig | Mapping | str | PathLike,
         out_dir: str | PathLike | None = None, overrides: Mapping[str, Any] | None = None, *,
         quiet: bool = True, figures: bool = True, overwrite: bool = False, resume: bool = False,
-        stop: Callable[[], bool] | None = None) -> RunResult:
+        stop: Callable[[], bool] | None = None,
+        callback: Callable[[Any], Any] | None = None) -> RunResult:
     """Run an experiment and return its :class:`RunResult`; ``python -m aci.train`` calls this.
 
     Parameters
@@ -105,6 +106,11 @@ def run(config_or_path: ExperimentConfig | Mapping | str | PathLike,
     stop : callable, optional
         Checked at every record, like Ctrl-C: a true value stops the run with a checkpoint
         (``status == "interrupted"``).
+    callback : callable, optional
+        ``callback(record)`` at every record (:class:`aci.callbacks.Record`: time, state,
+        closed loop); a true value (a string: the reason) ends the run there, ``complete``,
+        with ``summary["stopped"] == "callback"`` and ``summary["stop_reason"]``.
+        :func:`aci.callbacks.stop_at_consensus` stops once consensus has held for a window.
 
     Raises
     ------
@@ -121,5 +127,54 @@ def run(config_or_path: ExperimentConfig | Mapping | str | PathLike,
     run_dir = default_run_dir(cfg) if out_dir is None else Path(out_dir)
     if not resume:
         claim_run_dir(run_dir, overwrite=overwrite)
-    summary = run_experiment(cfg, run_dir, quiet=quiet, figures=figures, resume=resume, stop=stop)
+    summary = run_experiment(cfg, run_dir, quiet=quiet, figures=figures, resume=resume, stop=stop,
+                             callback=callback)
     return RunResult(cfg, run_dir, summary, Trajectory.load(run_dir / "trajectory.npz"))
+
+
+def extended_config(run_dir: str | PathLike, seconds: float) -> ExperimentConfig:
+    """The config of the run in ``run_dir`` with ``solver.duration`` longer by ``seconds``.
+
+    Raises :class:`aci.checkpoint.CheckpointError` (no run directory, no checkpoint, a diverged
+    run, ``seconds`` not positive or not a whole number of ``solver.record_every``) and
+    :class:`aci.config.ConfigError` (its ``config.yaml`` does not load).
+    """
+    import math
+
+    from .checkpoint import CHECKPOINT, Checkpoint, CheckpointError
+
+    run_dir = Path(run_dir)
+    if isinstance(seconds, bool) or not isinstance(seconds, (int, float)) or not (
+            math.isfinite(seconds) and seconds > 0):
+        raise CheckpointError(f"--extend {seconds!r}: give a positive number of seconds to add to "
+                              f"the run")
+    if not (run_dir / "config.yaml").is_file():
+        raise CheckpointError(f"{run_dir} is not a run directory (no config.yaml); give the "
+                              f"directory that python -m aci.train --out DIR wrote")
+    cfg = from_dict(load_raw(run_dir / "config.yaml"))
+    checkpoint = Checkpoint.load(run_dir / CHECKPOINT)
+    if checkpoint.status == "diverged":
+        why = "; ".join(checkpoint.divergence[b] for b in sorted(checkpoint.divergence))
+        raise CheckpointError(f"the run in {run_dir} diverged ({why}); extending it would go on "
+                              f"from a diverged state. Change the config and start again")
+    every = cfg.solver.record_every
+    if abs(seconds / every - round(seconds / every)) > 1e-9 * max(1.0, seconds / every):
+        raise CheckpointError(f"--extend {seconds:g}: must be a whole number of "
+                              f"solver.record_every = {every:g} s")
+    return from_dict(apply_settings(cfg.to_dict(), {"solver.duration": cfg.solver.duration + seconds}))
+
+
+def extend(run_dir: str | PathLike, seconds: float, *, quiet: bool = True, figures: bool = True,
+           stop: Callable[[], bool] | None = None,
+           callback: Callable[[Any], Any] | None = None) -> RunResult:
+    """Continue the run in ``run_dir`` for ``seconds`` more (``python -m aci.train --resume DIR
+    --extend SECONDS``): its ``solver.duration`` grows by ``seconds`` (``config.yaml`` is
+    rewritten) and it continues from its checkpoint, bitwise as if it had been that long from
+    the start (with the same compile choice: ``solver.compile: auto`` may compile the longer
+    run). ``trajectory.npz`` and ``summary.json`` then cover the whole run. An interrupted run
+    continues to its new duration; a run a callback stopped continues from where it stopped.
+    Errors: :func:`extended_config`."""
+    cfg = extended_config(run_dir, seconds)
+    return run(cfg, run_dir, quiet=quiet, figures=figures, resume=True, stop=stop,
+               callback=callback)
+

@@ -13,6 +13,7 @@ SIGTERM stop it at the next record with a checkpoint (a second signal stops at o
 
 from __future__ import annotations
 
+import dataclasses
 import signal
 import sys
 import threading
@@ -22,6 +23,7 @@ from pathlib import Path
 import torch
 import yaml
 
+from .callbacks import Record
 from .checkpoint import CHECKPOINT, Checkpoint, CheckpointError
 from .config import ConfigError, from_dict
 from .experiment import build, compile_choice, scenario_initial_states
@@ -99,23 +101,38 @@ class StopRequest:
             signal.signal(s, handler)
         self._previous.clear()
 
+def extends(cfg, written) -> bool:
+    """Whether ``cfg`` is the config ``written`` with a longer ``solver.duration`` and nothing
+    else changed: the same run, continued further (``--extend``)."""
+    longer = dataclasses.replace(cfg, solver=dataclasses.replace(
+        cfg.solver, duration=written.solver.duration))
+    return cfg.solver.duration > written.solver.duration and longer == written
+
+
 def resumable_checkpoint(cfg, out_dir: Path) -> Checkpoint:
-    """The checkpoint of ``out_dir``, checked to belong to ``cfg`` and to have work left."""
+    """The checkpoint of ``out_dir``, checked to belong to ``cfg`` and to have work left.
+
+    ``cfg`` may be the checkpoint's config with a longer ``solver.duration`` (:func:`extends`):
+    the run then continues from its checkpoint to the new duration, as if it had been that long
+    from the start.
+    """
     checkpoint = Checkpoint.load(out_dir / CHECKPOINT)
     try:
-        same = from_dict(yaml.safe_load(checkpoint.config)) == cfg
+        written = from_dict(yaml.safe_load(checkpoint.config))
     except ConfigError:
-        same = False
-    if not same:
+        written = None
+    longer = written is not None and extends(cfg, written) and checkpoint.status != "diverged"
+    if not (written == cfg or longer):
         raise CheckpointError(f"{out_dir / 'config.yaml'} differs from the config the checkpoint "
                               f"was written with; resuming would not continue the same run")
-    if checkpoint.status == "complete":
-        raise CheckpointError(f"the run in {out_dir} is complete (t = {checkpoint.time:g} s); "
-                              f"nothing to resume")
     if checkpoint.status == "diverged":
         why = "; ".join(checkpoint.divergence[b] for b in sorted(checkpoint.divergence))
-        raise CheckpointError(f"the run in {out_dir} diverged ({why}); nothing to resume. Its "
-                              f"checkpoint holds the state at the last good record")
+        raise CheckpointError(f"the run in {out_dir} diverged ({why}); nothing to resume or "
+                              f"extend. Its checkpoint holds the state at the last good record")
+    if checkpoint.status == "complete" and not longer:
+        raise CheckpointError(f"the run in {out_dir} is complete (t = {checkpoint.time:g} s); "
+                              f"nothing to resume. Continue it further with python -m aci.train "
+                              f"--resume {out_dir} --extend SECONDS")
     return checkpoint
 
 def recorded_so_far(loop, checkpoint: Checkpoint, out_dir: Path) -> Recording:
@@ -136,24 +153,32 @@ def recorded_so_far(loop, checkpoint: Checkpoint, out_dir: Path) -> Recording:
     return Recording(loop, checkpoint.states.shape[1], done=done)
 
 def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True,
-                   resume: bool = False, stop=None) -> dict:
+                   resume: bool = False, stop=None, callback=None) -> dict:
     """Run ``cfg`` (or continue it from ``out_dir``'s checkpoint) and write its run directory.
 
-    ``stop`` (a callable, checked at every record, like Ctrl-C) may interrupt the run. Returns
-    the summary; its ``status`` is ``complete``, ``diverged`` or ``interrupted``.
+    ``stop`` (a callable, checked at every record, like Ctrl-C) may interrupt the run.
+    ``callback(record)`` (:class:`aci.callbacks.Record`) is called at every record; a true
+    return value (a string: the reason) ends the run there, ``complete`` with ``stopped:
+    "callback"`` and ``stop_reason`` in the summary. Returns the summary; its ``status`` is
+    ``complete``, ``diverged`` or ``interrupted``. With ``resume``, ``cfg`` may be the
+    checkpoint's config with a longer ``solver.duration`` (:func:`extends`): the run continues to it.
     """
     out_dir = Path(out_dir)
     checkpoint = resumable_checkpoint(cfg, out_dir) if resume else None
+    extending = checkpoint is not None and checkpoint.config != cfg.to_yaml()
     # The directory and its config first, before anything slow: a run stopped from here on
     # can be continued with --resume (from t = 0 while it has no checkpoint).
     out_dir.mkdir(parents=True, exist_ok=True)
-    if checkpoint is None:
+    if checkpoint is None or extending:
         atomic_write(out_dir / "config.yaml", lambda f: f.write(cfg.to_yaml()))
     torch.manual_seed(cfg.seed)
     experiment = build(cfg)
     loop, s = experiment.loop, cfg.solver
     compiling, compile_reason = compile_choice(cfg)
     notes = start_notes(cfg, compile_reason, compiling)
+    if extending:
+        notes.append(f"extending the run from t = {checkpoint.time:g} s to solver.duration = "
+                     f"{cfg.solver.duration:g} s")
     if not quiet:
         # First, so that TensorBoard can be pointed at the directory while the run goes on.
         print(f"run directory: {out_dir}  (tensorboard --logdir {out_dir})", flush=True)
@@ -224,6 +249,20 @@ def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = T
             save_checkpoint("running")
 
     request = StopRequest()
+    stopped: dict = {}
+
+    def record() -> Record:
+        return Record(times[-1], len(times) - 1, states[-1], loop, torch.isfinite(diverged_at),
+                      cfg.scenarios.consensus_tolerance)
+
+    def should_stop() -> bool:
+        if request() or (stop is not None and bool(stop())):
+            return True
+        reason = callback(record()) if callback is not None else None
+        if reason:
+            stopped["reason"] = reason if isinstance(reason, str) else "the callback asked"
+        return bool(reason)
+
     try:
         with request:
             try:
@@ -233,17 +272,18 @@ def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = T
                     startup_duration=s.startup_duration, startup_substeps=s.startup_substeps,
                     divergence_bound=s.divergence_bound, on_chunk=on_chunk, start_index=start,
                     times=times, states=states, diverged_at=diverged_at, divergence=divergence,
-                    solver_state=solver_state,
-                    stop=lambda: request() or (stop is not None and bool(stop())))
+                    solver_state=solver_state, stop=should_stop)
             finally:
                 progress.close()
+            if callback is not None and not result.interrupted and len(times) - 1 > start:
+                callback(record())  # the last record too (the run ends there anyway)
             # In a batch, diverged scenarios are an outcome, counted in the statistics; the run
             # itself diverged only when every scenario did.
             n_diverged = int(torch.isfinite(diverged_at).sum())
             batch = len(diverged_at) > 1
             run_diverged = n_diverged == len(diverged_at) if batch else n_diverged > 0
             status = ("diverged" if run_diverged else
-                      "interrupted" if result.interrupted else "complete")
+                      "interrupted" if result.interrupted and not stopped else "complete")
             # The records since the last chunk, so that the checkpoint and the log agree.
             if logger is not None:
                 logger.log_records(times, states, offset=offset)
@@ -259,6 +299,8 @@ def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = T
                                 divergence=[divergence[b] for b in sorted(divergence)],
                                 interrupted=status == "interrupted", signal=request.name)
             summary["compile"] = {"compiled": compiling, "reason": compile_reason}
+            if stopped and status == "complete":
+                summary.update(stopped="callback", stop_reason=stopped["reason"])
             if batch:
                 summary["scenarios"] = scenario_statistics(
                     traj, diverged_at.numpy(), tolerance=cfg.scenarios.consensus_tolerance,

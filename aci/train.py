@@ -3,7 +3,8 @@
 Runs one experiment and writes a run directory with ``config.yaml`` (the resolved config),
 ``trajectory.npz``, ``summary.json`` (formats in docs/guide.md), ``checkpoint.pt``, a TensorBoard
 event file and the figures. ``python -m aci.train --resume RUN_DIR`` continues an interrupted run
-from its checkpoint; the result equals the uninterrupted run bitwise.
+from its checkpoint; the result equals the uninterrupted run bitwise. ``--resume RUN_DIR --extend
+SECONDS`` continues a finished run for SECONDS more, bitwise as if it had been that long.
 
 The run integrates in chunks of simulated time (``solver.chunk``); between chunks it logs,
 updates the progress bar and, every ``solver.checkpoint_every`` chunks, checkpoints. Ctrl-C or
@@ -43,7 +44,7 @@ if __name__ == "__main__":
     # and 130, not a traceback (main() takes over from here)
     signal.signal(signal.SIGINT, _interrupted_while_importing)
 
-from .api import run  # noqa: E402
+from .api import extended_config, run  # noqa: E402
 from .checkpoint import CHECKPOINT, CheckpointError  # noqa: E402
 from .config import ConfigError, format_config_error, load_config  # noqa: E402
 from .rundir import RunDirectoryError, default_run_dir  # noqa: E402
@@ -56,6 +57,9 @@ def parse_args(argv=None):
     source.add_argument("--resume", metavar="RUN_DIR",
                         help="continue the interrupted run in RUN_DIR from its checkpoint, with "
                              "its own config.yaml")
+    p.add_argument("--extend", type=float, metavar="SECONDS",
+                   help="with --resume: continue the run for SECONDS more (its solver.duration "
+                        "grows by SECONDS), bitwise as if it had been that long from the start")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set solver.step_size=1e-3 "
                         "or --set agents.2.critic.eta_c=2 (repeatable)")
@@ -134,15 +138,23 @@ def _main(args, where: dict) -> int:
             return 2
         out = where["out"] = Path(args.resume)
         try:
-            cfg = load_config(out / "config.yaml")
+            cfg = (load_config(out / "config.yaml") if args.extend is None
+                   else extended_config(out, args.extend))
         except ConfigError as err:
             print(format_config_error(err, f"aci.train: cannot resume {out}"), file=sys.stderr)
+            return 2
+        except CheckpointError as err:
+            print(f"aci.train: cannot extend: {err}", file=sys.stderr)
             return 2
         if not (out / CHECKPOINT).is_file():
             # stopped before its first checkpoint: nothing to continue, so the run starts again
             print(f"aci.train: {out} has no checkpoint yet (the run stopped before its first); "
                   f"starting it from t = 0", file=sys.stderr)
             resume = False  # aci.run(overwrite=True) clears the directory and writes the config again
+    elif args.extend is not None:
+        print(f"aci.train: --extend {args.extend:g} continues a finished run: give it with "
+              f"--resume RUN_DIR", file=sys.stderr)
+        return 2
     else:
         overrides = list(args.overrides)
         if args.device:
