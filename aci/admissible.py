@@ -85,6 +85,7 @@ import torch
 
 from .basis import QuadraticBasis
 from .values import ConfigError, matrix, weights_vector
+from .warm_start import is_warm_start, run_weights
 
 SHORTHAND_KEYS = ("own", "other")
 FIT_POINTS = 2000
@@ -414,7 +415,7 @@ def bounded_least_squares(F: torch.Tensor, target: torch.Tensor, max_norm: float
 @dataclass(frozen=True)
 class InitialWeights:
     """Resolved initial weights of one agent and how they were made (``source``: ``given``,
-    ``shorthand``, ``lqr``, ``cooperative`` or ``nash``; ``fit_error``: the relative RMS error of a
+    ``shorthand``, ``lqr``, ``cooperative``, ``nash`` or ``from_run``; ``fit_error``: the relative RMS error of a
     fitted value; ``lqr``: the Riccati solution used, ``cooperative``: the cooperative start's
     share, ``nash``: the Nash start's share)."""
 
@@ -443,15 +444,20 @@ def _solved(solve, where: str, kind: str):
 
 def resolve(value, *, where: str, size: int, basis_cfg, basis_module, n_blocks: int, n: int,
             slot: int, lqr_solution=None, max_norm: float = math.inf,
-            cooperative_solution=None, nash_solution=None) -> InitialWeights:
-    """The initial weights that ``value`` (a number, a list, ``lqr``, ``cooperative``, ``nash`` or
-    the shorthand) means.
+            cooperative_solution=None, nash_solution=None, agent: int = 0,
+            part: str = "critic") -> InitialWeights:
+    """The initial weights that ``value`` (a number, a list, ``lqr``, ``cooperative``, ``nash``,
+    the shorthand or ``{from_run: DIR}``, agent ``agent``'s ``part`` weights of a run:
+    :mod:`aci.warm_start`) means.
 
     ``lqr_solution``, ``cooperative_solution`` and ``nash_solution`` are callables returning the
     agent's :class:`LQRSolution`, :class:`CooperativeSolution` and :class:`NashSolution`
     (``nash_solution(basis_module)``; computed only when asked). Raises
     :class:`aci.config.ConfigError` naming ``where``.
     """
+    if is_warm_start(value):
+        return InitialWeights(run_weights(value, where=where, agent=agent, part=part, size=size,
+                                          basis_kind=basis_cfg.kind), "from_run")
     kind = value.strip().lower() if isinstance(value, str) else None
     if kind == "nash":
         if quadratic_monomials(basis_cfg, n_blocks, n) is None:
@@ -521,7 +527,7 @@ def agent_initial_weights(cfg, graph, i: int, part: str) -> InitialWeights:
     value = getattr(agent, part).initial_weights
     return resolve(value, where=f"agents.{i + 1}.{part}.initial_weights", size=size,
                    basis_cfg=agent.basis, basis_module=basis, n_blocks=len(hood), n=n,
-                   slot=hood.index(i), max_norm=agent.actor.bound / 2,
+                   slot=hood.index(i), max_norm=agent.actor.bound / 2, agent=i, part=part,
                    lqr_solution=lambda: agent_lqr(model, graph, i, matrix(agent.Q, n, "Q"),
                                                   matrix(agent.R, m, "R")),
                    cooperative_solution=lambda: agent_cooperative(cfg, graph, i),

@@ -92,3 +92,52 @@ def test_extend_refuses_what_it_cannot_continue(tmp_path, capsys):
     with pytest.raises(ConfigError):
         (done / "config.yaml").write_text("solver: {duration: -1}\n")
         extend(done, 1.0)
+
+
+def _warm(source, **extra):
+    start = json.dumps({"from_run": str(source), **extra})
+    return [f"agents.1.critic.initial_weights={start}", f"agents.1.actor.initial_weights={start}"]
+
+
+def test_from_run_starts_exactly_at_the_runs_final_weights(tmp_path):
+    source = run(load_config(SINGLE, [*SHORT, "scenarios.count=2"]), tmp_path / "source",
+                 quiet=True, figures=False)
+    for scenario in (0, 1):
+        extra = {"scenario": scenario} if scenario else {}
+        warm = run(load_config(SINGLE, [*SHORT, *_warm(source.run_dir, **extra)]),
+                   tmp_path / f"warm{scenario}", quiet=True, figures=False)
+        for name in ("critic_weights", "actor_weights"):
+            final = getattr(source.trajectory, name)[-1, scenario]
+            start = getattr(warm.trajectory, name)[0, 0]
+            assert np.array_equal(start, final), name  # bitwise
+            assert not np.array_equal(start, getattr(source.trajectory, name)[0, scenario])
+    assert warm.config.agents[0].critic.initial_weights == {"from_run": str(source.run_dir),
+                                                            "scenario": 1}
+
+
+def test_from_run_errors_name_the_run_the_agent_and_the_sizes(tmp_path):
+    source = run(load_config(SINGLE, SHORT), tmp_path / "source", quiet=True, figures=False)
+
+    def error(start, *settings):
+        with pytest.raises(ConfigError) as info:
+            load_config(SINGLE, [*settings, f"agents.1.critic.initial_weights={json.dumps(start)}"])
+        return str(info.value)
+
+    assert "no run directory" in error({"from_run": str(tmp_path / "nowhere")})
+    assert "scenarios 0..0" in error({"from_run": str(source.run_dir), "scenario": 1})
+    assert "unknown keys ['scenarios']" in error({"from_run": str(source.run_dir), "scenarios": 1})
+    err = error({"from_run": str(source.run_dir)}, "agents.1.basis.kind=polynomial",
+                "agents.1.basis.degree=4")
+    assert "agent 1's basis is 'polynomial' here but 'quadratic' in the run" in err
+    # the same kind, another size: the run's config says polynomial, its weights are 3
+    other = tmp_path / "other"
+    other.mkdir()
+    for name in ("summary.json", "trajectory.npz"):
+        (other / name).write_bytes((source.run_dir / name).read_bytes())
+    (other / "config.yaml").write_text((source.run_dir / "config.yaml").read_text().replace(
+        "kind: quadratic", "kind: polynomial"))
+    err = error({"from_run": str(other)}, "agents.1.basis.kind=polynomial", "agents.1.basis.degree=4")
+    assert "agents.1.critic.initial_weights: agent 1's basis has 12 functions here but 3 in the run" in err
+    diverged = run(load_config(SINGLE, [*SHORT, "solver.divergence_bound=1"]), tmp_path / "diverged",
+                   quiet=True, figures=False)
+    assert "diverged" in error({"from_run": str(diverged.run_dir)})
