@@ -170,8 +170,10 @@ class CriticConfig:
     agent's LQR problem at the origin, a deviation from the paper), ``cooperative`` (the cooperative
     regulator's ``c / (d_i + a_i0) P_i``, also a deviation), ``nash`` (the agent's value in the Nash
     equilibrium of the network linearised at the origin, projected onto its basis; quadratic or
-    polynomial bases; also a deviation) or ``{own: [...]}`` (the own-error block's quadratic
-    weights, the rest 0): :mod:`aci.admissible`."""
+    polynomial bases; also a deviation), ``{own: [...]}`` (the own-error block's quadratic
+    weights, the rest 0): :mod:`aci.admissible`; or ``{from_run: DIR}`` (a warm start: the
+    agent's final weights in the run in ``DIR``, scenario 0, or ``{from_run: DIR, scenario: k}``;
+    the agent's basis must match the run's: :mod:`aci.warm_start`)."""
     eta_c2: float = 0.0
     """Extrapolation's ``flow`` update: gain of the points' term (the authors' ``eta_c2``)."""
     gain_law: str = "seed"
@@ -260,7 +262,8 @@ class SolverConfig:
     step_size: float = 5e-4
     """``dt``, the fixed integration step, s."""
     duration: float = 30.0
-    """Simulated time, s."""
+    """Simulated time, s. ``python -m aci.train --resume DIR --extend SECONDS`` lengthens a
+    finished run by SECONDS, bitwise as if it had been that long."""
     record_every: float = 0.01
     """Interval of the saved trajectory; a multiple of ``step_size``. Only observes: the results
     do not depend on it (events such as the gain reset have intervals of their own)."""

@@ -29,6 +29,7 @@ from .config import ConfigError, from_dict
 from .experiment import build, compile_choice, scenario_initial_states
 from .solver import export_solver_state, import_solver_state, run_simulation, steps_taken
 from .trajectory import Recording, Trajectory, atomic_write, scenario_statistics, summarize, write_json
+from .warm_start import is_warm_start
 
 
 class Progress:
@@ -345,4 +346,8 @@ def start_notes(cfg, compile_reason: str, compiling: bool = False) -> list[str]:
         if agents:
             notes.append(f"initial weights: {kind} for agents {agents}, a deviation from the paper "
                          f"(weights at 1): {what} (python -m aci.check CONFIG shows them)")
+    warm = sorted({f"{w['from_run']} (scenario {w.get('scenario', 0)})" for a in cfg.agents
+                   for w in (a.critic.initial_weights, a.actor.initial_weights) if is_warm_start(w)})
+    if warm:
+        notes.append(f"initial weights: a warm start from the final weights of {', '.join(warm)}")
     return notes

@@ -16,6 +16,7 @@ from test_resume import SINGLE, assert_same_trajectory, ms, steps_of
 from aci.api import extend, run
 from aci.checkpoint import CHECKPOINT, Checkpoint, CheckpointError
 from aci.config import ConfigError, load_config
+from aci.runner import start_notes
 from aci.train import main
 
 # 0.06 s of the single-agent benchmark at dt = 1e-3 (as tests/test_resume.py), extended to 0.1 s
@@ -113,6 +114,8 @@ def test_from_run_starts_exactly_at_the_runs_final_weights(tmp_path):
             assert not np.array_equal(start, getattr(source.trajectory, name)[0, scenario])
     assert warm.config.agents[0].critic.initial_weights == {"from_run": str(source.run_dir),
                                                             "scenario": 1}
+    assert f"a warm start from the final weights of {source.run_dir} (scenario 1)" in "\n".join(
+        start_notes(warm.config, ""))
 
 
 def test_from_run_errors_name_the_run_the_agent_and_the_sizes(tmp_path):
