@@ -7,6 +7,10 @@
     result.run_dir               # config.yaml, trajectory.npz, summary.json, figures, TensorBoard
     result.controller.policy(x)  # the learnt policies at network states x (..., N, n)
 
+``extend(run_dir, seconds)`` continues a finished run for ``seconds`` more, bitwise as one longer
+run (``python -m aci.train --resume DIR --extend SECONDS``); ``run(..., callback=f)`` calls ``f``
+at every record (:mod:`aci.callbacks`).
+
 For a run without a run directory, build the experiment and simulate it with the config's
 solver: ``aci.build(cfg).simulate()`` (:meth:`aci.experiment.Experiment.simulate`).
 """

@@ -60,14 +60,18 @@ def _finished_run(run_dir: Path, scenario: int) -> tuple[dict, Trajectory]:
         raise ControllerError(f"the run in {run_dir} diverged ({why}); its weights are no learnt "
                               f"controller")
     traj = Trajectory.load(run_dir / "trajectory.npz")
-    B = traj.x.shape[1]
-    if not (isinstance(scenario, int) and 0 <= scenario < B):
+    _check_scenario(summary, traj.x.shape[1], scenario, run_dir)
+    return summary, traj
+
+
+def _check_scenario(summary: dict, B: int, scenario: int, run_dir) -> None:
+    """``scenario`` is one of the run's ``B`` and did not diverge."""
+    if isinstance(scenario, bool) or not (isinstance(scenario, int) and 0 <= scenario < B):
         raise ControllerError(f"scenario {scenario!r}: the run in {run_dir} has scenarios 0..{B - 1}")
     per = (summary.get("scenarios") or {}).get("per_scenario")
     if per is not None and per[scenario].get("diverged"):
         raise ControllerError(f"scenario {scenario} of the run in {run_dir} diverged; its weights "
                               f"are no learnt controller: choose another scenario")
-    return summary, traj
 
 
 @dataclass(frozen=True)
@@ -153,6 +157,7 @@ class Controller:
         if result.status == "diverged":
             raise ControllerError(f"the run in {result.run_dir} diverged; its weights are no "
                                   f"learnt controller")
+        _check_scenario(result.summary, traj.x.shape[1], scenario, result.run_dir)
         return cls(result.config, traj.actor_weights[-1, scenario], traj.critic_weights[-1, scenario],
                    traj.x[0, scenario],
                    source=_Source(str(result.run_dir), scenario, float(traj.times[-1])))

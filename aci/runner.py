@@ -166,7 +166,8 @@ def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = T
     """
     out_dir = Path(out_dir)
     checkpoint = resumable_checkpoint(cfg, out_dir) if resume else None
-    extending = checkpoint is not None and checkpoint.config != cfg.to_yaml()
+    extending = checkpoint is not None and (
+        yaml.safe_load(checkpoint.config)["solver"]["duration"] != cfg.solver.duration)
     # The directory and its config first, before anything slow: a run stopped from here on
     # can be continued with --resume (from t = 0 while it has no checkpoint).
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -121,3 +121,7 @@ def test_errors_name_what_is_wrong(five, tmp_path):
         {**summary, "status": "diverged", "divergence": ["scenario 0: |x| > 1e6 at t = 0.04 s"]}))
     with pytest.raises(ControllerError, match="diverged .*t = 0.04 s"):
         Controller.from_run(diverged)
+    (diverged / "summary.json").write_text(json.dumps(
+        {**summary, "scenarios": {"per_scenario": [{"diverged": True}]}}))
+    with pytest.raises(ControllerError, match="scenario 0 of the run in .* diverged"):
+        Controller.from_run(diverged)
