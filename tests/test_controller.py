@@ -45,7 +45,9 @@ def test_policy_and_value_equal_the_closed_loops_at_100_random_states(five):
     final = Checkpoint.load(five.run_dir / CHECKPOINT).state
     parts = loop.layout.unpack(final.expand(len(x), -1).clone())
     parts["x"] = torch.as_tensor(x)
-    ev = loop.evaluate(torch.tensor(0.0), loop.layout.pack(parts))
+    # at t = 1000 s the probe is off: x' of the closed loop is f(x) + g(x) u(x)
+    ev = loop.evaluate(torch.tensor(1000.0), loop.layout.pack(parts))
+    assert torch.equal(ev.applied_input, ev.policy)
     u = controller.policy(x)
     assert isinstance(u, np.ndarray) and u.shape == (100, 5, 1)
     assert np.abs(u - ev.policy.numpy()).max() < 1e-12
@@ -59,9 +61,7 @@ def test_policy_and_value_equal_the_closed_loops_at_100_random_states(five):
     assert torch.is_tensor(u_torch) and np.array_equal(u_torch.numpy(), u)
     np.testing.assert_array_equal(controller.policy(x[3]), u[3])
     np.testing.assert_array_equal(controller(x.reshape(10, 10, 5, 2)), u.reshape(10, 10, 5, 1))
-    rate = controller.rate(x)
-    expected = loop.dynamics.drift(torch.as_tensor(x)) + (ev.input_gain @ ev.policy[..., None])[..., 0]
-    np.testing.assert_allclose(rate, expected.numpy(), rtol=0, atol=1e-12)
+    assert np.abs(controller.rate(x) - ev.derivatives["x"].numpy()).max() < 1e-12
 
 
 def test_a_saved_and_loaded_controller_gives_the_same_values(five, tmp_path):
@@ -125,3 +125,25 @@ def test_errors_name_what_is_wrong(five, tmp_path):
         {**summary, "scenarios": {"per_scenario": [{"diverged": True}]}}))
     with pytest.raises(ControllerError, match="scenario 0 of the run in .* diverged"):
         Controller.from_run(diverged)
+
+
+def test_a_simulation_of_ones_own_follows_the_gauges_frozen_loop(five):
+    """scipy's solve_ivp on ``controller.rate`` (tolerance 1e-10) against the gauge's own RK4
+    of the frozen network (step 0.01 s; they differ by 7.6e-8, RK4's error, seen): the same
+    policy."""
+    from scipy.integrate import solve_ivp
+
+    from aci.shooting import FrozenNetwork, Shooter
+
+    controller = five.controller
+    shape = (controller.n_agents, controller.n_states)
+    sol = solve_ivp(lambda t, y: controller.rate(y.reshape(shape)).ravel(), (0.0, 1.0),
+                    controller.x0.numpy().ravel(), t_eval=np.linspace(0, 1, 11), rtol=1e-10,
+                    atol=1e-12, method="DOP853")
+    loop, x0, actor, _ = controller.gauge_inputs()
+    grid = ShootingGrid(horizon=1.0, step=0.01, control_horizon=1.0, control_step=0.1)
+    with torch.no_grad():
+        *_, states = Shooter(FrozenNetwork(loop, actor, [0], [-1]), grid).rollout(x0, record=True)
+    mine = sol.y.T.reshape(11, *shape)
+    assert np.abs(mine - states[:, 0].numpy()).max() < 1e-6
+    assert np.abs(mine[-1] - mine[0]).max() > 0.1  # it moved
