@@ -1,6 +1,7 @@
 """How optimal is a learnt policy: the optimality gauge (docs/method.md#gauge).
 
-``python -m aci.gauge RUN_DIR`` (or :func:`gauge_run`) freezes a finished run's learnt policies,
+``python -m aci.gauge RUN_DIR`` (or :func:`gauge_run`; also of a :class:`aci.controller.Controller`
+or its file) freezes a finished run's learnt policies,
 ``u_j(x) = -1/2 R_j^-1 g_j(x_j)' L_sigma_j Wa_j`` with the final ``Wa`` (no probe, no learning, the
 true dynamics), and measures from the run's ``x(0)`` (every scenario of a batch that did not
 diverge):
@@ -412,7 +413,7 @@ def gauge_run(run_dir, settings: GaugeSettings = GaugeSettings(), *, figure: boo
     report = gauge(run.loop, run.x0, run.actor_weights, run.critic_weights, settings,
                    scenarios=run.scenarios)
     arrays = report.pop("_arrays")
-    if run.summary:  # a run directory
+    if isinstance(run_dir, (str, PathLike)) and not Path(run_dir).is_file():  # a run directory
         run_dir = Path(run_dir)
         out = lambda name: run_dir / name  # noqa: E731
         report.update(run_dir=str(run_dir), diverged_scenarios_skipped=run.skipped,
