@@ -25,10 +25,17 @@ __all__ = ["ClosedLoop", "ConfigError", "ControlAffine", "Controller", "Experime
            "RunResult", "build", "from_dict", "load_config", "run", "simulate"]
 
 
+_SUBMODULES = ("api", "callbacks", "controller", "gauge")
+"""Modules reachable as ``aci.NAME`` without importing them first: ``aci.callbacks.stop_at_consensus``."""
+
+
 def __getattr__(name: str):
+    from importlib import import_module
+
+    if name in _SUBMODULES:
+        return import_module(f".{name}", __name__)
     if name not in _EXPORTS:
         raise AttributeError(f"module 'aci' has no attribute {name!r}")
-    from importlib import import_module
 
     value = getattr(import_module(f".{_EXPORTS[name]}", __name__), name)
     globals()[name] = value

@@ -84,6 +84,7 @@ def _record(t, norm, diverged=False):
 
 
 def test_stop_at_consensus_restarts_its_window_when_consensus_is_lost():
+    assert aci.callbacks.stop_at_consensus is stop_at_consensus  # reachable from `import aci`
     stop = stop_at_consensus(window=1.0, tol=0.1)
     # the second scenario is far away: no consensus until it is counted out as diverged
     assert stop(_record(0.5, 0.0)) is None
