@@ -16,6 +16,7 @@ from test_resume import SINGLE, assert_same_trajectory, ms, steps_of
 from aci.api import extend, run
 from aci.checkpoint import CHECKPOINT, Checkpoint, CheckpointError
 from aci.config import ConfigError, load_config
+from aci.controller import Controller
 from aci.runner import start_notes
 from aci.train import main
 
@@ -24,14 +25,20 @@ SHORT = ["solver.duration=0.06", "solver.step_size=1e-3", "solver.chunk=0.03", "
 LONGER = [s if not s.startswith("solver.duration") else "solver.duration=0.1" for s in SHORT]
 
 
-@pytest.mark.parametrize("extra", [["solver.method=rk4"], ["solver.method=split_rk4", "scenarios.count=2"]])
-def test_an_extended_run_equals_one_longer_run(tmp_path, extra, capsys):
+@pytest.mark.parametrize("extra, block", [
+    (["solver.method=rk4"], None), (["solver.method=split_rk4", "scenarios.count=2"], None),
+    # evaluation blocks of 4 records: the checkpoint holds records 4-6, trajectory.npz 0-3
+    (["solver.method=split_rk4"], 4)])
+def test_an_extended_run_equals_one_longer_run(tmp_path, extra, block, monkeypatch):
+    if block is not None:
+        monkeypatch.setattr("aci.trajectory.BLOCK_RECORDS", block)
     whole, part = tmp_path / "whole", tmp_path / "part"
     run(load_config(SINGLE, [*LONGER, *extra]), whole, quiet=True, figures=False)
     run(load_config(SINGLE, [*SHORT, *extra]), part, quiet=True, figures=False)
     assert main(["--resume", str(part), "--extend", "0.04", "--quiet", "--no-figures"]) == 0
     a, b = Checkpoint.load(whole / CHECKPOINT), Checkpoint.load(part / CHECKPOINT)
     assert b.status == "complete" and b.time == a.time == 0.1
+    assert b.first_record == (8 if block else 0)
     assert np.array_equal(a.state.numpy(), b.state.numpy())  # the final states, bitwise
     assert_same_trajectory(whole, part)  # every record of the whole run, bitwise
     sa = json.loads((whole / "summary.json").read_text())
@@ -116,6 +123,10 @@ def test_from_run_starts_exactly_at_the_runs_final_weights(tmp_path):
                                                             "scenario": 1}
     assert f"a warm start from the final weights of {source.run_dir} (scenario 1)" in "\n".join(
         start_notes(warm.config, ""))
+    # the controller of scenario 1 holds the same final weights
+    controller = Controller.from_run(source.run_dir, scenario=1)
+    np.testing.assert_array_equal(controller.actor_weights.numpy(),
+                                  source.trajectory.actor_weights[-1, 1])
 
 
 def test_from_run_errors_name_the_run_the_agent_and_the_sizes(tmp_path):
