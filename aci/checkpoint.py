@@ -7,11 +7,11 @@ on ``y(t_k)`` and ``k`` (the interval ``[t_k, t_k+1]`` is computed from ``k``), 
 from a checkpoint equals the uninterrupted run bitwise with the fixed-step methods of
 :mod:`aci.solver`.
 
-The records themselves live in ``trajectory.npz``, not here. The checkpoint keeps the states of
-the evaluation block the run stopped in (:func:`aci.trajectory.block_start`, at most
+The records themselves live in ``trajectory.parts`` (then ``trajectory.npz``), not here. The
+checkpoint keeps the states of the evaluation block the run stopped in (:func:`aci.trajectory.block_start`, at most
 :data:`aci.trajectory.BLOCK_RECORDS` records, the last one ``y(t_k)``): a resumed run evaluates
 that block again as a whole, so its ``trajectory.npz`` is bitwise the uninterrupted run's, and
-takes the records before the block from ``trajectory.npz``.
+takes the records before the block from ``trajectory.parts`` (:mod:`aci.records`).
 
 ``checkpoint.pt`` (``torch.save``, written atomically) holds a :class:`Checkpoint` as plain data.
 """
@@ -92,7 +92,7 @@ class Checkpoint:
         """From the lists that :func:`aci.solver.run_simulation` appends to (``states[j]`` is
         record ``offset + j``): keeps the states of the evaluation block of the last record."""
         k = len(times) - 1
-        first = max(block_start(k, states[-1].shape[0]), offset)
+        first = max(block_start(k, *states[-1].shape), offset)
         return cls(times=torch.tensor(times, dtype=torch.float64),
                    states=torch.stack(states[first - offset:]).detach().cpu(), first_record=first,
                    **kwargs)

@@ -301,6 +301,35 @@ class LogConfig:
 
 
 @dataclass(frozen=True)
+class RecordConfig:
+    """What the run directory keeps of each record (:mod:`aci.records`, docs/guide.md#recording).
+
+    Every agent's first and last record (states, weights, costs) are kept whatever this says: the
+    gauge, warm starts and ``aci.check`` read them. The defaults keep every record of every agent of
+    a network of up to :data:`aci.records.AUTO_ALL_AGENTS` agents, as ``trajectory.npz`` always did;
+    above that, quantiles over the agents and the full records of ``sample`` agents.
+    """
+
+    agents: str | list = "auto"
+    """Agents whose every quantity is kept at every record: ``all``, a list of agent numbers (from
+    1), or ``auto``: ``all`` up to :data:`aci.records.AUTO_ALL_AGENTS` agents, else ``sample``
+    agents spread evenly over the agent numbers (the first and the last among them). TensorBoard's
+    per-agent tags are these agents' (:mod:`aci.logger`)."""
+    sample: int = 8
+    """How many agents ``agents: auto`` keeps in full on a network of more than
+    :data:`aci.records.AUTO_ALL_AGENTS` agents."""
+    statistics: bool | str = "auto"
+    """Quantiles over the agents, at every record and per scenario, of ``||x_i||``, ``||e_i||``,
+    ``|delta_i|``, ``||x_i - xhat_i||``, ``||theta_hat_i - theta*||`` (where known) and the weight
+    changes since the previous record ``||Wc_i(t_k) - Wc_i(t_k-1)||`` and
+    ``||Wa_i(t_k) - Wa_i(t_k-1)||``: ``true``, ``false`` or ``auto`` (when ``agents`` does not
+    keep every agent)."""
+    quantiles: list = field(default_factory=lambda: [0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0])
+    """The quantiles of ``statistics``, each in ``[0, 1]`` (0: the smallest agent's value, 1: the
+    largest); the figures draw bands between the outermost pairs and the median."""
+
+
+@dataclass(frozen=True)
 class ExtrapolationConfig:
     """Bellman-error extrapolation at hypothetical network states (:mod:`aci.extrapolation`).
 
@@ -382,6 +411,9 @@ class ExperimentConfig:
     """A batch of independent scenarios."""
     extrapolation: ExtrapolationConfig = field(default_factory=ExtrapolationConfig)
     """Learning without a probe: the Bellman error at hypothetical states (off by default)."""
+    record: RecordConfig = field(default_factory=RecordConfig)
+    """What the run directory keeps of each record (summary statistics over agents, selected
+    agents in full)."""
     agents: tuple = ()
     """One :class:`AgentConfig` per agent, in agent order."""
 

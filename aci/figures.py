@@ -174,7 +174,8 @@ def plot_states(traj, scenario=0, *, probe_off=None, diverged_at=None):
     for k in range(n):
         ax = axes[k, 0]
         for i in range(N):
-            ax.plot(t, traj.x[:, scenario, i, k], color=colors[i], lw=1.2, label=f"agent {i + 1}")
+            ax.plot(t, traj.x[:, scenario, i, k], color=colors[i], lw=1.2,
+                    label=f"agent {traj.recorded[i] + 1}")
         symlog = _scale_for(ax, traj.x[:, scenario, :, k], diverged_at)
         ax.set_ylabel(f"$x_{{i{k + 1}}}$" + (" (symlog)" if symlog else ""))
         ax.grid(alpha=0.3)
@@ -202,7 +203,7 @@ def plot_consensus(traj, scenario=0, *, probe_off=None, diverged_at=None, tolera
     norms = np.linalg.norm(traj.error[:, scenario], axis=-1)
     for i in range(N):
         ax.semilogy(traj.times, np.maximum(norms[:, i], FLOOR), color=colors[i], lw=1.2,
-                    label=f"agent {i + 1}")
+                    label=f"agent {traj.recorded[i] + 1}")
     _log_limits(ax, norms)
     if tolerance is not None:
         ax.axhline(tolerance, color="0.6", ls="--", lw=1, label=f"tolerance {tolerance:g}")
@@ -226,7 +227,7 @@ def plot_controls(traj, scenario=0, *, probe_off=None, diverged_at=None):
     styles = ["-", "--", ":", "-."]
     for i in range(N):
         for j in range(m):
-            label = f"agent {i + 1}" + (f", $u_{{{j + 1}}}$" if m > 1 else "")
+            label = f"agent {traj.recorded[i] + 1}" + (f", $u_{{{j + 1}}}$" if m > 1 else "")
             ax.plot(traj.times, traj.policy[:, scenario, i, j], color=colors[i],
                     ls=styles[j % len(styles)], lw=1.2, label=label)
     symlog = _scale_for(ax, traj.policy[:, scenario], diverged_at)
@@ -258,7 +259,7 @@ def plot_learning_errors(traj, scenario=0, *, probe_off=None, diverged_at=None):
         ax = axes[r, 0]
         for i in range(N):
             ax.semilogy(traj.times, np.maximum(values[:, i], FLOOR), color=colors[i], lw=1.0,
-                        label=f"agent {i + 1}")
+                        label=f"agent {traj.recorded[i] + 1}")
         _log_limits(ax, values)
         ax.set_ylabel(label, fontsize=9)
         ax.grid(alpha=0.3)
@@ -290,9 +291,8 @@ def _weight_labels(names, i, M):
 
 def plot_weights(traj, scenario=0, *, feature_names=None, probe_off=None, diverged_at=None):
     """Each agent's critic weights ``Wc_i``; a weight's legend names its feature (monomial)."""
-    N = len(traj.n_basis)
-    fig, agent_axes = _agent_grid(N, width=6.8)
-    for i, ax in enumerate(agent_axes):
+    fig, agent_axes = _agent_grid(len(traj.recorded), width=6.8)
+    for i, ax in zip(traj.recorded, agent_axes, strict=True):
         w = traj.critic_weights_of(i, scenario)
         M = w.shape[1]
         colors, labels = _palette(M), _weight_labels(feature_names, i, M)
@@ -395,13 +395,12 @@ def plot_scenario_outcomes(traj, diverged_at, tolerance):
 def plot_scenario_weights(traj, diverged_at, *, feature_names=None):
     """Each agent's critic weights over time: mean and min-max band over the scenarios that did
     not diverge."""
-    N = len(traj.n_basis)
     kept = ~np.isfinite(np.asarray(diverged_at, dtype=float))
-    fig, agent_axes = _agent_grid(N, width=6.8)
-    for i, ax in enumerate(agent_axes):
+    fig, agent_axes = _agent_grid(len(traj.recorded), width=6.8)
+    for i, ax in zip(traj.recorded, agent_axes, strict=True):
         M = traj.n_basis[i]
         if kept.any():
-            w = traj.critic_weights[:, kept, i, :M]  # (T, B_kept, M_i)
+            w = traj.critic_weights[:, kept, traj.column(i), :M]  # (T, B_kept, M_i)
             colors, labels = _palette(M), _weight_labels(feature_names, i, M)
             for k in range(M):
                 ax.plot(traj.times, w[:, :, k].mean(1), color=colors[k], label=labels[k])
@@ -426,7 +425,9 @@ def make_figures(traj, graph, scenario: int = 0, *, diverged_at=None, tolerance:
     batch which scenarios to leave out of its statistics; ``probe_off`` (s) marks the probe's
     switch-off; ``feature_names`` (per agent, a list or None) names the critic weights
     (:func:`feature_names`; :func:`figure_options` gives all three from a config). A batch
-    (B > 1) adds ``scenario_outcomes`` and ``scenario_weights``.
+    (B > 1) adds ``scenario_outcomes`` and ``scenario_weights``. One curve per agent: a run
+    directory's figures come from :func:`aci.figures_large.run_figures`, which draws those of a
+    large network as quantile bands over the agents instead.
     """
     diverged = _divergence_of(diverged_at, scenario)
     marks = {"probe_off": probe_off, "diverged_at": diverged}

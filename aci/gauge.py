@@ -381,9 +381,9 @@ def load_run(run_dir: Path) -> LoadedRun:
     kept = [b for b in range(B) if not diverged[b]]
     skipped = [b for b in range(B) if diverged[b]]
     as_tensor = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float64)  # noqa: E731
-    return LoadedRun(experiment.loop, as_tensor(traj.x[0, kept]),
-                     as_tensor(traj.actor_weights[-1, kept]),
-                     as_tensor(traj.critic_weights[-1, kept]), kept, skipped, summary)
+    return LoadedRun(experiment.loop, as_tensor(traj.first("x")[kept]),
+                     as_tensor(traj.last("actor_weights")[kept]),
+                     as_tensor(traj.last("critic_weights")[kept]), kept, skipped, summary)
 
 
 def gauge_run(run_dir, settings: GaugeSettings = GaugeSettings(), *, figure: bool = True,

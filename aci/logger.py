@@ -1,7 +1,8 @@
-"""TensorBoard logging of a run (``torch.utils.tensorboard``), written between chunks.
+"""TensorBoard logging of a run (``torch.utils.tensorboard``), written as the records are evaluated.
 
-Everything is computed from the recorded states with :meth:`Trajectory.from_states`, which
-evaluates the closed loop at the records; nothing is logged from inside the right-hand side.
+Everything comes from each evaluation block of the recorded states (:class:`aci.records.RecordStream`
+hands them to :meth:`TensorBoardLogger.log_block`, from :meth:`Trajectory.from_states`, which
+evaluates the closed loop at the records); nothing is logged from inside the right-hand side.
 
 **The global step is simulated time in milliseconds** (microseconds when ``solver.record_every``
 is not a whole number of milliseconds; the tag ``time/simulated_s`` holds ``t`` in seconds
@@ -35,6 +36,12 @@ scenarios whose every ``||x_i||`` is below ``scenarios.consensus_tolerance``; a 
 is frozen at its last good state) and ``scenarios/critic_weight_spread/agent_i`` (the largest
 standard deviation across scenarios of an entry of ``Wc_i``).
 
+**A large network** (more than :data:`aci.records.AUTO_ALL_AGENTS` agents) writes the per-agent
+tags of the agents ``record.agents`` keeps in full only (at most that many), and per quantity the
+aggregate tags ``GROUP/qP`` (:func:`quantile_tag`: ``consensus/state_norm/q50`` is the median
+over the agents of ``||x_i||``) of the quantiles ``record.quantiles``; ``critic/abs_bellman_error``
+and ``actor/policy_norm`` aggregate ``|delta_i|`` and ``||u_i||``.
+
 At the start: the resolved config as a markdown table (``add_text("hyperparameters")``) and a
 custom-scalars layout (:func:`custom_scalars_layout`: the CUSTOM SCALARS tab shows one chart per
 quantity with every agent on it). At the end: the hparams summaries with the final metrics
@@ -57,6 +64,7 @@ import numpy as np
 import torch
 from torch.utils.tensorboard import SummaryWriter
 
+from .records import AUTO_ALL_AGENTS, sample_agents
 from .trajectory import Trajectory
 
 EVENT_FILES = "events.out.tfevents.*"
@@ -69,11 +77,18 @@ def step_unit(record_every: float) -> float:
     return 1e-3 if abs(ms - round(ms)) <= 1e-9 * max(ms, 1.0) and round(ms) >= 1 else 1e-6
 
 
-def custom_scalars_layout(n_agents: int) -> dict:
+def quantile_tag(q: float) -> str:
+    """``q50`` for the median: an aggregate tag's last part, the quantile in percent."""
+    return f"q{100 * q:g}"
+
+
+def custom_scalars_layout(n_agents: int, *, agents=None, aggregate: bool = False) -> dict:
     """TensorBoard's custom-scalars layout: one chart per quantity, every agent overlaid.
 
     ``{category: {chart title: ["Multiline", [tag regex, ...]]}}``; the weights get one chart
-    per agent (its basis functions overlaid), since agents' weights are different functions.
+    per agent of ``agents`` (0-based, default every agent; its basis functions overlaid), since
+    agents' weights are different functions. With ``aggregate``, one more chart per quantity
+    overlays its quantiles over the agents (``.../qP``).
     """
     every = r"agent_\d+"
     per_quantity = {
@@ -111,9 +126,19 @@ def custom_scalars_layout(n_agents: int) -> dict:
         "critic weights": {
             f"Wc_{i + 1} (agent {i + 1})": ["Multiline",
                                             [rf"critic/weights/agent_{i + 1}/w\d+$"]]
-            for i in range(n_agents)
+            for i in (range(n_agents) if agents is None else agents)
         },
     }
+    if aggregate:
+        quantile = r"q[\d.e+-]+$"
+        per_quantity["over the agents (quantiles)"] = {
+            f"{group}, quantiles": ["Multiline", [rf"{group}/{quantile}"]]
+            for group in ("consensus/error_norm", "consensus/state_norm", "critic/abs_bellman_error",
+                          "identifier/error_norm", "actor/weight_gap", "actor/policy_norm",
+                          "cost/accumulated", "critic/gain_trace", "critic/gain_min_eigenvalue",
+                          "extrapolation/rank_condition", "extrapolation/bellman_error_rms",
+                          "critic/gain_norm", "identifier/stack_min_eigenvalue",
+                          "identifier/parameter_error")}
     return per_quantity
 
 
@@ -231,8 +256,16 @@ class TensorBoardLogger:
         Seconds between records (``solver.record_every``): record ``k`` is logged at step
         ``round(k * record_every / step_unit(record_every))``.
     first_record : int
-        Records before this index are already logged (a resumed run): the event file in
-        ``log_dir`` is appended to, with the purge marker at this record's step.
+        Records before this index are already logged.
+    resume : bool
+        A resumed run: the event file in ``log_dir`` is appended to, with the purge marker at
+        ``first_record``'s step (what the earlier run logged from there on is hidden).
+    agents : sequence of int, optional
+        The agents (0-based) that get per-agent tags (default: every agent; more than
+        :data:`aci.records.AUTO_ALL_AGENTS` are sampled down to 8).
+    quantiles : sequence of float
+        The aggregate tags' quantiles over the agents, on a network of more than
+        :data:`aci.records.AUTO_ALL_AGENTS` agents.
     scenario : int
         Which scenario of the batch is logged.
     tolerance : float
@@ -241,33 +274,42 @@ class TensorBoardLogger:
     """
 
     def __init__(self, log_dir: Path, loop, *, every: int = 1, record_every: float = 0.01,
-                 first_record: int = 0, scenario: int = 0, tolerance: float = 0.01):
+                 first_record: int = 0, resume: bool = False, agents=None,
+                 quantiles=(0.0, 0.05, 0.25, 0.5, 0.75, 0.95, 1.0), scenario: int = 0,
+                 tolerance: float = 0.01):
         self.steps_per_record = record_every / step_unit(record_every)
         self.writer = _RunWriter(log_dir, resume_step=self.step(first_record)
-                                 if first_record > 0 else None)
+                                 if resume or first_record > 0 else None)
         self.loop, self.every, self.scenario = loop, every, scenario
         self.tolerance = tolerance
         self.logged = first_record
         """Records ``0..logged-1`` are in the log."""
         self.has_identifier = "xhat" in loop.layout
+        N = loop.n_agents
+        agents = list(range(N)) if agents is None else [int(a) for a in agents]
+        self.agents = agents if len(agents) <= AUTO_ALL_AGENTS else sample_agents(N, 8)
+        """The agents with per-agent tags."""
+        self.aggregate = N > AUTO_ALL_AGENTS
+        """Whether the quantile tags over the agents are written (instead of every agent's)."""
+        self.quantiles = tuple(float(q) for q in quantiles)
         self._tags = self._make_tags()
 
     def _make_tags(self) -> dict:
-        N, m = self.loop.n_agents, self.loop.n_inputs
+        m = self.loop.n_inputs
         n_basis = self.loop.critic.basis.n_basis_per_agent
-        per_agent = lambda group: [f"{group}/agent_{i + 1}" for i in range(N)]  # noqa: E731
+        per_agent = lambda group: {i: f"{group}/agent_{i + 1}" for i in self.agents}  # noqa: E731
         return {
             "error_norm": per_agent("consensus/error_norm"),
             "state_norm": per_agent("consensus/state_norm"),
             "identifier_error": per_agent("identifier/error_norm"),
             "bellman_error": per_agent("critic/bellman_error"),
-            "critic_weights": [[f"critic/weights/agent_{i + 1}/w{k + 1:02d}"
-                                for k in range(n_basis[i])] for i in range(N)],
+            "critic_weights": {i: [f"critic/weights/agent_{i + 1}/w{k + 1:02d}"
+                                   for k in range(n_basis[i])] for i in self.agents},
             "gain_trace": per_agent("critic/gain_trace"),
             "gain_min_eig": per_agent("critic/gain_min_eigenvalue"),
             "weight_gap": per_agent("actor/weight_gap"),
-            "policy": [[f"actor/policy/agent_{i + 1}" + (f"/u{j + 1}" if m > 1 else "")
-                        for j in range(m)] for i in range(N)],
+            "policy": {i: [f"actor/policy/agent_{i + 1}" + (f"/u{j + 1}" if m > 1 else "")
+                           for j in range(m)] for i in self.agents},
             "cost": per_agent("cost/accumulated"),
         }
 
@@ -279,19 +321,27 @@ class TensorBoardLogger:
     def log_hyperparameters(self, cfg) -> None:
         """The config table and the custom-scalars layout (once, at the start of a run)."""
         self.writer.add_text("hyperparameters", hyperparameter_table(cfg))
-        self.writer.add_custom_scalars(custom_scalars_layout(self.loop.n_agents))
+        self.writer.add_custom_scalars(custom_scalars_layout(self.loop.n_agents, agents=self.agents,
+                                                             aggregate=self.aggregate))
 
-    def scalars(self, times: torch.Tensor, states: torch.Tensor) -> list[tuple[str, np.ndarray]]:
-        """``(tag, values (T,))`` of every tag at the records ``states`` (T, B, D)."""
-        traj = Trajectory.from_states(self.loop, times, states)
+    def _quantile_tags(self, group: str, values: np.ndarray) -> list[tuple[str, np.ndarray]]:
+        """``group/qP`` (P the quantile in percent) over the agents of ``values`` (T, N)."""
+        q = np.quantile(values, self.quantiles, axis=-1)  # (Q, T)
+        return [(f"{group}/{quantile_tag(p)}", q[k]) for k, p in enumerate(self.quantiles)]
+
+    def scalars(self, traj: Trajectory, states: torch.Tensor) -> list[tuple[str, np.ndarray]]:
+        """``(tag, values (T,))`` of every tag at the records ``traj`` (every agent) of the
+        states ``states`` (T, B, D)."""
         s, tags = self.scenario, self._tags
         gain = self.loop.layout.unpack(states[:, s])["critic_gain"]
         min_eig = self.loop.critic.smallest_gain_eigenvalue(gain).cpu().numpy()
         gap = np.linalg.norm(traj.actor_weights[:, s] - traj.critic_weights[:, s], axis=-1)
+        error_norm = np.linalg.norm(traj.error[:, s], axis=-1)
+        state_norm = np.linalg.norm(traj.x[:, s], axis=-1)
         out = []
-        for i in range(self.loop.n_agents):
-            out.append((tags["error_norm"][i], np.linalg.norm(traj.error[:, s, i], axis=-1)))
-            out.append((tags["state_norm"][i], np.linalg.norm(traj.x[:, s, i], axis=-1)))
+        for i in self.agents:
+            out.append((tags["error_norm"][i], error_norm[:, i]))
+            out.append((tags["state_norm"][i], state_norm[:, i]))
             if self.has_identifier:
                 out.append((tags["identifier_error"][i], traj.identifier_error[:, s, i]))
             out.append((tags["bellman_error"][i], traj.bellman_error[:, s, i]))
@@ -303,11 +353,23 @@ class TensorBoardLogger:
             for j, tag in enumerate(tags["policy"][i]):
                 out.append((tag, traj.policy[:, s, i, j]))
             out.append((tags["cost"][i], traj.cost[:, s, i]))
+        if self.aggregate:
+            groups = {"consensus/error_norm": error_norm, "consensus/state_norm": state_norm,
+                      "critic/abs_bellman_error": np.abs(traj.bellman_error[:, s]),
+                      "critic/gain_trace": traj.critic_gain_trace[:, s],
+                      "critic/gain_min_eigenvalue": min_eig, "actor/weight_gap": gap,
+                      "actor/policy_norm": np.linalg.norm(traj.policy[:, s], axis=-1),
+                      "cost/accumulated": traj.cost[:, s]}
+            if self.has_identifier:
+                groups["identifier/error_norm"] = traj.identifier_error[:, s]
+            for group, values in groups.items():
+                out.extend(self._quantile_tags(group, values))
         if traj.x.shape[1] > 1:
             norms = np.linalg.norm(traj.x, axis=-1)  # (T, B, N)
             out.append(("scenarios/within_tolerance_fraction",
                         (norms < self.tolerance).all(axis=2).mean(axis=1)))
-            for i, m in enumerate(traj.n_basis):
+            for i in self.agents:
+                m = traj.n_basis[i]
                 spread = traj.critic_weights[:, :, i, :m].std(axis=1).max(axis=1)
                 out.append((f"scenarios/critic_weight_spread/agent_{i + 1}", spread))
         out.extend(self._model_based(states[:, s]))
@@ -334,21 +396,23 @@ class TensorBoardLogger:
                   "parameter_error": "identifier/parameter_error"}
         for key, values in diag.items():
             v = values.cpu().numpy()
-            for i in range(loop.n_agents):
+            for i in self.agents:
                 out.append((f"{groups[key]}/agent_{i + 1}", v[:, i]))
+            if self.aggregate:
+                out.extend(self._quantile_tags(groups[key], v))
         return out
 
-    def log_records(self, times: list, states: list, *, offset: int = 0) -> int:
-        """Log the records not logged yet; returns how many. ``times`` holds every record's
-        time, ``states[j]`` the state of record ``offset + j``."""
-        end = min(len(times), offset + len(states))
-        index = [k for k in range(self.logged, end) if k % self.every == 0]
+    def log_block(self, traj: Trajectory, states: torch.Tensor, first_record: int) -> int:
+        """Log the records of ``traj`` (every agent; its row ``j`` is record ``first_record + j``,
+        of the state ``states[j]``) not logged yet; returns how many."""
+        end = first_record + len(traj)
+        index = [k for k in range(max(self.logged, first_record), end) if k % self.every == 0]
         self.logged = max(self.logged, end)
         if not index:
             return 0
-        t = torch.tensor([times[k] for k in index], dtype=torch.float64)
-        y = torch.stack([states[k - offset] for k in index])
-        series = self.scalars(t, y)
+        rows = [k - first_record for k in index]
+        sub = traj._with({k: v[rows] for k, v in traj._over_time().items()}, None)
+        series = self.scalars(sub, states[rows])
         self._write([self.step(k) for k in index], series)
         self.writer.flush()
         return len(index)
@@ -378,7 +442,10 @@ class TensorBoardLogger:
 
         hparams = {k: _hparam_value(v) for k, v in flatten(cfg.to_dict()).items()}
         metrics = {}
+        selected = set(self.agents)
         for a in summary["agents"]:
+            if a["agent"] - 1 not in selected:  # a large network: the per-agent tags' agents
+                continue
             metrics[f"final/state_norm/agent_{a['agent']}"] = a["final_state_norm"]
             metrics[f"final/cost/agent_{a['agent']}"] = a["cost"]
         metrics["final/max_state_norm"] = max(a["final_state_norm"] for a in summary["agents"])
@@ -389,7 +456,7 @@ class TensorBoardLogger:
             metrics["scenarios/consensus_fraction"] = batch["consensus_fraction"]
             metrics["scenarios/diverged_fraction"] = batch["diverged_fraction"]
             for a in batch["agents"]:
-                if a["critic_weights"] is not None:  # None: every scenario diverged
+                if a["critic_weights"] is not None and a["agent"] - 1 in selected:  # None: every scenario diverged
                     metrics[f"scenarios/critic_weight_std_max/agent_{a['agent']}"] = max(
                         a["critic_weights"]["std"])
         # What add_hparams writes, but into this run's event file: add_hparams opens a second

@@ -1,7 +1,8 @@
 """Command line: ``python -m aci.plot RUN_DIR [--out DIR]``.
 
-Regenerates every figure of a run from its saved ``trajectory.npz``; the graph is rebuilt from
-the run's ``config.yaml``. Works on finished, diverged and interrupted runs alike.
+Regenerates every figure of a run from its saved ``trajectory.npz`` (or, for a run killed before
+writing it, the records it streamed to ``trajectory.parts``); the graph is rebuilt from the run's
+``config.yaml``. Works on finished, diverged and interrupted runs alike.
 """
 
 from __future__ import annotations
@@ -55,7 +56,8 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     run_dir = Path(args.run_dir)
     trajectory = run_dir / "trajectory.npz"
-    if not trajectory.is_file():
+    # a killed run (no trajectory.npz yet) has streamed its records to trajectory.parts
+    if not trajectory.is_file() and not (run_dir / "trajectory.parts").is_dir():
         print(f"aci.plot: {trajectory} does not exist; is {run_dir} a run directory?",
               file=sys.stderr)
         return 2
@@ -64,7 +66,8 @@ def main(argv=None) -> int:
     except ConfigError as err:
         print(f"aci.plot: {err}", file=sys.stderr)
         return 2
-    from .figures import figure_options, save_figures
+    from .figures import figure_options
+    from .figures_large import save_run_figures
     from .trajectory import Trajectory
 
     traj = Trajectory.load(trajectory)
@@ -76,7 +79,7 @@ def main(argv=None) -> int:
     out = Path(args.out) if args.out else run_dir
     out.mkdir(parents=True, exist_ok=True)
     graph = Graph.from_config(cfg)
-    for path in save_figures(traj, graph, out, scenario=args.scenario,
+    for path in save_run_figures(traj, graph, out, scenario=args.scenario,
                              diverged_at=_diverged_at(run_dir, B), **figure_options(cfg, graph)):
         print(path)
     return 0

@@ -25,8 +25,9 @@ import yaml
 from .checkpoint import CHECKPOINT, Checkpoint, CheckpointError
 from .config import ConfigError, from_dict
 from .experiment import build, compile_choice, scenario_initial_states
+from .records import RecordPolicy, RecordStream
 from .solver import export_solver_state, import_solver_state, run_simulation, steps_taken
-from .trajectory import Recording, Trajectory, atomic_write, scenario_statistics, summarize, write_json
+from .trajectory import PARTS, Trajectory, atomic_write, block_start, scenario_statistics, summarize, write_json
 
 
 class Progress:
@@ -118,22 +119,42 @@ def resumable_checkpoint(cfg, out_dir: Path) -> Checkpoint:
                               f"checkpoint holds the state at the last good record")
     return checkpoint
 
-def recorded_so_far(loop, checkpoint: Checkpoint, out_dir: Path) -> Recording:
-    """The records before the checkpoint's first state, from ``trajectory.npz``."""
-    path = out_dir / "trajectory.npz"
-    done = None
-    if checkpoint.first_record > 0:
-        try:
-            done = Trajectory.load(path).head(checkpoint.first_record)
-        except (OSError, ValueError, KeyError) as err:
-            raise CheckpointError(f"cannot read the records before t = "
-                                  f"{float(checkpoint.times[checkpoint.first_record]):g} s from "
-                                  f"{str(path)!r}: {err}") from None
-        if len(done) < checkpoint.first_record or not (
-                done.times == checkpoint.times[:checkpoint.first_record].numpy()).all():
-            raise CheckpointError(f"{str(path)!r} does not hold the {checkpoint.first_record} "
-                                  f"records the checkpoint continues; resuming would lose them")
-    return Recording(loop, checkpoint.states.shape[1], done=done)
+class StateWindow(list):
+    """The recorded states a run still needs: the list that ``run_simulation`` appends to.
+
+    ``self[j]`` is record ``offset + j``. Each append hands the complete evaluation blocks among
+    the records whose times are known to ``stream`` (evaluated, logged, reduced), and drops the
+    states that neither the stream nor a checkpoint needs any more: those before the stream's
+    next record or the block of the last record, whichever is earlier (what
+    :meth:`Checkpoint.from_run` keeps). So it holds about two blocks of states, not the run's.
+    """
+
+    def __init__(self, states, *, offset: int, times: list, stream: RecordStream):
+        super().__init__(states)
+        self.offset, self.times, self.stream = offset, times, stream
+
+    def append(self, y) -> None:
+        super().append(y)
+        self.stream.advance(self.times, self, offset=self.offset)
+        self.trim()
+
+    def trim(self) -> None:
+        last = self.offset + len(self) - 1
+        keep = min(self.stream.n_done, block_start(last, self.stream.n_scenarios, self.stream.state_size))
+        if keep > self.offset:
+            del self[:keep - self.offset]
+            self.offset = keep
+
+
+def resumed_stream(stream: RecordStream, checkpoint: Checkpoint, out_dir: Path) -> None:
+    """``stream`` continued before the checkpoint's first state, from ``trajectory.parts``."""
+    try:
+        stream.resume(checkpoint.first_record, checkpoint.times.tolist())
+    except (OSError, ValueError, KeyError) as err:
+        raise CheckpointError(f"cannot read the records before t = "
+                              f"{float(checkpoint.times[checkpoint.first_record]):g} s from "
+                              f"{str(out_dir / PARTS)!r} (or trajectory.npz): {err}; resuming "
+                              f"would lose them") from None
 
 def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True,
                    resume: bool = False, stop=None) -> dict:
@@ -159,35 +180,43 @@ def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = T
         print(f"run directory: {out_dir}  (tensorboard --logdir {out_dir})", flush=True)
         for line in notes:
             print(line, flush=True)
-    if checkpoint is None:
-        times, states, offset = [0.0], [experiment.initial_state.detach().clone()], 0
-        recording = Recording(loop, len(experiment.initial_state))
-        diverged_at = torch.full((len(experiment.initial_state),), float("nan"),
-                                 dtype=torch.float64)
-        divergence, wall_before = {}, 0.0
-        solver_state = {}
-    else:
-        device = experiment.initial_state.device
-        times = checkpoint.times.tolist()
-        # states[j] is record offset + j: the records before offset are in trajectory.npz.
-        states, offset = [y.to(device) for y in checkpoint.states], checkpoint.first_record
-        recording = recorded_so_far(loop, checkpoint, out_dir)
-        diverged_at, divergence = checkpoint.diverged_at, dict(checkpoint.divergence)
-        wall_before = checkpoint.wall_time_s
-        solver_state = import_solver_state(checkpoint.solver_state, device)
-    start = len(times) - 1
-
+    y0 = experiment.initial_state
     logger = None
     if cfg.log.tensorboard:
         from .logger import TensorBoardLogger
 
+        # A resumed run logs again from the checkpoint's first state, where its records are
+        # evaluated again; the purge marker there hides what the earlier run logged from then on.
         logger = TensorBoardLogger(out_dir, loop, every=cfg.log.every, record_every=s.record_every,
-                                   first_record=0 if checkpoint is None else start + 1,
+                                   first_record=0 if checkpoint is None else checkpoint.first_record,
+                                   resume=checkpoint is not None,
+                                   agents=RecordPolicy.from_config(cfg.record, loop.n_agents).agents,
+                                   quantiles=cfg.record.quantiles,
                                    tolerance=cfg.scenarios.consensus_tolerance)
-        if checkpoint is None:
+        if checkpoint is None or checkpoint.first_record == 0:  # (the purge hides step 0's too)
             logger.log_hyperparameters(cfg)
             logger.writer.add_text("run/notes", "\n\n".join(notes))
-            logger.log_records(times, states, offset=offset)  # record 0, the initial state
+    stream = RecordStream(loop, RecordPolicy.from_config(cfg.record, loop.n_agents), out_dir,
+                          y0.shape[0], y0.shape[1],
+                          on_block=None if logger is None else logger.log_block)
+    if checkpoint is None:
+        times = [0.0]
+        states = StateWindow([y0.detach().clone()], offset=0, times=times, stream=stream)
+        stream.start()
+        diverged_at = torch.full((len(y0),), float("nan"), dtype=torch.float64)
+        divergence, wall_before = {}, 0.0
+        solver_state = {}
+    else:
+        device = y0.device
+        times = checkpoint.times.tolist()
+        resumed_stream(stream, checkpoint, out_dir)
+        # states[j] is record states.offset + j: the records before it are in trajectory.parts.
+        states = StateWindow([y.to(device) for y in checkpoint.states],
+                             offset=checkpoint.first_record, times=times, stream=stream)
+        diverged_at, divergence = checkpoint.diverged_at, dict(checkpoint.divergence)
+        wall_before = checkpoint.wall_time_s
+        solver_state = import_solver_state(checkpoint.solver_state, device)
+    start = len(times) - 1
 
     per_chunk = max(1, round(s.chunk / s.record_every))
     n_records = round(s.duration / s.record_every)
@@ -195,26 +224,37 @@ def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = T
     last = {"t": times[-1], "wall": clock}
 
     def save_checkpoint(status: str) -> Checkpoint:
-        """Write ``trajectory.npz`` (every evaluated record; at the end every record) and then
-        ``checkpoint.pt``: a crash between the two leaves a checkpoint whose records before its
-        first state are a prefix of ``trajectory.npz``."""
-        recording.advance(times, states, offset=offset, final=status != "running")
-        if recording.n_done > 0:  # none yet: the checkpoint holds every record so far
-            recording.trajectory().save(out_dir / "trajectory.npz")
+        """Write the records before the checkpoint's first state to ``trajectory.parts`` (at the
+        end, every record to ``trajectory.npz`` too), then ``checkpoint.pt``: a crash between
+        the two leaves a checkpoint whose records before its first state are on disk."""
+        final = status != "running"
+        stream.advance(times, states, offset=states.offset, final=final)
+        # A run that cannot be resumed keeps its last state only (aci.plot reads the divergence
+        # findings): not the block, of up to MAX_BLOCK_NUMBERS numbers.
+        done = status in ("complete", "diverged")
+        kept, offset = (states[-1:], len(times) - 1) if done else (states, states.offset)
         checkpoint = Checkpoint.from_run(
-            times, states, offset=offset, config=cfg.to_yaml(), status=status,
+            times, kept, offset=offset, config=cfg.to_yaml(), status=status,
             wall_time_s=wall_before + time.perf_counter() - clock,
             diverged_at=diverged_at.clone(), divergence=dict(divergence),
             solver_state=export_solver_state(solver_state))
+        stream.flush(block_start(len(times) - 1, stream.n_scenarios, stream.state_size))
+        if final:
+            stream.consolidate()
         checkpoint.save(out_dir / CHECKPOINT)
+        if status in ("complete", "diverged"):  # nothing left to resume
+            stream.remove_parts()
         return checkpoint
 
     progress = Progress(s.duration, quiet=quiet, initial=times[-1])
 
     def on_chunk(k, t, y, times, states):
         now = time.perf_counter()
+        # the chunk's records: evaluated (and logged) up to its last block, and written
+        stream.advance(times, states, offset=states.offset)
+        states.trim()
+        stream.flush(block_start(len(times) - 1, stream.n_scenarios, stream.state_size))
         if logger is not None:
-            logger.log_records(times, states, offset=offset)
             logger.log_speed(k, (t - last["t"]) / max(now - last["wall"], 1e-9))
         last.update(t=t, wall=now)
         progress.update(t, f"max|x| = {float(loop.layout.unpack(y)['x'].abs().max()):.2e}")
@@ -244,11 +284,8 @@ def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = T
             run_diverged = n_diverged == len(diverged_at) if batch else n_diverged > 0
             status = ("diverged" if run_diverged else
                       "interrupted" if result.interrupted else "complete")
-            # The records since the last chunk, so that the checkpoint and the log agree.
-            if logger is not None:
-                logger.log_records(times, states, offset=offset)
-            final = save_checkpoint(status)
-            traj = recording.trajectory()
+            final = save_checkpoint(status)  # evaluates (and logs) the last records
+            traj = Trajectory.load(out_dir / "trajectory.npz")  # what the policy kept
             n_steps = steps_taken(float(result.times[-1]), s.step_size, s.startup_duration,
                                   s.startup_substeps)
             summary = summarize(traj, wall_time_s=final.wall_time_s, n_steps=n_steps,
@@ -269,9 +306,10 @@ def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = T
             if status != "interrupted":
                 pngs = None
                 if figures:
-                    from .figures import figure_options, make_figures, render_figures, write_pngs
+                    from .figures import figure_options, render_figures, write_pngs
+                    from .figures_large import run_figures
 
-                    pngs = render_figures(make_figures(
+                    pngs = render_figures(run_figures(
                         traj, experiment.graph, diverged_at=diverged_at.numpy(),
                         **figure_options(cfg, experiment.graph)))
                     write_pngs(pngs, out_dir)

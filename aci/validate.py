@@ -5,7 +5,8 @@ alone (a seed, a name, a gain's sign) are here; those that need a concept's code
 concept's, next to it: :func:`aci.graph.graph_arrays`, :func:`aci.dynamics.dynamics_dimensions`,
 :func:`aci.identifier.check_identifier_config`, :func:`aci.basis.basis_size`,
 :func:`aci.admissible.check_initial_weights`, :func:`aci.critic.check_gain_config`,
-:func:`aci.extrapolation.check_extrapolation_config`, :func:`aci.solver.check_solver_config`.
+:func:`aci.extrapolation.check_extrapolation_config`, :func:`aci.solver.check_solver_config`,
+:func:`aci.records.check_record_config`.
 Each raises :class:`aci.values.ConfigError` with the key path; this pass collects every
 independent error (:class:`aci.values.Errors`) and raises them as one.
 """
@@ -19,6 +20,7 @@ from .dynamics import dynamics_dimensions
 from .extrapolation import check_extrapolation_config
 from .graph import Graph, GraphError, graph_arrays
 from .identifier import check_identifier_config
+from .records import check_record_config
 from .solver import check_solver_config
 from .values import ConfigError, Errors, as_array, finite, is_number, positive, probe_amplitudes, spd_matrix
 
@@ -67,6 +69,8 @@ def validate(cfg) -> None:
         check_solver_config(cfg.solver)
     with errors.check():
         _validate_scenarios(cfg)
+    with errors.check():
+        check_record_config(cfg.record, None if graph is None else graph.n_agents)
     with errors.check():
         check_identifier_config(cfg, n)
     if graph is not None:

@@ -10,6 +10,7 @@ from __future__ import annotations
 import itertools
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -143,9 +144,27 @@ def test_resume_needs_the_records_before_the_checkpoint(tmp_path, monkeypatch):
     monkeypatch.setattr("aci.trajectory.BLOCK_RECORDS", 4)
     cfg = load_config(SINGLE, SHORT)
     run(cfg, tmp_path, quiet=True, figures=False, stop=stop_after(5))
+    # An interrupted run keeps the records before its checkpoint in trajectory.parts, and
+    # consolidates all of them into trajectory.npz for the readers; either one resumes it.
+    assert [p.name for p in (tmp_path / "trajectory.parts").iterdir()] == ["000000000-000000004.npz"]
     (tmp_path / "trajectory.npz").unlink()
-    with pytest.raises(CheckpointError, match="trajectory.npz"):
+    shutil.rmtree(tmp_path / "trajectory.parts")
+    with pytest.raises(CheckpointError, match="trajectory.parts"):
         run(cfg, tmp_path, quiet=True, figures=False, resume=True)
+
+
+def test_an_interrupted_run_resumes_from_trajectory_npz_alone(tmp_path, monkeypatch):
+    # A run directory whose records before the checkpoint are only in trajectory.npz (as every
+    # run directory before trajectory.parts): its records 0..3 become the first part.
+    monkeypatch.setattr("aci.trajectory.BLOCK_RECORDS", 4)
+    cfg = load_config(SINGLE, SHORT)
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    run(cfg, whole, quiet=True, figures=False)
+    run(cfg, part, quiet=True, figures=False, stop=stop_after(5))
+    shutil.rmtree(part / "trajectory.parts")
+    run(cfg, part, quiet=True, figures=False, resume=True)
+    assert_same_trajectory(whole, part)
+    assert not (part / "trajectory.parts").exists()  # complete: the parts are consolidated
 
 
 def test_a_periodic_checkpoint_writes_the_records_it_does_not_hold(tmp_path, monkeypatch):
