@@ -36,8 +36,9 @@ scenarios whose every ``||x_i||`` is below ``scenarios.consensus_tolerance``; a 
 is frozen at its last good state) and ``scenarios/critic_weight_spread/agent_i`` (the largest
 standard deviation across scenarios of an entry of ``Wc_i``).
 
-**A large network** (more than :data:`aci.records.AUTO_ALL_AGENTS` agents) writes the per-agent
-tags of the agents ``record.agents`` keeps in full only (at most that many), and per quantity the
+**A large network** (more than :data:`aci.records.AUTO_ALL_AGENTS` agents), or one whose
+``record.agents`` keeps only some agents in full, writes the per-agent tags of those agents only
+(at most :data:`aci.records.AUTO_ALL_AGENTS`; ``auto`` keeps 8), and per quantity the
 aggregate tags ``GROUP/qP`` (:func:`quantile_tag`: ``consensus/state_norm/q50`` is the median
 over the agents of ``||x_i||``) of the quantiles ``record.quantiles``; ``critic/abs_bellman_error``
 and ``actor/policy_norm`` aggregate ``|delta_i|`` and ``||u_i||``.
@@ -68,6 +69,10 @@ from .records import AUTO_ALL_AGENTS, sample_agents
 from .trajectory import Trajectory
 
 EVENT_FILES = "events.out.tfevents.*"
+MAX_DIAGNOSTIC_NUMBERS = 2**24
+"""Numbers of the extrapolation diagnostics' largest intermediate per call (128 MiB in float64):
+on 100 agents with 50 points and M = 36 one record is 6.5 M, so blocks are logged a few records
+at a time."""
 
 
 def step_unit(record_every: float) -> float:
@@ -264,8 +269,8 @@ class TensorBoardLogger:
         The agents (0-based) that get per-agent tags (default: every agent; more than
         :data:`aci.records.AUTO_ALL_AGENTS` are sampled down to 8).
     quantiles : sequence of float
-        The aggregate tags' quantiles over the agents, on a network of more than
-        :data:`aci.records.AUTO_ALL_AGENTS` agents.
+        The aggregate tags' quantiles over the agents, written where not every agent has its
+        own tags.
     scenario : int
         Which scenario of the batch is logged.
     tolerance : float
@@ -289,8 +294,8 @@ class TensorBoardLogger:
         agents = list(range(N)) if agents is None else [int(a) for a in agents]
         self.agents = agents if len(agents) <= AUTO_ALL_AGENTS else sample_agents(N, 8)
         """The agents with per-agent tags."""
-        self.aggregate = N > AUTO_ALL_AGENTS
-        """Whether the quantile tags over the agents are written (instead of every agent's)."""
+        self.aggregate = len(self.agents) < N
+        """Whether the quantile tags over the agents are written (not every agent has its own)."""
         self.quantiles = tuple(float(q) for q in quantiles)
         self._tags = self._make_tags()
 
@@ -382,7 +387,15 @@ class TensorBoardLogger:
         the stack's ``lambda_min`` and ``max |theta_hat - theta*|`` (the truth is the model's)."""
         loop, out = self.loop, []
         with torch.no_grad():
-            diag = loop.extrapolation_diagnostics(states)  # each (T, N): records as the batch
+            # each (T, N): records as the batch, in slices whose points' regressors and gains
+            # (rows x P x N x M^2 numbers) stay within MAX_DIAGNOSTIC_NUMBERS
+            rows = len(states)
+            if loop.extrapolation is not None:
+                M = max(loop.critic.basis.n_basis_per_agent)
+                per_row = loop.extrapolation.n_points * loop.n_agents * M * M
+                rows = max(1, MAX_DIAGNOSTIC_NUMBERS // per_row)
+            pieces = [loop.extrapolation_diagnostics(states[a:a + rows]) for a in range(0, len(states), rows)]
+            diag = {k: torch.cat([p[k] for p in pieces]) for k in pieces[0]}
             ident = loop.identifier
             if hasattr(ident, "stack_eigenvalue"):
                 p = loop.layout.unpack(states)

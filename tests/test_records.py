@@ -272,3 +272,19 @@ def test_resume_on_a_100_agent_network_is_bitwise(tmp_path):
     assert_same_arrays(a, arrays_of(part))
     assert a["x"].shape == (5, 1, 8, 2) and a["ends_x"].shape == (2, 1, 100, 2)
     assert torch.isfinite(torch.as_tensor(a["statistics_state_norm"])).all()
+
+
+def test_the_large_network_config_and_the_outputs_comparison(tmp_path):
+    cfg = from_dict(large_network(40, duration=1.0))
+    pinning = np.asarray(cfg.graph.pinning)
+    assert cfg.n_agents == 40 and (pinning > 0).sum() == 2  # 5% pinned
+    assert (np.asarray(cfg.graph.adjacency) > 0).sum(axis=1).max() <= 3
+    assert cfg.extrapolation.enabled and cfg.solver.method == "rk4_fused" and cfg.solver.duration == 1.0
+    from benchmarks.same_outputs import differences
+
+    for name, x in (("a", 1.0), ("b", 1.0), ("c", np.nextafter(1.0, 2.0))):
+        (tmp_path / name).mkdir()
+        np.savez(tmp_path / name / "trajectory.npz", x=np.array([0.0, x]))
+        (tmp_path / name / "summary.json").write_text(f'{{"status": "complete", "wall_time_s": {x}}}')
+    assert differences(tmp_path / "a", tmp_path / "b") == []
+    assert differences(tmp_path / "a", tmp_path / "c") == ["trajectory.npz x: differs"]  # one ulp
