@@ -37,7 +37,9 @@ class RunResult:
     summary: dict
     """``summary.json``: per agent the final weights, state and cost; status, wall time."""
     trajectory: Trajectory
-    """``trajectory.npz``: every record, time first (T, B, N, ...)."""
+    """``trajectory.npz``: every record, time first (T, B, N, ...); of the agents the recording
+    policy keeps in full (``record.agents``: every agent up to 20), ``first``/``last`` every
+    agent's (docs/guide.md#recording)."""
 
     @property
     def status(self) -> str:

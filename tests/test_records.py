@@ -288,3 +288,21 @@ def test_the_large_network_config_and_the_outputs_comparison(tmp_path):
         (tmp_path / name / "summary.json").write_text(f'{{"status": "complete", "wall_time_s": {x}}}')
     assert differences(tmp_path / "a", tmp_path / "b") == []
     assert differences(tmp_path / "a", tmp_path / "c") == ["trajectory.npz x: differs"]  # one ulp
+
+
+def test_the_extrapolation_diagnostics_are_logged_in_slices(tmp_path, monkeypatch):
+    # MAX_DIAGNOSTIC_NUMBERS bounds the points' intermediates per call (1: a record a call); the
+    # curves are the same as in one call, to rounding (rows of a batch do not interact)
+    from aci.logger import TensorBoardLogger
+
+    ex = build(load_config(str(ROOT / "configs" / "five_agents_extrapolation.yaml")))
+    states = ex.initial_state.expand(3, -1).clone()
+    states[1:, :10] += 0.1 * torch.arange(1, 3, dtype=states.dtype)[:, None]
+    logger = TensorBoardLogger(tmp_path, ex.loop)
+    whole = logger._model_based(states)
+    monkeypatch.setattr("aci.logger.MAX_DIAGNOSTIC_NUMBERS", 1)
+    sliced = logger._model_based(states)
+    logger.close()
+    assert [tag for tag, _ in whole] == [tag for tag, _ in sliced] and len(whole) == 15  # 3 curves x 5 agents
+    for (tag, a), (_, b) in zip(whole, sliced, strict=True):
+        np.testing.assert_allclose(b, a, rtol=1e-12, atol=1e-300, err_msg=tag)
