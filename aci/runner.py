@@ -256,9 +256,11 @@ def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = T
         the two leaves a checkpoint whose records before its first state are on disk."""
         final = status != "running"
         stream.advance(times, states, offset=states.offset, final=final)
-        # A run that cannot be resumed keeps its last state only (aci.plot reads the divergence
-        # findings): not the block, of up to MAX_BLOCK_NUMBERS numbers.
-        done = status in ("complete", "diverged")
+        # A diverged run cannot be continued: it keeps its last state only (aci.plot reads the
+        # divergence findings), not the block of up to MAX_BLOCK_NUMBERS numbers. A complete one
+        # keeps its block, so that --extend evaluates the records after it in the same blocks as
+        # one longer run would (a block's evaluation is batched: another split rounds otherwise).
+        done = status == "diverged"
         kept, offset = (states[-1:], len(times) - 1) if done else (states, states.offset)
         checkpoint = Checkpoint.from_run(
             times, kept, offset=offset, config=cfg.to_yaml(), status=status,
