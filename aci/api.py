@@ -18,9 +18,13 @@ from os import PathLike
 from pathlib import Path
 from typing import Any
 
+import torch
+
 from .config import ExperimentConfig, apply_settings, from_dict, load_raw
+from .experiment import compile_choice
 from .rundir import RunDirectoryError, claim_run_dir, default_run_dir
 from .runner import run_experiment
+from .threads import check_threads, run_threads
 from .trajectory import Trajectory
 
 __all__ = ["RunDirectoryError", "RunResult", "default_run_dir", "resolve_config", "run"]
@@ -70,7 +74,8 @@ def resolve_config(config_or_path: ExperimentConfig | Mapping | str | PathLike,
 def run(config_or_path: ExperimentConfig | Mapping | str | PathLike,
         out_dir: str | PathLike | None = None, overrides: Mapping[str, Any] | None = None, *,
         quiet: bool = True, figures: bool = True, overwrite: bool = False, resume: bool = False,
-        stop: Callable[[], bool] | None = None) -> RunResult:
+        stop: Callable[[], bool] | None = None, threads: int | None = None,
+        invocation: str | None = None) -> RunResult:
     """Run an experiment and return its :class:`RunResult`; ``python -m aci.train`` calls this.
 
     Parameters
@@ -94,6 +99,13 @@ def run(config_or_path: ExperimentConfig | Mapping | str | PathLike,
     stop : callable, optional
         Checked at every record, like Ctrl-C: a true value stops the run with a checkpoint
         (``status == "interrupted"``).
+    threads : int, optional
+        The torch thread count during the run (restored after it). Default: ``OMP_NUM_THREADS``
+        when set, else the measured rule of :func:`aci.threads.default_threads` (one thread;
+        docs/guide.md#threads).
+    invocation : str, optional
+        What ``summary.json``'s ``provenance`` records as the call (``python -m aci.train``
+        passes its command line); default, this call written as Python.
 
     Raises
     ------
@@ -104,11 +116,43 @@ def run(config_or_path: ExperimentConfig | Mapping | str | PathLike,
     aci.checkpoint.CheckpointError
         ``resume`` finds nothing to continue.
 
+    ValueError
+        ``threads`` is not a whole number >= 1.
+
     A diverged run is a result (``status == "diverged"``), not an exception.
     """
+    check_threads(threads)
     cfg = resolve_config(config_or_path, overrides)
+    if invocation is None:
+        invocation = _python_call(config_or_path, out_dir, overrides, resume=resume)
     run_dir = default_run_dir(cfg) if out_dir is None else Path(out_dir)
     if not resume:
         claim_run_dir(run_dir, overwrite=overwrite)
-    summary = run_experiment(cfg, run_dir, quiet=quiet, figures=figures, resume=resume, stop=stop)
+    n_threads, threads_reason = run_threads(threads, len(cfg.agents), compile_choice(cfg)[0])
+    previous = torch.get_num_threads()
+    torch.set_num_threads(n_threads)
+    try:
+        summary = run_experiment(cfg, run_dir, quiet=quiet, figures=figures, resume=resume, stop=stop,
+                                 invocation=invocation, threads_reason=threads_reason)
+    finally:
+        torch.set_num_threads(previous)
     return RunResult(cfg, run_dir, summary, Trajectory.load(run_dir / "trajectory.npz"))
+
+
+def _python_call(config_or_path, out_dir, overrides, *, resume: bool) -> str:
+    """``aci.run(...)`` as called, for the provenance record: a config object or raw data is
+    named by its kind (its content is ``config.yaml``, and ``config_sha256`` its hash)."""
+    if isinstance(config_or_path, ExperimentConfig):
+        source = "<ExperimentConfig>"
+    elif isinstance(config_or_path, Mapping):
+        source = "<dict>"
+    else:
+        source = repr(str(config_or_path))
+    args = [source]
+    if out_dir is not None:
+        args.append(f"out_dir={str(out_dir)!r}")
+    if overrides:
+        args.append(f"overrides={dict(overrides)!r}")
+    if resume:
+        args.append("resume=True")
+    return f"aci.run({', '.join(args)})"

@@ -25,6 +25,8 @@ import yaml
 from .checkpoint import CHECKPOINT, Checkpoint, CheckpointError
 from .config import ConfigError, from_dict
 from .experiment import build, compile_choice, scenario_initial_states
+from .provenance import markdown as provenance_markdown
+from .provenance import provenance
 from .solver import export_solver_state, import_solver_state, run_simulation, steps_taken
 from .trajectory import Recording, Trajectory, atomic_write, scenario_statistics, summarize, write_json
 
@@ -136,11 +138,14 @@ def recorded_so_far(loop, checkpoint: Checkpoint, out_dir: Path) -> Recording:
     return Recording(loop, checkpoint.states.shape[1], done=done)
 
 def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True,
-                   resume: bool = False, stop=None) -> dict:
+                   resume: bool = False, stop=None, invocation: str = "run_experiment",
+                   threads_reason: str | None = None) -> dict:
     """Run ``cfg`` (or continue it from ``out_dir``'s checkpoint) and write its run directory.
 
     ``stop`` (a callable, checked at every record, like Ctrl-C) may interrupt the run. Returns
-    the summary; its ``status`` is ``complete``, ``diverged`` or ``interrupted``.
+    the summary; its ``status`` is ``complete``, ``diverged`` or ``interrupted``. ``invocation``
+    (the command line or the Python call) goes into the summary's ``provenance``
+    (:mod:`aci.provenance`), ``threads_reason`` (why this thread count) into the run's notes.
     """
     out_dir = Path(out_dir)
     checkpoint = resumable_checkpoint(cfg, out_dir) if resume else None
@@ -154,6 +159,9 @@ def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = T
     loop, s = experiment.loop, cfg.solver
     compiling, compile_reason = compile_choice(cfg)
     notes = start_notes(cfg, compile_reason, compiling)
+    if threads_reason is not None:
+        notes.append(threads_reason)
+    record = provenance(cfg, invocation, resumed=checkpoint is not None)
     if not quiet:
         # First, so that TensorBoard can be pointed at the directory while the run goes on.
         print(f"run directory: {out_dir}  (tensorboard --logdir {out_dir})", flush=True)
@@ -188,6 +196,9 @@ def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = T
             logger.log_hyperparameters(cfg)
             logger.writer.add_text("run/notes", "\n\n".join(notes))
             logger.log_records(times, states, offset=offset)  # record 0, the initial state
+        # every leg of a resumed run says what ran it, at its first record
+        logger.writer.add_text("run/provenance", provenance_markdown(record),
+                               global_step=logger.step(start))
 
     per_chunk = max(1, round(s.chunk / s.record_every))
     n_records = round(s.duration / s.record_every)
@@ -259,6 +270,7 @@ def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = T
                                 divergence=[divergence[b] for b in sorted(divergence)],
                                 interrupted=status == "interrupted", signal=request.name)
             summary["compile"] = {"compiled": compiling, "reason": compile_reason}
+            summary["provenance"] = record
             if batch:
                 summary["scenarios"] = scenario_statistics(
                     traj, diverged_at.numpy(), tolerance=cfg.scenarios.consensus_tolerance,

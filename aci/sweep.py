@@ -100,7 +100,7 @@ def run_trial(params: dict, *, sweep: Sweep, sweep_dir: str) -> None:
         run_dir.mkdir(parents=True, exist_ok=True)
         (run_dir / "params.json").write_text(json.dumps(params, indent=2))
         # overwrite: a restored trial's unfinished run is replaced (params.json is kept)
-        summary = run(cfg, run_dir, quiet=True, figures=False, overwrite=True).summary
+        summary = run(cfg, run_dir, quiet=True, figures=False, overwrite=True, threads=1).summary
     else:
         _log(sweep_dir, f"reuse {trial_id} (its run had finished)")
     score = sweep.objective.score(summary)

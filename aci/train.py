@@ -46,7 +46,9 @@ if __name__ == "__main__":
 from .api import run  # noqa: E402
 from .checkpoint import CHECKPOINT, CheckpointError  # noqa: E402
 from .config import ConfigError, format_config_error, load_config  # noqa: E402
+from .provenance import command_line  # noqa: E402
 from .rundir import RunDirectoryError, default_run_dir  # noqa: E402
+from .threads import check_threads  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -64,10 +66,20 @@ def parse_args(argv=None):
     p.add_argument("--overwrite", action="store_true",
                    help="replace the run already in --out (its files are removed first)")
     p.add_argument("--device", help="torch device, e.g. cpu or cuda (overrides the config)")
+    p.add_argument("--threads", type=_threads, metavar="N",
+                   help="torch threads during the run (default: OMP_NUM_THREADS when set, else 1, "
+                        "the measured best; docs/guide.md#threads)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no final report")
     p.add_argument("--no-figures", action="store_true",
                    help="skip the figures (PNG and TensorBoard); `python -m aci.plot` makes them")
     return p.parse_args(argv)
+
+
+def _threads(text: str) -> int:
+    try:
+        return check_threads(int(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text!r}") from None
 
 
 def verdict(summary: dict, tolerance: float) -> str:
@@ -101,6 +113,7 @@ def batch_report(stats: dict) -> str:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    args.command_line = command_line(argv)
     if threading.current_thread() is threading.main_thread():
         # Ctrl-C raises KeyboardInterrupt until the run loop's StopRequest takes it over
         signal.signal(signal.SIGINT, signal.default_int_handler)
@@ -155,7 +168,8 @@ def _main(args, where: dict) -> int:
         out = where["out"] = Path(args.out) if args.out else default_run_dir(cfg)
     try:
         summary = run(cfg, out, quiet=args.quiet, figures=not args.no_figures, resume=resume,
-                      overwrite=args.overwrite or bool(args.resume)).summary
+                      overwrite=args.overwrite or bool(args.resume), threads=args.threads,
+                      invocation=args.command_line).summary
     except RunDirectoryError as err:
         print(f"aci.train: {err}", file=sys.stderr)
         return 2

@@ -22,6 +22,7 @@ import pytest
 import yaml
 from conftest import ROOT
 
+from aci.provenance import NOT_REPRODUCED
 from aci.train import main as train_main
 
 pytestmark = pytest.mark.sweep
@@ -63,7 +64,7 @@ def numbers_close(a, b, where="summary"):
     if isinstance(a, dict):
         assert set(a) == set(b), where
         for k in a:
-            if k != "wall_time_s":
+            if k not in NOT_REPRODUCED:  # wall time and provenance: the machine and the call
                 numbers_close(a[k], b[k], f"{where}.{k}")
     elif isinstance(a, list):
         assert len(a) == len(b), where
