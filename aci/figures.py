@@ -7,6 +7,7 @@
 ``controls.png``            the policy ``u_i`` (without the probe)
 ``learning_errors.png``     ``|delta_i|`` (Bellman error) and ``||x_i - xhat_i||`` (identifier)
 ``value_weights.png``       each agent's critic weights, one panel per agent, named by monomial
+                            (over 10 weights: one colour per basis block)
 ``scenario_outcomes.png``   a batch: every scenario's final ``||x_i||`` per agent
 ``scenario_weights.png``    a batch: each weight's mean and min-max band over the scenarios
 =========================== ==============================================================
@@ -105,11 +106,36 @@ def feature_names(cfg, graph) -> list[list[str]]:
     return names
 
 
+def feature_blocks(cfg, graph) -> list[list[str] | None]:
+    """Per agent, the basis block of each critic feature: the agents whose errors its monomial
+    multiplies (``"4"``: agent 4's own; ``"3·4"``: a cross term of agents 3 and 4), for
+    ``quadratic`` and ``polynomial`` bases; ``None`` for the others. :func:`plot_weights` gives
+    a block one colour when an agent has more weights than ``tab10`` has colours."""
+    from .basis import PolynomialBasis, QuadraticBasis
+
+    n = len(cfg.agents[0].x0)
+    blocks = []
+    for i, agent in enumerate(cfg.agents):
+        hood, b = graph.support(i), agent.basis
+        if b.kind == "quadratic":
+            tuples = QuadraticBasis.monomials(len(hood), n, b.cross_terms)
+        elif b.kind == "polynomial":
+            by_degree = PolynomialBasis.monomials(len(hood), n, b.degree, b.cross_terms)
+            tuples = [t for k in sorted(by_degree) for t in by_degree[k]]
+        else:
+            blocks.append(None)
+            continue
+        blocks.append(["·".join(str(a) for a in sorted({int(hood[p // n]) + 1 for p in t}))
+                       for t in tuples])
+    return blocks
+
+
 def figure_options(cfg, graph) -> dict:
     """The keyword arguments of :func:`make_figures` that come from the config."""
     amplitude = np.atleast_1d(np.asarray(cfg.probe.amplitude, dtype=float))
     probe_off = cfg.probe.off_after if (amplitude != 0).any() else None
     return {"probe_off": probe_off, "feature_names": feature_names(cfg, graph),
+            "feature_blocks": feature_blocks(cfg, graph),
             "tolerance": cfg.scenarios.consensus_tolerance}
 
 
@@ -288,23 +314,55 @@ def _weight_labels(names, i, M):
     return [f"$\\sigma_{{{k + 1}}}$" for k in range(M)]
 
 
-def plot_weights(traj, scenario=0, *, feature_names=None, probe_off=None, diverged_at=None):
-    """Each agent's critic weights ``Wc_i``; a weight's legend names its feature (monomial)."""
+BLOCK_LINESTYLES = ["-", "--", ":", "-.", (0, (6, 1.5, 1, 1.5, 1, 1.5)), (0, (8, 2.5)),
+                    (0, (1, 2.5)), (0, (3, 1, 1, 1))]
+"""Within a basis block (one colour), the line style tells its weights apart."""
+
+
+def _weight_styles(blocks, i, M) -> list[dict] | None:
+    """Per weight of agent ``i``, colour and line style by basis block (:func:`feature_blocks`),
+    when the agent has more weights than ``tab10`` has colours; ``None``: one colour each."""
+    if M <= 10 or blocks is None or blocks[i] is None or len(blocks[i]) != M:
+        return None
+    order = list(dict.fromkeys(blocks[i]))
+    colors, seen = _palette(len(order)), {}
+    styles = []
+    for block in blocks[i]:
+        member = seen[block] = seen.get(block, -1) + 1
+        styles.append({"color": colors[order.index(block)],
+                       "ls": BLOCK_LINESTYLES[member % len(BLOCK_LINESTYLES)],
+                       "lw": 1.1 + 0.6 * (member // len(BLOCK_LINESTYLES))})
+    return styles
+
+
+def plot_weights(traj, scenario=0, *, feature_names=None, feature_blocks=None, probe_off=None,
+                 diverged_at=None):
+    """Each agent's critic weights ``Wc_i``; a weight's legend names its feature (monomial).
+
+    An agent with more than 10 weights (agent 4 of the five-agent network has 21) has them
+    grouped by basis block (``feature_blocks``, :func:`feature_blocks`): one colour per block,
+    one line style per weight within it, the legend in block order."""
     N = len(traj.n_basis)
     fig, agent_axes = _agent_grid(N, width=6.8)
     for i, ax in enumerate(agent_axes):
         w = traj.critic_weights_of(i, scenario)
         M = w.shape[1]
         colors, labels = _palette(M), _weight_labels(feature_names, i, M)
-        for k in range(M):
-            ax.plot(traj.times, w[:, k], color=colors[k], lw=1.1, label=labels[k])
+        styles = _weight_styles(feature_blocks, i, M)
+        order = range(M) if styles is None else sorted(range(M), key=lambda k: (
+            list(dict.fromkeys(feature_blocks[i])).index(feature_blocks[i][k]), k))
+        for k in order:
+            style = {"color": colors[k], "lw": 1.1} if styles is None else styles[k]
+            ax.plot(traj.times, w[:, k], label=labels[k], **style)
         symlog = _scale_for(ax, w)  # weights: linear unless a burst; a divergence shows in the states
         _mark_events(ax, traj.times, probe_off, diverged_at)
         ax.set_title(f"agent {i + 1}: critic weights $\\hat W_{{c,{i + 1}}}$", fontsize=10)
         ax.set_xlabel("time t (s)")
         ax.set_ylabel("weight" + (" (symlog)" if symlog else ""))
         ax.grid(alpha=0.3)
-        _legend_outside(ax, ncol=max(1, math.ceil(M / 12)), title="feature", title_fontsize=8)
+        _legend_outside(ax, ncol=max(1, math.ceil(M / 12)),
+                        title="feature" if styles is None else "feature (colour: block)",
+                        title_fontsize=8)
     fig.tight_layout()
     return fig
 
@@ -419,13 +477,14 @@ def plot_scenario_weights(traj, diverged_at, *, feature_names=None):
 
 
 def make_figures(traj, graph, scenario: int = 0, *, diverged_at=None, tolerance: float = 0.01,
-                 probe_off: float | None = None, feature_names=None) -> dict:
+                 probe_off: float | None = None, feature_names=None, feature_blocks=None) -> dict:
     """The run's figures, ``{name: Figure}`` (the caller closes them).
 
     ``diverged_at`` (B,) (NaN: never diverged) marks a divergence of ``scenario`` and tells a
     batch which scenarios to leave out of its statistics; ``probe_off`` (s) marks the probe's
     switch-off; ``feature_names`` (per agent, a list or None) names the critic weights
-    (:func:`feature_names`; :func:`figure_options` gives all three from a config). A batch
+    (:func:`feature_names`) and ``feature_blocks`` groups them (:func:`feature_blocks`);
+    :func:`figure_options` gives all of them from a config. A batch
     (B > 1) adds ``scenario_outcomes`` and ``scenario_weights``.
     """
     diverged = _divergence_of(diverged_at, scenario)
@@ -435,7 +494,8 @@ def make_figures(traj, graph, scenario: int = 0, *, diverged_at=None, tolerance:
             "consensus": plot_consensus(traj, scenario, tolerance=tolerance, **marks),
             "controls": plot_controls(traj, scenario, **marks),
             "learning_errors": plot_learning_errors(traj, scenario, **marks),
-            "value_weights": plot_weights(traj, scenario, feature_names=feature_names, **marks)}
+            "value_weights": plot_weights(traj, scenario, feature_names=feature_names,
+                                          feature_blocks=feature_blocks, **marks)}
     B = traj.x.shape[1]
     if B > 1:
         diverged_at = np.full(B, np.nan) if diverged_at is None else diverged_at

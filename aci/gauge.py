@@ -64,6 +64,11 @@ STEP_TOLERANCE = 1e-4
 """The learnt costs ``J_i`` at the RK4 step and at half of it may differ by this much relative
 to ``J_i`` before the report flags the step as too coarse (``step_check``)."""
 
+HORIZON_STYLE = dict(color="tab:purple", ls=(0, (6, 2, 1, 2)), lw=1.2)
+"""The gauge figure's ``T_v`` line: purple dash-dot, unlike the grey dotted probe-off line of
+the run figures (:data:`aci.figures.PROBE_STYLE`)."""
+
+
 # ----------------------------------------------------------------------------- settings
 @dataclass(frozen=True)
 class GaugeSettings:
@@ -458,7 +463,10 @@ def plot_gauge(report: dict, arrays: dict, run: LoadedRun, grid: ShootingGrid):
         line, = ax1.plot(times, learnt[:, worst, k], label=f"$x_{{{worst + 1},{k + 1}}}$ learnt")
         ax1.plot(times, br[:, worst, k], "--", color=line.get_color(),
                  label=f"$x_{{{worst + 1},{k + 1}}}$ best response")
-    ax1.axvline(grid.control_horizon, color="grey", lw=0.8, ls=":")
+    # T_v, where the best response's correction ends: labelled and drawn apart from the run
+    # figures' grey dotted probe-off line, which it resembled
+    ax1.axvline(grid.control_horizon, **HORIZON_STYLE,
+                label=f"$T_v$ = {grid.control_horizon:g} s (correction ends)")
     ax1.set_xlim(0, min(times[-1], 2 * grid.control_horizon))
     ax1.set_xlabel("time t (s)")
     ax1.set_title(f"agent {worst + 1}: the largest gap ({agents[worst]['gap']:.3g})")

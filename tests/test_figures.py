@@ -191,3 +191,49 @@ def test_topology_leader_colour_weights_and_labels(five):
             nearest = np.clip(c, [box.x0, box.y0], [box.x1, box.y1])
             assert np.linalg.norm(c - nearest) > radius, t.get_text()
     plt.close(fig)
+
+
+def test_twenty_one_weights_are_grouped_by_basis_block():
+    """Agent 4 of the six-agent network has 21 weights: one colour per basis block (its own
+    states, agent 1's, agent 3's and their three cross blocks), one line style per weight within
+    a block, the legend in block order."""
+    cfg = load_config(str(ROOT / "configs" / "six_agents.yaml"))
+    graph = Graph(cfg.graph.adjacency, cfg.graph.pinning)
+    options = figures.figure_options(cfg, graph)
+    n_basis = [len(names) for names in options["feature_names"]]
+    assert n_basis[3] == 21
+    T, M = 12, max(n_basis)
+    rng = np.random.default_rng(1)
+    weights = rng.normal(size=(T, 1, 6, M))
+    for i, m in enumerate(n_basis):
+        weights[:, :, i, m:] = 0
+    zeros = np.zeros((T, 1, 6))
+    traj = Trajectory(times=np.linspace(0, 1, T), x=rng.normal(size=(T, 1, 6, 2)),
+                      error=rng.normal(size=(T, 1, 6, 2)), policy=zeros[..., None],
+                      applied_input=zeros[..., None], critic_weights=weights, actor_weights=weights,
+                      critic_gain_trace=zeros, bellman_error=zeros, identifier_error=zeros,
+                      cost=zeros, n_basis=n_basis)
+    fig = figures.plot_weights(traj, feature_names=options["feature_names"],
+                               feature_blocks=options["feature_blocks"])
+    ax = [a for a in fig.axes if a.axison][3]
+    blocks = options["feature_blocks"][3]
+    assert len(set(blocks)) == 6
+    lines = [ln for ln in ax.get_lines() if len(ln.get_xdata()) == T]
+    assert len(lines) == 21
+    colours = [mcolors.to_hex(ln.get_color()) for ln in lines]
+    assert len(set(colours)) == 6
+    assert len({(c, str(ln.get_linestyle())) for c, ln in zip(colours, lines, strict=True)}) == 21
+    # a block's weights are consecutive in the legend and share its colour
+    names = [t.get_text() for t in ax.get_legend().get_texts()]
+    by_name = dict(zip(options["feature_names"][3], blocks, strict=True))
+    legend_blocks = [by_name[n] for n in names]
+    assert legend_blocks == sorted(legend_blocks, key=list(dict.fromkeys(blocks)).index)
+    assert ax.get_legend().get_title().get_text() == "feature (colour: block)"
+    # each line is its weight's curve
+    for ln, name in zip(lines, names, strict=True):
+        k = options["feature_names"][3].index(name)
+        np.testing.assert_array_equal(ln.get_ydata(), weights[:, 0, 3, k])
+    # up to 10 weights: one colour each, as before
+    assert len({mcolors.to_hex(ln.get_color()) for ln in fig.axes[1].get_lines()
+                if len(ln.get_xdata()) == T}) == n_basis[1]
+    plt.close(fig)

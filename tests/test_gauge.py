@@ -305,3 +305,22 @@ def test_a_partly_failed_run_reports_each_agent_whose_cost_is_finite():
     assert "over agents 2, 5, whose J is finite" in table and "halving" not in table
     safe = _json_safe({k: v for k, v in report.items() if k != "_arrays"})
     assert safe["eps_nash"] == safe["scenarios"][0]["eps_nash"] == "inf"  # gauge.json: consistent
+
+
+def test_the_figure_labels_t_v_apart_from_the_probe_off_line(tmp_path, monkeypatch):
+    """The dotted grey line at T_v had no label and looked like the runs' probe-off line."""
+    import aci.gauge as gauge_module
+    from aci.figures import PROBE_STYLE
+
+    out = tiny_run(tmp_path)
+    made = []
+    draw = gauge_module.plot_gauge
+    monkeypatch.setattr(gauge_module, "plot_gauge", lambda *args: made.append(draw(*args)) or made[-1])
+    grid = ShootingGrid(horizon=8.0, step=0.1, control_horizon=4.0, control_step=0.2)
+    gauge_module.gauge_run(out, GaugeSettings(grid=grid, max_iterations=20, compile=False),
+                           tensorboard=False)
+    trajectories = made[0].axes[1]
+    (line,) = [ln for ln in trajectories.get_lines() if set(ln.get_xdata()) == {4.0}]
+    assert line.get_label() == "$T_v$ = 4 s (correction ends)"
+    assert line.get_label() in [t.get_text() for t in trajectories.get_legend().get_texts()]
+    assert (line.get_color(), line.get_linestyle()) != (PROBE_STYLE["color"], PROBE_STYLE["ls"])
