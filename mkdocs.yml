@@ -54,7 +54,9 @@ plugins:
 # Add a page by adding a line; the results pages sit in their own section.
 nav:
   - Home: index.md
+  - Your first network: tutorial.md
   - User guide: guide.md
+  - Troubleshooting: troubleshooting.md
   - Config reference: config.md
   - The method: method.md
   - Extending aci: extending.md
@@ -75,3 +77,4 @@ nav:
       - Learning without a probe: results/extrapolation.md
       - Random graphs: results/random-graphs.md
   - API reference: api.md
+  - Changelog: changelog.md

@@ -101,7 +101,10 @@ def random_graph(n_agents: int, *, seed=0, pinned: int = 1, max_in_degree: int =
     extra_edge : float
         Probability of each of an agent's ``max_in_degree - 1`` tries at an extra in-neighbour.
 
-    Raises :class:`RandomGraphError` for parameters that no graph satisfies.
+    Raises
+    ------
+    RandomGraphError
+        Parameters that no graph satisfies.
     """
     check_parameters(n_agents, pinned, max_in_degree, depth, cycles, extra_edge)
     rng = seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)

@@ -1,7 +1,7 @@
 """The decentralized ACI network in JAX: the benchmark's second, fast baseline.
 
-What a user who cares about speed would write instead of a NumPy loop: the equations of SPEC
-sections 1-4 (the paper's agent of section 5), vectorised over the agents with padding, under
+What a user who cares about speed would write instead of a NumPy loop: the equations of
+docs/method.md (the paper's agent: docs/method.md#agent), vectorised over the agents with padding, under
 ``jax.jit``, the time loop a ``lax.scan`` and a batch of scenarios a ``jax.vmap``. It is written
 independently of :mod:`aci`: nothing from aci or torch is imported, and the derivatives of the
 bases and of the sigmoid are written by hand. ``tests/test_jax_baseline.py`` checks it against

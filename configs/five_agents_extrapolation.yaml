@@ -8,7 +8,7 @@
 #   and this timescale separation converge from 20 of 20 random starts;
 # - the admissible initial weights of configs/five_agents.yaml (deviation 1 there);
 # - identifier: the true drift here; `--set identifier.kind=concurrent` learns a linear-in-
-#   parameters model from a history stack instead (docs/method.md, "Models"), its parameters
+#   parameters model from a history stack instead (docs/concurrent_identifier.md), its parameters
 #   set to the stack's least-squares solution at every window end (parameter_update below).
 name: five_agents_extrapolation
 seed: 0

@@ -13,7 +13,7 @@
 # # A network of your own, in Python
 #
 # Three agents in a chain, leader -> 1 -> 2 -> 3: agents 1 and 2 are the paper's two-state agent
-# (SPEC section 5), agent 3 a damped linear oscillator with the same n = 2 and m = 1. The config
+# (docs/method.md#agent), agent 3 a damped linear oscillator with the same n = 2 and m = 1. The config
 # is plain Python data, the same structure as a YAML file. Every agent starts from
 # `initial_weights: lqr` (its LQR value at the origin, a deviation from the paper's all-ones
 # start), so no agent needs weights of its own. Open it as a notebook with

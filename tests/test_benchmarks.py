@@ -112,3 +112,14 @@ def test_batch_layout_equations_are_acis_identifier():
     last = batch_layout.scenario_last(ident, *[batch_layout.scenarios_last(t) for t in inputs])
     ours = batch_layout.aci_derivatives(reference, *inputs)
     assert (batch_layout.scenarios_last(ours[3]) - last[3]).abs().max() > 1e-6
+
+
+def test_the_threads_benchmark_times_a_setting_and_tabulates_ratios():
+    from benchmarks.threads import measure_one, table
+
+    r = measure_one(2, "eager", 1, rounds=1)
+    assert r["torch_threads"] == 1 and r["per_step_s"] > 0 and r["method"] == "split_rk4"
+    rows = table([{"n_agents": 5, "mode": "eager", "threads": t, "per_step_s": s}
+                  for t, s in ((1, 0.004), (2, 0.006), (1, 0.002), (2, 0.002))], [1, 2])
+    # the median of the repeats per thread count, and the ratio of 2 threads to 1
+    assert rows.splitlines()[2] == "| 5 | eager | 3.00 | 4.00 | 1.33 |"

@@ -154,3 +154,142 @@ def test_relative_links_resolve(page):
     path = DOCS / page
     for target in re.findall(r"\]\(([^)#:\s]+\.(?:md|png))(?:#[\w-]+)?\)", path.read_text()):
         assert (path.parent / target).resolve().is_file(), (page, target)
+
+
+def tutorial_cells():
+    """The code cells of examples/first_network.py (jupytext's percent format)."""
+    script = (ROOT / "examples" / "first_network.py").read_text()
+    cells = [c.strip("\n") for c in script.split("# %%")[1:]]
+    return [c.replace("  # noqa: E402", "") for c in cells if not c.startswith(" [markdown]")]
+
+
+def test_the_tutorial_page_shows_the_scripts_code():
+    page = (DOCS / "tutorial.md").read_text()
+    assert re.findall(r"```python\n(.*?)\n```", page, re.S) == tutorial_cells()
+
+
+def test_the_tutorial_runs_from_an_empty_directory(tmp_path, monkeypatch):
+    """Six pendulums written as a class in the script itself: learnt and gauged, needing no other
+    file (briefly: 0.02 s of simulated time and a coarse gauge)."""
+    import math
+    import runpy
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setenv("ACI_TUTORIAL_DURATION", "0.02")
+    monkeypatch.setenv("ACI_TUTORIAL_OUT", str(tmp_path / "first_network"))
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(ROOT / "tests"))])
+    namespace = runpy.run_path(str(ROOT / "examples" / "first_network.py"), run_name="__main__")
+    result, gauged = namespace["result"], namespace["gauged"]
+    assert result.status == "complete" and result.config.n_agents == 6
+    assert result.config.dynamics.kind == "__main__:Pendulum"
+    assert (tmp_path / "first_network" / "gauge.json").is_file()
+    assert [a["agent"] for a in gauged["scenarios"][0]["agents"]] == [1, 2, 3, 4, 5, 6]
+    assert math.isfinite(gauged["scenarios"][0]["eps_nash"])
+
+
+# ---------------------------------------------------------------------------- the link check
+PAGES = sorted([*DOCS.rglob("*.md"), ROOT / "README.md"])
+REPO_PATH = re.compile(r"(?<![\w./-])((?:aci|tests|configs|benchmarks|experiments|examples|docs)"
+                       r"/[\w./-]*\w\.(?:py|md|yaml|png|txt))(#[\w.-]+)?")
+"""A path into the repository written in a page's text or code (``tests/test_docs.py``)."""
+
+
+def slug(heading: str) -> str:
+    """The id Python-Markdown's toc gives a heading without an explicit one."""
+    import unicodedata
+
+    text = re.sub(r"\[([^\]]*)\]\([^)]*\)", r"\1", heading).replace("`", "")
+    text = unicodedata.normalize("NFKD", text).encode("ascii", "ignore").decode()
+    text = re.sub(r"[^\w\s-]", "", text).strip().lower()
+    return re.sub(r"[-\s]+", "-", text)
+
+
+def page_anchors(page) -> set[str]:
+    """Every heading's id (explicit ``{#id}`` or the toc's slug) and every mkdocstrings object."""
+    text = re.sub(r"```.*?```", "", page.read_text(), flags=re.S)
+    out = set()
+    for heading in re.findall(r"^#{1,6} (.+)$", text, re.M):
+        explicit = re.search(r"\{#([\w-]+)\}\s*$", heading)
+        out.add(explicit.group(1) if explicit else slug(heading))
+    out |= set(re.findall(r"^::: ([\w.]+)$", text, re.M))
+    return out
+
+
+def headings(page) -> set[str]:
+    text = re.sub(r"```.*?```", "", page.read_text(), flags=re.S)
+    return {re.sub(r"\s*\{#[\w-]+\}\s*$", "", h).strip()
+            for h in re.findall(r"^#{1,6} (.+)$", text, re.M)}
+
+
+def dangling_references(page) -> list[str]:
+    """The links and repository paths of ``page`` that name no file, anchor or section."""
+    text = page.read_text()
+    bad = []
+    for target, anchor in re.findall(r"\]\(([^)#:\s]*)(?:#([\w.-]+))?\)", text):
+        path = (page.parent / target).resolve() if target else page
+        if not path.is_file():
+            bad.append(f"link to a missing file: {target}")
+        elif anchor and path.suffix == ".md" and anchor not in page_anchors(path):
+            bad.append(f"link to a missing anchor: {target}#{anchor}")
+    for target, anchor in REPO_PATH.findall(text):
+        if re.search(r"/(?:[A-Z_]+|x)\.\w+$", target):
+            continue  # a placeholder: configs/x.yaml, aci/models/NAME.py
+        path = ROOT / target
+        if not path.is_file():
+            bad.append(f"a path the repository does not have: {target}")
+        elif anchor and path.suffix == ".md" and anchor[1:] not in page_anchors(path):
+            bad.append(f"an anchor {target} does not have: {target}{anchor}")
+    for quoted_page, section in re.findall(r"\b(README|the method page)\W{1,3}\"([^\"]+)\"", text):
+        target = ROOT / "README.md" if quoted_page == "README" else DOCS / "method.md"
+        if section not in headings(target):
+            bad.append(f"a section {target.name} does not have: {section!r}")
+    # outside the repository: the specification lives elsewhere, issues in the tracker
+    bad += [f"a reference outside the repository: {m!r}"
+            for m in re.findall(r"\bSPEC(?: section)? ?[\d.]+\b|\bSPEC's\b|\bissue \d+\b", text)]
+    return bad
+
+
+@pytest.mark.parametrize("page", PAGES, ids=lambda p: p.relative_to(ROOT).as_posix())
+def test_no_dangling_references(page):
+    bad = dangling_references(page)
+    assert not bad, f"{page.relative_to(ROOT)}: " + "; ".join(bad)
+
+
+def test_the_link_check_finds_dangling_references(tmp_path):
+    (tmp_path / "docs").mkdir()
+    page = tmp_path / "docs" / "page.md"
+    page.write_text("# Title {#top}\n\n## A section\n\n[ok](#top) [ok](#a-section) [bad](#nowhere) "
+                    "[bad](missing.md) see tests/sweep/test_sweep.py and docs/method.md#models, "
+                    "README, \"Writing your own basis\", SPEC 9.4, issue 16\n")
+    bad = dangling_references(page)
+    assert bad == ["link to a missing anchor: #nowhere", "link to a missing file: missing.md",
+                   "a path the repository does not have: tests/sweep/test_sweep.py",
+                   "an anchor docs/method.md does not have: docs/method.md#models",
+                   "a section README.md does not have: 'Writing your own basis'",
+                   "a reference outside the repository: 'SPEC 9.4'",
+                   "a reference outside the repository: 'issue 16'"]
+
+
+def test_the_committed_config_reference_is_the_codes():
+    """docs/config.md holds the generated tables (so the repository's web view shows the keys);
+    after a change to aci/config.py: python docs/gen_config_reference.py --write."""
+    from gen_config_reference import committed_reference
+
+    committed = committed_reference((DOCS / "config.md").read_text())
+    assert committed == reference_markdown(aci.config).strip("\n"), (
+        "docs/config.md's tables differ from aci/config.py: run python docs/gen_config_reference.py --write")
+    assert "| `solver.step_size` | `float` | `0.0005` |" in committed
+
+
+def test_the_api_reference_lists_the_public_surface_and_every_module():
+    import aci as package
+
+    page = (DOCS / "api.md").read_text()
+    surface = page.split("<!-- public-surface -->")[1].split("<!-- end of public-surface -->")[0]
+    listed = re.findall(r"^- `aci\.(\w+)`", surface, re.M)
+    assert sorted(listed) == sorted(package.__all__)
+    documented = set(re.findall(r"^::: (aci\.[\w.]+)$", page, re.M))
+    modules = {f"aci.{p.stem}" for p in (ROOT / "aci").glob("*.py") if p.stem != "__init__"}
+    modules |= {f"aci.{p.parent.name}" for p in (ROOT / "aci").glob("*/__init__.py")}
+    assert documented == modules, (f"modules missing from docs/api.md: {sorted(modules - documented)}; "
+                                   f"not modules: {sorted(documented - modules)}")
