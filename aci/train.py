@@ -86,7 +86,8 @@ def verdict(summary: dict, tolerance: float) -> str:
     """One line: consensus yes or no, and per agent whether ``||x_i(T)|| < tolerance``."""
     agents = summary["agents"]
     reached = [a["final_state_norm"] < tolerance for a in agents]
-    ok = all(reached) and not summary.get("diverged")
+    # the summary's own verdict is scenario 0's: in a batch, "diverged" is any scenario's
+    ok = summary["consensus"] if "consensus" in summary else all(reached) and not summary.get("diverged")
     per_agent = ", ".join(f"{a['agent']} {'yes' if r else 'no'}"
                           for a, r in zip(agents, reached, strict=True))
     return (f"consensus: {'yes' if ok else 'no'} (||x_i(T)|| < {tolerance:g}; agents: "

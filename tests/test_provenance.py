@@ -120,3 +120,15 @@ def test_importing_aci_leaves_the_thread_count_alone():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
                          cwd=ROOT, env={"PYTHONPATH": str(ROOT), "PATH": "/usr/bin:/bin"})
     assert out.stdout.strip() == "2"
+
+
+def test_the_verdict_of_a_batch_is_scenario_zeros():
+    """A batch where another scenario diverged printed "consensus: no" for a scenario 0 whose
+    every agent was in consensus (seen on the 21-start batch of the robustness page)."""
+    from aci.train import verdict
+
+    agents = [{"agent": 1, "final_state_norm": 1e-9}, {"agent": 2, "final_state_norm": 2e-9}]
+    batch = {"agents": agents, "consensus": True, "failed_agents": [], "diverged": True}
+    assert verdict(batch, 0.01).startswith("consensus: yes")
+    assert verdict({**batch, "consensus": False}, 0.01).startswith("consensus: no")
+    assert verdict({"agents": agents, "diverged": True}, 0.01).startswith("consensus: no")
