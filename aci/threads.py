@@ -13,8 +13,8 @@ import os
 
 DEFAULT_THREADS = 1
 """The default torch thread count of a run, for every network size and both eager and compiled
-steps: in ``benchmarks/threads.py`` two threads were slower than one at N = 5 and 7 and no
-faster at N = 50 (docs/guide.md#threads)."""
+steps: in ``benchmarks/threads.py`` two threads were slower than one in every setting, N = 5, 7
+and 50, eager and compiled (1.1x to 92x the time per step; docs/guide.md#threads)."""
 
 
 def check_threads(threads) -> int | None:

@@ -1,6 +1,6 @@
 # The paper's five-agent network (configs/five_agents.yaml) learnt without a probe: every
 # agent's critic is fitted to the Bellman error at 50 hypothetical network states around the
-# current one, with a model of the drift (docs/method.md, "Extrapolation"; aci/extrapolation.py).
+# current one, with a model of the drift (docs/method.md#extrapolation; aci/extrapolation.py).
 # Deviations from the paper's method, each with its reason:
 # - no probe (the points excite the critics);
 # - the critic is set by least squares at the points every 0.1 s (policy evaluation) and the
@@ -58,7 +58,7 @@ agent_defaults:
   critic:
     # eta_c is not used: the critic is set at the points, not flowed. Neither does gamma flow:
     # it stays gamma(0), which with nu enters only rho = 1 + nu omega' gamma omega, and so the
-    # logged rank condition lambda_min((1/P) sum_k omega omega' / rho) (docs/method.md, "Extrapolation").
+    # logged rank condition lambda_min((1/P) sum_k omega omega' / rho) (docs/method.md#extrapolation).
     nu: 0.005
     initial_gain: 5000.0        # gamma(0) = 5000 I (the critic's default)
     reset_floor: 0.0

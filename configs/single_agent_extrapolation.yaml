@@ -1,5 +1,5 @@
 # The single-agent benchmark (configs/single_agent.yaml) learnt without a probe: the Bellman
-# error is evaluated at hypothetical states with a model (docs/method.md, "Extrapolation";
+# error is evaluated at hypothetical states with a model (docs/method.md#extrapolation;
 # aci/extrapolation.py). Known answer: W* = [0.5, 1, 0] in the basis [e1^2, e2^2, e1 e2].
 # Deviations from the paper's method: no probe, and the critic is set by least squares at the
 # points (policy evaluation) every 0.1 s instead of flowing along the trajectory.

@@ -188,7 +188,8 @@ def test_the_tutorial_runs_from_an_empty_directory(tmp_path, monkeypatch):
 
 
 # ---------------------------------------------------------------------------- the link check
-PAGES = sorted([*DOCS.rglob("*.md"), ROOT / "README.md"])
+PAGES = sorted([*DOCS.rglob("*.md"), ROOT / "README.md", *ROOT.glob("configs/**/*.yaml"),
+                *ROOT.glob("examples/*.py")])
 REPO_PATH = re.compile(r"(?<![\w./-])((?:aci|tests|configs|benchmarks|experiments|examples|docs)"
                        r"/[\w./-]*\w\.(?:py|md|yaml|png|txt))(#[\w.-]+)?")
 """A path into the repository written in a page's text or code (``tests/test_docs.py``)."""
@@ -239,13 +240,15 @@ def dangling_references(page) -> list[str]:
             bad.append(f"a path the repository does not have: {target}")
         elif anchor and path.suffix == ".md" and anchor[1:] not in page_anchors(path):
             bad.append(f"an anchor {target} does not have: {target}{anchor}")
-    for quoted_page, section in re.findall(r"\b(README|the method page)\W{1,3}\"([^\"]+)\"", text):
-        target = ROOT / "README.md" if quoted_page == "README" else DOCS / "method.md"
-        if section not in headings(target):
+    for quoted_page, section in re.findall(r"(README|the method page|docs/[\w/.-]+\.md)\W{1,3}\"([^\"]+)\"",
+                                           text):
+        target = {"README": ROOT / "README.md", "the method page": DOCS / "method.md"}.get(
+            quoted_page, ROOT / quoted_page)
+        if not target.is_file() or section not in headings(target):
             bad.append(f"a section {target.name} does not have: {section!r}")
     # outside the repository: the specification lives elsewhere, issues in the tracker
     bad += [f"a reference outside the repository: {m!r}"
-            for m in re.findall(r"\bSPEC(?: section)? ?[\d.]+\b|\bSPEC's\b|\bissue \d+\b", text)]
+            for m in re.findall(r"\bSPEC(?: sections?)? ?[\d.]+\b|\bSPEC's\b|\bissue \d+\b", text)]
     return bad
 
 
@@ -260,13 +263,16 @@ def test_the_link_check_finds_dangling_references(tmp_path):
     page = tmp_path / "docs" / "page.md"
     page.write_text("# Title {#top}\n\n## A section\n\n[ok](#top) [ok](#a-section) [bad](#nowhere) "
                     "[bad](missing.md) see tests/sweep/test_sweep.py and docs/method.md#models, "
-                    "README, \"Writing your own basis\", SPEC 9.4, issue 16\n")
+                    "README, \"Writing your own basis\", docs/method.md, \"Models\", SPEC 9.4, "
+                    "SPEC sections 1-4, issue 16\n")
     bad = dangling_references(page)
     assert bad == ["link to a missing anchor: #nowhere", "link to a missing file: missing.md",
                    "a path the repository does not have: tests/sweep/test_sweep.py",
                    "an anchor docs/method.md does not have: docs/method.md#models",
                    "a section README.md does not have: 'Writing your own basis'",
+                   "a section method.md does not have: 'Models'",
                    "a reference outside the repository: 'SPEC 9.4'",
+                   "a reference outside the repository: 'SPEC sections 1'",
                    "a reference outside the repository: 'issue 16'"]
 
 

@@ -1,4 +1,4 @@
-# A short sweep for `make sweep-test` (tests/sweep/test_sweep.py): 8 trials of 0.2 s of the
+# A short sweep for `make sweep-test` (tests/test_sweep.py): 8 trials of 0.2 s of the
 # five-agent network, each a batch of 2 scenarios, searching agent 2's gains and the probe
 # amplitude of agents 1, 3, 4 for the lowest total cost. Not a finding: 0.2 s is far from
 # convergence; it checks the machinery (ranking, best config, resume).
