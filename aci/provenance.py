@@ -31,15 +31,18 @@ def aci_version() -> str:
 
 
 def git_commit(where: Path | None = None) -> dict | None:
-    """``{"commit": sha, "dirty": bool}`` of the git work tree that holds the aci package, or
-    ``None`` when it is not in one (an installed wheel) or git is missing. ``dirty``: tracked
-    files differ from the commit, so the commit alone does not reproduce the code."""
+    """``{"commit": sha, "dirty": bool}`` of the git work tree whose top holds the package
+    directory ``where`` (default: aci's), or ``None`` when there is none (an installed wheel, or
+    a site-packages that merely lies inside some other repository) or git is missing. ``dirty``:
+    tracked files differ from the commit, so the commit alone does not reproduce the code."""
     where = Path(__file__).resolve().parent if where is None else Path(where)
     try:
         def git(*args):
             return subprocess.run(["git", "-C", str(where), *args], capture_output=True, text=True,
                                   timeout=10, check=True).stdout.strip()
 
+        if Path(git("rev-parse", "--show-toplevel")).resolve() != where.resolve().parent:
+            return None
         commit = git("rev-parse", "HEAD")
         dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
     except (OSError, subprocess.SubprocessError):

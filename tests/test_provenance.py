@@ -48,6 +48,8 @@ def test_the_git_commit_is_the_checkouts():
         pytest.skip("not a git checkout")
     assert git_commit()["commit"] == head.stdout.strip()
     assert git_commit(ROOT.parent / "no such directory") is None
+    # a directory inside the checkout that is not at its top is not the package of that checkout
+    assert git_commit(ROOT / "docs" / "img") is None
 
 
 def test_the_cli_records_its_command_line_in_the_summary_and_tensorboard(tmp_path):
