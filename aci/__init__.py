@@ -1,6 +1,6 @@
 """aci: decentralized actor-critic-identifier approximate optimal control for agent networks.
 
-The public surface (docs/extending.md):
+The public surface (docs/api.md lists it; tests/test_docs.py checks the list against __all__):
 
 - :func:`run` runs a config (a file, raw data or an :class:`ExperimentConfig`) as
   ``python -m aci.train`` does and returns a :class:`RunResult` (trajectory, summary, run
