@@ -116,6 +116,6 @@ from aci.shooting import ShootingGrid  # noqa: E402
 QUICK = DURATION < 10  # the test suite's run of seconds: a coarse gauge too
 # the default grid: costs over 20 s, RK4 at 2.5 ms, the correction in 5 ms pieces up to T_v = 10 s
 grid = ShootingGrid(horizon=1.0, step=0.025, control_horizon=0.5, control_step=0.05) if QUICK else ShootingGrid()
-gauged = gauge_run(OUT, GaugeSettings(grid=grid, max_iterations=5 if QUICK else 100, compile=False))
+gauged = gauge_run(OUT, GaugeSettings(grid=grid, max_iterations=5 if QUICK else 100, compile=not QUICK))
 print(format_table(gauged))
 print("eps-Nash:", gauged["scenarios"][0]["eps_nash"])
