@@ -28,6 +28,8 @@ from .checkpoint import CHECKPOINT, Checkpoint, CheckpointError
 from .config import ConfigError, from_dict
 from .experiment import build, compile_choice, scenario_initial_states
 from .records import RecordPolicy, RecordStream
+from .provenance import markdown as provenance_markdown
+from .provenance import provenance
 from .solver import export_solver_state, import_solver_state, run_simulation, steps_taken
 from .trajectory import PARTS, Trajectory, atomic_write, block_start, scenario_statistics, summarize, write_json
 from .warm_start import is_warm_start
@@ -175,7 +177,8 @@ def resumed_stream(stream: RecordStream, checkpoint: Checkpoint, out_dir: Path) 
                               f"would lose them") from None
 
 def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = True,
-                   resume: bool = False, stop=None, callback=None) -> dict:
+                   resume: bool = False, stop=None, callback=None, invocation: str = "run_experiment",
+                   threads_reason: str | None = None) -> dict:
     """Run ``cfg`` (or continue it from ``out_dir``'s checkpoint) and write its run directory.
 
     ``stop`` (a callable, checked at every record, like Ctrl-C) may interrupt the run.
@@ -184,6 +187,8 @@ def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = T
     "callback"`` and ``stop_reason`` in the summary. Returns the summary; its ``status`` is
     ``complete``, ``diverged`` or ``interrupted``. With ``resume``, ``cfg`` may be the
     checkpoint's config with a longer ``solver.duration`` (:func:`extends`): the run continues to it.
+    ``invocation`` (the command line or the Python call) goes into the summary's ``provenance``
+    (:mod:`aci.provenance`), ``threads_reason`` (why this thread count) into the run's notes.
     """
     out_dir = Path(out_dir)
     checkpoint = resumable_checkpoint(cfg, out_dir) if resume else None
@@ -202,6 +207,9 @@ def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = T
     if extending:
         notes.append(f"extending the run from t = {checkpoint.time:g} s to solver.duration = "
                      f"{cfg.solver.duration:g} s")
+    if threads_reason is not None:
+        notes.append(threads_reason)
+    run_provenance = provenance(cfg, invocation, resumed=checkpoint is not None)
     if not quiet:
         # First, so that TensorBoard can be pointed at the directory while the run goes on.
         print(f"run directory: {out_dir}  (tensorboard --logdir {out_dir})", flush=True)
@@ -244,6 +252,10 @@ def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = T
         wall_before = checkpoint.wall_time_s
         solver_state = import_solver_state(checkpoint.solver_state, device)
     start = len(times) - 1
+    if logger is not None:
+        # every leg of a resumed run says what ran it, at its first record
+        logger.writer.add_text("run/provenance", provenance_markdown(run_provenance),
+                               global_step=logger.step(start))
 
     per_chunk = max(1, round(s.chunk / s.record_every))
     n_records = round(s.duration / s.record_every)
@@ -342,6 +354,7 @@ def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = T
             summary["compile"] = {"compiled": compiling, "reason": compile_reason}
             if stopped and status == "complete":
                 summary.update(stopped="callback", stop_reason=stopped["reason"])
+            summary["provenance"] = run_provenance
             if batch:
                 summary["scenarios"] = scenario_statistics(
                     traj, diverged_at.numpy(), tolerance=cfg.scenarios.consensus_tolerance,

@@ -47,7 +47,9 @@ if __name__ == "__main__":
 from .api import extended_config, run  # noqa: E402
 from .checkpoint import CHECKPOINT, CheckpointError  # noqa: E402
 from .config import ConfigError, format_config_error, load_config  # noqa: E402
+from .provenance import command_line  # noqa: E402
 from .rundir import RunDirectoryError, default_run_dir  # noqa: E402
+from .threads import check_threads  # noqa: E402
 
 
 def parse_args(argv=None):
@@ -68,17 +70,28 @@ def parse_args(argv=None):
     p.add_argument("--overwrite", action="store_true",
                    help="replace the run already in --out (its files are removed first)")
     p.add_argument("--device", help="torch device, e.g. cpu or cuda (overrides the config)")
+    p.add_argument("--threads", type=_threads, metavar="N",
+                   help="torch threads during the run (default: OMP_NUM_THREADS when set, else 1, "
+                        "the measured best; docs/guide.md#threads)")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no final report")
     p.add_argument("--no-figures", action="store_true",
                    help="skip the figures (PNG and TensorBoard); `python -m aci.plot` makes them")
     return p.parse_args(argv)
 
 
+def _threads(text: str) -> int:
+    try:
+        return check_threads(int(text))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number >= 1, got {text!r}") from None
+
+
 def verdict(summary: dict, tolerance: float) -> str:
     """One line: consensus yes or no, and per agent whether ``||x_i(T)|| < tolerance``."""
     agents = summary["agents"]
     reached = [a["final_state_norm"] < tolerance for a in agents]
-    ok = all(reached) and not summary.get("diverged")
+    # the summary's own verdict is scenario 0's: in a batch, "diverged" is any scenario's
+    ok = summary["consensus"] if "consensus" in summary else all(reached) and not summary.get("diverged")
     per_agent = ", ".join(f"{a['agent']} {'yes' if r else 'no'}"
                           for a, r in zip(agents, reached, strict=True))
     return (f"consensus: {'yes' if ok else 'no'} (||x_i(T)|| < {tolerance:g}; agents: "
@@ -105,6 +118,7 @@ def batch_report(stats: dict) -> str:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    args.command_line = command_line(argv)
     if threading.current_thread() is threading.main_thread():
         # Ctrl-C raises KeyboardInterrupt until the run loop's StopRequest takes it over
         signal.signal(signal.SIGINT, signal.default_int_handler)
@@ -167,7 +181,8 @@ def _main(args, where: dict) -> int:
         out = where["out"] = Path(args.out) if args.out else default_run_dir(cfg)
     try:
         summary = run(cfg, out, quiet=args.quiet, figures=not args.no_figures, resume=resume,
-                      overwrite=args.overwrite or bool(args.resume)).summary
+                      overwrite=args.overwrite or bool(args.resume), threads=args.threads,
+                      invocation=args.command_line).summary
     except RunDirectoryError as err:
         print(f"aci.train: {err}", file=sys.stderr)
         return 2
