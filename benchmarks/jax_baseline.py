@@ -8,6 +8,11 @@ bases and of the sigmoid are written by hand. ``tests/test_jax_baseline.py`` che
 aci (to 1e-9 over 1 s with the exact drift, over 0.25 s with the DNN identifier) and
 ``benchmarks/run.py`` times it against aci in the same run.
 
+Two versions of the same equations: :class:`JaxACI`, the baseline (contractions as broadcast
+multiplies and sums, neighbour lists, a flat state for Runge-Kutta; its docstring lists what
+makes it fast), and :class:`EinsumJaxACI`, the first version (index gathers and ``einsum``, a
+dense ``N x N`` Laplacian), kept so that the benchmark times the two in the same run.
+
 JAX is an optional, benchmark-only dependency (``pip install -e '.[bench]'``). Importing this
 module turns on float64 in JAX (``jax_enable_x64``).
 
@@ -109,12 +114,14 @@ def _matrix(value, size):
 
 
 # ----------------------------------------------------------------------------- the network
-class JaxACI:
-    """The closed loop of docs/method.md#graph, vectorised over the agents, in JAX.
+class EinsumJaxACI:
+    """The closed loop of docs/method.md#graph, vectorised over the agents, in JAX: the first
+    version, its contractions written as index gathers and ``einsum`` (kept to be timed against
+    :class:`JaxACI`, which computes the same numbers in half the time or less).
 
     Build it with :meth:`from_config` from an ``aci.config.ExperimentConfig`` (only plain Python
-    values are read from it). Every method works on one scenario; :meth:`batched` maps a step
-    over a leading scenario axis.
+    values are read from it). Every method works on one scenario; :meth:`simulate` maps a step
+    over a leading scenario axis with ``batched=True``.
     """
 
     n = 2  # states per agent
@@ -399,6 +406,295 @@ class JaxACI:
         return s, jax.tree.map(lambda *r: jnp.concatenate(r), *records)
 
 
+# ----------------------------------------------------------------------------- the fast version
+class JaxACI(EinsumJaxACI):
+    """The same network as :class:`EinsumJaxACI`, written for speed: the benchmark's JAX baseline.
+
+    The numbers are the same to rounding (tests/test_jax_baseline.py checks both against aci);
+    what differs is how they are computed (timed against each other in benchmarks/run.py section 5):
+
+    - every contraction is a broadcast multiply and a sum, which XLA fuses into a few loops
+      (an ``einsum`` of small operands is a dot call of its own, with its own overhead);
+    - the constant part of the basis's derivative is folded once: with ``sigma_m = E[p_m] E[q_m]``
+      (``E`` the neighbourhood's errors, flat), ``L_sigma`` row ``m`` is ``E[q_m] C_p[m] + E[p_m]
+      C_q[m]`` with ``C_p[m] = sum_k coeff_k [slot k, component of p_m]`` (N, M, n), and
+      ``omega_m = E[q_m] U[p_m] + E[p_m] U[q_m]`` with ``U`` the neighbourhood's
+      ``Upsilon(Fhat)``: no (M, K, n) jacobian is formed;
+    - ``g(x) = [0, c(x)]'`` with ``m = 1`` is used as such: ``u_i`` is one number per agent;
+    - ``Upsilon`` is a weighted sum over the padded neighbour list, not a dense (N, N) product,
+      so that N = 1000 costs ~ N, not N^2 (for five agents the dense broadcast product was no
+      faster);
+    - the state that Runge-Kutta moves is one flat vector, so that a stage's ``y + c h k`` is one
+      fused loop, not one per component;
+    - what a config does not use is not computed: the probe when every amplitude is zero; with
+      extrapolation's ``evaluation`` update (the critic is set at events and does not flow),
+      neither ``omega`` nor the critic's rates, and ``gamma`` is not in the state;
+    - the split step carries its end evaluation into the next step's first stage (as aci's
+      does): four evaluations a step instead of five.
+    """
+
+    @classmethod
+    def from_config(cls, cfg, *, reset_every: float | None = None):
+        if cfg.identifier.kind not in ("dnn", "exact"):
+            raise ValueError(f"the JAX baseline has the dnn and exact identifiers, not {cfg.identifier.kind!r}")
+        ex = cfg.extrapolation
+        if ex.enabled and ex.update != "evaluation":
+            raise ValueError("the JAX baseline has extrapolation's evaluation update only (its step)")
+        self = super().from_config(cfg, reset_every=reset_every)
+        n, N, K, M = self.n, self.N, self.K, self.M
+        self.evaluation = bool(ex.enabled)
+        Lp = np.asarray(self.pinned_laplacian)
+        hood, mask = np.asarray(self.hood_index), np.asarray(self.slot_mask)
+        self.hood_weights = jnp.asarray(Lp[np.arange(N)[:, None], hood] * mask)  # row i of L + A0 (N, K)
+        del self.pinned_laplacian  # (N, N): not used here
+        one_p = np.asarray(self.one_p).reshape(N, M, K, n)
+        one_q = np.asarray(self.one_q).reshape(N, M, K, n)
+        coeff = np.asarray(self.coeff)[:, None, :, None]
+        self.C_p = jnp.asarray((coeff * one_p).sum(2))  # (N, M, n)
+        self.C_q = jnp.asarray((coeff * one_q).sum(2))
+        self.one_pq = jnp.asarray(np.concatenate([one_p, one_q], 1).reshape(N, 2 * M, K * n))
+        self.r_scalar = jnp.asarray(np.asarray(self.R)[:, 0, 0])
+        self.r_inv_scalar = jnp.asarray(np.asarray(self.R_inv)[:, 0, 0])
+        self.probe_on = bool(np.any(np.asarray(self.probe_amplitude) != 0))
+        self.needs_omega = not self.evaluation or self.has_extra_actor_term
+        return self
+
+    @property
+    def names(self):
+        critic = ("Wc",) if self.evaluation else ("Wc", "gamma")
+        return ("x", *(IDENTIFIER_NAMES if self.dnn else ()), *critic, "Wa", "cost")
+
+    # ------------------------------------------------------------------ right-hand side
+    def _hoods(self, v):
+        """``Upsilon(v)_k`` at every agent's slots ``k``, (N, K, n), zero in the padded ones."""
+        e = jnp.sum(self.hood_weights[..., None] * v[self.hood_index], 1)  # Upsilon(v) (N, n)
+        return e[self.hood_index] * self.slot_mask[..., None]
+
+    def _pairs(self, hood_values):
+        """``(V[p_m], V[q_m])`` of the flat neighbourhood values (N, K, n): two (N, M)."""
+        vpq = jnp.sum(self.one_pq * hood_values.reshape(self.N, 1, -1), -1)
+        return vpq[:, :self.M], vpq[:, self.M:]
+
+    def _terms(self, t, s):
+        x, Wa = s["x"], s["Wa"]
+        x1, x2 = x[:, 0], x[:, 1]
+        c = jnp.cos(2 * x1) + 2  # g(x) = [0, c]'
+        E = self._hoods(x)  # (N, K, n)
+        ep, eq = self._pairs(E)
+        L_sigma = eq[..., None] * self.C_p + ep[..., None] * self.C_q  # (N, M, n)
+        gL = c[:, None] * L_sigma[..., 1]  # g' L_sigma (N, M)
+        u = -0.5 * self.r_inv_scalar * jnp.sum(gL * Wa, -1)  # (N,)
+        u_applied = u
+        if self.probe_on:
+            t = jnp.asarray(t, dtype=x.dtype)
+            amplitude = self.probe_amplitude * jnp.exp(-self.probe_decay * t) if self.probe_decay \
+                else self.probe_amplitude
+            u_applied = u + jnp.where(t < self.probe_off, amplitude * _probe_signal(t + self.probe_shift), 0.0)
+        f0, f1 = -x1 + x2, -0.5 * x1 - 0.5 * x2 * (1 - c * c)
+        rates = {"x": jnp.stack([f0, f1 + c * u_applied], -1)}
+        if self.dnn:
+            F_hat, ident = self._identifier(x, c, u, u_applied, s)
+            rates.update(ident)
+        else:
+            F_hat = jnp.stack([f0, f1 + c * u], -1)
+        r = jnp.sum(E[..., :, None] * self.Qw * E[..., None, :], (1, 2, 3)) + self.r_scalar * u * u
+        rates["cost"] = r
+        aux = dict(r=r, gL=gL)
+        if self.needs_omega:
+            up, uq = self._pairs(self._hoods(F_hat))
+            aux["omega"] = eq * up + ep * uq  # (N, M)
+        return rates, aux
+
+    def _identifier(self, x, c, u, u_applied, s):
+        xhat, W, V, v = s["xhat"], s["W"], s["V"], s["v"]
+        xtilde = x - xhat
+        act = 1.0 / (1.0 + jnp.exp(-jnp.sum(V * xhat[:, :, None], 1)))  # sigmoid(V' xhat) (N, M_f)
+        slope = act * (1 - act)
+        fhat = jnp.sum(W[:, :-1] * act[..., None], 1) + W[:, -1]  # W' [act; 1]
+        mu = self.k_f * (xtilde - s["xtilde0"]) + v
+        base = fhat + mu
+        zero = jnp.zeros_like(c)
+        xhat_dot = base + jnp.stack([zero, c * u_applied], -1)
+        F_hat = base + jnp.stack([zero, c * u], -1)
+        v_dot = (self.k_f * self.alpha_f + self.gamma_f) * xtilde + self.beta_1f * jnp.sign(xtilde)
+        a = slope * jnp.sum(V * xhat_dot[:, :, None], 1)  # s' V' xhat', without the bias row
+        a = jnp.concatenate([a, jnp.zeros_like(a[:, :1])], axis=1)
+        W_dot = self.gamma_wf * a[:, :, None] * xtilde[:, None, :]
+        b = jnp.sum(W[:, :-1] * xtilde[:, None, :], -1) * slope  # xtilde' W' s'
+        V_dot = self.gamma_vf * xhat_dot[:, :, None] * b[:, None, :]
+        if math.isfinite(self.weight_bound):
+            W_dot = _project(W, W_dot, self.weight_bound)
+            V_dot = _project(V, V_dot, self.weight_bound)
+        return F_hat, {"xhat": xhat_dot, "W": W_dot, "V": V_dot, "v": v_dot,
+                       "xtilde0": jnp.zeros_like(xtilde)}
+
+    def _actor_rate(self, Wa, Wc, aux):
+        diff = Wa - Wc
+        rate = -self.eta_a[:, None] * diff
+        if self.has_extra_actor_term:
+            omega = aux["omega"]
+            delta = aux["r"] + jnp.sum(Wc * omega, -1)
+            gL = aux["gL"]  # G_sigma diff = g'L_sigma R^-1 (g'L_sigma . diff)
+            scale = self.eta_a1 / jnp.sqrt(1 + jnp.sum(omega * omega, -1)) * delta * self.r_inv_scalar
+            rate = rate - (scale * jnp.sum(gL * diff, -1))[:, None] * gL
+        return _project_vector(Wa, rate, self.bound)
+
+    def rhs(self, t, s):
+        """``y' = F(t, y)`` of one scenario, as a dict like the state (with the ``evaluation``
+        update, without ``Wc``: it does not flow)."""
+        rates, aux = self._terms(t, s)
+        Wc = s["Wc"]
+        rates["Wa"] = self._actor_rate(s["Wa"], Wc, aux)
+        if self.evaluation:
+            return {k: rates[k] for k in self.names if k != "Wc"}
+        omega, gamma = aux["omega"], s["gamma"]
+        delta = aux["r"] + jnp.sum(Wc * omega, -1)
+        g_omega = jnp.sum(gamma * omega[:, None, :], -1)
+        norm = 1.0 + self.nu * jnp.sum(omega * g_omega, -1)
+        rates["Wc"] = -(self.eta_c * delta / norm)[:, None] * g_omega
+        gamma_dot = -(self.eta_c / norm)[:, None, None] * g_omega[:, :, None] * g_omega[:, None, :]
+        if self.has_forgetting:
+            gamma_dot = gamma_dot + (self.eta_c * self.forgetting)[:, None, None] * gamma
+        rates["gamma"] = gamma_dot
+        return {k: rates[k] for k in self.names}
+
+    # ------------------------------------------------------------------ integrators
+    def _critic_flow(self, s, aux, h):
+        omega, Wc, gamma = aux["omega"], s["Wc"], s["gamma"]
+        if self.has_forgetting:
+            half = jnp.exp(0.5 * self.eta_c * self.forgetting * h)[:, None, None]
+            gamma = gamma * half
+        g0 = jnp.sum(gamma * omega[:, None, :], -1)
+        s0 = jnp.maximum(jnp.sum(omega * g0, -1), 0.0)
+        delta0 = aux["r"] + jnp.sum(Wc * omega, -1)
+        ct, nu = self.eta_c * h, self.nu
+        q = jnp.minimum(jnp.log1p(ct * s0), ct / nu)
+        for _ in range(NEWTON_ITERATIONS):
+            em1 = jnp.expm1(q)
+            q = q - (em1 + nu * s0 * q - ct * s0) / (em1 + 1 + nu * s0)
+        shrink = (ct - nu * q) * jnp.exp(-q)
+        Wc = Wc - (delta0 * shrink)[:, None] * g0
+        gamma = gamma - shrink[:, None, None] * g0[:, :, None] * g0[:, None, :]
+        if self.has_forgetting:
+            gamma = gamma * half
+        return dict(s, Wc=Wc, gamma=gamma)
+
+    # The integrators work on one flat vector of the components that Runge-Kutta moves (the
+    # ``moving`` ones, in the order of :attr:`names`): a stage's ``y + c h k`` is then one
+    # fused loop, not one per component (ten with the DNN identifier). The others (``held``:
+    # ``xtilde0``; the critic in a split step, which its exact flow moves; with the evaluation
+    # update ``Wc``) stay a dict.
+    def _shapes(self):
+        N, n, M, Mf = self.N, self.n, self.M, self.M_f
+        return {"x": (N, n), "xhat": (N, n), "W": (N, Mf + 1, n), "V": (N, n, Mf), "v": (N, n),
+                "xtilde0": (N, n), "Wc": (N, M), "gamma": (N, M, M), "Wa": (N, M), "cost": (N,)}
+
+    def _moving(self, split):
+        held = {"xtilde0", "Wc", "gamma"} if split or self.evaluation else {"xtilde0"}
+        return tuple(k for k in self.names if k not in held)
+
+    def _flat(self, parts, names):
+        return jnp.concatenate([parts[k].reshape(-1) for k in names])
+
+    def _parts(self, y, names):
+        shapes, out, start = self._shapes(), {}, 0
+        for k in names:
+            size = math.prod(shapes[k])
+            out[k] = y[start:start + size].reshape(shapes[k])
+            start += size
+        return out
+
+    def split_start(self, t, y, held):
+        """The first evaluation of a split step at ``(t, y, held)``: what :meth:`split_carried` carries."""
+        return self._terms(t, {**held, **self._parts(y, self._moving(True))})
+
+    def split_carried(self, t, y, held, h, carried):
+        """The split step (:meth:`EinsumJaxACI.split_step`) of the flat state ``(y, held)``
+        with its first evaluation given (``carried``: the end evaluation of the step before, or
+        :meth:`split_start`); returns the state and the end evaluation. The actor's rate is
+        recomputed after the first half flow; the gain reset between two steps changes only
+        ``gamma``, which no evaluation reads."""
+        names = self._moving(True)
+        rates, aux = carried
+        held = self._critic_flow(held, aux, 0.5 * h)
+        Wa = self._parts(y, names)["Wa"]
+
+        def f(t, y):
+            rates, aux = self._nonstiff(t, {**held, **self._parts(y, names)})
+            return self._flat(rates, names)
+
+        k1 = self._flat(dict(rates, Wa=self._actor_rate(Wa, held["Wc"], aux)), names)
+        k2 = f(t + 0.5 * h, y + 0.5 * h * k1)
+        k3 = f(t + 0.5 * h, y + 0.5 * h * k2)
+        k4 = f(t + h, y + h * k3)
+        y = y + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        end = self._terms(t + h, {**held, **self._parts(y, names)})
+        return y, self._critic_flow(held, end[1], 0.5 * h), end
+
+    def rk4_carried(self, t, y, held, h, carried=None):
+        """Kutta's 3/8 rule (:meth:`EinsumJaxACI.rk4_step`) on the flat state ``(y, held)``."""
+        names = self._moving(False)
+
+        def f(t, y):
+            return self._flat(self.rhs(t, {**held, **self._parts(y, names)}), names)
+
+        k1 = f(t, y)
+        k2 = f(t + h / 3, y + h / 3 * k1)
+        k3 = f(t + 2 * h / 3, y + h * (k2 + -1 / 3 * k1))
+        k4 = f(t + h, y + h * (k1 - k2 + k3))
+        return y + h * 0.125 * (k1 + 3 * (k2 + k3) + k4), held, None
+
+    def split_step(self, t, s, h):
+        names = self._moving(True)
+        y, held = self._flat(s, names), {k: v for k, v in s.items() if k not in names}
+        y, held, _ = self.split_carried(t, y, held, h, self.split_start(t, y, held))
+        return {**held, **self._parts(y, names)}
+
+    def rk4_step(self, t, s, h):
+        names = self._moving(False)
+        y, held = self._flat(s, names), {k: v for k, v in s.items() if k not in names}
+        y, held, _ = self.rk4_carried(t, y, held, h)
+        return {**held, **self._parts(y, names)}
+
+    @partial(jax.jit, static_argnums=(0, 4, 5, 6, 7))
+    def simulate(self, s, t0, h, method="split_rk4", n_intervals=1, steps_per_interval=1,
+                 batched=False):
+        """As :meth:`EinsumJaxACI.simulate`, on the flat state; the split steps carry their end
+        evaluation into the next step."""
+        split = method == "split_rk4"
+        names = self._moving(split)
+        start = self.split_start if split else (lambda t, y, held: None)
+        step = self.split_carried if split else self.rk4_carried
+        flat, parts = (lambda p: self._flat(p, names)), (lambda y: self._parts(y, names))
+        reset = self.reset_gains
+        if batched:
+            start = jax.vmap(start, in_axes=(None, 0, 0))
+            step = jax.vmap(step, in_axes=(None, 0, 0, None, 0))
+            flat, parts, reset = jax.vmap(flat), jax.vmap(parts), jax.vmap(reset)
+
+        def one_step(carry, k):
+            y, held, carried, t_start = carry
+            y, held, carried = step(t_start + k * h, y, held, h, carried)
+            return (y, held, carried, t_start), None
+
+        def interval(carry, j):
+            y, held, carried = carry
+            t_start = t0 + j * steps_per_interval * h
+            (y, held, carried, _), _ = lax.scan(one_step, (y, held, carried, t_start),
+                                                jnp.arange(steps_per_interval))
+            if "gamma" in held:
+                held = reset(held)
+            elif self.has_reset:  # RK4 moves gamma: reset it inside the flat vector
+                y = flat(reset(parts(y)))
+            return (y, held, carried), {**held, **parts(y)}
+
+        y, held = flat(s), {k: v for k, v in s.items() if k not in names}
+        (y, held, _), records = lax.scan(interval, (y, held, start(t0, y, held)),
+                                         jnp.arange(n_intervals))
+        final = {**held, **parts(y)}
+        return {k: final[k] for k in self.names}, {k: records[k] for k in self.names}
+
+
 # ----------------------------------------------------------------------------- helpers
 def _axpy(s, h, rate):
     """``s + h * rate`` for the components ``rate`` has (the others, the critic in a split
@@ -409,6 +705,14 @@ def _axpy(s, h, rate):
 def _lin(a, c, b):
     """``a + c * b`` component by component."""
     return jax.tree.map(lambda x, y: x + c * y, a, b)
+
+
+def _probe_signal(t):
+    """:func:`probe_signal` with five transcendental functions instead of seven
+    (``sin(2t)^2 = 4 sin(t)^2 cos(t)^2``, ``sin(-1.2t)^2 = sin(1.2t)^2``)."""
+    s, c = jnp.sin(t), jnp.cos(t)
+    s2 = s * s
+    return s2 * c + 4 * s2 * c * c * jnp.cos(0.1 * t) + jnp.sin(1.2 * t) ** 2 * jnp.cos(0.5 * t) + s2 * s2 * s
 
 
 def _project(weights, rate, bound):

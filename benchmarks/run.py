@@ -458,6 +458,37 @@ def _jax_check(jax_baseline, args, identifier, duration, step):
     return worst
 
 
+EXTRAPOLATION_CONFIG = ROOT / "configs" / "five_agents_extrapolation.yaml"
+NETWORK_AGENTS = 1000  # the large network of section 5 (section 3's random graph)
+
+
+def _jax_extrapolation_check(jax_baseline, args, duration):
+    """The extrapolation config between two events (critic evaluated at t = 0 and held): aci's
+    eager rk4_fused without events against JaxACI's RK4, the per-quantity difference at the end."""
+    cfg = load_config(EXTRAPOLATION_CONFIG, [f"device={args.device}"])
+    ex = build(cfg)
+    h = cfg.solver.step_size
+    y = Integrator(ex.loop, method="rk4_fused", step_size=h, events=False)(ex.initial_state, 0.0, duration)
+    model = jax_baseline.JaxACI.from_config(cfg, reset_every=duration)
+    parts = lambda y: {k: v[0].cpu().numpy() for k, v in ex.loop.layout.unpack(y).items()}  # noqa: E731
+    final, _ = model.run(model.from_framework(parts(ex.initial_state)), duration, h, method="rk4")
+    return jax_baseline.quantity_difference(final, model.from_framework(parts(y)))
+
+
+def _jax_network_check(jax_baseline, args, cfg):
+    """One right-hand side of the large network: JaxACI against aci (eager) at the initial
+    state, the largest difference relative to the largest rate."""
+    ex = build(cfg)
+    y = ex.initial_state
+    rate = ex.loop(torch.tensor(0.37, dtype=y.dtype, device=y.device), y)
+    model = jax_baseline.JaxACI.from_config(cfg)
+    parts = lambda y: {k: v[0].cpu().numpy() for k, v in ex.loop.layout.unpack(y).items()}  # noqa: E731
+    got = jax_baseline.jax.jit(model.rhs)(0.37, model.from_framework(parts(y)))
+    ref = model.from_framework(parts(rate))
+    scale = max(float(np.abs(v).max()) for v in ref.values())
+    return max(float(np.abs(np.asarray(got[k]) - ref[k]).max()) for k in got) / scale
+
+
 def section_jax(rep: Report, args):
     rep.add("## 5. Against a JAX implementation (`benchmarks/jax_baseline.py`)", "")
     if not args.compile:
@@ -487,6 +518,18 @@ def section_jax(rep: Report, args):
                      "pass" if diff < TOLERANCE else "FAIL"])
         if not diff < TOLERANCE:
             raise SystemExit(f"aci and the JAX baseline disagree ({identifier}): {diff:.2e}")
+    ex_duration = 0.02 if args.quick else 0.1
+    diff = _jax_extrapolation_check(jax_baseline, args, ex_duration)
+    rows.append(["`five_agents_extrapolation.yaml` between two events, RK4 at its step",
+                 f"{ex_duration:g} s", f"{diff:.1e}", f"{TOLERANCE:g}", "pass" if diff < TOLERANCE else "FAIL"])
+    if not diff < TOLERANCE:
+        raise SystemExit(f"aci and the JAX baseline disagree (extrapolation step): {diff:.2e}")
+    big_cfg = network_config(NETWORK_AGENTS, seed=NETWORK_AGENTS, overrides={"device": args.device})
+    diff = _jax_network_check(jax_baseline, args, big_cfg)
+    rows.append([f"{NETWORK_AGENTS} agents (section 3's graph), one right-hand side", "-",
+                 f"{diff:.1e} (of the largest rate)", "1e-13", "pass" if diff < 1e-13 else "FAIL"])
+    if not diff < 1e-13:
+        raise SystemExit(f"aci and the JAX baseline disagree ({NETWORK_AGENTS} agents): {diff:.2e}")
     rep.table(["agreement with aci (eager)", "horizon", "max relative difference (per quantity)",
                "tolerance", "result"], rows)
 
@@ -499,14 +542,18 @@ def section_jax(rep: Report, args):
     t = torch.tensor(0.37, dtype=y.dtype)
     n_steps = 200 if args.quick else 1000
 
-    def jax_steps(state, method, h, n, batched=False):
+    def jax_steps(state, method, h, n, batched=False, m=model):
         run = lambda: jax.block_until_ready(  # noqa: E731
-            model.simulate(state, 0.37, h, method, 1, n, batched))
+            m.simulate(state, 0.37, h, method, 1, n, batched))
         return run, timed(run)[1]  # compiled on this first call
 
+    # JaxACI, and the first version (EinsumJaxACI: gathers and einsum), timed in turn with it
+    before = jax_baseline.EinsumJaxACI.from_config(cfg)
     fns, compile_s = {}, {}
     fns["jax rk4"], compile_s["jax rk4"] = jax_steps(s1, "rk4", h_rk4, n_steps)
     fns["jax split"], compile_s["jax split"] = jax_steps(s1, "split_rk4", h_split, n_steps)
+    fns["jax0 rk4"], compile_s["jax0 rk4"] = jax_steps(s1, "rk4", h_rk4, n_steps, m=before)
+    fns["jax0 split"], compile_s["jax0 split"] = jax_steps(s1, "split_rk4", h_split, n_steps, m=before)
     fused = FusedRK4(loop, compile=True)
     _, compile_s["aci rk4"] = timed(lambda: fused._step(t, y, h_rk4))
     split = SplitRK4(loop, compile=True)
@@ -526,6 +573,35 @@ def section_jax(rep: Report, args):
     fns["aci rk4"], fns["aci split"] = ten(fused._step, y, h_rk4), ten(split_step, ys, h_split)
     fns["numpy rk4"] = lambda: rk4_step(base.rhs, 0.37, yb, h_rk4)
 
+    # the extrapolation config's step (rk4_fused at 1e-3; the critic is set at events, every
+    # 0.1 s, and held in between): aci's compiled step against JaxACI's RK4 of what moves
+    cfg_ex = load_config(EXTRAPOLATION_CONFIG, [f"device={args.device}"])
+    h_ex = cfg_ex.solver.step_size
+    ex_ex = build(cfg_ex)
+    y_ex = ex_ex.initial_state
+    fused_ex = FusedRK4(ex_ex.loop, compile=True)
+    _, compile_s["aci extrapolation"] = timed(lambda: fused_ex._step(t, y_ex, h_ex))
+    fns["aci extrapolation"] = ten(fused_ex._step, y_ex, h_ex)
+    model_ex = jax_baseline.JaxACI.from_config(cfg_ex)
+    s_ex = {k: v[0] for k, v in model_ex.from_framework(
+        {k: v.numpy() for k, v in ex_ex.loop.layout.unpack(y_ex).items()}).items()}
+    fns["jax extrapolation"], compile_s["jax extrapolation"] = jax_steps(s_ex, "rk4", h_ex, n_steps, m=model_ex)
+
+    # the large network: section 3's random graph of NETWORK_AGENTS agents, split step at SPLIT_STEP
+    ex_big = build(big_cfg)
+    ys_big = ex_big.loop.split_state(ex_big.initial_state)
+    split_big = SplitRK4(ex_big.loop, compile=True)
+    carried_big = split_big.start(t, ys_big)
+    split_big_step = lambda t, s, h: split_big._step(t, s, h, *carried_big)  # noqa: E731
+    _, compile_s["aci network"] = timed(lambda: split_big_step(t, ys_big, SPLIT_STEP))
+    fns["aci network"] = ten(split_big_step, ys_big, SPLIT_STEP)
+    big_parts = {k: v.numpy() for k, v in ex_big.loop.layout.unpack(ex_big.initial_state).items()}
+    n_big = 5 if args.quick else 20
+    for key, cls in (("jax network", jax_baseline.JaxACI), ("jax0 network", jax_baseline.EinsumJaxACI)):
+        m = cls.from_config(big_cfg)
+        s_big = {k: v[0] for k, v in m.from_framework(big_parts).items()}
+        fns[key], compile_s[key] = jax_steps(s_big, "split_rk4", SPLIT_STEP, n_big, m=m)
+
     # batch: aci's compiled split step for B scenarios against JAX's vmap of its own
     B = 16 if args.quick else 256
     rng = np.random.default_rng(B)
@@ -540,26 +616,36 @@ def section_jax(rep: Report, args):
     sb = model.from_framework({k: v.numpy() for k, v in exb.loop.layout.unpack(exb.initial_state).items()})
     n_batch = 10 if args.quick else 50
     fns["jax batch"], compile_s["jax batch"] = jax_steps(sb, "split_rk4", h_split, n_batch, True)
+    fns["jax0 batch"], compile_s["jax0 batch"] = jax_steps(sb, "split_rk4", h_split, n_batch, True,
+                                                           m=before)
 
     # many steps per compiled call (aci.multistep.MultiStep): one call integrates n_steps steps
     # in a compiled while_loop, no events (events=False), as between two events of a run
-    for name, method, h in (("aci rk4 loop", "rk4_fused", h_rk4), ("aci split loop", "split_rk4",
-                                                                    h_split)):
-        integ = Integrator(loop, method=method, step_size=h, compile=True, events=False)
+    for name, lp, y0, method, h in (("aci rk4 loop", loop, y, "rk4_fused", h_rk4),
+                                    ("aci split loop", loop, y, "split_rk4", h_split),
+                                    ("aci extrapolation loop", ex_ex.loop, y_ex, "rk4_fused", h_ex)):
+        integ = Integrator(lp, method=method, step_size=h, compile=True, events=False)
 
-        def many(integ=integ, h=h):
+        def many(integ=integ, h=h, y0=y0):
             with torch.no_grad():
-                integ(y, 0.0, n_steps * h)
+                integ(y0, 0.0, n_steps * h)
 
         fns[name], compile_s[name] = many, timed(many)[1]
 
-    best = interleaved(fns, min_time=args.min_time, repeats=args.repeats)
-    us = {"numpy rk4": best["numpy rk4"] * 1e6,
-          "aci rk4": best["aci rk4"] * 1e5, "aci split": best["aci split"] * 1e5,
-          "jax rk4": best["jax rk4"] * 1e6 / n_steps, "jax split": best["jax split"] * 1e6 / n_steps,
-          "aci batch": best["aci batch"] * 1e5 / B, "jax batch": best["jax batch"] * 1e6 / n_batch / B,
-          "aci rk4 loop": best["aci rk4 loop"] * 1e6 / n_steps,
-          "aci split loop": best["aci split loop"] * 1e6 / n_steps}
+    # each function timed `repeats` times in turn; per function the median of its repeats
+    # (the machine is shared: a median is steadier than the best under changing load)
+    samples = {k: [] for k in fns}
+    for _ in range(args.repeats):
+        for k, v in interleaved(fns, min_time=args.min_time, repeats=1).items():
+            samples[k].append(v)
+    best = {k: float(np.median(v)) for k, v in samples.items()}
+    per_step = {"numpy rk4": 1, "aci rk4": 10, "aci split": 10, "aci extrapolation": 10,
+                "aci network": 10, "aci batch": 10 * B, "jax rk4": n_steps, "jax split": n_steps,
+                "jax0 rk4": n_steps, "jax0 split": n_steps, "jax extrapolation": n_steps,
+                "jax network": n_big, "jax0 network": n_big, "jax batch": n_batch * B,
+                "jax0 batch": n_batch * B, "aci rk4 loop": n_steps, "aci split loop": n_steps,
+                "aci extrapolation loop": n_steps}
+    us = {k: best[k] * 1e6 / per_step[k] for k in per_step}
 
     # the whole run: the config's duration at its step, with its startup layer and gain resets
     s_cfg = cfg.solver
@@ -584,41 +670,60 @@ def section_jax(rep: Report, args):
     x_gap = float(np.abs(np.asarray(final_jax["x"]) - x_aci).max())
 
     r = lambda a, b: fmt(a / b)  # noqa: E731
-    rows = [[f"RK4 step (3/8 rule), one scenario, dt = {h_rk4:g}", "us", fmt(us["numpy rk4"]),
-             fmt(us["aci rk4"]), fmt(us["jax rk4"]), r(us["aci rk4"], us["jax rk4"]),
-             r(us["numpy rk4"], us["jax rk4"])],
-            [f"RK4 step, one scenario, {n_steps} steps per compiled call (while_loop)", "us", "-",
-             fmt(us["aci rk4 loop"]), fmt(us["jax rk4"]), r(us["aci rk4 loop"], us["jax rk4"]), "-"],
-            [f"split step, one scenario, dt = {h_split:g}", "us", "-", fmt(us["aci split"]),
-             fmt(us["jax split"]), r(us["aci split"], us["jax split"]), "-"],
-            [f"split step, one scenario, {n_steps} steps per compiled call (while_loop)", "us",
-             "-", fmt(us["aci split loop"]), fmt(us["jax split"]),
-             r(us["aci split loop"], us["jax split"]), "-"],
-            [f"whole run, {duration:g} s at {h_split:g} (startup layer, resets), compile excluded",
-             "s", "-", fmt(aci_wall), fmt(jax_wall), r(aci_wall, jax_wall), "-"],
-            [f"whole run, {duration:g} s, compile included", "s", "-",
-             fmt(aci_wall + aci_compile), fmt(jax_first), r(aci_wall + aci_compile, jax_first), "-"],
-            [f"split step, batch of B = {B}, per scenario-step", "us", "-", fmt(us["aci batch"]),
-             fmt(us["jax batch"]), r(us["aci batch"], us["jax batch"]), "-"]]
-    rep.table(["quantity", "unit", "NumPy loop", "aci compiled", "JAX (jit, scan)", "aci / JAX",
-               "NumPy / JAX"], rows)
+
+    def row(label, unit, numpy, aci, jax_key, before=None):
+        now = us[jax_key] if isinstance(jax_key, str) else jax_key
+        was = us[before] if isinstance(before, str) else before
+        return [label, unit, fmt(numpy), fmt(aci), fmt(was), fmt(now),
+                r(was, now) if was is not None else "-", r(aci, now), r(numpy, now) if numpy else "-"]
+
+    rows = [row(f"RK4 step (3/8 rule), one scenario, dt = {h_rk4:g}", "us", us["numpy rk4"],
+                us["aci rk4"], "jax rk4", "jax0 rk4"),
+            row(f"RK4 step, one scenario, {n_steps} steps per compiled call (while_loop)", "us", None,
+                us["aci rk4 loop"], "jax rk4", "jax0 rk4"),
+            row(f"split step, one scenario, dt = {h_split:g}", "us", None, us["aci split"],
+                "jax split", "jax0 split"),
+            row(f"split step, one scenario, {n_steps} steps per compiled call (while_loop)", "us", None,
+                us["aci split loop"], "jax split", "jax0 split"),
+            row(f"`five_agents_extrapolation.yaml` step (rk4_fused, dt = {h_ex:g}), one call per step",
+                "us", None, us["aci extrapolation"], "jax extrapolation"),
+            row(f"`five_agents_extrapolation.yaml` step, {n_steps} steps per compiled call", "us", None,
+                us["aci extrapolation loop"], "jax extrapolation"),
+            row(f"split step, {NETWORK_AGENTS} agents (section 3's graph, dt = {SPLIT_STEP:g}), one call per step",
+                "us", None, us["aci network"], "jax network", "jax0 network"),
+            row(f"whole run, {duration:g} s at {h_split:g} (startup layer, resets), compile excluded",
+                "s", None, aci_wall, jax_wall),
+            row(f"whole run, {duration:g} s, compile included", "s", None, aci_wall + aci_compile, jax_first),
+            row(f"split step, batch of B = {B}, per scenario-step", "us", None, us["aci batch"],
+                "jax batch", "jax0 batch")]
+    rep.table(["quantity", "unit", "NumPy loop", "aci compiled", "JAX before (`EinsumJaxACI`)",
+               "JAX (`JaxACI`)", "JAX before / now", "aci / JAX", "NumPy / JAX"], rows)
     rep.add(f"Compile: JAX {compile_s['jax rk4']:.1f} s (RK4 scan), {compile_s['jax split']:.1f} s "
-            f"(split scan), {compile_s['jax batch']:.1f} s (batch), {jax_first - jax_wall:.1f} s "
-            f"(whole run, two step sizes); aci {compile_s['aci rk4']:.1f} s (RK4 step), "
-            f"{compile_s['aci split']:.1f} s (split step), {compile_s['aci batch']:.1f} s (batch), "
+            f"(split scan), {compile_s['jax extrapolation']:.1f} s (extrapolation), "
+            f"{compile_s['jax network']:.1f} s ({NETWORK_AGENTS} agents), {compile_s['jax batch']:.1f} s "
+            f"(batch), {jax_first - jax_wall:.1f} s (whole run, two step sizes); aci "
+            f"{compile_s['aci rk4']:.1f} s (RK4 step), {compile_s['aci split']:.1f} s (split step), "
+            f"{compile_s['aci extrapolation']:.1f} s (extrapolation step), {compile_s['aci network']:.1f} s "
+            f"({NETWORK_AGENTS} agents), {compile_s['aci batch']:.1f} s (batch), "
             f"{aci_compile:.1f} s (whole run), each at its first call in this process (a version that "
-            f"an earlier section compiled is reused: then ~0). Per step: JAX's scan of {n_steps} steps (batch: "
-            f"{n_batch}) / steps; aci's compiled step, ten calls in steady state / 10 (the whole "
-            "run adds the events between calls, records, divergence checks, and its startup layer "
-            f"of {cfg.solver.startup_duration:g} s at 1/{cfg.solver.startup_substeps} of the "
-            "step, through the same compiled loop in aci). The two whole "
+            f"an earlier section compiled is reused: then ~0). Per step: JAX's scan of {n_steps} steps "
+            f"({NETWORK_AGENTS} agents: {n_big}, batch: {n_batch}) / steps; aci's compiled step, ten calls "
+            "in steady state / 10 (the whole run adds the events between calls, records, divergence "
+            f"checks, and its startup layer of {cfg.solver.startup_duration:g} s at "
+            f"1/{cfg.solver.startup_substeps} of the step, through the same compiled loop in aci). "
+            f"Each number is the median of {args.repeats} repeats taken in turn. The two whole "
             f"runs end {x_gap:.1e} apart in x (max |x| {np.abs(x_aci).max():.2f}).", "")
-    rep.target("aci's compiled RK4 step, many per call, within 3x of JAX's RK4 step",
-               f"{us['aci rk4 loop'] / us['jax rk4']:.2f}x", us["aci rk4 loop"] <= 3 * us["jax rk4"])
-    rep.target("aci's split step, many per call, within 3x of JAX's RK4 step at equal step",
-               f"{us['aci split loop'] / us['jax rk4']:.2f}x (JAX's RK4 step at {h_rk4:g}; "
-               "its cost does not depend on the step)", us["aci split loop"] <= 3 * us["jax rk4"])
-    rep.target("(for the record) aci's compiled split step vs JAX's, one scenario",
+    for key, label in (("rk4", "RK4 step"), ("split", "split step"), ("network", f"{NETWORK_AGENTS}-agent split step")):
+        rep.target(f"JAX baseline >= 2x faster than its first version ({label})",
+                   f"{us['jax0 ' + key] / us['jax ' + key]:.2f}x", us["jax0 " + key] >= 2 * us["jax " + key])
+    for key, label in (("rk4 loop", "RK4 step"), ("split loop", "split step"),
+                       ("extrapolation loop", "extrapolation config's step")):
+        ref = "jax " + key.split()[0]
+        rep.target(f"aci's compiled {label}, many per call, within 3x of JAX's",
+                   f"{us['aci ' + key] / us[ref]:.2f}x", us["aci " + key] <= 3 * us[ref])
+    rep.target(f"aci's compiled {NETWORK_AGENTS}-agent split step within 3x of JAX's",
+               f"{us['aci network'] / us['jax network']:.2f}x", us["aci network"] <= 3 * us["jax network"])
+    rep.target("(for the record) aci's compiled split step vs JAX's, one scenario, one call per step",
                f"aci {us['aci split'] / us['jax split']:.1f}x slower",
                us["aci split"] <= us["jax split"])
     rep.target(f"(for the record) aci vs JAX per scenario-step, B = {B}",

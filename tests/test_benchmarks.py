@@ -56,7 +56,8 @@ def test_gpu_check_dry_run_on_cpu(monkeypatch, capsys, perturbation, status):
         return y, wall, ex, integrator
 
     monkeypatch.setattr(gpu_check, "run", run)
-    assert gpu_check.main(["--device", "cpu", "--horizon", "0.01", "--batch", "2"]) == status
+    assert gpu_check.main(["--device", "cpu", "--horizon", "0.01", "--batch", "2", "--agents", "0",
+                           "--extrapolation-batch", "0"]) == status
     out = capsys.readouterr().out
     assert calls == ["cpu"] * 4
     line = next(line for line in out.splitlines() if line.startswith("1. final state"))
@@ -64,6 +65,35 @@ def test_gpu_check_dry_run_on_cpu(monkeypatch, capsys, perturbation, status):
     assert f"max relative difference {expected} " in line, line
     assert line.endswith("pass" if status == 0 else "FAIL"), line
     assert ("FAILED: cpu and cpu results differ" in out) == (status == 1)
+
+
+@pytest.mark.parametrize("perturbed", [None, "5.", "6."])
+def test_gpu_check_dry_run_of_the_network_and_the_extrapolation_batch(monkeypatch, capsys, perturbed):
+    """Checks 5 (a random network) and 6 (a batch of the extrapolation config), small, CPU
+    against CPU: they pass, and each fails when its compared run's final state is moved by
+    1e-5 relative (above the tolerance 1e-6)."""
+    real, calls = gpu_check.run_config, []
+
+    def run_config(cfg, **kwargs):
+        y, wall, ex, integrator = real(cfg, **kwargs)
+        calls.append((cfg.n_agents, kwargs["batch"]))
+        check = "5." if cfg.n_agents == 20 else "6."
+        if check == perturbed and len([c for c in calls if c == calls[-1]]) == 2:
+            y = y * (1 + 1e-5) + 1e-5
+        return y, wall, ex, integrator
+
+    monkeypatch.setattr(gpu_check, "run_config", run_config)
+    monkeypatch.setattr(gpu_check, "run", lambda device, **kw: real(
+        gpu_check.load_config(gpu_check.CONFIG, [f"device={device}"]), **kw))
+    status = gpu_check.main(["--device", "cpu", "--horizon", "0.01", "--batch", "2", "--agents", "20",
+                             "--extrapolation-batch", "2"])
+    out = capsys.readouterr().out
+    assert calls == [(20, 1), (20, 1), (5, 2), (5, 2)]
+    lines = {c: next(line for line in out.splitlines() if line.startswith(c)) for c in ("5.", "6.")}
+    assert "5. 20 agents" in lines["5."] and "6. 2 scenarios" in lines["6."]
+    for check, line in lines.items():
+        assert ("FAIL" in line) == (check == perturbed), line
+    assert status == (0 if perturbed is None else 1)
 
 
 def test_benchmark_writes_its_tables(tmp_path):

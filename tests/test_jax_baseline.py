@@ -24,6 +24,8 @@ from aci.solver import Integrator, run_simulation
 jax = pytest.importorskip("jax")
 jax_baseline = pytest.importorskip("benchmarks.jax_baseline", exc_type=ImportError)
 JaxACI, quantity_difference = jax_baseline.JaxACI, jax_baseline.quantity_difference
+EinsumJaxACI = jax_baseline.EinsumJaxACI  # the first version, kept to be timed against JaxACI
+BOTH = [JaxACI, EinsumJaxACI]
 
 FIVE = ROOT / "configs" / "five_agents.yaml"
 TOLERANCE = 1e-9
@@ -69,23 +71,78 @@ def _resets(model, records, agent, row=None):
     return sum(np.array_equal(g[:M, :M], fresh) for g in gamma)
 
 
-@pytest.mark.parametrize("identifier", ["exact", "dnn"])
-def test_right_hand_side_matches_aci(identifier):
-    cfg = _config(identifier)
+def _rhs_difference(cfg, cls, seed=1):
+    """Largest |JAX rate - aci's rate| at a perturbed state, and the largest |rate| (aci's)."""
     ex = build(cfg)
-    y = perturbed_state(ex)
+    y = perturbed_state(ex, seed=seed)
     with torch.no_grad():
         rate = ex.loop(torch.tensor(0.37, dtype=y.dtype), y)
-    model = JaxACI.from_config(cfg)
+    model = cls.from_config(cfg)
     state = {k: v[0] for k, v in model.from_framework(_parts(ex.loop, y)).items()}
     reference = {k: v[0] for k, v in model.from_framework(_parts(ex.loop, rate)).items()}
     got = jax.jit(model.rhs)(0.37, state)
+    assert set(got) <= set(reference) and "x" in got and "Wa" in got
     scale = max(float(np.abs(v).max()) for v in reference.values())
+    return max(float(np.abs(np.asarray(got[k]) - np.asarray(reference[k])).max()) for k in got), scale
+
+
+@pytest.mark.parametrize("cls", BOTH)
+@pytest.mark.parametrize("identifier", ["exact", "dnn"])
+def test_right_hand_side_matches_aci(identifier, cls):
+    difference, scale = _rhs_difference(_config(identifier), cls)
     # As tests/test_numpy_baseline.py: rounding only, a few ulps of the largest terms (gamma'
     # reaches ~1e6 here); 1e-13 of the largest entry leaves a margin of ~100.
     assert scale > 1.0
-    for k, ref in reference.items():
-        assert np.abs(np.asarray(got[k]) - np.asarray(ref)).max() < 1e-13 * scale, k
+    assert difference < 1e-13 * scale
+
+
+def test_right_hand_side_of_a_large_random_network_matches_aci():
+    """JaxACI reads the neighbourhoods from a padded neighbour list (no dense N x N product):
+    a 200-agent random graph (in-degree <= 2, DNN identifiers) of the scaling benchmark."""
+    from benchmarks.networks import network_config
+
+    cfg = network_config(200, seed=3)
+    difference, scale = _rhs_difference(cfg, JaxACI)
+    assert scale > 1.0
+    assert difference < 1e-13 * scale
+
+
+def test_extrapolation_step_matches_aci():
+    """configs/five_agents_extrapolation.yaml between two of its events: the critic evaluated at
+    the points (aci's, at t = 0) and held, RK4 of x, Wa and the cost at the config's step
+    (aci's rk4_fused without events), 0.05 s. JaxACI carries no gamma and no point offsets."""
+    cfg = load_config(ROOT / "configs" / "five_agents_extrapolation.yaml", ["solver.compile=false"])
+    ex = build(cfg)
+    step, duration = cfg.solver.step_size, 0.05
+    with torch.no_grad():
+        y = Integrator(ex.loop, method="rk4_fused", step_size=step, events=False)(
+            ex.initial_state, 0.0, duration)
+    model = JaxACI.from_config(cfg, reset_every=duration)
+    assert "gamma" not in model.names
+    start = {k: v[0] for k, v in model.from_framework(_parts(ex.loop, ex.initial_state)).items()}
+    final, _ = model.run(start, duration, step, method="rk4")
+    reference = {k: v[0] for k, v in model.from_framework(_parts(ex.loop, y)).items()}
+    assert quantity_difference(final, reference) < TOLERANCE
+    # the check can fail: the actor moved, and by more than the tolerance
+    assert np.abs(np.asarray(final["Wa"]) - start["Wa"]).max() > 1e3 * TOLERANCE
+    np.testing.assert_array_equal(np.asarray(final["Wc"]), start["Wc"])
+
+
+@pytest.mark.parametrize("method, step", [("rk4", 5e-5), ("split_rk4", 5e-4)])
+def test_the_two_versions_integrate_the_same_steps(method, step):
+    """JaxACI (flat state, carried evaluation) against EinsumJaxACI over 100 steps from the
+    configured start, with the DNN identifier and a gain reset after 50: the same numbers to
+    rounding. (From a perturbed state the published gains' stiff critic parts the two RK4 runs
+    by rounding within 100 steps, as benchmarks/agreement.py describes.)"""
+    cfg = _config("dnn", reset_every=50 * step)
+    ex = build(cfg)
+    new, old = JaxACI.from_config(cfg), EinsumJaxACI.from_config(cfg)
+    start = {k: v[0] for k, v in new.from_framework(_parts(ex.loop, ex.initial_state)).items()}
+    a, rec_a = new.simulate(start, 0.37, step, method, 2, 50)
+    b, rec_b = old.simulate(start, 0.37, step, method, 2, 50)
+    assert quantity_difference(a, b) < 1e-12
+    assert quantity_difference({k: v[0] for k, v in rec_a.items()},
+                               {k: v[0] for k, v in rec_b.items()}) < 1e-12
 
 
 def test_split_run_with_the_dnn_identifier_matches_aci_over_025s():
