@@ -415,6 +415,8 @@ class JaxACI(EinsumJaxACI):
 
     - every contraction is a broadcast multiply and a sum, which XLA fuses into a few loops
       (an ``einsum`` of small operands is a dot call of its own, with its own overhead);
+      ``E[p_m]`` and ``E[q_m]`` are read with one gather (at 1000 agents 1.2x faster than a
+      one-hot sum, at five the same);
     - the constant part of the basis's derivative is folded once: with ``sigma_m = E[p_m] E[q_m]``
       (``E`` the neighbourhood's errors, flat), ``L_sigma`` row ``m`` is ``E[q_m] C_p[m] + E[p_m]
       C_q[m]`` with ``C_p[m] = sum_k coeff_k [slot k, component of p_m]`` (N, M, n), and
@@ -452,7 +454,9 @@ class JaxACI(EinsumJaxACI):
         coeff = np.asarray(self.coeff)[:, None, :, None]
         self.C_p = jnp.asarray((coeff * one_p).sum(2))  # (N, M, n)
         self.C_q = jnp.asarray((coeff * one_q).sum(2))
-        self.one_pq = jnp.asarray(np.concatenate([one_p, one_q], 1).reshape(N, 2 * M, K * n))
+        one_pq = np.concatenate([one_p, one_q], 1).reshape(N, 2 * M, K * n)
+        self.pq_index = jnp.asarray(one_pq.argmax(-1))  # p_m then q_m, into the flat (K n) values
+        self.pq_mask = jnp.asarray(one_pq.max(-1))  # 0 for the padded features
         self.r_scalar = jnp.asarray(np.asarray(self.R)[:, 0, 0])
         self.r_inv_scalar = jnp.asarray(np.asarray(self.R_inv)[:, 0, 0])
         self.probe_on = bool(np.any(np.asarray(self.probe_amplitude) != 0))
@@ -472,7 +476,7 @@ class JaxACI(EinsumJaxACI):
 
     def _pairs(self, hood_values):
         """``(V[p_m], V[q_m])`` of the flat neighbourhood values (N, K, n): two (N, M)."""
-        vpq = jnp.sum(self.one_pq * hood_values.reshape(self.N, 1, -1), -1)
+        vpq = jnp.take_along_axis(hood_values.reshape(self.N, -1), self.pq_index, 1) * self.pq_mask
         return vpq[:, :self.M], vpq[:, self.M:]
 
     def _terms(self, t, s):
