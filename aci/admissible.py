@@ -502,9 +502,11 @@ def _is_number_text(text: str) -> bool:
     return True
 
 
-def agent_initial_weights(cfg, graph, i: int, part: str) -> InitialWeights:
+def agent_initial_weights(cfg, graph, i: int, part: str, *, model=None, basis=None) -> InitialWeights:
     """Agent ``i``'s (0-based) resolved ``critic`` or ``actor`` initial weights of ``cfg``.
 
+    ``model`` and ``basis``: agent i's model and basis module in float64, where the caller has
+    them (the check pass, :func:`aci.validate.validate`); built from ``cfg`` otherwise.
     A fitted (non-quadratic) LQR value keeps ``||W|| <= actor.bound / 2``, inside the actor's
     projection ball with room to move (experiments/deeper_critic.py's choice).
     """
@@ -513,9 +515,9 @@ def agent_initial_weights(cfg, graph, i: int, part: str) -> InitialWeights:
 
     agent = cfg.agents[i]
     hood = graph.support(i)  # the basis slots; the own block sits at i's slot
-    model = build_dynamics(cfg.agent_dynamics()[i])
+    model = build_dynamics(cfg.agent_dynamics()[i]) if model is None else model
     n, m = model.n_states, model.n_inputs
-    basis = build_basis(agent.basis, len(hood), n)
+    basis = build_basis(agent.basis, len(hood), n) if basis is None else basis
     with torch.no_grad():
         size = basis(torch.zeros(len(hood) * n, dtype=torch.float64)).shape[-1]
     value = getattr(agent, part).initial_weights
@@ -528,17 +530,24 @@ def agent_initial_weights(cfg, graph, i: int, part: str) -> InitialWeights:
                    nash_solution=lambda module: agent_nash(cfg, graph, i, module))
 
 
-def check_initial_weights(cfg, graph, i: int, errors) -> None:
+def check_initial_weights(cfg, graph, i: int, errors, *, model=None,
+                          basis=None) -> tuple[InitialWeights | None, InitialWeights | None]:
     """Agent ``i``'s ``critic.initial_weights`` and ``actor.initial_weights`` (0-based ``i``):
-    each resolves (:func:`agent_initial_weights`), and ``Wa(0)`` lies in the actor's projection
-    ball. Each error goes to ``errors`` (:class:`aci.values.Errors`)."""
+    each resolves (:func:`agent_initial_weights`, with ``model`` and ``basis`` if given), and
+    ``Wa(0)`` lies in the actor's projection ball. Each error goes to ``errors``
+    (:class:`aci.values.Errors`). Returns the resolved ``(critic, actor)`` weights, None for
+    one that failed."""
     where, bound = f"agents.{i + 1}", cfg.agents[i].actor.bound
+    critic = actor = None
     with errors.check():
-        agent_initial_weights(cfg, graph, i, "critic")
+        critic = agent_initial_weights(cfg, graph, i, "critic", model=model, basis=basis)
     with errors.check():
-        wa = agent_initial_weights(cfg, graph, i, "actor").weights
+        resolved = agent_initial_weights(cfg, graph, i, "actor", model=model, basis=basis)
+        wa = resolved.weights
         if np.linalg.norm(wa) > bound:
             raise ConfigError(
                 f"{where}.actor.initial_weights: ||Wa(0)|| = {np.linalg.norm(wa):.4g} lies outside "
                 f"the projection ball ||Wa|| <= actor.bound = {bound:g}; start inside it"
             )
+        actor = resolved
+    return critic, actor

@@ -559,7 +559,14 @@ exactly dependent features leave ~1e-16 (rounding); genuinely independent ones, 
 
 
 def basis_size(basis, n_blocks: int, n: int, where: str) -> int:
-    """``M_i`` of an agent's basis, after checking what the theory needs of it.
+    """``M_i`` of an agent's basis, after checking what the theory needs of it
+    (:func:`checked_basis`)."""
+    return checked_basis(basis, n_blocks, n, where)[1]
+
+
+def checked_basis(basis, n_blocks: int, n: int, where: str) -> tuple[nn.Module, int]:
+    """An agent's basis module in float64 and its size ``M_i``, after checking what the theory
+    needs of it.
 
     The critic ``Vhat_i = Wc_i' sigma_i(E_i)`` must vanish at the origin (``sigma(0) = 0``, so
     ``V_i(0) = 0``), its policy ``u_i = -1/2 R^-1 g' grad Vhat_i`` must vanish there too
@@ -626,4 +633,4 @@ def basis_size(basis, n_blocks: int, n: int, where: str) -> int:
             f"{(s[-1] / s[0]).item() if s[0] > 0 else 0.0:.2e} of the largest); the least-squares "
             f"critic cannot tell them apart: drop features or make them independent"
         )
-    return M
+    return module, M

@@ -24,7 +24,6 @@ from collections import Counter
 import numpy as np
 import torch
 
-from .admissible import agent_initial_weights
 from .config import (
     ConfigError,
     ExperimentConfig,
@@ -38,6 +37,7 @@ from .config import (
 from .experiment import build
 from .graph import Graph
 from .solver import method_class
+from .validate import plan_of
 
 ADMISSIBLE_MARGIN = 0.0
 """A start is locally admissible when every eigenvalue's real part is below this."""
@@ -203,7 +203,8 @@ def report(cfg: ExperimentConfig, out=None, raw: dict | None = None) -> bool:
     locally admissible. ``raw``: the config data ``cfg`` was built from (after overrides); with
     it, weights the config does not set are reported as the default, not as given."""
     out = sys.stdout if out is None else out
-    graph = Graph.from_config(cfg)
+    plan = plan_of(cfg)  # the starting weights the load resolved
+    graph = plan.graph
     models = agent_dynamics(cfg)
     write = lambda text="": print(text, file=out)  # noqa: E731
     write(f"config {cfg.name!r}: {graph.n_agents} agents")
@@ -213,8 +214,7 @@ def report(cfg: ExperimentConfig, out=None, raw: dict | None = None) -> bool:
     for i, agent in enumerate(cfg.agents):
         hood = graph.support(i)
         n = len(agent.x0)
-        critic = agent_initial_weights(cfg, graph, i, "critic")
-        actor = agent_initial_weights(cfg, graph, i, "actor")
+        critic, actor = plan.critic_weights[i], plan.actor_weights[i]
         names = weight_names(agent.basis, hood, n, len(critic.weights))
         evaluated = (" (the critic's are replaced by the first evaluation at the points at t = 0)"
                      if cfg.extrapolation.enabled and cfg.extrapolation.update == "evaluation" else "")

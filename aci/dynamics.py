@@ -25,8 +25,8 @@ from .plugins import import_user_class
 from .values import ConfigError, as_array
 
 __all__ = ["DYNAMICS", "ControlAffine", "DynamicsError", "GroupedDynamics", "LinearAgent", "PaperAgent",
-           "build_dynamics", "check_dynamics", "check_regressor", "dynamics_dimensions", "linearisation",
-           "regressor_size"]
+           "build_dynamics", "check_dynamics", "check_regressor", "checked_dynamics", "dynamics_dimensions",
+           "linearisation", "regressor_size"]
 
 
 class PaperAgent(ControlAffine):
@@ -344,7 +344,14 @@ class GroupedDynamics(ControlAffine):
 # ---------------------------------------------------------------------------- config checks
 def dynamics_dimensions(d, where: str = "dynamics") -> tuple[int, int]:
     """``(n, m)`` of the configured model, after building and checking it
-    (:func:`build_dynamics`, :func:`check_dynamics`)."""
+    (:func:`checked_dynamics`)."""
+    return checked_dynamics(d, where)[1:]
+
+
+def checked_dynamics(d, where: str = "dynamics") -> tuple[ControlAffine, int, int]:
+    """The configured model in float64 and its ``(n, m)``, after building and checking it
+    (:func:`build_dynamics`, :func:`check_dynamics`). Raises :class:`ConfigError` naming
+    ``where``'s field."""
     if d.kind == "linear":
         A = as_array(d.A, f"{where}.A", ndim=2)
         B = as_array(d.B, f"{where}.B", ndim=2)
@@ -358,7 +365,8 @@ def dynamics_dimensions(d, where: str = "dynamics") -> tuple[int, int]:
         raise ConfigError(f"{where}: A and B are only for kind: linear; give the parameters of "
                           f"{d.kind!r} under options")
     try:
-        return check_dynamics(build_dynamics(d), d.kind)
+        model = build_dynamics(d)
+        return (model, *check_dynamics(model, d.kind))
     except DynamicsError as err:
         raise ConfigError(f"{where}.{err.field}: {err}") from None
 

@@ -8,7 +8,6 @@ import numpy as np
 import torch
 
 from .actor import Actor
-from .admissible import agent_initial_weights
 from .basis import NetworkBasis, build_basis
 from .closed_loop import ClosedLoop
 from .config import ExperimentConfig
@@ -19,6 +18,7 @@ from .graph import Graph
 from .identifier import ConcurrentIdentifier, DynamicNeuralIdentifier, ExactIdentifier
 from .probe import Probe
 from .solver import SimulationResult, run_simulation
+from .validate import plan_of
 from .values import ConfigError, matrix, probe_amplitudes
 
 COMPILE_THRESHOLD_STEPS = 2_500
@@ -142,10 +142,14 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
     ``batch_x0`` (B, N, n) and ``seeds`` (B) make a batch of scenarios; by default the batch of
     ``cfg.scenarios`` (:func:`scenario_initial_states`), which is one scenario with the
     configured ``x0`` and ``cfg.seed`` unless ``scenarios.count > 1``.
+
+    The graph and the starting weights are the check pass' (:func:`aci.validate.plan_of`), not
+    resolved again; the modules are built here, in ``cfg.dtype``.
     """
     device = _available_device(cfg.device)
     dtype = getattr(torch, cfg.dtype)
-    graph = Graph.from_config(cfg)
+    plan = plan_of(cfg)
+    graph = plan.graph
     N = graph.n_agents
     dynamics = network_dynamics(cfg, dtype)
     n, m = dynamics.n_states, dynamics.n_inputs
@@ -208,11 +212,11 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
     loop = ClosedLoop(graph, dynamics, identifier, critic, actor, state_weights.to(dtype),
                       input_weights, probe, extrapolation)
 
-    def padded(kind):
+    def padded(resolved):
         w = torch.zeros(N, M, dtype=dtype)
         for i in range(N):
             size = basis.n_basis_per_agent[i]
-            w[i, :size] = torch.as_tensor(agent_initial_weights(cfg, graph, i, kind).weights)
+            w[i, :size] = torch.as_tensor(resolved[i].weights)
         return w
 
     if batch_x0 is None:
@@ -224,8 +228,8 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
     states = []
     for b, seed in enumerate(seeds):
         gen = torch.Generator().manual_seed(int(seed))
-        states.append(loop.initial_state(x0[b:b + 1], critic_weights=padded("critic"),
-                                         actor_weights=padded("actor"), generator=gen,
+        states.append(loop.initial_state(x0[b:b + 1], critic_weights=padded(plan.critic_weights),
+                                         actor_weights=padded(plan.actor_weights), generator=gen,
                                          scenario=b))
     y0 = torch.cat(states)
     return Experiment(cfg, graph, loop.to(device), y0.to(device))

@@ -8,14 +8,22 @@ concept's, next to it: :func:`aci.graph.graph_arrays`, :func:`aci.dynamics.dynam
 :func:`aci.extrapolation.check_extrapolation_config`, :func:`aci.solver.check_solver_config`.
 Each raises :class:`aci.values.ConfigError` with the key path; this pass collects every
 independent error (:class:`aci.values.Errors`) and raises them as one.
+
+The checks build what they check (the graph, each model, each basis, the starting weights), so
+the pass returns what it resolved as a :class:`Plan` of values, and :func:`aci.experiment.build`
+takes them from :func:`plan_of` instead of resolving them again. Modules are not kept: a run
+builds its own in its dtype and moves them to its device.
 """
 
 from __future__ import annotations
 
-from .admissible import check_initial_weights
-from .basis import basis_size
+import copy
+from dataclasses import dataclass
+
+from .admissible import InitialWeights, check_initial_weights
+from .basis import checked_basis
 from .critic import check_gain_config
-from .dynamics import dynamics_dimensions
+from .dynamics import checked_dynamics
 from .extrapolation import check_extrapolation_config
 from .graph import Graph, GraphError, graph_arrays
 from .identifier import check_identifier_config
@@ -30,16 +38,70 @@ SCENARIO_DRAWS = ("perturb", "uniform")
 """``scenarios.initial_state``: how the scenarios after the first draw x(0)."""
 
 
-def validate(cfg) -> None:
+@dataclass(frozen=True)
+class Plan:
+    """What the check pass resolved from a valid config: values, no modules.
+
+    ``graph``: the :class:`~aci.graph.Graph` with every agent's support (NumPy arrays only);
+    ``n_states``, ``n_inputs``: ``n`` and ``m`` of every agent; ``basis_sizes``: ``M_i`` per
+    agent; ``critic_weights``, ``actor_weights``: each agent's resolved
+    :class:`~aci.admissible.InitialWeights` (float64, unpadded, length ``M_i``). They depend
+    on the config's ``graph``, ``dynamics`` and ``agents`` sections only.
+    """
+
+    graph: Graph
+    n_states: int
+    n_inputs: int
+    basis_sizes: tuple[int, ...]
+    critic_weights: tuple[InitialWeights, ...]
+    actor_weights: tuple[InitialWeights, ...]
+
+
+PLANS_KEPT = 8
+"""How many configs' plans :func:`plan_of` keeps (the newest first): a run's config, the copy
+``aci.check`` makes of it, a sweep's recent trials."""
+
+_PLANS: list = []  # (the sections, a deep copy of them, Plan), newest first
+
+
+def _sections(cfg) -> tuple:
+    """The sections a :class:`Plan` depends on."""
+    return cfg.graph, cfg.dynamics, cfg.agents
+
+
+def _remember(cfg, plan: Plan) -> None:
+    sections = _sections(cfg)
+    _PLANS[:] = [(sections, copy.deepcopy(sections), plan), *_PLANS[:PLANS_KEPT - 1]]
+
+
+def plan_of(cfg) -> Plan:
+    """The :class:`Plan` of ``cfg``: the one :func:`validate` made for these very ``graph``,
+    ``dynamics`` and ``agents`` sections (``dataclasses.replace`` of other fields keeps them),
+    unless they were changed in place since; else :func:`validate` runs now (a
+    :class:`ConfigError` for an invalid config)."""
+    sections = _sections(cfg)
+    for kept, snapshot, plan in _PLANS:
+        if all(a is b for a, b in zip(kept, sections, strict=True)):
+            try:
+                unchanged = bool(snapshot == sections)
+            except (TypeError, ValueError):  # e.g. NumPy arrays in the config: compare by validating again
+                unchanged = False
+            if unchanged:
+                return plan
+    return validate(cfg)
+
+
+def validate(cfg) -> Plan:
     """Every check of a config; raises one :class:`ConfigError` with every independent error.
+    Returns the :class:`Plan` of what it resolved (and keeps it for :func:`plan_of`).
 
     Checks that need the graph (N) or the dynamics (n, m) are skipped when those are invalid:
     their errors would only repeat the first one.
     """
     errors = Errors()
-    n = m = graph = None
+    n = m = graph = network_model = None
     with errors.check():
-        n, m = dynamics_dimensions(cfg.dynamics)
+        network_model, n, m = checked_dynamics(cfg.dynamics)
     with errors.check():
         adjacency, pinning = graph_arrays(cfg.graph)
         try:
@@ -81,30 +143,35 @@ def validate(cfg) -> None:
         finite(cfg.probe.shift, "probe.shift")
     if graph is None or n is None:
         errors.raise_any()
-        return
+        return None
     checked, before = {}, len(errors.messages)
+    models = [network_model] * len(cfg.agents)  # float64, for the starting weights' linearisations
     for i, agent in enumerate(cfg.agents):
         if agent.dynamics is None:
             continue
         with errors.check():
             key = repr(agent.dynamics)
             if key not in checked:
-                checked[key] = dynamics_dimensions(agent.dynamics, f"agents.{i + 1}.dynamics")
-            if checked[key] != (n, m):
+                model, *dims = checked_dynamics(agent.dynamics, f"agents.{i + 1}.dynamics")
+                checked[key] = model, tuple(dims)
+            models[i] = checked[key][0]
+            if checked[key][1] != (n, m):
                 raise ConfigError(
-                    f"agents.{i + 1}.dynamics: {agent.dynamics.kind!r} has n = {checked[key][0]} "
-                    f"states and m = {checked[key][1]} inputs, the network's model "
+                    f"agents.{i + 1}.dynamics: {agent.dynamics.kind!r} has n = {checked[key][1][0]} "
+                    f"states and m = {checked[key][1][1]} inputs, the network's model "
                     f"{cfg.dynamics.kind!r} n = {n}, m = {m}; every agent of a network needs the "
                     f"same n and m"
                 )
     if len(errors.messages) > before:  # the agents' other checks assume one n and m
         errors.raise_any()
-    for i, agent in enumerate(cfg.agents):
-        _validate_agent(cfg, i, agent, graph, n, m, errors)
+    resolved = [_validate_agent(cfg, i, agent, graph, n, m, models[i], errors)
+                for i, agent in enumerate(cfg.agents)]
     errors.raise_any()
-    basis_sizes = [basis_size(a.basis, len(graph.support(i)), n, f"agents.{i + 1}.basis")
-                   for i, a in enumerate(cfg.agents)]
+    basis_sizes, critic_weights, actor_weights = (tuple(column) for column in zip(*resolved, strict=True))
     check_extrapolation_config(cfg, basis_sizes, n)
+    plan = Plan(graph, n, m, basis_sizes, critic_weights, actor_weights)
+    _remember(cfg, plan)
+    return plan
 
 
 def _validate_run_fields(cfg) -> None:
@@ -143,7 +210,8 @@ def _validate_scenarios(cfg) -> None:
     positive(sc.consensus_tolerance, "scenarios.consensus_tolerance")
 
 
-def _validate_agent(cfg, i, agent, graph, n, m, errors: Errors) -> None:
+def _validate_agent(cfg, i, agent, graph, n, m, model, errors: Errors) -> tuple:
+    """Agent i's checks; returns ``(M_i, critic weights, actor weights)``, None for what failed."""
     where = f"agents.{i + 1}"
     with errors.check():
         x0 = as_array(agent.x0, f"{where}.x0", 1)
@@ -197,8 +265,9 @@ def _validate_agent(cfg, i, agent, graph, n, m, errors: Errors) -> None:
                 f"{where}.critic.reset_floor: must be below initial_gain ({c.initial_gain:g}), "
                 f"got {c.reset_floor:g}"
             )
-    n_basis = None
+    module = n_basis = None
     with errors.check():
-        n_basis = basis_size(agent.basis, len(graph.support(i)), n, f"{where}.basis")
-    if n_basis is not None:
-        check_initial_weights(cfg, graph, i, errors)
+        module, n_basis = checked_basis(agent.basis, len(graph.support(i)), n, f"{where}.basis")
+    if n_basis is None:
+        return None, None, None
+    return (n_basis, *check_initial_weights(cfg, graph, i, errors, model=model, basis=module))
