@@ -15,7 +15,7 @@ from .critic import Critic
 from .dynamics import ControlAffine, GroupedDynamics, build_dynamics
 from .extrapolation import Extrapolation
 from .graph import Graph
-from .identifier import ConcurrentIdentifier, DynamicNeuralIdentifier, ExactIdentifier
+from .identifier import build_identifier
 from .probe import Probe
 from .solver import SimulationResult, run_simulation
 from .validate import plan_of
@@ -154,21 +154,7 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
     dynamics = network_dynamics(cfg, dtype)
     n, m = dynamics.n_states, dynamics.n_inputs
 
-    ic = cfg.identifier
-    if ic.kind == "exact":
-        identifier = ExactIdentifier(dynamics)
-    elif ic.kind == "concurrent":
-        identifier = ConcurrentIdentifier(
-            dynamics, N, gain=ic.gain, gamma_theta=ic.gamma_theta, k_theta=ic.k_theta,
-            stack_size=ic.stack_size, window=ic.window,
-            initial_parameters=ic.initial_parameters, ready_eigenvalue=ic.ready_eigenvalue,
-            parameter_update=ic.parameter_update,
-            dtype=dtype)
-    else:
-        identifier = DynamicNeuralIdentifier(
-            dynamics, N, n_hidden=ic.n_hidden, k_f=ic.k_f, alpha_f=ic.alpha_f,
-            gamma_f=ic.gamma_f, beta_1f=ic.beta_1f, gamma_wf=ic.gamma_wf, gamma_vf=ic.gamma_vf,
-            weight_bound=ic.weight_bound, init_range=ic.init_range, dtype=dtype)
+    identifier = build_identifier(cfg.identifier, dynamics, N, dtype)
 
     sizes = graph.neighbourhood_sizes
     bases = [build_basis(a.basis, int(sizes[i]), n, dtype) for i, a in enumerate(cfg.agents)]

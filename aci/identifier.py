@@ -459,6 +459,26 @@ MAX_HIDDEN = 1000
 exhaust memory or overflow torch's size arguments."""
 
 
+def build_identifier(ic, dynamics: ControlAffine, n_agents: int, dtype=torch.float64) -> nn.Module:
+    """The identifier of a checked ``identifier`` section (:class:`~aci.config.IdentifierConfig`,
+    :func:`check_identifier_config`) for ``n_agents`` agents of ``dynamics``, in ``dtype``:
+    ``exact`` (:class:`ExactIdentifier`), ``concurrent`` (:class:`ConcurrentIdentifier`) or
+    ``dnn`` (:class:`DynamicNeuralIdentifier`)."""
+    if ic.kind == "exact":
+        return ExactIdentifier(dynamics)
+    if ic.kind == "concurrent":
+        return ConcurrentIdentifier(
+            dynamics, n_agents, gain=ic.gain, gamma_theta=ic.gamma_theta, k_theta=ic.k_theta,
+            stack_size=ic.stack_size, window=ic.window,
+            initial_parameters=ic.initial_parameters, ready_eigenvalue=ic.ready_eigenvalue,
+            parameter_update=ic.parameter_update,
+            dtype=dtype)
+    return DynamicNeuralIdentifier(
+        dynamics, n_agents, n_hidden=ic.n_hidden, k_f=ic.k_f, alpha_f=ic.alpha_f,
+        gamma_f=ic.gamma_f, beta_1f=ic.beta_1f, gamma_wf=ic.gamma_wf, gamma_vf=ic.gamma_vf,
+        weight_bound=ic.weight_bound, init_range=ic.init_range, dtype=dtype)
+
+
 def identifier_initial_norm(ident, n: int) -> float:
     """The largest Frobenius norm an initial identifier weight matrix can have.
 

@@ -2,8 +2,8 @@
 
 :func:`aci.config.from_dict` calls :func:`validate` on the config it built. The checks of a value
 alone (a seed, a name, a gain's sign) are here; those that need a concept's code are that
-concept's, next to it: :func:`aci.graph.graph_arrays`, :func:`aci.dynamics.dynamics_dimensions`,
-:func:`aci.identifier.check_identifier_config`, :func:`aci.basis.basis_size`,
+concept's, next to it: :func:`aci.graph.graph_arrays`, :func:`aci.dynamics.checked_dynamics`,
+:func:`aci.identifier.check_identifier_config`, :func:`aci.basis.checked_basis`,
 :func:`aci.admissible.check_initial_weights`, :func:`aci.critic.check_gain_config`,
 :func:`aci.extrapolation.check_extrapolation_config`, :func:`aci.solver.check_solver_config`.
 Each raises :class:`aci.values.ConfigError` with the key path; this pass collects every
