@@ -328,6 +328,28 @@ class PolynomialBasis(nn.Module):
             parts.append(term)
         return torch.cat(parts, dim=-1)
 
+    def weighted_gradient(self, E: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """``d (w' sigma(E)) / d E`` (..., D) for weights ``w`` (..., M), in closed form.
+
+        ``d/dE_d prod_j E_{i_j} = sum_{p: i_p = d} prod_{j != p} E_{i_j}``: per degree and factor
+        position ``p``, the product of the other factors times ``w``, added at ``E_{i_p}``. The
+        frozen gauge evaluates it at every RK4 stage (aci.shooting); it equals the forward-mode
+        jacobian contracted with ``w`` (tests/test_basis.py).
+        """
+        grad = torch.zeros_like(E)
+        offset = 0
+        for k in range(2, self.degree + 1):
+            index = getattr(self, f"index_{k}")
+            w = weights[..., offset:offset + index.shape[0]]
+            offset += index.shape[0]
+            for p in range(k):
+                term = w
+                for j in range(k):
+                    if j != p:
+                        term = term * E[..., index[:, j]]
+                grad = grad.index_add(-1, index[:, p], term)
+        return grad
+
 
 def _softplus(x):
     return nn.functional.softplus(x)
@@ -335,6 +357,27 @@ def _softplus(x):
 
 ACTIVATIONS = {"tanh": torch.tanh, "sigmoid": torch.sigmoid, "softplus": _softplus,
                "silu": nn.functional.silu, "gelu": nn.functional.gelu}
+
+
+def _softplus_derivative(z):
+    # torch's softplus is z itself above its threshold 20 (beta 1): derivative 1 there, as its autograd
+    return torch.where(z > 20.0, torch.ones_like(z), torch.sigmoid(z))
+
+
+def _silu_derivative(z):
+    s = torch.sigmoid(z)
+    return s * (1 + z * (1 - s))
+
+
+def _gelu_derivative(z):
+    # the exact (erf) gelu, nn.functional.gelu's default: Phi(z) + z phi(z)
+    return 0.5 * (1 + torch.erf(z / math.sqrt(2.0))) + z * torch.exp(-0.5 * z * z) / math.sqrt(2 * math.pi)
+
+
+ACTIVATION_DERIVATIVES = {"tanh": lambda z: 1 - torch.tanh(z) ** 2,
+                          "sigmoid": lambda z: torch.sigmoid(z) * (1 - torch.sigmoid(z)),
+                          "softplus": _softplus_derivative, "silu": _silu_derivative, "gelu": _gelu_derivative}
+"""``act'(z)`` of each activation in closed form (:meth:`MLPBasis.weighted_gradient`)."""
 """Hidden-layer activations of :class:`MLPBasis`: smooth ones only. The actor uses ``d sigma / d e``
 and the theory a continuously differentiable basis; ``relu`` is not, and after
 :class:`Centered` removes the linear part its features would be piecewise linear with no
@@ -386,6 +429,20 @@ class MLPBasis(nn.Module):
             h = act(h @ getattr(self, f"weight_{layer}").T + getattr(self, f"bias_{layer}"))
         return h
 
+    def weighted_gradient(self, E: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """``d (w' f(E)) / d E`` (..., D) for weights ``w`` (..., M): backpropagation in closed
+        form, ``g_L = w``, ``g_{l-1} = (g_l * act'(z_l)) W_l`` with ``z_l = W_l h_{l-1} + b_l``
+        (the frozen gauge's path; equal to the forward-mode jacobian contracted with ``w``)."""
+        act, derivative = ACTIVATIONS[self.activation], ACTIVATION_DERIVATIVES[self.activation]
+        h, pre = E, []
+        for layer in range(len(self.widths) - 1):
+            pre.append(h @ getattr(self, f"weight_{layer}").T + getattr(self, f"bias_{layer}"))
+            h = act(pre[-1])
+        grad = weights
+        for layer in reversed(range(len(self.widths) - 1)):
+            grad = (grad * derivative(pre[layer])) @ getattr(self, f"weight_{layer}")
+        return grad
+
 
 class Centered(nn.Module):
     """``sigma(E) = f(E) - f(0) - f'(0) E``: ``f`` without its first-order Taylor part at 0.
@@ -411,6 +468,23 @@ class Centered(nn.Module):
 
     def forward(self, E: torch.Tensor) -> torch.Tensor:
         return self.inner(E) - self.value_at_zero - E @ self.jacobian_at_zero.T
+
+    def weighted_gradient(self, E: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+        """``d (w' sigma(E)) / d E = d (w' f(E)) / d E - f'(0)' w`` (:func:`weighted_gradient` of ``f``)."""
+        return weighted_gradient(self.inner, E, weights) - weights @ self.jacobian_at_zero
+
+
+def weighted_gradient(basis: nn.Module, E: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
+    """``d (w' sigma(E)) / d E`` (..., D) of a row-wise basis at ``E`` (..., D), weights (..., M).
+
+    The basis's own closed form where it has one (``weighted_gradient``: polynomial, MLP,
+    :class:`Centered`), else its forward-mode jacobian contracted with ``w``. The frozen gauge
+    calls it at every RK4 stage for each agent whose policy is not linear in ``x``.
+    """
+    if hasattr(basis, "weighted_gradient"):
+        return basis.weighted_gradient(E, weights)
+    _, jac = value_and_jacobian(basis, E)  # (..., M, D)
+    return (weights[..., None] * jac).sum(-2)
 
 
 # ---------------------------------------------------------------------------- the registry

@@ -18,6 +18,8 @@ import scipy.linalg
 import torch
 from torch import nn
 
+from .basis import weighted_gradient
+
 DIVERGENCE_BOUND = 1e6
 """A frozen state beyond this (or not finite) has not been stabilised."""
 
@@ -115,8 +117,18 @@ class FrozenNetwork(nn.Module):
         self.register_buffer("correction_mask", onehot)  # (B, N, 1)
         active = torch.ones(len(agent), N) if active is None else torch.as_tensor(active)
         self.register_buffer("active", active.to(actor_weights.dtype)[..., None])  # (B, N, 1)
-        self.register_buffer("gradient_matrix", self._linear_gradient())  # (B, N, n, N n) or empty
-        self.linear = self.gradient_matrix.numel() > 0
+        G, linear_agents = self._linear_gradient()
+        self.register_buffer("gradient_matrix", G)  # (B, N, n, N n); rows of the other agents 0
+        self.linear = all(linear_agents)
+        # Agents whose L_sigma Wa is not linear in x: their own basis at every stage, the rest
+        # through G (a mixed network: only these agents pay for a nonlinear basis).
+        self.nonlinear_agents = [j for j in range(N) if not linear_agents[j]]
+        self.mixed = 0 < len(self.nonlinear_agents) < N
+        # (K_j, M_j) as Python ints: under torch.compile a size read from a tensor breaks the graph
+        self.nonlinear_sizes = [(int(loop.graph.neighbourhood_sizes[j]), int(loop.critic.basis.n_basis_per_agent[j]))
+                                for j in self.nonlinear_agents]
+        self.register_buffer("nonlinear_index", torch.tensor(self.nonlinear_agents, dtype=torch.long))
+        self._check_mixed()
 
     def gradient_term(self, x: torch.Tensor) -> torch.Tensor:
         """``L_sigma_j(E_j) Wa_j`` (B, N, n) by ``ClosedLoop.policy_terms``."""
@@ -124,8 +136,9 @@ class FrozenNetwork(nn.Module):
         _, _, _, L_sigma, _, _ = self.loop.policy_terms(e, x, self.weights)
         return (L_sigma @ self.weights[..., None])[..., 0]
 
-    def _linear_gradient(self) -> torch.Tensor:
-        """``G`` with ``L_sigma(Upsilon x) Wa = G x`` where that holds at random points, else empty."""
+    def _linear_gradient(self) -> tuple[torch.Tensor, list]:
+        """``G`` with ``L_sigma_j(Upsilon x) Wa_j = G_j x`` for each agent ``j`` where that holds
+        at random points, and per agent whether it holds; ``G_j`` is zero where it does not."""
         B, N, n = self.weights.shape[0], self.n_agents, self.n_states
         D = N * n
         with torch.no_grad():
@@ -134,13 +147,60 @@ class FrozenNetwork(nn.Module):
             G = cols.permute(0, 2, 3, 1).contiguous()  # (B, N, n, D)
             gen = torch.Generator().manual_seed(1234)
             probe = 2 * torch.rand(B, 4, N, n, generator=gen, dtype=self.weights.dtype) - 1
+            linear = torch.ones(N, dtype=torch.bool)
             for k in range(4):
                 direct = self.gradient_term(probe[:, k])
-                linear = torch.einsum("bjdk,bk->bjd", G, probe[:, k].reshape(B, D))
-                scale = direct.abs().max().clamp_min(1.0)
-                if (direct - linear).abs().max() > 1e-10 * scale:
-                    return torch.zeros(0, dtype=self.weights.dtype)
-        return G
+                lin = torch.einsum("bjdk,bk->bjd", G, probe[:, k].reshape(B, D))
+                scale = direct.abs().amax(dim=(0, 2)).clamp_min(1.0)  # (N,)
+                linear &= (direct - lin).abs().amax(dim=(0, 2)) <= 1e-10 * scale
+        G[:, ~linear] = 0.0
+        return G, linear.tolist()
+
+    def _check_mixed(self):
+        """The mixed evaluation equals ``policy_terms`` at random points (to rounding: the same
+        basis, evaluated alone instead of with the network's)."""
+        if not self.mixed:
+            return
+        B, N, n = self.weights.shape[0], self.n_agents, self.n_states
+        gen = torch.Generator().manual_seed(4321)
+        x = 2 * torch.rand(B, N, n, generator=gen, dtype=self.weights.dtype) - 1
+        with torch.no_grad():
+            direct, mixed = self.gradient_term(x), self._mixed_gradient(x)
+        error = float((direct - mixed).abs().max())
+        if error > 1e-10 * max(1.0, float(direct.abs().max())):
+            raise GaugeError(f"the frozen policies of agents {[j + 1 for j in self.nonlinear_agents]} "
+                             f"evaluated alone differ from ClosedLoop.policy_terms by {error:.3g}; "
+                             f"this is a defect of aci.shooting, please report it")
+
+    def _agent_gradient(self, j: int, k: int, m: int, E: torch.Tensor) -> torch.Tensor:
+        """``L_sigma_j(E_j) Wa_j`` (B, n) of agent ``j`` alone, from the padded ``E`` (B, N, K, n).
+
+        Agent ``j``'s own basis module on its ``K_j`` slots (as ``NetworkBasis`` evaluates a unit
+        of one basis): ``L_sigma_j Wa_j = sum_k c_jk d (Wa_j' sigma_j) / d e_k`` with the
+        coefficients ``c_jk`` of ``Actor.policy_jacobian``, the gradient of the weighted basis
+        in closed form where the basis has one (:func:`aci.basis.weighted_gradient`).
+        """
+        loop = self.loop
+        B, n = E.shape[0], self.n_states
+        grad = weighted_gradient(loop.critic.basis.bases[j], E[:, j, :k].reshape(B, k * n),
+                                 self.weights[:, j, :m])  # (B, K_j n)
+        return torch.einsum("k,bkd->bd", loop.ops.policy_coefficients[j, :k], grad.reshape(B, k, n))
+
+    def _mixed_gradient(self, x: torch.Tensor) -> torch.Tensor:
+        """``L_sigma_j Wa_j`` (B, N, n): ``G_j x`` for the linear agents, the basis for the others."""
+        grad = torch.einsum("bjdk,bk->bjd", self.gradient_matrix, x.flatten(1))
+        E = self.loop.ops.gather_neighbourhood(self.loop.ops.upsilon(x))
+        own = torch.stack([self._agent_gradient(j, k, m, E)
+                           for j, (k, m) in zip(self.nonlinear_agents, self.nonlinear_sizes, strict=True)], dim=1)
+        return grad.index_copy(1, self.nonlinear_index, own)
+
+    def policy_gradient(self, x: torch.Tensor) -> torch.Tensor:
+        """``L_sigma_j(E_j) Wa_j`` (B, N, n) at ``x`` (B, N, n), by the cheapest exact path."""
+        if self.linear:
+            return torch.einsum("bjdk,bk->bjd", self.gradient_matrix, x.flatten(1))
+        if self.mixed:
+            return self._mixed_gradient(x)
+        return self.gradient_term(x)
 
     def _gradient_at(self, x: torch.Tensor, b: int) -> torch.Tensor:
         w = self.weights[b:b + 1].expand(x.shape[0], -1, -1)
@@ -151,20 +211,14 @@ class FrozenNetwork(nn.Module):
     def policy(self, x: torch.Tensor) -> torch.Tensor:
         """The frozen policies ``u`` (B, N, m) at ``x`` (B, N, n)."""
         g = self.loop.dynamics.input_gain(x)
-        if self.linear:
-            grad = torch.einsum("bjdk,bk->bjd", self.gradient_matrix, x.flatten(1))
-        else:
-            grad = self.gradient_term(x)
+        grad = self.policy_gradient(x)
         return -0.5 * (self.loop.input_weights_inv @ (g.transpose(-1, -2) @ grad[..., None]))[..., 0]
 
     def forward(self, x: torch.Tensor, v: torch.Tensor | None = None):
         """``(x', r)``: (B, N, n) and (B, N); ``v`` (B, m) goes to each element's agent."""
         loop = self.loop
         g = loop.dynamics.input_gain(x)
-        if self.linear:
-            grad = torch.einsum("bjdk,bk->bjd", self.gradient_matrix, x.flatten(1))
-        else:
-            grad = self.gradient_term(x)
+        grad = self.policy_gradient(x)
         u = -0.5 * (loop.input_weights_inv @ (g.transpose(-1, -2) @ grad[..., None]))[..., 0]
         if v is not None:
             u = u + self.correction_mask * v[:, None, :]
@@ -215,7 +269,7 @@ class Shooter:
                 x, cost = rk4_step(frozen, x, cost, v, h)
             return x, cost
 
-        if compile and frozen.linear:
+        if compile and (frozen.linear or frozen.mixed):
             from .compiling import compiled
 
             piece = compiled(piece)
@@ -308,9 +362,10 @@ def _subnetwork(frozen: FrozenNetwork, element: int) -> FrozenNetwork:
     sub.register_buffer("weights", frozen.weights[element:element + 1])
     sub.register_buffer("correction_mask", torch.zeros_like(frozen.correction_mask[:1]))
     sub.register_buffer("active", torch.ones_like(frozen.active[:1]))
-    sub.linear = frozen.linear
-    sub.register_buffer("gradient_matrix", frozen.gradient_matrix[element:element + 1]
-                        if frozen.linear else frozen.gradient_matrix)
+    sub.linear, sub.mixed, sub.nonlinear_agents = frozen.linear, frozen.mixed, frozen.nonlinear_agents
+    sub.nonlinear_sizes = frozen.nonlinear_sizes
+    sub.register_buffer("nonlinear_index", frozen.nonlinear_index)
+    sub.register_buffer("gradient_matrix", frozen.gradient_matrix[element:element + 1])
     return sub
 
 

@@ -363,6 +363,13 @@ AGENT4_BASES = {
     "polynomial4": ["agents.4.actor.initial_weights=lqr", "agents.4.basis.kind=polynomial",
                     "agents.4.basis.degree=4", "extrapolation.n_points=150"],
     "mlp32": ["agents.4.actor.initial_weights=lqr", "agents.4.basis.kind=mlp", "agents.4.basis.hidden=[32]"],
+    # over the extended support S_4 = (e_1, e_3, e_4): 203 features, P = max(150, ceil(1.5 M)) points
+    # (docs/results/random-graphs.md's n_points rule)
+    "polynomial4_extended": ["agents.4.actor.initial_weights=lqr", "agents.4.basis.support=extended",
+                             "agents.4.basis.kind=polynomial", "agents.4.basis.degree=4",
+                             "extrapolation.n_points=305"],
+    "mlp32_extended": ["agents.4.actor.initial_weights=lqr", "agents.4.basis.support=extended",
+                       "agents.4.basis.kind=mlp", "agents.4.basis.hidden=[32]"],
 }
 
 

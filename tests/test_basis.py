@@ -384,3 +384,22 @@ def test_the_even_powers_basis_added_by_its_file_and_one_registry_line():
     bad["agents"][1]["basis"]["degree"] = 4
     with pytest.raises(ConfigError, match=r"basis\.degree: not used by basis kind 'even_powers'"):
         from_dict(bad)
+
+
+@pytest.mark.parametrize("spec", REGISTERED, ids=_name)
+def test_weighted_gradient_is_the_jacobian_contracted_with_the_weights(spec):
+    """``d (w' sigma) / d E`` in closed form (polynomial, MLP, Centered) or by the fallback (user
+    bases) equals the forward-mode jacobian times ``w``; a row at scale 20 puts softplus's inputs
+    above its threshold 20, where torch's softplus is the identity."""
+    from aci.basis import build_basis, weighted_gradient
+
+    basis = build_basis(_cfg(**spec), 3, 2).double()
+    gen = torch.Generator().manual_seed(0)
+    E = torch.randn(9, 6, generator=gen, dtype=torch.float64) * torch.tensor([0.3, 1.0, 3.0] * 3)[:, None]
+    E = torch.cat([E, 20 * torch.ones(1, 6, dtype=torch.float64)])
+    _, jac = value_and_jacobian(basis, E)
+    w = torch.randn(E.shape[0], jac.shape[-2], generator=gen, dtype=torch.float64)
+    expected = torch.einsum("bm,bmd->bd", w, jac)
+    got = weighted_gradient(basis, E, w)
+    # Two evaluations of the same derivative: rounding of sums of O(|E|^3 |w|) terms.
+    torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12 * float(expected.abs().max()))

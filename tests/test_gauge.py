@@ -169,6 +169,65 @@ def test_linear_policy_path_equals_policy_terms():
     torch.testing.assert_close(linear, direct, rtol=0, atol=1e-12)
 
 
+NONLINEAR_AGENT_4 = {
+    "mlp-extended": ["agents.4.basis.kind=mlp", "agents.4.basis.hidden=[8]", "agents.4.basis.support=extended",
+                     "agents.4.actor.initial_weights=0.5"],
+    "polynomial": ["agents.4.basis.kind=polynomial", "agents.4.basis.degree=4", "agents.4.actor.initial_weights=lqr"],
+}
+
+
+def _mixed_network(overrides):
+    """The extrapolation network with agent 4's basis nonlinear, at perturbed initial weights."""
+    ex = build(load_config(ROOT / "configs" / "five_agents_extrapolation.yaml", ["solver.compile=false", *overrides]))
+    W = ex.loop.layout.unpack(ex.initial_state)["actor_weights"]
+    W = (W + 0.3 * torch.randn(W.shape, generator=torch.Generator().manual_seed(0))) * ex.loop.critic.mask
+    return ex, W, FrozenNetwork(ex.loop, W, [0, 0], [-1, 3])
+
+
+@pytest.mark.parametrize("name", NONLINEAR_AGENT_4)
+def test_mixed_policy_path_equals_policy_terms(name):
+    """One nonlinear agent: G x for the others, its own basis's closed-form gradient for it, equal
+    to ClosedLoop.policy_terms of the whole network; and so are the costs J of a short rollout."""
+    from aci.shooting import Shooter
+
+    ex, W, frozen = _mixed_network(NONLINEAR_AGENT_4[name])
+    assert not frozen.linear and frozen.mixed and frozen.nonlinear_agents == [3]
+    x = 2 * torch.randn(2, 5, 2, generator=torch.Generator().manual_seed(1))
+    direct = frozen.gradient_term(x)
+    # The same derivative by two routes (forward-mode jacobian, closed form): rounding only.
+    torch.testing.assert_close(frozen.policy_gradient(x), direct, rtol=0, atol=1e-12 * float(direct.abs().max()))
+    grid = ShootingGrid(0.05, 0.0025, 0.025, 0.005)
+    # a third of the config's x(0): the perturbed quartic policy is steep at |e| ~ 4
+    x0 = ex.loop.layout.unpack(ex.initial_state)["x"].expand(2, -1, -1) / 3
+    J_mixed, x_mixed, _ = Shooter(frozen, grid).rollout(x0)
+    frozen.mixed = False  # every agent through policy_terms
+    J_terms, x_terms, _ = Shooter(frozen, grid).rollout(x0)
+    assert torch.isfinite(J_terms).all() and J_terms.min() > 0
+    torch.testing.assert_close(J_mixed, J_terms, rtol=1e-12, atol=0)
+    torch.testing.assert_close(x_mixed, x_terms, rtol=1e-12, atol=1e-14)
+
+
+@pytest.mark.slow
+def test_compiled_mixed_path_equals_eager_policy_terms():
+    """The compiled mixed piece (forward and backward) against eager policy_terms: J and its
+    gradient with respect to the correction, to rounding (~1 min of CPU, mostly the compile)."""
+    from aci.shooting import Shooter
+
+    ex, W, frozen = _mixed_network(NONLINEAR_AGENT_4["mlp-extended"])
+    grid = ShootingGrid(0.05, 0.0025, 0.025, 0.005)
+    x0 = ex.loop.layout.unpack(ex.initial_state)["x"].expand(2, -1, -1)
+    out = []
+    for compiled in (True, False):
+        frozen.mixed = compiled
+        v = torch.zeros(2, grid.n_pieces, 1, dtype=torch.float64, requires_grad=True)
+        J, _, _ = Shooter(frozen, grid, compile=compiled).rollout(x0, v)
+        J[1, 3].backward()
+        out.append((J.detach(), v.grad))
+    torch.testing.assert_close(out[0][0], out[1][0], rtol=1e-12, atol=0)
+    assert out[1][1].abs().max() > 1e-3
+    torch.testing.assert_close(out[0][1], out[1][1], rtol=0, atol=1e-12 * float(out[1][1].abs().max()))
+
+
 def test_grid_validation():
     with pytest.raises(ValueError, match="does not divide the horizon"):
         ShootingGrid(horizon=10.0, step=0.03)
