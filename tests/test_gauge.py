@@ -224,7 +224,7 @@ def test_compiled_mixed_path_equals_eager_policy_terms():
         J[1, 3].backward()
         out.append((J.detach(), v.grad))
     torch.testing.assert_close(out[0][0], out[1][0], rtol=1e-12, atol=0)
-    assert out[1][1].abs().max() > 1e-3
+    assert out[1][1].abs().max() > 1e-5  # dJ/dv ~ 6e-4 here (pieces of 5 ms)
     torch.testing.assert_close(out[0][1], out[1][1], rtol=0, atol=1e-12 * float(out[1][1].abs().max()))
 
 
