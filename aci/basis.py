@@ -30,6 +30,8 @@ from torch import nn
 
 from .autodiff import value_and_jacobian
 from .bases import BasisError
+from .bases.centered import Centered, weighted_gradient  # noqa: F401  (aci.basis.weighted_gradient)
+from .bases.mlp import ACTIVATION_DERIVATIVES, ACTIVATIONS, MLPBasis  # noqa: F401
 from .plugins import import_user_class
 from .values import ConfigError
 
@@ -349,142 +351,6 @@ class PolynomialBasis(nn.Module):
                         term = term * E[..., index[:, j]]
                 grad = grad.index_add(-1, index[:, p], term)
         return grad
-
-
-def _softplus(x):
-    return nn.functional.softplus(x)
-
-
-ACTIVATIONS = {"tanh": torch.tanh, "sigmoid": torch.sigmoid, "softplus": _softplus,
-               "silu": nn.functional.silu, "gelu": nn.functional.gelu}
-
-
-def _softplus_derivative(z):
-    # torch's softplus is z itself above its threshold 20 (beta 1): derivative 1 there, as its autograd
-    return torch.where(z > 20.0, torch.ones_like(z), torch.sigmoid(z))
-
-
-def _silu_derivative(z):
-    s = torch.sigmoid(z)
-    return s * (1 + z * (1 - s))
-
-
-def _gelu_derivative(z):
-    # the exact (erf) gelu, nn.functional.gelu's default: Phi(z) + z phi(z)
-    return 0.5 * (1 + torch.erf(z / math.sqrt(2.0))) + z * torch.exp(-0.5 * z * z) / math.sqrt(2 * math.pi)
-
-
-ACTIVATION_DERIVATIVES = {"tanh": lambda z: 1 - torch.tanh(z) ** 2,
-                          "sigmoid": lambda z: torch.sigmoid(z) * (1 - torch.sigmoid(z)),
-                          "softplus": _softplus_derivative, "silu": _silu_derivative, "gelu": _gelu_derivative}
-"""``act'(z)`` of each activation in closed form (:meth:`MLPBasis.weighted_gradient`)."""
-"""Hidden-layer activations of :class:`MLPBasis`: smooth ones only. The actor uses ``d sigma / d e``
-and the theory a continuously differentiable basis; ``relu`` is not, and after
-:class:`Centered` removes the linear part its features would be piecewise linear with no
-curvature at all."""
-
-
-class MLPBasis(nn.Module):
-    """A fixed random multilayer perceptron: the features are its last hidden layer.
-
-    ``h_0 = E``, ``h_l = act(W_l h_{l-1} + b_l)`` for the widths ``hidden = [w_1, .., w_L]``;
-    ``f(E) = h_L`` (``M = w_L``). The hidden layers are buffers, fixed during the run (the
-    learnt weights are the critic's ``Wc``, ODE states, never ``nn.Parameter``).
-
-    Initialisation (seeded, reproducible across torch versions): a ``torch.Generator`` seeded
-    with ``seed`` draws, layer after layer, ``W_l`` then ``b_l``, every entry uniform in
-    ``[-1/sqrt(fan_in), 1/sqrt(fan_in)]`` (the bound of torch's default ``nn.Linear`` init),
-    in float64, then cast to ``dtype``. Agents with the same ``seed`` and neighbourhood size get
-    the same network, so :class:`NetworkBasis` evaluates them in one call.
-
-    ``f`` does not vanish at 0 and has a non-zero gradient there; :func:`build_basis` wraps
-    it in :class:`Centered`. The default activation is softplus: a centred softplus unit is
-    convex and non-negative, with curvature ``sigmoid'(b) > 0`` at the origin, like a value
-    function; a centred tanh unit's curvature ``-2 tanh(b) sech(b)^2`` changes sign with the bias
-    and is small under this init (the fits in ``experiments/deeper_critic.py`` need larger
-    weights with tanh).
-    """
-
-    def __init__(self, n_inputs: int, hidden: Sequence[int], *, activation: str = "softplus", seed: int = 0,
-                 dtype=torch.float64):
-        super().__init__()
-        if activation not in ACTIVATIONS:
-            raise ValueError(f"unknown activation {activation!r}; valid: {', '.join(ACTIVATIONS)}")
-        self.activation, self.seed, self.widths = activation, seed, [n_inputs, *hidden]
-        gen = torch.Generator().manual_seed(seed)
-        for layer, (fan_in, fan_out) in enumerate(itertools.pairwise(self.widths)):
-            bound = 1.0 / math.sqrt(fan_in)
-            weight = (2 * torch.rand(fan_out, fan_in, generator=gen, dtype=torch.float64) - 1) * bound
-            bias = (2 * torch.rand(fan_out, generator=gen, dtype=torch.float64) - 1) * bound
-            self.register_buffer(f"weight_{layer}", weight.to(dtype))
-            self.register_buffer(f"bias_{layer}", bias.to(dtype))
-
-    def extra_repr(self) -> str:
-        return f"widths={self.widths}, activation={self.activation!r}, seed={self.seed}"
-
-    def forward(self, E: torch.Tensor) -> torch.Tensor:
-        act = ACTIVATIONS[self.activation]
-        h = E
-        for layer in range(len(self.widths) - 1):
-            h = act(h @ getattr(self, f"weight_{layer}").T + getattr(self, f"bias_{layer}"))
-        return h
-
-    def weighted_gradient(self, E: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-        """``d (w' f(E)) / d E`` (..., D) for weights ``w`` (..., M): backpropagation in closed
-        form, ``g_L = w``, ``g_{l-1} = (g_l * act'(z_l)) W_l`` with ``z_l = W_l h_{l-1} + b_l``
-        (the frozen gauge's path; equal to the forward-mode jacobian contracted with ``w``)."""
-        act, derivative = ACTIVATIONS[self.activation], ACTIVATION_DERIVATIVES[self.activation]
-        h, pre = E, []
-        for layer in range(len(self.widths) - 1):
-            pre.append(h @ getattr(self, f"weight_{layer}").T + getattr(self, f"bias_{layer}"))
-            h = act(pre[-1])
-        grad = weights
-        for layer in reversed(range(len(self.widths) - 1)):
-            grad = (grad * derivative(pre[layer])) @ getattr(self, f"weight_{layer}")
-        return grad
-
-
-class Centered(nn.Module):
-    """``sigma(E) = f(E) - f(0) - f'(0) E``: ``f`` without its first-order Taylor part at 0.
-
-    This makes any smooth ``f`` a valid critic basis by construction: ``sigma(0) = 0`` (so
-    ``Vhat(0) = 0``) and ``d sigma / d E (0) = 0`` (so the policy ``u = -1/2 R^-1 g' grad Vhat``
-    vanishes at ``e = 0`` and the origin stays an equilibrium). Only the affine part is removed:
-    the curvature of ``f`` at 0, which sets the local (LQR-like) value, is kept, and ``sigma``
-    need not be even. (The alternative ``f(E) + f(-E) - 2 f(0)`` also has a zero gradient, but
-    costs two evaluations and can only represent even value functions.) For a convex ``f``, e.g.
-    softplus units, each ``sigma_m`` is convex and non-negative.
-
-    Buffers ``value_at_zero`` (M,) and ``jacobian_at_zero`` (M, D), computed once.
-    """
-
-    def __init__(self, inner: nn.Module, n_inputs: int, dtype=torch.float64):
-        super().__init__()
-        self.inner = inner
-        with torch.no_grad():
-            value, jacobian = value_and_jacobian(inner, torch.zeros(n_inputs, dtype=dtype))
-        self.register_buffer("value_at_zero", value.clone())
-        self.register_buffer("jacobian_at_zero", jacobian.clone())
-
-    def forward(self, E: torch.Tensor) -> torch.Tensor:
-        return self.inner(E) - self.value_at_zero - E @ self.jacobian_at_zero.T
-
-    def weighted_gradient(self, E: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-        """``d (w' sigma(E)) / d E = d (w' f(E)) / d E - f'(0)' w`` (:func:`weighted_gradient` of ``f``)."""
-        return weighted_gradient(self.inner, E, weights) - weights @ self.jacobian_at_zero
-
-
-def weighted_gradient(basis: nn.Module, E: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-    """``d (w' sigma(E)) / d E`` (..., D) of a row-wise basis at ``E`` (..., D), weights (..., M).
-
-    The basis's own closed form where it has one (``weighted_gradient``: polynomial, MLP,
-    :class:`Centered`), else its forward-mode jacobian contracted with ``w``. The frozen gauge
-    calls it at every RK4 stage for each agent whose policy is not linear in ``x``.
-    """
-    if hasattr(basis, "weighted_gradient"):
-        return basis.weighted_gradient(E, weights)
-    _, jac = value_and_jacobian(basis, E)  # (..., M, D)
-    return (weights[..., None] * jac).sum(-2)
 
 
 # ---------------------------------------------------------------------------- the registry

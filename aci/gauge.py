@@ -104,9 +104,6 @@ class GaugeSettings:
                              f"{self.cloud_points!r}")
 
 
-# ----------------------------------------------------------------------------- the frozen loop
-# ----------------------------------------------------------------------------- tail and stability
-# ----------------------------------------------------------------------------- best responses
 # ----------------------------------------------------------------------------- HJB residual
 def hjb_residual(loop, critic_weights: torch.Tensor, points: torch.Tensor) -> dict:
     """The HJB residual of the critics' greedy policies with the true drift, at ``points``.

@@ -27,9 +27,9 @@ from .callbacks import Record
 from .checkpoint import CHECKPOINT, Checkpoint, CheckpointError
 from .config import ConfigError, from_dict
 from .experiment import build, compile_choice, scenario_initial_states
-from .records import RecordPolicy, RecordStream
 from .provenance import markdown as provenance_markdown
 from .provenance import provenance
+from .records import RecordPolicy, RecordStream
 from .solver import export_solver_state, import_solver_state, run_simulation, steps_taken
 from .trajectory import PARTS, Trajectory, atomic_write, block_start, scenario_statistics, summarize, write_json
 from .warm_start import is_warm_start

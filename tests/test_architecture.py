@@ -20,10 +20,7 @@ PACKAGE = ROOT / "aci"
 LINE_LIMIT = 600
 """A file of aci/ above this many lines holds more than one concept: split it by concept."""
 
-LONG_FILES = {
-    "basis.py": "the bases, their registry and the one load-time check a basis must pass (basis_size, "
-                "~90 lines); the check reads best next to the bases it guards",
-}
+LONG_FILES: dict[str, str] = {}
 """Files allowed past :data:`LINE_LIMIT`, each with the reason it must be one file."""
 
 REGISTERED = re.compile(r"^aci\.([\w.]+):\w+$")
