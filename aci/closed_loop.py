@@ -33,6 +33,7 @@ from .extrapolation import Extrapolation
 from .graph import Graph
 from .linalg import spectral_norm
 from .probe import Probe
+from .stability_gate import StabilityGate
 from .state import StateLayout
 
 
@@ -96,14 +97,17 @@ class ClosedLoop(nn.Module):
     probe : Probe
     extrapolation : Extrapolation, optional
         Bellman-error extrapolation at hypothetical points (:mod:`aci.extrapolation`).
+    gate : StabilityGate, optional
+        With the ``evaluation`` update: the actors' targets are gated to keep the linearised
+        loop stable (:mod:`aci.stability_gate`).
     """
 
     def __init__(self, graph: Graph, dynamics: ControlAffine, identifier: nn.Module,
                  critic: Critic, actor: Actor, state_weights: torch.Tensor,
                  input_weights: torch.Tensor, probe: Probe,
-                 extrapolation: Extrapolation | None = None):
+                 extrapolation: Extrapolation | None = None, gate: StabilityGate | None = None):
         super().__init__()
-        self.extrapolation = extrapolation
+        self.extrapolation, self.gate = extrapolation, gate
         self._point_evaluation = self.evaluate_at_points
         self.graph = graph
         self.ops = graph.operators(state_weights.dtype)
@@ -151,7 +155,7 @@ class ClosedLoop(nn.Module):
             return self.layout.pack(parts)
         parts.update(ex.initial_state(B, scenario, device=x0.device))
         if ex.evaluates:
-            parts["critic_weights"] = self._evaluated_critic(parts, self.evaluate_at_points)
+            parts["critic_weights"] = self._gated(parts, self._evaluated_critic(parts, self.evaluate_at_points))
         return self.layout.pack(parts)
 
     # ------------------------------------------------------------------ evaluation
@@ -383,8 +387,12 @@ class ClosedLoop(nn.Module):
         index = round(t / ex.redraw_every)
         p = dict(p, extrapolation_offsets=ex.redraw(p["extrapolation_offsets"], index))
         if ex.evaluates:
-            p["critic_weights"] = self._evaluated_critic(p, self._point_evaluation)
+            p["critic_weights"] = self._gated(p, self._evaluated_critic(p, self._point_evaluation))
         return self.layout.pack(p), None
+
+    def _gated(self, parts: dict, critic_weights: torch.Tensor) -> torch.Tensor:
+        """The evaluated ``critic_weights``, or with a :attr:`gate` the actors' gated targets."""
+        return critic_weights if self.gate is None else self.gate(self, parts, critic_weights)
 
     def _evaluated_critic(self, parts: dict, evaluation) -> torch.Tensor:
         """The critic weights (B, N, M) after an evaluation: ``evaluation(parts)`` for the

@@ -329,6 +329,16 @@ class ExtrapolationConfig:
     """Keys the draws with the scenario and the redraw index."""
     ridge: float = 1e-10
     """Relative ridge of the least-squares fit (times ``trace / M_i``)."""
+    stability_gate: bool = False
+    """``evaluation`` only: move each actor towards its evaluated critic only as far as the
+    network's loop linearised at the origin stays stable (a backtracking line search at every
+    evaluation, :mod:`aci.stability_gate`); the critic weights then hold the gated target."""
+    gate_margin: float = 0.05
+    """``stability_gate``: a target may give the linearised loop a largest real part of at
+    most ``-gate_margin`` (or no worse than the actors' own weights, where those do worse)."""
+    gate_halvings: int = 6
+    """``stability_gate``: the steps tried are ``1, 1/2, ..., 2^-gate_halvings`` of the way to
+    the critic; none passing, the actor stands still."""
 
 
 @dataclass(frozen=True)

@@ -19,6 +19,7 @@ from .graph import Graph
 from .identifier import ConcurrentIdentifier, DynamicNeuralIdentifier, ExactIdentifier
 from .probe import Probe
 from .solver import SimulationResult, run_simulation
+from .stability_gate import StabilityGate
 from .values import ConfigError, matrix, probe_amplitudes
 
 COMPILE_THRESHOLD_STEPS = 2_500
@@ -205,8 +206,10 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
     extrapolation = Extrapolation(N, n, n_points=xc.n_points, box=xc.box, points=xc.points,
                                   update=xc.update, redraw_every=xc.redraw_every, seed=xc.seed,
                                   ridge=xc.ridge, dtype=dtype) if xc.enabled else None
+    gate = (StabilityGate(xc.gate_margin, xc.gate_halvings)
+            if xc.enabled and xc.update == "evaluation" and xc.stability_gate else None)
     loop = ClosedLoop(graph, dynamics, identifier, critic, actor, state_weights.to(dtype),
-                      input_weights, probe, extrapolation)
+                      input_weights, probe, extrapolation, gate)
 
     def padded(kind):
         w = torch.zeros(N, M, dtype=dtype)

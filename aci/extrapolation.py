@@ -194,6 +194,14 @@ def check_extrapolation_config(cfg, basis_sizes: list[int], n_states: int) -> No
     positive(e.box, "extrapolation.box")
     positive(e.ridge, "extrapolation.ridge", allow_zero=True)
     positive(e.redraw_every, "extrapolation.redraw_every")
+    if e.stability_gate and e.update != "evaluation":
+        raise ConfigError("extrapolation.stability_gate: gates the actor's target at each "
+                          "least-squares evaluation, so it needs update: evaluation (got "
+                          f"{e.update!r}); set stability_gate: false or update: evaluation")
+    positive(e.gate_margin, "extrapolation.gate_margin", allow_zero=True)
+    if e.gate_halvings < 0 or e.gate_halvings > 30:
+        raise ConfigError(f"extrapolation.gate_halvings: must be an integer in 0..30 (steps 1, 1/2, "
+                          f"..., 2^-gate_halvings), got {e.gate_halvings!r}")
     ratio = e.redraw_every / cfg.solver.step_size
     if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
         raise ConfigError(f"extrapolation.redraw_every: must be a whole multiple of "

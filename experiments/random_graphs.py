@@ -61,6 +61,7 @@ from aci.check import linearised_eigenvalues  # noqa: E402
 from aci.config import from_dict  # noqa: E402
 from aci.graph import Graph  # noqa: E402
 from aci.random_graphs import has_cycle, network_dict, random_graph  # noqa: E402
+from aci.raw import apply_overrides  # noqa: E402
 from aci.trajectory import Trajectory  # noqa: E402
 
 TOLERANCE = 0.01
@@ -86,8 +87,9 @@ def features(support_size: int, n: int = 2) -> int:
 
 
 def config_dict(g: dict, method: str, *, starts: int, duration: float, step: float | None,
-                record_every: float) -> dict:
-    """The config dict of graph ``g`` for ``method`` (module docstring)."""
+                record_every: float, overrides: list[str] = ()) -> dict:
+    """The config dict of graph ``g`` for ``method`` (module docstring), then ``overrides``
+    (``a.b=value``, as ``--set`` of ``python -m aci.train``)."""
     base = yaml.safe_load((ROOT / METHODS[method]).read_text())
     net = network_dict(g["adjacency"], g["pinning"], q_neighbours=0.5, x0_spread=3.0, seed=g["graph"],
                        name=f"random_graph_{g['graph']:02d}_{method}")
@@ -113,7 +115,7 @@ def config_dict(g: dict, method: str, *, starts: int, duration: float, step: flo
     cfg["solver"].update(duration=duration, record_every=record_every, chunk=5.0)
     cfg["log"] = {"tensorboard": False}
     cfg["scenarios"] = {"count": starts, "initial_state": "uniform", "spread": 3.0, "seed": 1000 + g["graph"]}
-    return cfg
+    return apply_overrides(cfg, list(overrides)) if overrides else cfg
 
 
 def final_max_real_part(cfg_dict: dict, traj: Trajectory, scenario: int) -> float:
@@ -132,7 +134,7 @@ def final_max_real_part(cfg_dict: dict, traj: Trajectory, scenario: int) -> floa
 def run_graph(k: int, args) -> dict:
     g = graph_of(k)
     cfg_dict = config_dict(g, args.method, starts=args.starts, duration=args.duration, step=args.step,
-                           record_every=args.record_every)
+                           record_every=args.record_every, overrides=args.set)
     cfg = from_dict(cfg_dict)
     start_real = float(linearised_eigenvalues(cfg).real.max())
     out = args.out / "runs" / f"graph_{k:02d}"
@@ -222,6 +224,8 @@ def parse_args(argv=None):
     p.add_argument("--record-every", type=float, default=0.1)
     p.add_argument("--report", action="store_true", help="only tabulate the graphs' files in OUT")
     p.add_argument("--keep-trajectories", type=int, default=10)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key of every graph (as aci.train's --set), e.g. actor.eta_a")
     return p.parse_args(argv)
 
 
