@@ -9,9 +9,10 @@
 # S_6 = {1, ..., 6}: M_i = 3, 10, 21, 55, 55, 78 features in the full quadratic basis, so
 # n_points = 150 > max M (policy evaluation needs more points than features).
 #
-# Deviations from the paper: no probe; the extended support; the cooperative start (Zhang,
-# Lewis and Das, IEEE TAC 2011): u_i = -c K e_i with K the single agent's LQR gain at the
-# origin (P = diag(0.5, 1), its known V*) and c = 1.05 / (2 min Re lambda(L + G)) = 1.3745
+# Deviations from the paper: no probe; the extended support; the stability-gated actor
+# (docs/method.md#stability-gate); the cooperative start (Zhang, Lewis and Das, IEEE TAC
+# 2011): u_i = -c K e_i with K the single agent's LQR gain at the origin (P = diag(0.5, 1),
+# its known V*) and c = 1.05 / (2 min Re lambda(L + G)) = 1.3745
 # (min Re lambda = 0.382), written as the own-error block P c / (d_i + a_i0). Check it
 # (largest real part -0.86): python -m aci.check configs/six_agents_extended.yaml
 # `--set agent_defaults.basis.support=neighbourhood` (and n_points 50) is the paper's basis.
@@ -51,6 +52,7 @@ extrapolation:
   box: 1.0
   redraw_every: 0.1
   update: evaluation
+  stability_gate: true          # each actor moves only as far as the linearised loop stays stable
 agent_defaults:
   Q: 1.0
   R: 1.0

@@ -5,6 +5,7 @@ Usage::
     python experiments/random_graphs.py --out runs/random_graphs                   # 50 graphs x 5 starts
     python experiments/random_graphs.py --out runs/random_graphs --graphs 2 --duration 5   # quick
     python experiments/random_graphs.py --out runs/random_graphs_seed --method seed --graphs 10
+    python experiments/random_graphs.py --out runs/g44 --only 44 --step 0.01 --set extrapolation.box=2
 
 Graphs: graph ``k`` (k = 0, 1, ...) is :func:`aci.random_graphs.random_graph` with ``seed = k``,
 ``4 + k % 7`` agents, ``1 + k % 3`` pinned (at most N - 2), in-degree at most 3, and a requested
@@ -18,8 +19,10 @@ Methods (``--method``):
 - ``extrapolation`` (the recommended any-graph settings): configs/five_agents_extrapolation.yaml's
   solver, extrapolation and gains (policy evaluation at ``around_state`` points every 0.1 s, box 1,
   ``eta_a = 0.2``, exact drift, no probe), with every critic over its agent's extended
-  neighbourhood (``basis.support: extended``) and ``n_points = max(150, ceil(1.5 max_i M_i))``
-  (the least squares needs more points than features). ``--step`` sets RK4's step (default
+  neighbourhood (``basis.support: extended``), ``n_points = max(150, ceil(1.5 max_i M_i))``
+  (the least squares needs more points than features) and the stability-gated actor
+  (``extrapolation.stability_gate: true``, aci/stability_gate.py; ``--set
+  extrapolation.stability_gate=false`` for the ungated method). ``--step`` sets RK4's step (default
   1e-3, that config's).
 - ``seed``: configs/five_agents.yaml's settings (the seed's method: DNN identifier, probe, the
   flowing critic and actor, split_rk4 at 5e-4), same graphs, starts, Q and start.
@@ -104,6 +107,7 @@ def config_dict(g: dict, method: str, *, starts: int, duration: float, step: flo
         graph = Graph(g["adjacency"], g["pinning"], supports=["extended"] * g["n_agents"])
         m_max = max(features(len(graph.support(i))) for i in range(g["n_agents"]))
         cfg["extrapolation"]["n_points"] = max(150, math.ceil(1.5 * m_max))
+        cfg["extrapolation"]["stability_gate"] = True  # aci/stability_gate.py: graphs 23 and 44 failed without it
         g["max_features"] = m_max
         if step is not None:
             cfg["solver"]["step_size"] = step
