@@ -101,7 +101,7 @@ class StabilityGate:
         """The largest real part of ``J``'s eigenvalues (B,); NaN where ``J`` is not finite."""
         J = self.jacobian(loop, actor_weights, drift)
         finite = torch.isfinite(J).all(-1).all(-1)
-        safe = torch.where(finite[:, None, None], J, -torch.eye(J.shape[-1], dtype=J.dtype))
+        safe = torch.where(finite[:, None, None], J, -torch.eye(J.shape[-1], dtype=J.dtype, device=J.device))
         re = torch.linalg.eigvals(safe).real.amax(-1)
         return torch.where(finite, re, torch.full_like(re, float("nan")))
 

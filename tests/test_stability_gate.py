@@ -127,8 +127,9 @@ def test_bad_gate_settings_are_config_errors(change, message):
 
 @pytest.mark.parametrize("gate", [False, True])
 def test_gate_keeps_the_learnt_loop_stable_on_graph_44_start_3(gate):
-    """Without the gate the learnt actor's linearised loop is unstable by 1 s (+0.37 at 1 s in
-    the benchmark's run, agent 5 at ||x|| 3.7); with it, it stays at or below -margin."""
+    """Start 3 as a single scenario (its own draws of the points, not the batch's): without the
+    gate the learnt actor's linearised loop is unstable by 1.2 s (in the benchmark's batch, +0.37
+    at 1 s, agent 5 at ||x|| 3.7); with it, it stays at or below -margin."""
     d = graph_config(44, gate=gate, duration=1.2, start=3)
     cfg = from_dict(d)
     ex = build(cfg)
@@ -143,3 +144,20 @@ def test_gate_keeps_the_learnt_loop_stable_on_graph_44_start_3(gate):
         assert real <= -cfg.extrapolation.gate_margin + 1e-9
     else:
         assert real > 0  # what the gate prevents: this start fails without it
+
+
+@pytest.mark.slow  # a 5-scenario batch: 40 s on the loaded 2-core machine
+def test_gate_changes_nothing_where_every_step_is_safe():
+    """In the benchmark's batch of graph 44, start 4's row never needs the gate (its gated and
+    ungated runs are bitwise equal over 60 s), while start 3's does from the first
+    evaluation: over 0.5 s row 4 is bitwise the ungated one and row 3 is not."""
+    states = []
+    for gate in (False, True):
+        cfg = from_dict(graph_config(44, gate=gate, duration=0.5))
+        ex = build(cfg)
+        s = cfg.solver
+        states.append(run_simulation(ex.loop, ex.initial_state, duration=s.duration, method=s.method,
+                                     step_size=s.step_size, record_every=s.record_every,
+                                     chunk=s.chunk).states)
+    torch.testing.assert_close(states[1][:, 4], states[0][:, 4], rtol=0, atol=0)
+    assert not torch.equal(states[1][:, 3], states[0][:, 3])
