@@ -146,7 +146,6 @@ def test_gate_keeps_the_learnt_loop_stable_on_graph_44_start_3(gate):
         assert real > 0  # what the gate prevents: this start fails without it
 
 
-@pytest.mark.slow  # a 5-scenario batch: 40 s on the loaded 2-core machine
 def test_gate_changes_nothing_where_every_step_is_safe():
     """In the benchmark's batch of graph 44, start 4's row never needs the gate (its gated and
     ungated runs are bitwise equal over 60 s), while start 3's does from the first
