@@ -18,6 +18,7 @@ from .graph import Graph
 from .identifier import build_identifier
 from .probe import Probe
 from .solver import SimulationResult, run_simulation
+from .stability_gate import StabilityGate
 from .validate import plan_of
 from .values import ConfigError, matrix, probe_amplitudes
 
@@ -195,8 +196,10 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
     extrapolation = Extrapolation(N, n, n_points=xc.n_points, box=xc.box, points=xc.points,
                                   update=xc.update, redraw_every=xc.redraw_every, seed=xc.seed,
                                   ridge=xc.ridge, dtype=dtype) if xc.enabled else None
+    gate = (StabilityGate(xc.gate_margin, xc.gate_halvings)
+            if xc.enabled and xc.update == "evaluation" and xc.stability_gate else None)
     loop = ClosedLoop(graph, dynamics, identifier, critic, actor, state_weights.to(dtype),
-                      input_weights, probe, extrapolation)
+                      input_weights, probe, extrapolation, gate)
 
     def padded(resolved):
         w = torch.zeros(N, M, dtype=dtype)

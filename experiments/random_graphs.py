@@ -5,6 +5,7 @@ Usage::
     python experiments/random_graphs.py --out runs/random_graphs                   # 50 graphs x 5 starts
     python experiments/random_graphs.py --out runs/random_graphs --graphs 2 --duration 5   # quick
     python experiments/random_graphs.py --out runs/random_graphs_seed --method seed --graphs 10
+    python experiments/random_graphs.py --out runs/g44 --only 44 --step 0.01 --set extrapolation.box=2
 
 Graphs: graph ``k`` (k = 0, 1, ...) is :func:`aci.random_graphs.random_graph` with ``seed = k``,
 ``4 + k % 7`` agents, ``1 + k % 3`` pinned (at most N - 2), in-degree at most 3, and a requested
@@ -18,8 +19,10 @@ Methods (``--method``):
 - ``extrapolation`` (the recommended any-graph settings): configs/five_agents_extrapolation.yaml's
   solver, extrapolation and gains (policy evaluation at ``around_state`` points every 0.1 s, box 1,
   ``eta_a = 0.2``, exact drift, no probe), with every critic over its agent's extended
-  neighbourhood (``basis.support: extended``) and ``n_points = max(150, ceil(1.5 max_i M_i))``
-  (the least squares needs more points than features). ``--step`` sets RK4's step (default
+  neighbourhood (``basis.support: extended``), ``n_points = max(150, ceil(1.5 max_i M_i))``
+  (the least squares needs more points than features) and the stability-gated actor
+  (``extrapolation.stability_gate: true``, aci/stability_gate.py; ``--set
+  extrapolation.stability_gate=false`` for the ungated method). ``--step`` sets RK4's step (default
   1e-3, that config's).
 - ``seed``: configs/five_agents.yaml's settings (the seed's method: DNN identifier, probe, the
   flowing critic and actor, split_rk4 at 5e-4), same graphs, starts, Q and start.
@@ -61,6 +64,7 @@ from aci.check import linearised_eigenvalues  # noqa: E402
 from aci.config import from_dict  # noqa: E402
 from aci.graph import Graph  # noqa: E402
 from aci.random_graphs import has_cycle, network_dict, random_graph  # noqa: E402
+from aci.raw import apply_overrides  # noqa: E402
 from aci.trajectory import Trajectory  # noqa: E402
 
 TOLERANCE = 0.01
@@ -86,8 +90,9 @@ def features(support_size: int, n: int = 2) -> int:
 
 
 def config_dict(g: dict, method: str, *, starts: int, duration: float, step: float | None,
-                record_every: float) -> dict:
-    """The config dict of graph ``g`` for ``method`` (module docstring)."""
+                record_every: float, overrides: list[str] = ()) -> dict:
+    """The config dict of graph ``g`` for ``method`` (module docstring), then ``overrides``
+    (``a.b=value``, as ``--set`` of ``python -m aci.train``)."""
     base = yaml.safe_load((ROOT / METHODS[method]).read_text())
     net = network_dict(g["adjacency"], g["pinning"], q_neighbours=0.5, x0_spread=3.0, seed=g["graph"],
                        name=f"random_graph_{g['graph']:02d}_{method}")
@@ -102,6 +107,7 @@ def config_dict(g: dict, method: str, *, starts: int, duration: float, step: flo
         graph = Graph(g["adjacency"], g["pinning"], supports=["extended"] * g["n_agents"])
         m_max = max(features(len(graph.support(i))) for i in range(g["n_agents"]))
         cfg["extrapolation"]["n_points"] = max(150, math.ceil(1.5 * m_max))
+        cfg["extrapolation"]["stability_gate"] = True  # aci/stability_gate.py: graphs 23 and 44 failed without it
         g["max_features"] = m_max
         if step is not None:
             cfg["solver"]["step_size"] = step
@@ -113,7 +119,7 @@ def config_dict(g: dict, method: str, *, starts: int, duration: float, step: flo
     cfg["solver"].update(duration=duration, record_every=record_every, chunk=5.0)
     cfg["log"] = {"tensorboard": False}
     cfg["scenarios"] = {"count": starts, "initial_state": "uniform", "spread": 3.0, "seed": 1000 + g["graph"]}
-    return cfg
+    return apply_overrides(cfg, list(overrides)) if overrides else cfg
 
 
 def final_max_real_part(cfg_dict: dict, traj: Trajectory, scenario: int) -> float:
@@ -132,7 +138,7 @@ def final_max_real_part(cfg_dict: dict, traj: Trajectory, scenario: int) -> floa
 def run_graph(k: int, args) -> dict:
     g = graph_of(k)
     cfg_dict = config_dict(g, args.method, starts=args.starts, duration=args.duration, step=args.step,
-                           record_every=args.record_every)
+                           record_every=args.record_every, overrides=args.set)
     cfg = from_dict(cfg_dict)
     start_real = float(linearised_eigenvalues(cfg).real.max())
     out = args.out / "runs" / f"graph_{k:02d}"
@@ -222,6 +228,8 @@ def parse_args(argv=None):
     p.add_argument("--record-every", type=float, default=0.1)
     p.add_argument("--report", action="store_true", help="only tabulate the graphs' files in OUT")
     p.add_argument("--keep-trajectories", type=int, default=10)
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key of every graph (as aci.train's --set), e.g. actor.eta_a")
     return p.parse_args(argv)
 
 
