@@ -207,6 +207,24 @@ class CooperativeSolution:
     network: CooperativeStart
 
 
+def network_largest_real_part(A_blocks, BK_blocks, pinned_laplacian: np.ndarray, c: float,
+                              spectrum: np.ndarray | None = None) -> float:
+    """``max Re lambda`` of :func:`network_loop`.
+
+    With ``spectrum``, the eigenvalues ``lambda_k`` of ``L + G``, the agents must be identical
+    (one ``A``, one ``B K``): the loop ``I (x) A - c (L + G) (x) B K`` is then similar to a block
+    triangular matrix with the blocks ``A - c lambda_k B K`` (a Schur form of ``L + G``, Fax and
+    Murray 2004), so its spectrum is theirs: ``N`` eigenproblems of ``n x n`` instead of one of
+    ``N n x N n`` (O(N) after the O(N^3) ``spectrum``, which is 8x cheaper at n = 2; the same
+    value to rounding, tests/test_cooperative.py).
+    """
+    if spectrum is None:
+        return float(np.linalg.eigvals(network_loop(A_blocks, BK_blocks, pinned_laplacian, c)).real.max())
+    A, BK = np.asarray(A_blocks[0], dtype=complex), np.asarray(BK_blocks[0], dtype=complex)
+    blocks = A[None] - c * np.asarray(spectrum)[:, None, None] * BK[None]
+    return float(np.linalg.eigvals(blocks).real.max())
+
+
 def network_loop(A_blocks, BK_blocks, pinned_laplacian: np.ndarray, c: float) -> np.ndarray:
     """``blockdiag(A_i) - c blockdiag(B_i K_i) ((L + G) (x) I_n)`` (N n, N n): the linearised
     network under ``u_i = -c K_i e_i`` (``e = ((L + G) (x) I_n) x``, ``x_i' = A_i x_i + B_i u_i``)."""
@@ -216,7 +234,7 @@ def network_loop(A_blocks, BK_blocks, pinned_laplacian: np.ndarray, c: float) ->
     return block_diag(*A_blocks) - c * block_diag(*BK_blocks) @ np.kron(pinned_laplacian, np.eye(n))
 
 
-_COOPERATIVE_CACHE: list = []  # (cfg, adjacency, pinning, CooperativeStart): one solve per config
+_COOPERATIVE_CACHE: list = []  # (cfg, graph, adjacency, pinning, CooperativeStart): one solve per config
 
 
 def cooperative_start(cfg, graph) -> CooperativeStart:
@@ -227,30 +245,38 @@ def cooperative_start(cfg, graph) -> CooperativeStart:
     :class:`InitialWeightsError` when none is Hurwitz or an agent's linearisation is not
     stabilisable.
     """
+    # Every agent asks (and the validation and the build each once): the graph object is looked
+    # up first, so that the N x N comparison is not made N times.
     for entry in _COOPERATIVE_CACHE:
-        if (entry[0] is cfg and np.array_equal(entry[1], graph.adjacency)
-                and np.array_equal(entry[2], graph.pinning)):
-            return entry[3]
+        if entry[0] is cfg and (entry[1] is graph or (np.array_equal(entry[2], graph.adjacency)
+                                                      and np.array_equal(entry[3], graph.pinning))):
+            return entry[4]
     from .dynamics import build_dynamics, linearisation
 
     riccati, input_feedback = [], []
+    solved: dict = {}  # agents of the same model, Q and R share one linearisation and Riccati solve
     for j, (agent, dyn) in enumerate(zip(cfg.agents, cfg.agent_dynamics(), strict=True)):
-        model = build_dynamics(dyn)
-        A, B = (t.numpy() for t in linearisation(model))
-        Q = matrix(agent.Q, model.n_states, f"agents.{j + 1}.Q")
-        R = matrix(agent.R, model.n_inputs, f"agents.{j + 1}.R")
-        try:
-            P, eig = lqr(A, B, Q, R)
-        except InitialWeightsError as err:
-            raise InitialWeightsError(f"agent {j + 1}: {err}") from None
-        riccati.append(LQRSolution(A, B, P, eig))
-        input_feedback.append(B @ np.linalg.solve(R, B.T @ P))  # B_i K_i
+        key = (repr(dyn), repr(agent.Q), repr(agent.R))
+        if key not in solved:
+            model = build_dynamics(dyn)
+            A, B = (t.numpy() for t in linearisation(model))
+            Q = matrix(agent.Q, model.n_states, f"agents.{j + 1}.Q")
+            R = matrix(agent.R, model.n_inputs, f"agents.{j + 1}.R")
+            try:
+                P, eig = lqr(A, B, Q, R)
+            except InitialWeightsError as err:
+                raise InitialWeightsError(f"agent {j + 1}: {err}") from None
+            solved[key] = (LQRSolution(A, B, P, eig), B @ np.linalg.solve(R, B.T @ P))  # B_i K_i
+        riccati.append(solved[key][0])
+        input_feedback.append(solved[key][1])
     c_min = coupling_gain(graph.pinned_laplacian, margin=1.0)
     tried = []
+    # identical agents: the network's spectrum from N blocks of n x n, not one of N n x N n
+    spectrum = np.linalg.eigvals(graph.pinned_laplacian) if len(solved) == 1 else None
     for k in range(MAX_DOUBLINGS + 1):
         c = COUPLING_MARGIN * c_min * 2**k
-        loop = network_loop([r.A for r in riccati], input_feedback, graph.pinned_laplacian, c)
-        tried.append((c, float(np.linalg.eigvals(loop).real.max())))
+        tried.append((c, network_largest_real_part([r.A for r in riccati], input_feedback,
+                                                   graph.pinned_laplacian, c, spectrum)))
         if tried[-1][1] < 0:
             break
     else:
@@ -261,7 +287,7 @@ def cooperative_start(cfg, graph) -> CooperativeStart:
             f"identical agents, and these agents' linearisations differ too much for one gain: "
             f"give initial weights by hand and check them with python -m aci.check")
     start = CooperativeStart(c, c_min, tuple(riccati), tuple(tried))
-    _COOPERATIVE_CACHE[:] = [(cfg, graph.adjacency.copy(), graph.pinning.copy(), start),
+    _COOPERATIVE_CACHE[:] = [(cfg, graph, graph.adjacency.copy(), graph.pinning.copy(), start),
                              *_COOPERATIVE_CACHE[:3]]
     return start
 

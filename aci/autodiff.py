@@ -73,3 +73,20 @@ def value_and_derivative(fn, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tenso
         value, derivative = fwAD.unpack_dual(out)
     return value, derivative
 
+
+
+def value_and_directional_derivatives(fn, x: torch.Tensor, tangents: torch.Tensor):
+    """``fn(x)`` (..., M) and the directional derivatives ``(d fn / d x) v_t`` (T, ..., M) for a
+    row-wise ``fn``, ``x`` (..., D) and ``T`` tangents ``v_t`` (T, ..., D), one per copy of ``x``.
+
+    The same forward-mode pass as :func:`value_and_jacobian`, with the given tangents in place
+    of the ``D`` unit ones: where only ``T << D`` directions are needed (the regressor
+    ``omega = sum_k (d sigma / d e_k) Upsilon_k``, one direction; ``L_sigma``, ``n``), it costs
+    ``T / D`` of the full jacobian.
+    """
+    T = tangents.shape[0]
+    primal = x.expand(T, *x.shape).contiguous()
+    with fwAD.dual_level():
+        out = fn(fwAD.make_dual(primal, tangents.contiguous()))
+        value, derivative = fwAD.unpack_dual(out)
+    return value[0], derivative

@@ -28,7 +28,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from .autodiff import value_and_jacobian
+from .autodiff import value_and_directional_derivatives, value_and_jacobian
 from .bases import BasisError
 from .plugins import import_user_class
 from .values import ConfigError
@@ -259,6 +259,43 @@ class NetworkBasis(nn.Module):
         else:
             sigma, jacobian = torch.cat(sigmas, dim=1), torch.cat(jacobians, dim=1)
         return sigma[:, self.inverse_order], jacobian[:, self.inverse_order]
+
+    def directional(self, E: torch.Tensor, tangents: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Features and directional derivatives for every agent, without the full jacobian.
+
+        Parameters
+        ----------
+        E : tensor (B, N, K, n)
+            Padded neighbourhood errors, as in :meth:`forward`.
+        tangents : tensor (T, B, N, K, n)
+            ``T`` directions ``v_t`` per agent, laid out like ``E``.
+
+        Returns
+        -------
+        sigma : tensor (B, N, M)
+        derivatives : tensor (T, B, N, M)
+            ``sum_k (d sigma_i / d e_k) v_{t,k}``: :meth:`forward`'s jacobian contracted with
+            each direction, by one forward-mode pass with ``T`` tangents instead of ``K n``
+            (:func:`aci.autodiff.value_and_directional_derivatives`).
+        """
+        M = self.n_basis
+        B, T = E.shape[0], tangents.shape[0]
+        if self.single_unit:
+            return value_and_directional_derivatives(self.unit_modules[0], E.flatten(-2), tangents.flatten(-2))
+        sigmas, derivatives = [], []
+        for u, members in enumerate(self.unit_members):
+            k_u, m_u = self.unit_slots[u], self.unit_features[u]
+            index = getattr(self, f"unit_{u}_index")
+            E_u = E[:, index, :k_u, :].reshape(B, len(members), -1)
+            V_u = tangents[:, :, index, :k_u, :].reshape(T, B, len(members), -1)
+            sig, der = value_and_directional_derivatives(self.unit_modules[u], E_u, V_u)
+            sigmas.append(nn.functional.pad(sig, (0, M - m_u)))
+            derivatives.append(nn.functional.pad(der, (0, M - m_u)))
+        if len(sigmas) == 1:
+            sigma, derivative = sigmas[0], derivatives[0]
+        else:
+            sigma, derivative = torch.cat(sigmas, dim=1), torch.cat(derivatives, dim=2)
+        return sigma[:, self.inverse_order], derivative[:, :, self.inverse_order]
 
 
 

@@ -113,19 +113,31 @@ class ClosedLoop(nn.Module):
         self.register_buffer("input_weights", input_weights)
         self.register_buffer("input_weights_inv", torch.linalg.inv(input_weights))
         N, n, M = graph.n_agents, dynamics.n_states, critic.n_basis
-        shapes = {"x": (n,), **identifier.state_shapes, "critic_weights": (M,),
-                  "critic_gain": (M, M), "actor_weights": (M,), "cost": (),
+        self.carries_gain = critic.flows
+        """Whether the state holds the critic gain ``gamma`` (N, M, M): only where the critic
+        flows. Under extrapolation's ``evaluation`` update ``gamma`` never moves from ``gamma(0)``
+        (it enters only the logged ``rho``), and at ``M = 36`` it would be 1,296 of an agent's
+        ~1,800 numbers: :meth:`critic_gain` gives ``gamma(0)`` there instead."""
+        gain = {"critic_gain": (M, M)} if self.carries_gain else {}
+        shapes = {"x": (n,), **identifier.state_shapes, "critic_weights": (M,), **gain,
+                  "actor_weights": (M,), "cost": (),
                   **(extrapolation.state_shapes if extrapolation is not None else {})}
         self.layout = StateLayout(N, shapes)
         # The split integrator keeps the critic (the stiff part, adjacent in the layout) apart
         # from the rest: its Runge-Kutta stages then never copy or combine the critic's gain.
-        critic_names = ("critic_weights", "critic_gain")
+        critic_names = ("critic_weights", *gain)
         self.nonstiff_layout = StateLayout(
             N, {k: v for k, v in shapes.items() if k not in critic_names})
         self.critic_layout = StateLayout(N, {k: shapes[k] for k in critic_names})
         self._critic_columns = (self.layout.slices["critic_weights"].start,
-                                self.layout.slices["critic_gain"].stop)
+                                self.layout.slices[critic_names[-1]].stop)
         self.n_agents, self.n_states, self.n_inputs, self.n_basis = N, n, dynamics.n_inputs, M
+        self.directional = any(spec != "neighbourhood" for spec in graph.support_specs)
+        """Whether :meth:`policy_terms` and :meth:`regressor` take directional derivatives of
+        the bases (``L_sigma``: ``n`` of them; ``omega``: one) instead of the full jacobian
+        ``d sigma_i / d e_k`` (``K n`` directions): the wider supports (``extended``, hops), where
+        ``K n`` is large. The default support keeps the full jacobian, whose numbers the results
+        of the paper's networks are (the two agree to rounding: tests/test_support.py)."""
 
     # ------------------------------------------------------------------ initial state
     def initial_state(self, x0: torch.Tensor, *, critic_weights: torch.Tensor,
@@ -144,7 +156,8 @@ class ClosedLoop(nn.Module):
         expand = lambda w: w.expand(B, *w.shape[-2:]).clone()  # noqa: E731
         parts["critic_weights"] = expand(critic_weights * self.critic.mask)
         parts["actor_weights"] = expand(actor_weights * self.critic.mask)
-        parts["critic_gain"] = self.critic.initial_gain_matrix(B)
+        if self.carries_gain:
+            parts["critic_gain"] = self.critic.initial_gain_matrix(B)
         parts["cost"] = torch.zeros(B, self.n_agents, dtype=x0.dtype, device=x0.device)
         ex = self.extrapolation
         if ex is None:
@@ -154,16 +167,51 @@ class ClosedLoop(nn.Module):
             parts["critic_weights"] = self._evaluated_critic(parts, self.evaluate_at_points)
         return self.layout.pack(parts)
 
+    def critic_gain(self, parts: dict) -> torch.Tensor:
+        """``gamma`` (B, N, M, M) of the state's components ``parts``: the state's own where it
+        carries one (:attr:`carries_gain`), else the constant ``gamma(0)``."""
+        if "critic_gain" in parts:
+            return parts["critic_gain"]
+        return self.critic.initial_gain_matrix(parts["x"].shape[0])
+
+    def critic_gain_trace(self, parts: dict) -> torch.Tensor:
+        """``trace(gamma_i)`` (B, N) of the state's components ``parts`` (:meth:`critic_gain`),
+        without building ``gamma(0)`` for every row where the state does not carry it."""
+        if "critic_gain" in parts:
+            return torch.diagonal(parts["critic_gain"], dim1=-2, dim2=-1).sum(-1)
+        trace = torch.diagonal(self.critic.initial_gain_matrix(1), dim1=-2, dim2=-1).sum(-1)
+        return trace.to(parts["x"].device).expand(parts["x"].shape[0], -1)
+
+    def smallest_gain_eigenvalue(self, parts: dict) -> torch.Tensor:
+        """``lambda_min`` of each agent's real block of ``gamma_i`` (B, N)
+        (:meth:`aci.critic.Critic.smallest_gain_eigenvalue`; ``gamma(0)``'s, computed once for
+        one row, where the state does not carry the gain)."""
+        if "critic_gain" in parts:
+            return self.critic.smallest_gain_eigenvalue(parts["critic_gain"])
+        smallest = self.critic.smallest_gain_eigenvalue(self.critic.initial_gain_matrix(1))
+        return smallest.to(parts["x"].device).expand(parts["x"].shape[0], -1)
+
     # ------------------------------------------------------------------ evaluation
     def policy_terms(self, e: torch.Tensor, x: torch.Tensor, actor_weights: torch.Tensor):
         """Agent ``i``'s policy from its own state and the errors ``e_k``, ``k`` in its support ``S_i``.
 
         Returns ``E`` (B, N, K, n), ``sigma`` (B, N, M), ``d sigma / d e_k`` (B, N, M, K, n),
-        ``L_sigma`` (B, N, n, M), ``g(x)`` (B, N, n, m) and ``u`` (B, N, m).
+        ``L_sigma`` (B, N, n, M), ``g(x)`` (B, N, n, m) and ``u`` (B, N, m). With
+        :attr:`directional` the jacobian is not formed (``None``): ``L_sigma_i``'s row ``d`` is
+        the derivative of ``sigma_i`` in the direction ``c_ik e_d`` over the slots ``k`` (``c``
+        the policy coefficients), ``n`` directions in one forward-mode pass.
         """
         E = self.ops.gather_neighbourhood(e)
-        sigma, jac = self.critic.basis(E)
-        L_sigma = self.actor.policy_jacobian(jac, self.ops.policy_coefficients)
+        if self.directional:
+            n = self.n_states
+            eye = torch.eye(n, dtype=E.dtype, device=E.device)
+            coeff = self.ops.policy_coefficients  # (N, K)
+            tangents = (coeff[None, :, :, None] * eye[:, None, None, :])[:, None].expand(n, *E.shape)
+            sigma, rows = self.critic.basis.directional(E, tangents)  # rows (n, B, N, M)
+            jac, L_sigma = None, rows.permute(1, 2, 0, 3)
+        else:
+            sigma, jac = self.critic.basis(E)
+            L_sigma = self.actor.policy_jacobian(jac, self.ops.policy_coefficients)
         g = self.dynamics.input_gain(x)
         u = self.actor.policy(L_sigma, g, self.input_weights_inv, actor_weights)
         return E, sigma, jac, L_sigma, g, u
@@ -175,9 +223,18 @@ class ClosedLoop(nn.Module):
         ``delta_i = r_i + Wc_i' omega_i``: on the trajectory with the identifier's ``Fhat``, at
         the extrapolation points with the model's. Shapes (B, N, M), (B, N), (B, N).
         """
-        omega = self.critic.regressor(jac, self.ops.gather_neighbourhood(self.ops.upsilon(F_hat)))
+        omega = self.regressor(E, jac, F_hat)
         r = self.running_cost(E, u)
         return omega, r, self.critic.bellman_error(r, omega, critic_weights)
+
+    def regressor(self, E, jac, F_hat):
+        """``omega_i = sum_k (d sigma_i / d e_k) Upsilon_k(F_hat)`` (B, N, M) from ``E`` (B, N,
+        K, n), the jacobian of :meth:`policy_terms` and ``F_hat`` (B, N, n): the jacobian's
+        contraction, or where it is ``None`` (:attr:`directional`) one directional derivative."""
+        direction = self.ops.gather_neighbourhood(self.ops.upsilon(F_hat))
+        if jac is None:
+            return self.critic.basis.directional(E, direction[None])[1][0]
+        return self.critic.regressor(jac, direction)
 
     def running_cost(self, E, u):
         """``r_i = sum_k e_k' Q_ik e_k + u_i' R_i u_i`` over the slots ``k`` of agent i's
@@ -249,7 +306,9 @@ class ClosedLoop(nn.Module):
         if ex is not None and ex.flows:
             return self._extrapolated_rates(E, jac, L_sigma, g, u, omega, r, delta, parts,
                                             with_critic=with_critic)
-        if with_critic:
+        if with_critic and not self.carries_gain:  # the critic does not flow: no rates
+            w_dot, gain_dot = torch.zeros_like(parts["critic_weights"]), None
+        elif with_critic:
             w_dot, gain_dot = self.critic.derivatives(parts["critic_weights"],
                                                       parts["critic_gain"], omega, delta)
         else:
@@ -268,7 +327,8 @@ class ClosedLoop(nn.Module):
         if not with_critic:
             p = ev.parts
             ev.derivatives["critic_weights"] = torch.zeros_like(p["critic_weights"])
-            ev.derivatives["critic_gain"] = torch.zeros_like(p["critic_gain"])
+            if self.carries_gain:
+                ev.derivatives["critic_gain"] = torch.zeros_like(p["critic_gain"])
         return ev
 
     def evaluate_parts(self, t: torch.Tensor, p: dict, *, with_critic: bool = True) -> Evaluation:
@@ -288,7 +348,9 @@ class ClosedLoop(nn.Module):
         if self.extrapolation is not None:  # the points' offsets change only at redraws
             d["extrapolation_offsets"] = torch.zeros_like(p["extrapolation_offsets"])
         if with_critic:
-            d["critic_weights"], d["critic_gain"] = w_dot, gain_dot
+            d["critic_weights"] = w_dot
+            if self.carries_gain:
+                d["critic_gain"] = gain_dot
         return Evaluation(p, e, sigma, u, u_applied, F_hat, omega, r, delta, d, L_sigma, g)
 
     def forward(self, t: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
@@ -330,6 +392,8 @@ class ClosedLoop(nn.Module):
     def stiff(self, state, data: StiffData, h: float):
         """The exact critic flow over ``h`` with ``omega`` and ``r`` of ``data`` held."""
         rest, critic = state
+        if not self.carries_gain:  # the critic does not flow (extrapolation's evaluation)
+            return rest, critic
         parts = self.critic_layout.unpack(critic)
         w, gain = self.critic.exact_flow(parts["critic_weights"], parts["critic_gain"],
                                          data.regressor, data.instantaneous_cost, h)
@@ -402,19 +466,27 @@ class ClosedLoop(nn.Module):
         ``rank_condition``: ``lambda_min((1/P) sum_k omega^k omega^k' / rho^k)`` at the current
         points (docs/method.md#extrapolation; it must stay away from 0 for the fit to be determined);
         ``points_bellman_rms``: the RMS Bellman error at the points (what the fit leaves);
-        ``gain_norm``: ``||gamma_i||`` (spectral). Empty without extrapolation.
+        ``gain_norm``: ``||gamma_i||`` (spectral). Empty without extrapolation. Where the state
+        does not carry the gain (:attr:`carries_gain`), ``gamma = gamma(0) = c I`` on the real
+        block: ``omega' gamma omega = c ||omega||^2`` and ``||gamma|| = c``, without building it.
         """
         if self.extrapolation is None:
             return {}
         p = self.layout.unpack(y)
         pts = self.point_terms(p)
-        gain = p["critic_gain"]
-        rho = 1 + self.critic.nu * torch.einsum("bpnm,bnml,bpnl->bpn", pts.regressor, gain,
-                                                pts.regressor)
+        if self.carries_gain:
+            gain = p["critic_gain"]
+            quadratic = torch.einsum("bpnm,bnml,bpnl->bpn", pts.regressor, gain, pts.regressor)
+            norm = spectral_norm(gain)
+        else:
+            c = self.critic.initial_gain  # (N,)
+            quadratic = c * (pts.regressor * pts.regressor * self.critic.mask).sum(-1)
+            norm = c.expand(y.shape[0], -1)
+        rho = 1 + self.critic.nu * quadratic
         return {"rank_condition": self.extrapolation.rank_condition(pts.regressor, rho,
                                                                     self.critic.mask),
                 "points_bellman_rms": pts.bellman_error.pow(2).mean(1).sqrt(),
-                "gain_norm": spectral_norm(gain)}
+                "gain_norm": norm}
 
     def compile_events(self) -> None:
         """Compile what the extrapolation event computes (its draws stay on the host): the
@@ -431,5 +503,7 @@ class ClosedLoop(nn.Module):
         check reuses. Branch-free (no host synchronisation): it runs inside the integration.
         """
         p = self.layout.unpack(y)
+        if not self.carries_gain:  # gamma stays gamma(0): nothing to reset
+            return y, self.smallest_gain_eigenvalue(p)
         gain, reset, smallest = self.critic.reset_gain(p["critic_gain"], due)
         return self.layout.pack(dict(p, critic_gain=gain)), smallest

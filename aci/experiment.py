@@ -222,10 +222,11 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
         seeds = [cfg.seed] * len(batch_x0)
     x0 = torch.as_tensor(batch_x0, dtype=dtype)
     states = []
+    critic_weights, actor_weights = padded("critic"), padded("actor")  # every scenario's
     for b, seed in enumerate(seeds):
         gen = torch.Generator().manual_seed(int(seed))
-        states.append(loop.initial_state(x0[b:b + 1], critic_weights=padded("critic"),
-                                         actor_weights=padded("actor"), generator=gen,
+        states.append(loop.initial_state(x0[b:b + 1], critic_weights=critic_weights,
+                                         actor_weights=actor_weights, generator=gen,
                                          scenario=b))
     y0 = torch.cat(states)
     return Experiment(cfg, graph, loop.to(device), y0.to(device))

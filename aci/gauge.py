@@ -110,7 +110,7 @@ def hjb_residual(loop, critic_weights: torch.Tensor, points: torch.Tensor) -> di
         e = loop.ops.upsilon(points)
         E, _, jac, _, g, u = loop.policy_terms(e, points, W)
         F = loop.dynamics.drift(points) + (g @ u[..., None])[..., 0]
-        omega = loop.critic.regressor(jac, loop.ops.gather_neighbourhood(loop.ops.upsilon(F)))
+        omega = loop.regressor(E, jac, F)
         r = loop.running_cost(E, u)
         H = loop.critic.bellman_error(r, omega, W)
     return {"H": H, "r": r}

@@ -97,6 +97,7 @@ class Graph:
             raise GraphError("edge weights and pinning gains must be non-negative")
         self.adjacency = A
         self.pinning = a0
+        self._in_degree = A.sum(axis=1)  # read per agent: an N x N sum each time would be O(N^2)
         unreachable = self.unreachable_agents()
         if unreachable:
             raise GraphError(
@@ -128,7 +129,7 @@ class Graph:
     @property
     def in_degree(self) -> np.ndarray:
         """``d_i = sum_j a_ij``."""
-        return self.adjacency.sum(axis=1)
+        return self._in_degree
 
     @property
     def laplacian(self) -> np.ndarray:

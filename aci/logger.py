@@ -285,8 +285,7 @@ class TensorBoardLogger:
         """``(tag, values (T,))`` of every tag at the records ``states`` (T, B, D)."""
         traj = Trajectory.from_states(self.loop, times, states)
         s, tags = self.scenario, self._tags
-        gain = self.loop.layout.unpack(states[:, s])["critic_gain"]
-        min_eig = self.loop.critic.smallest_gain_eigenvalue(gain).cpu().numpy()
+        min_eig = self.loop.smallest_gain_eigenvalue(self.loop.layout.unpack(states[:, s])).cpu().numpy()
         gap = np.linalg.norm(traj.actor_weights[:, s] - traj.critic_weights[:, s], axis=-1)
         out = []
         for i in range(self.loop.n_agents):

@@ -298,6 +298,8 @@ def diverged_rows(loop, y: torch.Tensor, bound: float,
     parts = loop.layout.unpack(y)
     finite = torch.isfinite(y).all(dim=1)
     big = parts["x"].abs().amax(dim=(1, 2)) > bound
+    if "critic_gain" not in parts:  # gamma = gamma(0), positive definite
+        return ~finite | big
     indefinite = _indefinite(loop, parts["critic_gain"], smallest)[0].any(dim=1)
     return ~finite | big | indefinite
 
@@ -310,7 +312,8 @@ def _agent_problems(loop, y: torch.Tensor, bound: float) -> list[tuple[int, str]
         bad = ~torch.isfinite(value[0]).reshape(value.shape[1], -1).all(dim=1)
         for agent in bad.nonzero()[:, 0].tolist():
             out.setdefault(agent, f"{name} became non-finite")
-    indefinite, smallest = _indefinite(loop, parts["critic_gain"])
+    indefinite, smallest = _indefinite(loop, parts["critic_gain"]) if "critic_gain" in parts \
+        else (torch.zeros(1, loop.n_agents, dtype=torch.bool), None)
     for agent in indefinite[0].nonzero()[:, 0].tolist():
         out.setdefault(agent, f"the critic gain gamma lost positive definiteness (smallest "
                               f"eigenvalue {float(smallest[0, agent]):.3g})")

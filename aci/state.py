@@ -8,7 +8,10 @@ component, of per-scenario tensors whose leading axis is the agent axis ``N``::
 
 where the identifier's components are those of its ``state_shapes`` (for the DNN identifier:
 ``xhat (N, n)``, ``identifier_W (N, M_f+1, n)``, ``identifier_V (N, n, M_f)``, ``rise_v (N, n)``,
-``xtilde0 (N, n)``). :class:`StateLayout` converts between the flat tensor and a dict of views.
+``xtilde0 (N, n)``). ``critic_gain`` is there only where the critic flows
+(:attr:`aci.closed_loop.ClosedLoop.carries_gain`): extrapolation's ``evaluation`` update sets the
+critic by least squares and never moves ``gamma`` from ``gamma(0)``, so it carries none.
+:class:`StateLayout` converts between the flat tensor and a dict of views.
 """
 
 from __future__ import annotations

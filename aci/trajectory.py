@@ -132,7 +132,7 @@ def _derived(loop, t: torch.Tensor, y: torch.Tensor) -> dict:
     xt = (p["x"] - p["xhat"]).norm(dim=-1) if "xhat" in p else torch.zeros_like(p["cost"])
     out = dict(x=p["x"], error=ev.error, policy=ev.policy, applied_input=ev.applied_input,
                critic_weights=p["critic_weights"], actor_weights=p["actor_weights"],
-               critic_gain_trace=torch.diagonal(p["critic_gain"], dim1=-2, dim2=-1).sum(-1),
+               critic_gain_trace=loop.critic_gain_trace(p),
                bellman_error=ev.bellman_error, identifier_error=xt, cost=p["cost"])
     if "theta_hat" in p:  # the concurrent identifier (docs/method.md#extrapolation)
         out["theta_hat"] = p["theta_hat"]

@@ -99,10 +99,11 @@ def validate(cfg) -> None:
                 )
     if len(errors.messages) > before:  # the agents' other checks assume one n and m
         errors.raise_any()
+    sizes: dict = {}  # agents of the same basis and support size: one check (N agents, few kinds)
     for i, agent in enumerate(cfg.agents):
-        _validate_agent(cfg, i, agent, graph, n, m, errors)
+        _validate_agent(cfg, i, agent, graph, n, m, errors, sizes)
     errors.raise_any()
-    basis_sizes = [basis_size(a.basis, len(graph.support(i)), n, f"agents.{i + 1}.basis")
+    basis_sizes = [_basis_size(a.basis, len(graph.support(i)), n, f"agents.{i + 1}.basis", sizes)
                    for i, a in enumerate(cfg.agents)]
     check_extrapolation_config(cfg, basis_sizes, n)
 
@@ -143,7 +144,16 @@ def _validate_scenarios(cfg) -> None:
     positive(sc.consensus_tolerance, "scenarios.consensus_tolerance")
 
 
-def _validate_agent(cfg, i, agent, graph, n, m, errors: Errors) -> None:
+def _basis_size(basis, n_blocks: int, n: int, where: str, sizes: dict) -> int:
+    """:func:`aci.basis.basis_size`, once per basis config and support size (``sizes`` holds
+    the checked ones; a failing check is not kept, so every agent that has it reports it)."""
+    key = (repr(basis), n_blocks)
+    if key not in sizes:
+        sizes[key] = basis_size(basis, n_blocks, n, where)
+    return sizes[key]
+
+
+def _validate_agent(cfg, i, agent, graph, n, m, errors: Errors, sizes: dict) -> None:
     where = f"agents.{i + 1}"
     with errors.check():
         x0 = as_array(agent.x0, f"{where}.x0", 1)
@@ -199,6 +209,6 @@ def _validate_agent(cfg, i, agent, graph, n, m, errors: Errors) -> None:
             )
     n_basis = None
     with errors.check():
-        n_basis = basis_size(agent.basis, len(graph.support(i)), n, f"{where}.basis")
+        n_basis = _basis_size(agent.basis, len(graph.support(i)), n, f"{where}.basis", sizes)
     if n_basis is not None:
         check_initial_weights(cfg, graph, i, errors)

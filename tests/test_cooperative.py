@@ -229,3 +229,26 @@ def test_lqr_on_a_ring_is_covered_by_the_gain_margin_only_when_pinned_enough(pin
              for w in ("lqr", "cooperative")}
     assert (worst["lqr"] < 0) == lqr_admissible
     assert worst["cooperative"] < 0
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_the_identical_agents_spectrum_from_blocks_equals_the_dense_one(seed):
+    """``network_largest_real_part`` of identical agents from the blocks ``A - c lambda_k B K``
+    (``lambda_k`` of ``L + G``) equals the dense ``N n x N n`` eigenvalues' to 1e-5, on random
+    graphs with cycles, at the coupling gain and at a gain that leaves the loop unstable. Not to
+    rounding: ``L + G`` of these graphs has repeated eigenvalues (agents of equal in-degree on a
+    tree), a defective network loop, whose eigenvalues a dense solver finds only to about
+    ``eps^(1/k)`` for a Jordan block of size ``k`` (1e-5 for ``k = 3``; seed 1 differs by 8e-7)."""
+    from aci.admissible import network_largest_real_part
+
+    A_graph, pinning = random_graph(12, seed=seed, pinned=2, max_in_degree=3, cycles=True)
+    g = Graph(A_graph, pinning)
+    P, _ = lqr(PAPER_A, PAPER_B, np.eye(2), np.eye(1))
+    BK = PAPER_B @ (PAPER_B.T @ P)
+    c_min = coupling_gain(g.pinned_laplacian, margin=1.0)
+    spectrum = np.linalg.eigvals(g.pinned_laplacian)
+    for c in (COUPLING_MARGIN * c_min, 0.05 * c_min):
+        dense = network_largest_real_part([PAPER_A] * 12, [BK] * 12, g.pinned_laplacian, c)
+        blocks = network_largest_real_part([PAPER_A] * 12, [BK] * 12, g.pinned_laplacian, c, spectrum)
+        assert abs(dense - blocks) <= 1e-5, (c, dense, blocks)
+    assert network_largest_real_part([PAPER_A] * 12, [BK] * 12, g.pinned_laplacian, 0.05 * c_min) > 0

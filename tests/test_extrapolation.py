@@ -252,12 +252,49 @@ def test_gamma0_enters_the_rank_condition_of_the_evaluation_update():
     for gain in (5000.0, 20.0):
         ex = build(load_config(path, ["solver.compile=false",
                                       f"agent_defaults.critic.initial_gain={gain}"]))
-        rates = ex.loop(torch.zeros(()), ex.initial_state)
-        assert not rates[..., ex.loop.layout.slices["critic_gain"]].any()  # gamma does not flow
-        ranks[gain] = ex.loop.extrapolation_diagnostics(ex.initial_state)["rank_condition"]
+        assert "critic_gain" not in ex.loop.layout  # gamma does not flow: the state holds none
+        diag = ex.loop.extrapolation_diagnostics(ex.initial_state)
+        ranks[gain] = diag["rank_condition"]
+        assert torch.equal(diag["gain_norm"], torch.full_like(diag["gain_norm"], gain))
     # rho grows with gamma(0): a larger gain gives a smaller rank condition, for every agent
     assert (ranks[5000.0] < 0.5 * ranks[20.0]).all(), ranks
     assert not re.search(r"gamma\(0\)[^\n]*not used", path.read_text())
+
+
+def test_the_evaluation_update_carries_no_gain_and_its_diagnostics_are_gamma0s():
+    """Under ``update: evaluation`` the state has no ``critic_gain`` (at M = 10 an agent's gain
+    is 100 of its numbers); the logged ``rho``, rank condition and ``||gamma||`` computed from
+    ``gamma(0) = c I`` in closed form equal those of the gain built as a matrix (to rounding:
+    ``c ||omega||^2`` against ``omega' (c I) omega``), and the recorded trace is ``gamma(0)``'s.
+    The flow update keeps the gain in the state."""
+    from aci.extrapolation import Extrapolation
+    from aci.linalg import spectral_norm
+    from aci.trajectory import Trajectory
+
+    path = ROOT / "configs" / "five_agents_extrapolation.yaml"
+    ex = build(load_config(path, ["solver.compile=false", "scenarios.count=2"]))
+    loop, y = ex.loop, ex.initial_state
+    assert "critic_gain" not in loop.layout and not loop.carries_gain
+    flow = build(load_config(path, ["solver.compile=false", "extrapolation.update=flow",
+                                    "solver.method=rk4_fused"]))
+    M = loop.n_basis
+    assert flow.loop.carries_gain and flow.loop.layout.size - loop.layout.size == 5 * M * M
+    diag = loop.extrapolation_diagnostics(y)
+    p = loop.layout.unpack(y)
+    gain = loop.critic_gain(p)  # gamma(0), (B, N, M, M)
+    assert torch.equal(gain, loop.critic.initial_gain_matrix(2))
+    pts = loop.point_terms(p)
+    rho = 1 + loop.critic.nu * torch.einsum("bpnm,bnml,bpnl->bpn", pts.regressor, gain, pts.regressor)
+    expected = Extrapolation.rank_condition(pts.regressor, rho, loop.critic.mask)
+    # lambda_min is found to eps ||A|| absolutely, ||A|| <= trace A = (1/P) sum_k ||omega^k||^2 / rho^k
+    trace = (pts.regressor.pow(2).sum(-1) / rho).mean(1).max()
+    torch.testing.assert_close(diag["rank_condition"], expected, rtol=0, atol=1e-12 * float(trace))
+    torch.testing.assert_close(diag["gain_norm"], spectral_norm(gain), rtol=1e-12, atol=0)
+    traj = Trajectory.from_states(loop, torch.zeros(1, dtype=y.dtype), y[None])
+    trace = torch.diagonal(gain, dim1=-2, dim2=-1).sum(-1).numpy()
+    np.testing.assert_array_equal(traj.critic_gain_trace[0], trace)
+    smallest = loop.smallest_gain_eigenvalue(p)
+    torch.testing.assert_close(smallest, loop.critic.smallest_gain_eigenvalue(gain), rtol=1e-12, atol=0)
 
 
 def test_model_based_curves_are_logged(tmp_path):

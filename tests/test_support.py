@@ -294,3 +294,67 @@ def test_the_check_warns_when_points_do_not_outnumber_the_features(capsys):
         assert code == 0  # the cooperative start is locally admissible (largest real part -0.86)
         assert ("does not exceed agent 6's 78 critic features" in text) is warned, text[-600:]
     assert "support (extended) [1, 2, 3, 4, 5, 6] (E_6 in this order)" in text
+
+
+def _extended_random_config(n_agents: int = 10, basis=None):
+    from aci.random_graphs import network_dict, random_graph
+
+    A, pinning = random_graph(n_agents, seed=3, pinned=1, max_in_degree=3, cycles=True)
+    d = network_dict(A, pinning, seed=3)
+    d["agent_defaults"]["basis"] = {**(basis or d["agent_defaults"]["basis"]), "support": "extended"}
+    d["identifier"] = {"kind": "exact"}
+    d["probe"] = {"amplitude": 0.0}
+    d["solver"] = {"method": "rk4_fused", "step_size": 1e-3, "startup_duration": 0.0, "compile": False}
+    d["extrapolation"] = {"enabled": True, "n_points": 8, "update": "evaluation"}
+    return from_dict(d)
+
+
+@pytest.mark.parametrize("which", ["six_agents_extended", "random_10", "random_8_mlp"])
+def test_directional_derivatives_equal_the_full_jacobian_path(which):
+    """With a wider support the loop takes ``L_sigma`` (n directions) and ``omega`` (one) by
+    forward-mode directional derivatives instead of contracting the full jacobian (K n
+    directions); on the trajectory, at the extrapolation points and in the least-squares critic
+    both paths agree to 1e-12 relative (float64: the same products, summed in another order).
+    For the quadratic basis they agree bitwise (each derivative has at most two non-zero terms);
+    for an MLP basis they do not, and still agree to 1e-12."""
+    if which == "six_agents_extended":
+        cfg = load_config(SIX, ["solver.compile=false", "scenarios.count=2"])
+    elif which == "random_10":
+        cfg = _extended_random_config()
+    else:
+        cfg = _extended_random_config(8, {"kind": "mlp", "hidden": [12]})
+    ex = build(cfg)
+    loop = ex.loop
+    assert loop.directional and max(len(ex.graph.support(i)) for i in range(loop.n_agents)) >= 5
+    gen = torch.Generator().manual_seed(0)
+    y = ex.initial_state.clone()
+    parts = loop.layout.unpack(y)
+    parts["x"] = parts["x"] + torch.randn(parts["x"].shape, generator=gen, dtype=y.dtype)
+    mask = loop.critic.mask
+    for name in ("critic_weights", "actor_weights"):
+        parts[name] = (torch.rand(parts[name].shape, generator=gen, dtype=y.dtype) + 0.1) * mask
+    y = loop.layout.pack(parts)
+    t = torch.tensor(0.3, dtype=y.dtype)
+
+    def everything():
+        ev = loop.evaluate(t, y)
+        pts = loop.point_terms(loop.layout.unpack(y))
+        return {"rates": loop(t, y), "L_sigma": ev.policy_jacobian, "omega": ev.regressor,
+                "delta": ev.bellman_error, "points_omega": pts.regressor,
+                "points_L_sigma": pts.policy_jacobian, "points_delta": pts.bellman_error,
+                "least_squares": loop.evaluate_at_points(loop.layout.unpack(y))}
+
+    new = everything()
+    loop.directional = False
+    old = everything()
+    if which == "random_8_mlp":
+        # the least squares of 8 points for 12 features (ridge 1e-10) amplifies rounding by its
+        # condition number: compared above, on what enters it
+        del new["least_squares"], old["least_squares"]
+    for key, value in old.items():
+        scale = value.abs().max()
+        assert scale > 0, key
+        err = (new[key] - value).abs().max() / scale
+        assert err <= 1e-12, (key, float(err))
+    if which == "random_8_mlp":
+        assert not all(torch.equal(new[k], old[k]) for k in old)  # two paths, not one

@@ -1,0 +1,189 @@
+"""Learning on large random graphs: the config of issue 29's runs, and the cost per agent-step.
+
+Usage (from the repository root)::
+
+    OMP_NUM_THREADS=1 PYTHONPATH=$PWD python -m benchmarks.large_networks [--agents 10 100 1000]
+        [--steps 20] [--repeats 3] [--support neighbourhood]
+
+The network of ``N`` agents (:func:`network`): :func:`aci.random_graphs.random_graph` with
+``seed = N``, ``max(1, round(0.05 N))`` pinned agents (5%), in-degree at most 3, depth
+``min(12, N - pinned + 1)``; the paper's agents, ``Q_ii = I``, ``R_i = 1``, ``Q_ij = 0.5 I`` on
+every edge, the cooperative start (:func:`aci.random_graphs.network_dict`; docs/results/random-graphs.md).
+The method (:func:`config_dict`): configs/five_agents_extrapolation.yaml's settings (no probe,
+policy evaluation at 50 ``around_state`` points every 0.1 s, box 1, ``eta_a = 0.2``) with the
+concurrent identifier (``identifier.kind: concurrent``, ``parameter_update: least_squares``, as
+issue 29 asks), RK4 at 0.01 s (docs/results/random-graphs.md: nothing is stiff with the critic held
+between evaluations), and the critic support ``--support`` (``neighbourhood``, ``extended`` or a
+number of hops); ``n_points = max(50, ceil(1.5 max_i M_i))``.
+
+Per ``N`` the benchmark reports, from one process, timed in turn repeat by repeat (best of
+``--repeats``):
+
+- ``build``: :func:`aci.experiment.build` (graph operators, bases, initial state; the first
+  least-squares evaluation at ``t = 0`` included);
+- ``compile``: the first ``--steps`` steps through :func:`aci.solver.run_simulation` minus a
+  warm repeat of them (what tracing and compiling cost);
+- ``step``: one RK4 step of the compiled right-hand side (no event), per agent;
+- ``points``: one extrapolation event (the redraw and the least-squares evaluation at the
+  points, compiled), per agent;
+- ``simulated second``: ``run_simulation`` over ``--steps`` steps (events and records
+  included; records every 0.1 s), scaled to one simulated second, per agent;
+- the state size ``D / N`` (numbers per agent).
+
+The target (issue 29): per agent-step, N = 1000 at most 1.5x N = 100.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+from aci.config import from_dict  # noqa: E402
+from aci.graph import Graph  # noqa: E402
+from aci.random_graphs import graph_depth, network_dict, random_graph  # noqa: E402
+
+BASE = ROOT / "configs" / "five_agents_extrapolation.yaml"
+STEP = 0.01
+
+
+def network(n_agents: int, seed: int | None = None):
+    """``(adjacency, pinning)`` of the ``N``-agent graph (module docstring); ``seed`` defaults to ``N``."""
+    pinned = max(1, round(0.05 * n_agents))
+    depth = min(12, n_agents - pinned + 1)
+    return random_graph(n_agents, seed=n_agents if seed is None else seed, pinned=pinned, max_in_degree=3,
+                        depth=depth)
+
+
+def features(support_size: int, n: int = 2) -> int:
+    """``M_i`` of the full quadratic basis over ``support_size`` agents of ``n`` states."""
+    d = support_size * n
+    return d * (d + 1) // 2
+
+
+def config_dict(n_agents: int, *, support="neighbourhood", duration: float = 30.0, step: float = STEP,
+                record_every: float = 0.1, chunk: float = 1.0, seed: int | None = None,
+                scenarios: int = 1) -> dict:
+    """The config dict of the ``N``-agent run (module docstring)."""
+    A, pinning = network(n_agents, seed)
+    base = yaml.safe_load(BASE.read_text())
+    net = network_dict(A, pinning, q_neighbours=0.5, x0_spread=3.0, seed=n_agents if seed is None else seed,
+                       name=f"random_{n_agents}_agents")
+    cfg = {k: copy.deepcopy(v) for k, v in base.items() if k not in ("name", "graph", "agents", "scenarios")}
+    cfg.update(name=net["name"], seed=0, graph=net["graph"], agents=net["agents"])
+    cfg["identifier"] = {"kind": "concurrent", "parameter_update": "least_squares"}
+    d = cfg["agent_defaults"]
+    d["basis"] = {"kind": "quadratic", "cross_terms": True, "support": support}
+    for part in ("critic", "actor"):
+        d[part]["initial_weights"] = "cooperative"
+    graph = Graph(A, pinning, supports=[support] * n_agents)
+    m_max = max(features(len(graph.support(i))) for i in range(n_agents))
+    cfg["extrapolation"]["n_points"] = max(50, math.ceil(1.5 * m_max))
+    cfg["solver"].update(step_size=step, duration=duration, record_every=record_every, chunk=chunk)
+    cfg["log"] = {"tensorboard": False}
+    if scenarios > 1:
+        cfg["scenarios"] = {"count": scenarios, "initial_state": "uniform", "spread": 3.0}
+    return cfg
+
+
+def describe(n_agents: int, support="neighbourhood") -> dict:
+    """Degree, depth and support sizes of the ``N``-agent graph."""
+    A, pinning = network(n_agents)
+    graph = Graph(A, pinning, supports=[support] * n_agents)
+    sizes = [len(graph.support(i)) for i in range(n_agents)]
+    return {"N": n_agents, "pinned": int(pinning.sum()), "max_in_degree": int((A > 0).sum(1).max()),
+            "depth": graph_depth(A, pinning), "max_support": max(sizes),
+            "max_features": max(features(k) for k in sizes)}
+
+
+def _best(fn, repeats: int) -> float:
+    best = math.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
+def measure(n_agents: int, *, support="neighbourhood", steps: int = 20, repeats: int = 3) -> dict:
+    """The costs of the ``N``-agent network (module docstring), in seconds."""
+    from aci.experiment import build
+    from aci.solver import Integrator, run_simulation
+
+    cfg = from_dict(config_dict(n_agents, support=support, duration=steps * STEP))
+    start = time.perf_counter()
+    ex = build(cfg)
+    build_s = time.perf_counter() - start
+    loop, y0, s = ex.loop, ex.initial_state, cfg.solver
+    integ = Integrator(loop, method=s.method, step_size=s.step_size, compile=True)
+
+    def simulate():
+        return run_simulation(loop, y0, duration=steps * s.step_size, method=s.method, step_size=s.step_size,
+                              record_every=0.1 if steps * s.step_size >= 0.1 else steps * s.step_size,
+                              chunk=steps * s.step_size, integrator=integ,
+                              divergence_bound=s.divergence_bound)
+
+    with torch.no_grad():
+        start = time.perf_counter()
+        simulate()
+        first_s = time.perf_counter() - start
+        simulate_s = _best(simulate, repeats)
+        step_fn = integ._stepper._step  # the compiled RK4 step (rk4_fused)
+        t0 = torch.zeros((), dtype=y0.dtype)
+        step_fn(t0, y0, s.step_size)
+        step_s = _best(lambda: [step_fn(t0, y0, s.step_size) for _ in range(5)], repeats) / 5
+        loop.compile_events()
+        event = lambda: loop.redraw_points(y0, None, 0.1)  # noqa: E731
+        event()
+        points_s = _best(event, repeats)
+    return {"N": n_agents, "D_per_agent": loop.layout.size / n_agents, "build_s": build_s,
+            "compile_s": first_s - simulate_s, "step_s": step_s, "points_s": points_s,
+            "simulated_second_s": simulate_s / (steps * s.step_size)}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--agents", type=int, nargs="+", default=[10, 100, 1000])
+    p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--support", default="neighbourhood")
+    args = p.parse_args(argv)
+    support = int(args.support) if args.support.isdigit() else args.support
+    torch.set_num_threads(1)
+    rows = []
+    for n in args.agents:
+        info = describe(n, support)
+        r = measure(n, support=support, steps=args.steps, repeats=args.repeats)
+        rows.append({**info, **r})
+        print(f"N = {n}: {rows[-1]}", flush=True)
+    print(f"\nsupport {support}, RK4 at {STEP:g} s, best of {args.repeats}, one thread\n")
+    print("| N | pinned | depth | max d_i | max M | D / N | build s | compile s | us / agent-step | "
+          "us / agent-event | ms / agent-simulated-s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        n = r["N"]
+        print(f"| {n} | {r['pinned']} | {r['depth']:.0f} | {r['max_in_degree']} | {r['max_features']} | "
+              f"{r['D_per_agent']:.0f} | {r['build_s']:.1f} | {r['compile_s']:.1f} | "
+              f"{r['step_s'] / n * 1e6:.2f} | {r['points_s'] / n * 1e6:.1f} | "
+              f"{r['simulated_second_s'] / n * 1e3:.2f} |")
+    by_n = {r["N"]: r for r in rows}
+    if 100 in by_n and 1000 in by_n:
+        for key in ("step_s", "points_s", "simulated_second_s"):
+            ratio = (by_n[1000][key] / 1000) / (by_n[100][key] / 100)
+            print(f"N = 1000 / N = 100 per agent, {key}: {ratio:.2f}x (target <= 1.5x)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
