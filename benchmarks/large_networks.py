@@ -3,7 +3,7 @@
 Usage (from the repository root)::
 
     OMP_NUM_THREADS=1 PYTHONPATH=$PWD python -m benchmarks.large_networks [--agents 10 100 1000]
-        [--steps 20] [--repeats 3] [--support neighbourhood]
+        [--seconds 0.2] [--repeats 3] [--support neighbourhood]
 
 The network of ``N`` agents (:func:`network`): :func:`aci.random_graphs.random_graph` with
 ``seed = N``, ``max(1, round(0.05 N))`` pinned agents (5%), in-degree at most 3, depth
@@ -12,22 +12,24 @@ every edge, the cooperative start (:func:`aci.random_graphs.network_dict`; docs/
 The method (:func:`config_dict`): configs/five_agents_extrapolation.yaml's settings (no probe,
 policy evaluation at 50 ``around_state`` points every 0.1 s, box 1, ``eta_a = 0.2``) with the
 concurrent identifier (``identifier.kind: concurrent``, ``parameter_update: least_squares``, as
-issue 29 asks), RK4 at 0.01 s (docs/results/random-graphs.md: nothing is stiff with the critic held
-between evaluations), and the critic support ``--support`` (``neighbourhood``, ``extended`` or a
-number of hops); ``n_points = max(50, ceil(1.5 max_i M_i))``.
+issue 29 asks), RK4 at 0.01 s where it is stable (:func:`stable_step`: the deep graphs'
+cooperative start is stiff, and RK4 at 0.01 s diverges on the 100-agent graph), and the critic
+support ``--support`` (``neighbourhood``, ``extended`` or a number of hops);
+``n_points = max(50, ceil(1.5 max_i M_i))``.
 
 Per ``N`` the benchmark reports, from one process, timed in turn repeat by repeat (best of
 ``--repeats``):
 
 - ``build``: :func:`aci.experiment.build` (graph operators, bases, initial state; the first
   least-squares evaluation at ``t = 0`` included);
-- ``compile``: the first ``--steps`` steps through :func:`aci.solver.run_simulation` minus a
+- ``compile``: the first ``--seconds`` through :func:`aci.solver.run_simulation` minus a
   warm repeat of them (what tracing and compiling cost);
-- ``step``: one RK4 step of the compiled right-hand side (no event), per agent;
+- ``step``: one RK4 step (no event), per agent, timed over the compiled loop of ten steps
+  between two events that the run calls;
 - ``points``: one extrapolation event (the redraw and the least-squares evaluation at the
   points, compiled), per agent;
-- ``simulated second``: ``run_simulation`` over ``--steps`` steps (events and records
-  included; records every 0.1 s), scaled to one simulated second, per agent;
+- ``simulated second``: ``run_simulation`` over ``--seconds`` (events, divergence checks and
+  records every 0.1 s included), scaled to one simulated second, per agent;
 - the state size ``D / N`` (numbers per agent).
 
 The target (issue 29): per agent-step, N = 1000 at most 1.5x N = 100.
@@ -55,7 +57,11 @@ from aci.graph import Graph  # noqa: E402
 from aci.random_graphs import graph_depth, network_dict, random_graph  # noqa: E402
 
 BASE = ROOT / "configs" / "five_agents_extrapolation.yaml"
-STEP = 0.01
+STEPS = (0.01, 0.005, 0.0025, 0.002, 0.001)
+"""RK4 steps that divide the redraw interval and the identifier's window (0.1 s)."""
+FEEDBACK = 9.0
+"""The paper agent's ``|B K|`` at the origin: ``B = g(0) = [0, 3]'``, ``P = diag(0.5, 1)`` (its
+value ``x' P x``), ``K = R^-1 B' P = [0, 3]``, ``B K`` with eigenvalue 9."""
 
 
 def network(n_agents: int, seed: int | None = None):
@@ -66,13 +72,28 @@ def network(n_agents: int, seed: int | None = None):
                         depth=depth)
 
 
+def stable_step(adjacency, pinning) -> float:
+    """The largest of :data:`STEPS` with ``h c max|lambda(L + G)| |B K| <= 1.5``: the cooperative
+    start ``u_i = -c K e_i`` puts the linearised loop's fastest mode near ``c max|lambda| |B K|``
+    (``c = 1.05 / (2 min Re lambda(L + G))``), and RK4 is stable on the negative real axis to
+    ``|lambda h| = 2.78``. These deep graphs have ``min Re lambda`` ~0.02-0.06, so ``c`` is 8-22
+    (1.37 on configs/six_agents_extended.yaml), and RK4 at 0.01 s diverges within 0.1 s on the
+    100-agent graph (|x| = 4e6; measured)."""
+    from aci.graph import Graph
+
+    lam = np.linalg.eigvals(Graph(adjacency, pinning).pinned_laplacian)
+    c = 1.05 / (2 * lam.real.min())
+    fastest = c * np.abs(lam).max() * FEEDBACK
+    return next((h for h in STEPS if h * fastest <= 1.5), STEPS[-1])
+
+
 def features(support_size: int, n: int = 2) -> int:
     """``M_i`` of the full quadratic basis over ``support_size`` agents of ``n`` states."""
     d = support_size * n
     return d * (d + 1) // 2
 
 
-def config_dict(n_agents: int, *, support="neighbourhood", duration: float = 30.0, step: float = STEP,
+def config_dict(n_agents: int, *, support="neighbourhood", duration: float = 30.0, step: float | None = None,
                 record_every: float = 0.1, chunk: float = 1.0, seed: int | None = None,
                 scenarios: int = 1) -> dict:
     """The config dict of the ``N``-agent run (module docstring)."""
@@ -90,6 +111,7 @@ def config_dict(n_agents: int, *, support="neighbourhood", duration: float = 30.
     graph = Graph(A, pinning, supports=[support] * n_agents)
     m_max = max(features(len(graph.support(i))) for i in range(n_agents))
     cfg["extrapolation"]["n_points"] = max(50, math.ceil(1.5 * m_max))
+    step = stable_step(A, pinning) if step is None else step
     cfg["solver"].update(step_size=step, duration=duration, record_every=record_every, chunk=chunk)
     cfg["log"] = {"tensorboard": False}
     if scenarios > 1:
@@ -116,12 +138,14 @@ def _best(fn, repeats: int) -> float:
     return best
 
 
-def measure(n_agents: int, *, support="neighbourhood", steps: int = 20, repeats: int = 3) -> dict:
+def measure(n_agents: int, *, support="neighbourhood", seconds: float = 0.2, repeats: int = 3) -> dict:
     """The costs of the ``N``-agent network (module docstring), in seconds."""
     from aci.experiment import build
     from aci.solver import Integrator, run_simulation
 
-    cfg = from_dict(config_dict(n_agents, support=support, duration=steps * STEP))
+    A, pinning = network(n_agents)
+    steps = round(seconds / stable_step(A, pinning))
+    cfg = from_dict(config_dict(n_agents, support=support, duration=seconds))
     start = time.perf_counter()
     ex = build(cfg)
     build_s = time.perf_counter() - start
@@ -130,8 +154,7 @@ def measure(n_agents: int, *, support="neighbourhood", steps: int = 20, repeats:
 
     def simulate():
         return run_simulation(loop, y0, duration=steps * s.step_size, method=s.method, step_size=s.step_size,
-                              record_every=0.1 if steps * s.step_size >= 0.1 else steps * s.step_size,
-                              chunk=steps * s.step_size, integrator=integ,
+                              record_every=0.1, chunk=steps * s.step_size, integrator=integ,
                               divergence_bound=s.divergence_bound)
 
     with torch.no_grad():
@@ -139,12 +162,9 @@ def measure(n_agents: int, *, support="neighbourhood", steps: int = 20, repeats:
         simulate()
         first_s = time.perf_counter() - start
         simulate_s = _best(simulate, repeats)
-        step_fn = integ._stepper._step  # the compiled RK4 step (rk4_fused)
-        t0 = torch.zeros((), dtype=y0.dtype)
-        step_fn(t0, y0, s.step_size)
-        step_s = _best(lambda: [step_fn(t0, y0, s.step_size) for _ in range(5)], repeats) / 5
-        loop.compile_events()
-        event = lambda: loop.redraw_points(y0, None, 0.1)  # noqa: E731
+        # the compiled loop of ten RK4 steps between two events, as the run calls it
+        step_s = _best(lambda: integ._march(y0, 0, 10, None), repeats) / 10
+        event = lambda: loop.redraw_points(y0, None, 0.1)  # noqa: E731  compiled by the integrator
         event()
         points_s = _best(event, repeats)
     return {"N": n_agents, "D_per_agent": loop.layout.size / n_agents, "build_s": build_s,
@@ -155,7 +175,7 @@ def measure(n_agents: int, *, support="neighbourhood", steps: int = 20, repeats:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--agents", type=int, nargs="+", default=[10, 100, 1000])
-    p.add_argument("--steps", type=int, default=20)
+    p.add_argument("--seconds", type=float, default=0.2, help="simulated seconds (a multiple of 0.1)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--support", default="neighbourhood")
     args = p.parse_args(argv)
@@ -164,10 +184,10 @@ def main(argv=None) -> int:
     rows = []
     for n in args.agents:
         info = describe(n, support)
-        r = measure(n, support=support, steps=args.steps, repeats=args.repeats)
+        r = measure(n, support=support, seconds=args.seconds, repeats=args.repeats)
         rows.append({**info, **r})
         print(f"N = {n}: {rows[-1]}", flush=True)
-    print(f"\nsupport {support}, RK4 at {STEP:g} s, best of {args.repeats}, one thread\n")
+    print(f"\nsupport {support}, RK4 at each network's stable_step, best of {args.repeats}, one thread\n")
     print("| N | pinned | depth | max d_i | max M | D / N | build s | compile s | us / agent-step | "
           "us / agent-event | ms / agent-simulated-s |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
