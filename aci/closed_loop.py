@@ -25,6 +25,7 @@ import torch
 from torch import nn
 
 from .actor import Actor
+from .basis import QuadraticBasis, StackedQuadraticBasis
 from .compiling import compiled
 from .critic import Critic
 from .dynamics import ControlAffine
@@ -132,12 +133,16 @@ class ClosedLoop(nn.Module):
         self._critic_columns = (self.layout.slices["critic_weights"].start,
                                 self.layout.slices[critic_names[-1]].stop)
         self.n_agents, self.n_states, self.n_inputs, self.n_basis = N, n, dynamics.n_inputs, M
-        self.directional = any(spec != "neighbourhood" for spec in graph.support_specs)
+        quadratic = all(isinstance(m, (QuadraticBasis, StackedQuadraticBasis))
+                        for m in critic.basis.unit_modules)
+        self.directional = quadratic or any(spec != "neighbourhood" for spec in graph.support_specs)
         """Whether :meth:`policy_terms` and :meth:`regressor` take directional derivatives of
-        the bases (``L_sigma``: ``n`` of them; ``omega``: one) instead of the full jacobian
-        ``d sigma_i / d e_k`` (``K n`` directions): the wider supports (``extended``, hops), where
-        ``K n`` is large. The default support keeps the full jacobian, whose numbers the results
-        of the paper's networks are (the two agree to rounding: tests/test_support.py)."""
+        the bases (``L_sigma``: ``n`` of them; ``omega``: one, ``n + 1`` in all) instead of the
+        full jacobian ``d sigma_i / d e_k`` (``K n`` directions): for quadratic bases, where
+        the two give the same numbers bit for bit (each derivative of ``E_p E_q`` has two
+        products, which both paths add), and for the wider supports (``extended``, hops),
+        where ``K n`` is large. Other bases over the default support keep the full jacobian,
+        whose numbers their results are (the two agree to rounding: tests/test_support.py)."""
 
     # ------------------------------------------------------------------ initial state
     def initial_state(self, x0: torch.Tensor, *, critic_weights: torch.Tensor,

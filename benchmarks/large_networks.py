@@ -17,9 +17,11 @@ cooperative start is stiff, and RK4 at 0.01 s diverges on the 100-agent graph), 
 support ``--support`` (``neighbourhood``, ``extended`` or a number of hops);
 ``n_points = max(50, ceil(1.5 max_i M_i))``.
 
-Per ``N`` the benchmark reports, from one process, timed in turn repeat by repeat (best of
-``--repeats``):
+Per ``N`` the benchmark reports, from one process, every ``N`` built and compiled first and then
+timed in turn, repeat by repeat (best of ``--repeats``):
 
+- ``config``: :func:`aci.config.from_dict` (validation: the graph, every agent's basis and
+  initial weights, the cooperative start's Riccati solve and spectrum);
 - ``build``: :func:`aci.experiment.build` (graph operators, bases, initial state; the first
   least-squares evaluation at ``t = 0`` included);
 - ``compile``: the first ``--seconds`` through :func:`aci.solver.run_simulation` minus a
@@ -138,14 +140,16 @@ def _best(fn, repeats: int) -> float:
     return best
 
 
-def measure(n_agents: int, *, support="neighbourhood", seconds: float = 0.2, repeats: int = 3) -> dict:
-    """The costs of the ``N``-agent network (module docstring), in seconds."""
+def prepare(n_agents: int, *, support="neighbourhood", seconds: float = 0.2) -> dict:
+    """Build and compile the ``N``-agent network (module docstring); returns what :func:`time_once`
+    times, and the build and compile costs in seconds."""
     from aci.experiment import build
     from aci.solver import Integrator, run_simulation
 
     A, pinning = network(n_agents)
-    steps = round(seconds / stable_step(A, pinning))
+    start = time.perf_counter()
     cfg = from_dict(config_dict(n_agents, support=support, duration=seconds))
+    config_s = time.perf_counter() - start
     start = time.perf_counter()
     ex = build(cfg)
     build_s = time.perf_counter() - start
@@ -153,23 +157,35 @@ def measure(n_agents: int, *, support="neighbourhood", seconds: float = 0.2, rep
     integ = Integrator(loop, method=s.method, step_size=s.step_size, compile=True)
 
     def simulate():
-        return run_simulation(loop, y0, duration=steps * s.step_size, method=s.method, step_size=s.step_size,
-                              record_every=0.1, chunk=steps * s.step_size, integrator=integ,
+        return run_simulation(loop, y0, duration=seconds, method=s.method, step_size=s.step_size,
+                              record_every=0.1, chunk=seconds, integrator=integ,
                               divergence_bound=s.divergence_bound)
 
     with torch.no_grad():
         start = time.perf_counter()
-        simulate()
+        result = simulate()
         first_s = time.perf_counter() - start
-        simulate_s = _best(simulate, repeats)
-        # the compiled loop of ten RK4 steps between two events, as the run calls it
-        step_s = _best(lambda: integ._march(y0, 0, 10, None), repeats) / 10
-        event = lambda: loop.redraw_points(y0, None, 0.1)  # noqa: E731  compiled by the integrator
-        event()
-        points_s = _best(event, repeats)
-    return {"N": n_agents, "D_per_agent": loop.layout.size / n_agents, "build_s": build_s,
-            "compile_s": first_s - simulate_s, "step_s": step_s, "points_s": points_s,
-            "simulated_second_s": simulate_s / (steps * s.step_size)}
+        if result.any_diverged:
+            raise RuntimeError(f"N = {n_agents} diverged: {result.divergence}")
+        integ._march(y0, 0, 10, None)
+        loop.redraw_points(y0, None, 0.1)
+    return {"N": n_agents, "D_per_agent": loop.layout.size / n_agents, "step_size": s.step_size,
+            "config_s": config_s, "build_s": build_s, "first_run_s": first_s,
+            # the compiled loop of ten RK4 steps between two events, as the run calls it
+            "step": lambda: integ._march(y0, 0, 10, None),
+            "points": lambda: loop.redraw_points(y0, None, 0.1),  # the event, compiled by the integrator
+            "simulate": simulate, "seconds": seconds}
+
+
+def time_once(case: dict) -> dict:
+    """One timing of each quantity of a prepared case: seconds per step, per event, per simulated second."""
+    out = {}
+    with torch.no_grad():
+        for key, scale in (("step", 10), ("points", 1), ("simulate", case["seconds"])):
+            start = time.perf_counter()
+            case[key]()
+            out[key] = (time.perf_counter() - start) / scale
+    return out
 
 
 def main(argv=None) -> int:
@@ -181,20 +197,30 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     support = int(args.support) if args.support.isdigit() else args.support
     torch.set_num_threads(1)
-    rows = []
+    cases = []
     for n in args.agents:
-        info = describe(n, support)
-        r = measure(n, support=support, seconds=args.seconds, repeats=args.repeats)
-        rows.append({**info, **r})
-        print(f"N = {n}: {rows[-1]}", flush=True)
+        cases.append({**describe(n, support), **prepare(n, support=support, seconds=args.seconds)})
+        print(f"N = {n}: prepared (config {cases[-1]['config_s']:.1f} s, build {cases[-1]['build_s']:.1f} s, "
+              f"first run {cases[-1]['first_run_s']:.1f} s)", flush=True)
+    best = [{} for _ in cases]
+    for _ in range(args.repeats):  # in turn, repeat by repeat: the machine's load hits every N alike
+        for case, b in zip(cases, best, strict=True):
+            for key, value in time_once(case).items():
+                b[key] = min(b.get(key, math.inf), value)
+    rows = []
+    for case, b in zip(cases, best, strict=True):
+        rows.append({k: v for k, v in case.items() if not callable(v)} | {
+            "step_s": b["step"], "points_s": b["points"], "simulated_second_s": b["simulate"],
+            "compile_s": case["first_run_s"] - b["simulate"] * case["seconds"]})
     print(f"\nsupport {support}, RK4 at each network's stable_step, best of {args.repeats}, one thread\n")
-    print("| N | pinned | depth | max d_i | max M | D / N | build s | compile s | us / agent-step | "
-          "us / agent-event | ms / agent-simulated-s |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    print("| N | pinned | depth | max d_i | max M | D / N | h (s) | config s | build s | compile s | "
+          "us / agent-step | us / agent-event | ms / agent-simulated-s |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         n = r["N"]
         print(f"| {n} | {r['pinned']} | {r['depth']:.0f} | {r['max_in_degree']} | {r['max_features']} | "
-              f"{r['D_per_agent']:.0f} | {r['build_s']:.1f} | {r['compile_s']:.1f} | "
+              f"{r['D_per_agent']:.0f} | {r['step_size']:g} | {r['config_s']:.1f} | {r['build_s']:.1f} | "
+              f"{r['compile_s']:.1f} | "
               f"{r['step_s'] / n * 1e6:.2f} | {r['points_s'] / n * 1e6:.1f} | "
               f"{r['simulated_second_s'] / n * 1e3:.2f} |")
     by_n = {r["N"]: r for r in rows}

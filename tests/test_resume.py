@@ -88,6 +88,26 @@ def test_interrupted_and_resumed_equals_uninterrupted(tmp_path, method, extra):
     assert steps_of(part) == ms(13)
 
 
+def test_a_run_without_the_critic_gain_resumes_bitwise(tmp_path):
+    """configs/five_agents_extrapolation.yaml's evaluation update carries no gain in its state
+    (``ClosedLoop.carries_gain``): its checkpoint, resume, records and summary work without it,
+    and the resumed run equals the uninterrupted one bitwise (0.3 s, redraws every 0.05 s, an
+    interruption after 5 records, between two evaluations)."""
+    cfg = load_config(ROOT / "configs" / "five_agents_extrapolation.yaml",
+                      ["solver.duration=0.3", "solver.chunk=0.05", "solver.checkpoint_every=1",
+                       "solver.compile=false", "extrapolation.redraw_every=0.05", "log.tensorboard=false"])
+    whole, part = tmp_path / "whole", tmp_path / "part"
+    run(cfg, whole, quiet=True, figures=False)
+    assert run(cfg, part, quiet=True, figures=False, stop=stop_after(5)).summary["status"] == "interrupted"
+    ckpt = Checkpoint.load(part / CHECKPOINT)
+    assert ckpt.states.shape[-1] == 5 * (2 + 10 + 10 + 1 + 50 * 2)  # x, Wc, Wa, cost, offsets: no gamma
+    assert run(cfg, part, quiet=True, figures=False, resume=True).summary["status"] == "complete"
+    assert_same_trajectory(whole, part)
+    a = json.loads((whole / "summary.json").read_text())
+    b = json.loads((part / "summary.json").read_text())
+    assert a["agents"] == b["agents"]
+
+
 @pytest.mark.parametrize("block", [2, 4, 5])
 def test_the_checkpoint_holds_one_block_and_trajectory_npz_the_rest(tmp_path, monkeypatch, block):
     # Blocks of 2, 4 or 5 records: stopped at record 5, the checkpoint keeps records 4-5, 4-5 or
