@@ -36,6 +36,11 @@ from .linalg import spectral_norm
 from .probe import Probe
 from .state import StateLayout
 
+POINT_COMPILE_LIMIT = 20_000
+"""The largest ``N P`` (agents times extrapolation points) whose points' evaluation is compiled.
+Measured compiled against eager per agent and event (2 cores, loaded): 1.0 against 4.2 ms at
+N = 100, P = 54 (5,400); 4.4 against 2.0 ms at N = 1000, P = 54 (54,000)."""
+
 
 class Evaluation(NamedTuple):
     """Every intermediate quantity of one right-hand-side evaluation (batch-first shapes)."""
@@ -495,8 +500,12 @@ class ClosedLoop(nn.Module):
 
     def compile_events(self) -> None:
         """Compile what the extrapolation event computes (its draws stay on the host): the
-        integrator calls this when it compiles."""
-        if self.extrapolation is not None and self._point_evaluation == self.evaluate_at_points:
+        integrator calls this when it compiles. Not beyond :data:`POINT_COMPILE_LIMIT` agents
+        times points: there inductor's kernels for the points' evaluation were slower than eager
+        ATen (docs/results/performance.md#large-networks)."""
+        ex = self.extrapolation
+        if ex is not None and self._point_evaluation == self.evaluate_at_points \
+                and self.n_agents * ex.n_points <= POINT_COMPILE_LIMIT:
             self._point_evaluation = compiled(self.evaluate_at_points)
 
     def reset_gains(self, y: torch.Tensor, due: torch.Tensor | None = None, t: float = 0.0):
