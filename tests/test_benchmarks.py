@@ -112,3 +112,26 @@ def test_batch_layout_equations_are_acis_identifier():
     last = batch_layout.scenario_last(ident, *[batch_layout.scenarios_last(t) for t in inputs])
     ours = batch_layout.aci_derivatives(reference, *inputs)
     assert (batch_layout.scenarios_last(ours[3]) - last[3]).abs().max() > 1e-6
+
+
+def test_large_networks_config_is_issue_29s_network_and_method():
+    """benchmarks/large_networks.py's network: 5% pinned, in-degree at most 3, the depth asked,
+    the concurrent identifier, extrapolation's evaluation update (no gain in the state), the
+    cooperative start, and an RK4 step where the start's fastest mode is stable."""
+    import numpy as np
+
+    from aci.config import from_dict
+    from aci.experiment import build
+    from aci.random_graphs import graph_depth
+    from benchmarks.large_networks import FEEDBACK, config_dict, network, stable_step
+
+    A, pinning = network(100)  # (at 40 agents the cooperative start leaves the actor's ball)
+    assert pinning.sum() == 5 and (A > 0).sum(1).max() <= 3 and graph_depth(A, pinning) == 12
+    cfg = from_dict(config_dict(100, duration=0.1))
+    assert cfg.identifier.kind == "concurrent" and cfg.extrapolation.update == "evaluation"
+    h = cfg.solver.step_size
+    assert h == stable_step(A, pinning) and 0.1 / h == round(0.1 / h)
+    lam = np.linalg.eigvals(np.diag(A.sum(1) + pinning) - A)
+    assert h * 1.05 / (2 * lam.real.min()) * np.abs(lam).max() * FEEDBACK <= 1.5
+    loop = build(cfg).loop
+    assert not loop.carries_gain and loop.directional and loop.layout.size == 502 * 100
