@@ -36,10 +36,10 @@ from .linalg import spectral_norm
 from .probe import Probe
 from .state import StateLayout
 
-POINT_COMPILE_LIMIT = 20_000
-"""The largest ``N P`` (agents times extrapolation points) whose points' evaluation is compiled.
-Measured compiled against eager per agent and event (2 cores, loaded): 1.0 against 4.2 ms at
-N = 100, P = 54 (5,400); 4.4 against 2.0 ms at N = 1000, P = 54 (54,000)."""
+POINT_BLOCK = 20_000
+"""Agents times points of one block of the points' evaluation (:meth:`ClosedLoop.evaluate_at_points`).
+At N = 1000, P = 54 the eager evaluation took 215 ms in blocks against 370 ms whole; compiled,
+46 ms either way (one process, load 3)."""
 
 
 class Evaluation(NamedTuple):
@@ -284,10 +284,23 @@ class ClosedLoop(nn.Module):
         return PointTerms(unflat(omega), unflat(r), unflat(delta), unflat(L_sigma), unflat(g))
 
     def evaluate_at_points(self, parts: dict) -> torch.Tensor:
-        """Policy evaluation at the points: the least-squares critic weights (B, N, M)."""
-        terms = self.point_terms(parts)
-        return self.extrapolation.least_squares(terms.regressor, terms.instantaneous_cost,
-                                                self.critic.mask)
+        """Policy evaluation at the points: the least-squares critic weights (B, N, M).
+
+        Beyond :data:`POINT_BLOCK` agents times points the points are taken in blocks of at most
+        that many, their normal equations summed: eagerly, the terms of all ``P`` points at once
+        (``(n + 1) P N M`` numbers, 47 MB at N = 1000, P = 54) outgrow the cache."""
+        ex = self.extrapolation
+        offsets = parts["extrapolation_offsets"]
+        block = max(1, POINT_BLOCK // self.n_agents)
+        if self.n_agents * ex.n_points <= POINT_BLOCK:
+            terms = self.point_terms(parts)
+            return ex.least_squares(terms.regressor, terms.instantaneous_cost, self.critic.mask)
+        A = rhs = None
+        for start in range(0, offsets.shape[2], block):
+            terms = self.point_terms(dict(parts, extrapolation_offsets=offsets[:, :, start:start + block]))
+            a, b = ex.normal_equations(terms.regressor, terms.instantaneous_cost)
+            A, rhs = (a, b) if A is None else (A + a, rhs + b)
+        return ex.solve_normal_equations(A, rhs, self.critic.mask)
 
     def _extrapolated_rates(self, E, jac, L_sigma, g, u, omega, r, delta, parts, *,
                             with_critic: bool):
@@ -500,12 +513,8 @@ class ClosedLoop(nn.Module):
 
     def compile_events(self) -> None:
         """Compile what the extrapolation event computes (its draws stay on the host): the
-        integrator calls this when it compiles. Not beyond :data:`POINT_COMPILE_LIMIT` agents
-        times points: there inductor's kernels for the points' evaluation were slower than eager
-        ATen (docs/results/performance.md#large-networks)."""
-        ex = self.extrapolation
-        if ex is not None and self._point_evaluation == self.evaluate_at_points \
-                and self.n_agents * ex.n_points <= POINT_COMPILE_LIMIT:
+        integrator calls this when it compiles."""
+        if self.extrapolation is not None and self._point_evaluation == self.evaluate_at_points:
             self._point_evaluation = compiled(self.evaluate_at_points)
 
     def reset_gains(self, y: torch.Tensor, due: torch.Tensor | None = None, t: float = 0.0):

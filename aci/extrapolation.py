@@ -156,8 +156,17 @@ class Extrapolation(nn.Module):
         ``omega`` (B, P, N, M), ``r`` (B, P, N); ``mask`` (N, M) marks the real features (the
         padded ones get weight 0).
         """
-        A = torch.einsum("bpnm,bpnl->bnml", omega, omega)
-        rhs = -torch.einsum("bpnm,bpn->bnm", omega, r)
+        A, rhs = self.normal_equations(omega, r)
+        return self.solve_normal_equations(A, rhs, mask)
+
+    @staticmethod
+    def normal_equations(omega: torch.Tensor, r: torch.Tensor):
+        """``A = sum_k omega^k omega^k'`` (B, N, M, M) and ``-sum_k omega^k r^k`` (B, N, M) of
+        :meth:`least_squares`: sums over the points, so blocks of points add up."""
+        return torch.einsum("bpnm,bpnl->bnml", omega, omega), -torch.einsum("bpnm,bpn->bnm", omega, r)
+
+    def solve_normal_equations(self, A: torch.Tensor, rhs: torch.Tensor, mask: torch.Tensor):
+        """:meth:`least_squares` from its normal equations (:meth:`normal_equations`)."""
         size = mask.sum(-1).clamp_min(1.0)
         scale = torch.diagonal(A, dim1=-2, dim2=-1).sum(-1) / size  # trace / M_i, (B, N)
         diag = self.ridge * scale[..., None] * mask + (1 - mask)

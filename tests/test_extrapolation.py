@@ -481,3 +481,19 @@ def test_every_registered_point_set_keeps_the_contract():
         assert (ext.redraw(offsets, 1) is offsets) == (not cls.redraws), name
     assert point_set_class("around_state").redraws and point_set_class("around_state").follows_state
     assert not point_set_class("fixed").redraws and not point_set_class("grid").follows_state
+
+
+def test_the_points_taken_in_blocks_give_the_same_least_squares(monkeypatch):
+    """Beyond ``POINT_BLOCK`` agents times points the evaluation sums the normal
+    equations of blocks of points; the critic weights equal those of all points at once to
+    rounding (the sums over the points in another order; the five-agent fit is well conditioned)."""
+    import aci.closed_loop as closed_loop
+
+    path = ROOT / "configs" / "five_agents_extrapolation.yaml"
+    ex = build(load_config(path, ["solver.compile=false", "scenarios.count=2"]))
+    parts = ex.loop.layout.unpack(ex.initial_state)
+    whole = ex.loop.evaluate_at_points(parts)
+    monkeypatch.setattr(closed_loop, "POINT_BLOCK", 60)  # blocks of 12 points: 12, 12, 12, 12, 2
+    blocked = ex.loop.evaluate_at_points(parts)
+    assert not torch.equal(blocked, whole)
+    torch.testing.assert_close(blocked, whole, rtol=1e-10, atol=1e-12 * float(whole.abs().max()))
