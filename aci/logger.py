@@ -338,8 +338,7 @@ class TensorBoardLogger:
         """``(tag, values (T,))`` of every tag at the records ``traj`` (every agent) of the
         states ``states`` (T, B, D)."""
         s, tags = self.scenario, self._tags
-        gain = self.loop.layout.unpack(states[:, s])["critic_gain"]
-        min_eig = self.loop.critic.smallest_gain_eigenvalue(gain).cpu().numpy()
+        min_eig = self.loop.smallest_gain_eigenvalue(self.loop.layout.unpack(states[:, s])).cpu().numpy()
         gap = np.linalg.norm(traj.actor_weights[:, s] - traj.critic_weights[:, s], axis=-1)
         error_norm = np.linalg.norm(traj.error[:, s], axis=-1)
         state_norm = np.linalg.norm(traj.x[:, s], axis=-1)

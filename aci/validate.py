@@ -168,7 +168,8 @@ def validate(cfg) -> Plan:
                 )
     if len(errors.messages) > before:  # the agents' other checks assume one n and m
         errors.raise_any()
-    resolved = [_validate_agent(cfg, i, agent, graph, n, m, models[i], errors)
+    sizes: dict = {}  # agents of the same basis and support size: one check (N agents, few kinds)
+    resolved = [_validate_agent(cfg, i, agent, graph, n, m, models[i], errors, sizes)
                 for i, agent in enumerate(cfg.agents)]
     errors.raise_any()
     basis_sizes, critic_weights, actor_weights = (tuple(column) for column in zip(*resolved, strict=True))
@@ -214,7 +215,17 @@ def _validate_scenarios(cfg) -> None:
     positive(sc.consensus_tolerance, "scenarios.consensus_tolerance")
 
 
-def _validate_agent(cfg, i, agent, graph, n, m, model, errors: Errors) -> tuple:
+def _checked_basis(basis, n_blocks: int, n: int, where: str, sizes: dict) -> tuple:
+    """:func:`aci.basis.checked_basis` ``(module, M)``, once per basis config and support size
+    (``sizes`` holds the checked ones, shared read-only by the agents of that kind; a failing
+    check is not kept, so every agent that has it reports it)."""
+    key = (repr(basis), n_blocks)
+    if key not in sizes:
+        sizes[key] = checked_basis(basis, n_blocks, n, where)
+    return sizes[key]
+
+
+def _validate_agent(cfg, i, agent, graph, n, m, model, errors: Errors, sizes: dict) -> tuple:
     """Agent i's checks; returns ``(M_i, critic weights, actor weights)``, None for what failed."""
     where = f"agents.{i + 1}"
     with errors.check():
@@ -271,7 +282,7 @@ def _validate_agent(cfg, i, agent, graph, n, m, model, errors: Errors) -> tuple:
             )
     module = n_basis = None
     with errors.check():
-        module, n_basis = checked_basis(agent.basis, len(graph.support(i)), n, f"{where}.basis")
+        module, n_basis = _checked_basis(agent.basis, len(graph.support(i)), n, f"{where}.basis", sizes)
     if n_basis is None:
         return None, None, None
     return (n_basis, *check_initial_weights(cfg, graph, i, errors, model=model, basis=module))
