@@ -22,7 +22,6 @@ basis from its :class:`~aci.config.BasisConfig`. Every basis vanishes with its g
 from __future__ import annotations
 
 import itertools
-import math
 from collections.abc import Sequence
 
 import torch
@@ -32,112 +31,10 @@ from .autodiff import value_and_directional_derivatives, value_and_jacobian
 from .bases import BasisError
 from .bases.centered import Centered, weighted_gradient  # noqa: F401  (aci.basis.weighted_gradient)
 from .bases.mlp import ACTIVATION_DERIVATIVES, ACTIVATIONS, MLPBasis  # noqa: F401
+from .bases.polynomial import PolynomialBasis  # noqa: F401
+from .bases.quadratic import QuadraticBasis, StackedQuadraticBasis  # noqa: F401
 from .plugins import import_user_class
 from .values import ConfigError
-
-
-class QuadraticBasis(nn.Module):
-    """Quadratic monomials of the neighbourhood error: ``sigma_m(E) = E' C_m E``.
-
-    The monomials, for neighbourhood blocks ``a < b`` (agents in increasing index) with ``n``
-    components each, come in the paper's table order:
-
-    - per block ``a``: ``a_1^2 .. a_n^2``, then ``a_j a_k`` for ``j < k``;
-    - with ``cross_terms``, per pair of blocks ``(a, b)``: ``a_j b_j`` for each ``j``, then
-      ``a_j b_k`` for ``j != k`` in lexicographic order.
-
-    For ``n = 2`` this is ``[a1^2, a2^2, a1 a2, b1^2, b2^2, b1 b2, a1 b1, a2 b2, a1 b2, a2 b1]``,
-    the table of the paper's Sec. VI.
-
-    Buffer ``coefficients`` (M, D, D), symmetric, with ``D = n_blocks * n``, defines the basis;
-    the evaluation uses the equivalent index buffers ``first``/``second`` (M,),
-    ``sigma_m = E[first_m] E[second_m]``: M products instead of a dense M x D x D contraction.
-    """
-
-    def __init__(self, n_blocks: int, n_states: int, *, cross_terms: bool = True,
-                 dtype=torch.float64):
-        super().__init__()
-        self.n_blocks, self.n_states, self.cross_terms = n_blocks, n_states, cross_terms
-        pairs = self.monomials(n_blocks, n_states, cross_terms)
-        d = n_blocks * n_states
-        first = torch.tensor([p for p, _ in pairs], dtype=torch.long)
-        second = torch.tensor([q for _, q in pairs], dtype=torch.long)
-        c = torch.zeros(len(pairs), d, d, dtype=dtype)
-        rows = torch.arange(len(pairs))
-        half = torch.full((len(pairs),), 0.5, dtype=dtype)
-        c.index_put_((rows, first, second), half, accumulate=True)
-        c.index_put_((rows, second, first), half, accumulate=True)
-        self.register_buffer("coefficients", c)
-        self.register_buffer("first", first)
-        self.register_buffer("second", second)
-
-    @staticmethod
-    def monomials(n_blocks: int, n_states: int, cross_terms: bool) -> list[tuple[int, int]]:
-        """Index pairs ``(p, q)`` into the flattened ``E``, one per monomial ``E_p E_q``."""
-        n = n_states
-        out: list[tuple[int, int]] = []
-        for a in range(n_blocks):
-            out += [(a * n + j, a * n + j) for j in range(n)]
-            out += [(a * n + j, a * n + k) for j, k in itertools.combinations(range(n), 2)]
-        if cross_terms:
-            for a, b in itertools.combinations(range(n_blocks), 2):
-                out += [(a * n + j, b * n + j) for j in range(n)]
-                out += [(a * n + j, b * n + k) for j in range(n) for k in range(n) if j != k]
-        return out
-
-    @property
-    def n_basis(self) -> int:
-        return self.coefficients.shape[0]
-
-    def forward(self, E: torch.Tensor) -> torch.Tensor:
-        # = einsum("...d,mde,...e->...m", E, coefficients, E), exactly: C_m has 1/2 at (p, q)
-        # and (q, p), and 1/2 fl(E_p E_q) + 1/2 fl(E_q E_p) = fl(E_p E_q).
-        return E[..., self.first] * E[..., self.second]
-
-    @classmethod
-    def batched(cls, bases, neighbourhood_sizes, n_states: int) -> StackedQuadraticBasis:
-        """One module evaluating several agents' quadratic bases in one call (any sizes)."""
-        return StackedQuadraticBasis(bases, neighbourhood_sizes, n_states)
-
-
-class StackedQuadraticBasis(nn.Module):
-    """Quadratic bases of several agents, evaluated together on padded neighbourhood errors.
-
-    Agent ``g`` of the stack (with ``K_g`` blocks) maps the padded ``E`` (..., G, K * n) to
-    ``sigma_g`` padded to ``M = max_g M_g`` features: ``sigma_{g,m} = E_ext[first_{g,m}]
-    E_ext[second_{g,m}]`` with ``E_ext`` = ``E`` and one appended zero, at which the padded
-    monomials point. The first ``K_g * n`` entries of agent ``g``'s row are its own ``E_g``,
-    so a basis is the same function here as alone, and so is its jacobian.
-
-    Buffers ``first``, ``second`` (G, M).
-    """
-
-    def __init__(self, bases, neighbourhood_sizes, n_states: int):
-        super().__init__()
-        sizes = [int(k) for k in neighbourhood_sizes]
-        self.width = max(sizes) * n_states  # K * n, the zero entry sits at this index
-        M = max(b.n_basis for b in bases)
-        first = torch.full((len(bases), M), self.width, dtype=torch.long)
-        second = first.clone()
-        for g, (b, k) in enumerate(zip(bases, sizes, strict=True)):
-            if b.n_blocks != k or b.n_states != n_states:
-                raise ValueError(f"basis {g}: {b.n_blocks} blocks of {b.n_states} states, but the "
-                                 f"neighbourhood has {k} blocks of {n_states}")
-            first[g, : b.n_basis] = b.first
-            second[g, : b.n_basis] = b.second
-        self.register_buffer("first", first)
-        self.register_buffer("second", second)
-
-    @property
-    def n_basis(self) -> int:
-        return self.first.shape[1]
-
-    def forward(self, E: torch.Tensor) -> torch.Tensor:
-        """``E`` (..., G, K * n) -> (..., G, M)."""
-        E_ext = torch.cat([E, torch.zeros_like(E[..., :1])], dim=-1)
-        index = self.first.expand(*E.shape[:-1], -1)
-        other = self.second.expand(*E.shape[:-1], -1)
-        return torch.gather(E_ext, -1, index) * torch.gather(E_ext, -1, other)
 
 
 class NetworkBasis(nn.Module):
@@ -300,94 +197,6 @@ class NetworkBasis(nn.Module):
         return sigma[:, self.inverse_order], derivative[:, :, self.inverse_order]
 
 
-
-
-class PolynomialBasis(nn.Module):
-    """Monomials of the neighbourhood error of total degree ``2 .. degree``.
-
-    No constant (``V(0) = 0``) and no degree-1 monomials: a linear feature gives ``Vhat`` a
-    non-zero gradient at ``E = 0`` for generic weights, hence a control ``u = -1/2 R^-1 g'
-    grad Vhat`` that does not vanish at ``e = 0``, and the origin would no longer be an
-    equilibrium of the closed loop.
-
-    Order: degree 2 first, exactly :class:`QuadraticBasis`'s monomials in the paper's table
-    order (so ``degree = 2`` is the same function as ``QuadraticBasis``, and the quadratic
-    weights of a higher degree keep their meaning); then each degree ``k >= 3``: per block the
-    monomials within that block (index tuples in lexicographic order), then, with
-    ``cross_terms``, those that mix blocks (lexicographic). Without cross terms every monomial
-    lies within one block.
-
-    ``M = C(D + d, d) - 1 - D`` with ``D = n_blocks * n``, with cross terms; without them
-    ``n_blocks * (C(n + d, d) - 1 - n)``.
-
-    Buffers ``index_k`` (M_k, k) for each degree ``k``: ``sigma = prod_j E[index_k[:, j]]``.
-    """
-
-    def __init__(self, n_blocks: int, n_states: int, *, degree: int, cross_terms: bool = True,
-                 dtype=torch.float64):
-        super().__init__()
-        self.n_blocks, self.n_states, self.degree, self.cross_terms = n_blocks, n_states, degree, cross_terms
-        for k, tuples in self.monomials(n_blocks, n_states, degree, cross_terms).items():
-            self.register_buffer(f"index_{k}", torch.tensor(tuples, dtype=torch.long).reshape(-1, k))
-
-    @staticmethod
-    def monomials(n_blocks: int, n_states: int, degree: int, cross_terms: bool) -> dict[int, list[tuple]]:
-        """``{k: [index tuples of the degree-k monomials]}`` for ``k = 2 .. degree``, in order."""
-        n, D = n_states, n_blocks * n_states
-        out = {2: QuadraticBasis.monomials(n_blocks, n_states, cross_terms)}
-        for k in range(3, degree + 1):
-            tuples = []
-            for a in range(n_blocks):
-                tuples += list(itertools.combinations_with_replacement(range(a * n, (a + 1) * n), k))
-            if cross_terms:
-                tuples += [c for c in itertools.combinations_with_replacement(range(D), k)
-                           if len({p // n for p in c}) > 1]
-            out[k] = tuples
-        return out
-
-    @staticmethod
-    def size(n_blocks: int, n_states: int, degree: int, cross_terms: bool) -> int:
-        """``M`` by the binomial formula (see the class docstring)."""
-        if cross_terms:
-            D = n_blocks * n_states
-            return math.comb(D + degree, degree) - 1 - D
-        return n_blocks * (math.comb(n_states + degree, degree) - 1 - n_states)
-
-    @property
-    def n_basis(self) -> int:
-        return sum(getattr(self, f"index_{k}").shape[0] for k in range(2, self.degree + 1))
-
-    def forward(self, E: torch.Tensor) -> torch.Tensor:
-        parts = []
-        for k in range(2, self.degree + 1):
-            index = getattr(self, f"index_{k}")
-            term = E[..., index[:, 0]]
-            for j in range(1, k):  # products, not torch.prod: its derivative divides by E
-                term = term * E[..., index[:, j]]
-            parts.append(term)
-        return torch.cat(parts, dim=-1)
-
-    def weighted_gradient(self, E: torch.Tensor, weights: torch.Tensor) -> torch.Tensor:
-        """``d (w' sigma(E)) / d E`` (..., D) for weights ``w`` (..., M), in closed form.
-
-        ``d/dE_d prod_j E_{i_j} = sum_{p: i_p = d} prod_{j != p} E_{i_j}``: per degree and factor
-        position ``p``, the product of the other factors times ``w``, added at ``E_{i_p}``. The
-        frozen gauge evaluates it at every RK4 stage (aci.shooting); it equals the forward-mode
-        jacobian contracted with ``w`` (tests/test_basis.py).
-        """
-        grad = torch.zeros_like(E)
-        offset = 0
-        for k in range(2, self.degree + 1):
-            index = getattr(self, f"index_{k}")
-            w = weights[..., offset:offset + index.shape[0]]
-            offset += index.shape[0]
-            for p in range(k):
-                term = w
-                for j in range(k):
-                    if j != p:
-                        term = term * E[..., index[:, j]]
-                grad = grad.index_add(-1, index[:, p], term)
-        return grad
 
 
 # ---------------------------------------------------------------------------- the registry
