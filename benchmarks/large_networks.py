@@ -1,4 +1,4 @@
-"""Learning on large random graphs: the config of issue 29's runs, and the cost per agent-step.
+"""Learning on large random graphs: the config of the large-network runs, and the cost per agent-step.
 
 Usage (from the repository root)::
 
@@ -12,7 +12,7 @@ every edge, the cooperative start (:func:`aci.random_graphs.network_dict`; docs/
 The method (:func:`config_dict`): configs/five_agents_extrapolation.yaml's settings (no probe,
 policy evaluation at 50 ``around_state`` points every 0.1 s, box 1, ``eta_a = 0.2``) with the
 concurrent identifier (``identifier.kind: concurrent``, ``parameter_update: least_squares``, as
-issue 29 asks), RK4 at 0.01 s where it is stable (:func:`stable_step`: the deep graphs'
+the large-network study asks), RK4 at 0.01 s where it is stable (:func:`stable_step`: the deep graphs'
 cooperative start is stiff, and RK4 at 0.01 s diverges on the 100-agent graph), and the critic
 support ``--support`` (``neighbourhood``, ``extended`` or a number of hops);
 ``n_points = max(50, ceil(1.5 max_i M_i))``.
@@ -34,7 +34,7 @@ timed in turn, repeat by repeat (best of ``--repeats``):
   records every 0.1 s included), scaled to one simulated second, per agent;
 - the state size ``D / N`` (numbers per agent).
 
-The target (issue 29): per agent-step, N = 1000 at most 1.5x N = 100.
+The target: per agent-step, N = 1000 at most 1.5x N = 100.
 """
 
 from __future__ import annotations

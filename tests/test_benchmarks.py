@@ -155,7 +155,7 @@ def test_the_threads_benchmark_times_a_setting_and_tabulates_ratios():
     assert rows.splitlines()[2] == "| 5 | eager | 3.00 | 4.00 | 1.33 |"
 
 
-def test_large_networks_config_is_issue_29s_network_and_method():
+def test_large_networks_config_is_the_studied_network_and_method():
     """benchmarks/large_networks.py's network: 5% pinned, in-degree at most 3, the depth asked,
     the concurrent identifier, extrapolation's evaluation update (no gain in the state), the
     cooperative start, and an RK4 step where the start's fastest mode is stable."""
