@@ -21,6 +21,7 @@ basis from its :class:`~aci.config.BasisConfig`. Every basis vanishes with its g
 
 from __future__ import annotations
 
+import copy
 import itertools
 import math
 from collections.abc import Sequence
@@ -32,7 +33,7 @@ from .autodiff import value_and_jacobian
 from .bases import BasisError
 from .bases.centered import Centered, weighted_gradient  # noqa: F401  (aci.basis.weighted_gradient)
 from .bases.mlp import ACTIVATION_DERIVATIVES, ACTIVATIONS, MLPBasis  # noqa: F401
-from .plugins import import_user_class
+from .plugins import NOT_RELOADABLE, PythonObject, import_user_class, not_reloadable_message
 from .values import ConfigError
 
 
@@ -429,19 +430,25 @@ def user_basis(cfg, n_blocks: int, n_states: int, dtype) -> nn.Module:
     """
     kind = cfg.kind
     _reject_unused(cfg, kind, ("options",))
-    cls = import_user_class(kind, error=BasisError, noun="user class", label="basis",
-                            example="mypkg.features:MyBasis")
-    if not (isinstance(cls, type) and issubclass(cls, nn.Module)):
-        raise BasisError("kind", f"{kind!r} is not an nn.Module subclass (got {cls!r}); a basis maps "
-                                 f"(..., K_i * n) to (..., M_i) in forward()")
     options = {} if cfg.options is None else cfg.options
-    if not isinstance(options, dict) or not all(isinstance(k, str) for k in options):
-        raise BasisError("options", f"must be a mapping of keyword arguments for {kind}, got {options!r}")
-    try:
-        basis = cls(n_blocks, n_states, **options)
-    except Exception as err:
-        raise BasisError("options", f"{cls.__name__}({n_blocks}, {n_states}, **{options!r}) failed: "
-                                    f"{type(err).__name__}: {err}") from None
+    if isinstance(kind, PythonObject) and isinstance(kind.value, nn.Module):  # an instance, built
+        if options:
+            raise BasisError("options", f"{kind!r} is an instance, already built; options are the "
+                                        f"keyword arguments of a class, got {options!r}")
+        basis = copy.deepcopy(kind.value)
+    else:
+        cls = kind.value if isinstance(kind, PythonObject) else import_user_class(
+            kind, error=BasisError, noun="user class", label="basis", example="mypkg.features:MyBasis")
+        if not (isinstance(cls, type) and issubclass(cls, nn.Module)):
+            raise BasisError("kind", f"{kind!r} is not an nn.Module subclass or instance (got {cls!r}); a "
+                                     f"basis maps (..., K_i * n) to (..., M_i) in forward()")
+        if not isinstance(options, dict) or not all(isinstance(k, str) for k in options):
+            raise BasisError("options", f"must be a mapping of keyword arguments for {kind}, got {options!r}")
+        try:
+            basis = cls(n_blocks, n_states, **options)
+        except Exception as err:
+            raise BasisError("options", f"{cls.__name__}({n_blocks}, {n_states}, **{options!r}) failed: "
+                                        f"{type(err).__name__}: {err}") from None
     if not isinstance(basis, nn.Module):
         raise BasisError("kind", f"{kind!r} did not construct an nn.Module")
     basis = basis.to(dtype)
@@ -476,7 +483,9 @@ def build_basis(cfg, n_blocks: int, n_states: int, dtype=torch.float64) -> nn.Mo
     Raises :class:`BasisError` (naming the field) for an invalid config.
     """
     kind = cfg.kind
-    if isinstance(kind, str) and ":" in kind:
+    if isinstance(kind, str) and kind.startswith(NOT_RELOADABLE):
+        raise BasisError("kind", not_reloadable_message(kind))
+    if isinstance(kind, PythonObject) or (isinstance(kind, str) and ":" in kind):
         return user_basis(cfg, n_blocks, n_states, dtype)
     if kind not in BASES:
         raise BasisError("kind", f"unknown {kind!r}; valid: {', '.join(BASES)}, or a user class "

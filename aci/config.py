@@ -23,7 +23,17 @@ from typing import Any
 
 import yaml
 
-from .raw import apply_overrides, apply_settings, build_dataclass, load_raw, merge, set_in, to_plain
+from .raw import (
+    apply_overrides,
+    apply_settings,
+    build_dataclass,
+    load_raw,
+    merge,
+    python_objects,
+    set_in,
+    to_plain,
+    yaml_data,
+)
 from .values import ConfigError, format_config_error, matrix, probe_amplitudes, spd_matrix, weights_vector
 from .values import Errors as _Errors
 
@@ -38,7 +48,9 @@ class GraphConfig:
     """The pinned digraph (docs/method.md#graph)."""
 
     adjacency: list = field(default_factory=lambda: [[0.0]])
-    """``a_ij`` (N x N): row ``i`` hears column ``j``; zero diagonal."""
+    """``a_ij`` (N x N): row ``i`` hears column ``j``; zero diagonal. From Python also a NumPy
+    array or a ``networkx.DiGraph`` (an edge ``j -> i``: ``i`` hears ``j``, ``a_ij`` its
+    ``weight``; the agents in sorted node order)."""
     pinning: list = field(default_factory=lambda: [1.0])
     """Pinning gains ``a_i0`` (N)."""
 
@@ -54,7 +66,9 @@ class DynamicsConfig:
 
     kind: str = "paper"
     """``paper`` (docs/method.md#agent), ``linear``, another key of :data:`aci.dynamics.DYNAMICS`, or
-    a user class ``"module:Class"`` (a :class:`aci.dynamics.ControlAffine` subclass)."""
+    a user class ``"module:Class"`` (a :class:`aci.dynamics.ControlAffine` subclass). From Python
+    also the class itself, an instance, or a pair ``(drift, input_gain)`` of functions
+    (:class:`aci.dynamics.FunctionDynamics`; docs/extending.md#python-objects)."""
     A: Any = None
     """``linear`` only: ``A`` (n x n)."""
     B: Any = None
@@ -126,7 +140,7 @@ class BasisConfig:
 
     kind: str = "quadratic"
     """``quadratic``, ``polynomial``, ``mlp`` (:data:`aci.basis.BASES`), or a user class
-    ``"module:Class"``."""
+    ``"module:Class"``; from Python also the class itself or an ``nn.Module`` instance."""
     cross_terms: bool = True
     """``quadratic``, ``polynomial``: include products between different agents' errors."""
     degree: int | None = None
@@ -445,7 +459,15 @@ class ExperimentConfig:
         return d
 
     def to_yaml(self) -> str:
-        return yaml.safe_dump(self.to_dict(), sort_keys=False)
+        """The config as YAML; a Python object without a ``module:Class`` name is written as
+        ``<not reloadable: ...>``, with a comment saying so (docs/extending.md#python-objects)."""
+        data, markers = yaml_data(self.to_dict())
+        text = yaml.safe_dump(data, sort_keys=False)
+        if markers:
+            text = ("# Not reloadable: this config held Python objects that YAML cannot record\n"
+                    f"# ({', '.join(sorted(set(markers)))}); to continue or gauge the run, pass the config\n"
+                    "# holding them again, e.g. aci.run(cfg, RUN_DIR, resume=True).\n" + text)
+        return text
 
 
 # ---------------------------------------------------------------------------- loading
@@ -458,7 +480,7 @@ def from_dict(data: dict) -> ExperimentConfig:
     """
     if not isinstance(data, dict):
         raise ConfigError(f"the config must be a mapping, got {type(data).__name__}")
-    data = copy.deepcopy(data)
+    data = copy.deepcopy(python_objects(data))
     errors = _Errors()
     defaults = data.pop("agent_defaults", None) or {}
     agents_raw = data.pop("agents", None)

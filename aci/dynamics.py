@@ -17,16 +17,18 @@ parameters, with ``drift(x) = regressor(x) @ theta`` (docs/method.md#extrapolati
 
 from __future__ import annotations
 
+import copy
+
 import torch
 from torch import nn
 
 from .control_affine import ControlAffine, DynamicsError
-from .plugins import import_user_class
+from .plugins import NOT_RELOADABLE, PythonObject, import_user_class, not_reloadable_message
 from .values import ConfigError, as_array
 
-__all__ = ["DYNAMICS", "ControlAffine", "DynamicsError", "GroupedDynamics", "LinearAgent", "PaperAgent",
-           "build_dynamics", "check_dynamics", "check_regressor", "checked_dynamics", "dynamics_dimensions",
-           "linearisation", "regressor_size"]
+__all__ = ["DYNAMICS", "ControlAffine", "DynamicsError", "FunctionDynamics", "GroupedDynamics", "LinearAgent",
+           "PaperAgent", "build_dynamics", "check_dynamics", "check_regressor", "checked_dynamics",
+           "dynamics_dimensions", "linearisation", "regressor_size"]
 
 
 class PaperAgent(ControlAffine):
@@ -116,6 +118,63 @@ class LinearAgent(ControlAffine):
         return self.A.flatten(-2)
 
 
+class FunctionDynamics(ControlAffine):
+    """A model given as a pair of functions ``(drift, input_gain)`` (``dynamics.kind`` from Python).
+
+    The shape convention is :class:`ControlAffine`'s: each function takes a torch tensor ``x`` of
+    shape (..., n), any leading axes (scenarios, agents), and acts on the last axis row by row:
+    ``drift(x)`` returns ``f(x)`` (..., n) and ``input_gain(x)`` returns ``g(x)`` (..., n, m).
+    ``n_states`` (n) is given, ``n_inputs`` (m) is read off ``input_gain`` at the origin unless
+    given. The load-time checks are those of every model (:func:`check_dynamics`).
+    """
+
+    def __init__(self, drift, input_gain, *, n_states: int, n_inputs: int | None = None):
+        super().__init__()
+        if isinstance(n_states, bool) or not isinstance(n_states, int) or n_states < 1:
+            raise ValueError(f"n_states must be a positive integer (the size of x), got {n_states!r}")
+        self._drift, self._input_gain = drift, input_gain
+        self.n_states = n_states
+        if n_inputs is None:
+            with torch.no_grad():
+                g0 = input_gain(torch.zeros(n_states, dtype=torch.float64))
+            if not isinstance(g0, torch.Tensor) or g0.ndim != 2:
+                got = tuple(g0.shape) if isinstance(g0, torch.Tensor) else type(g0).__name__
+                raise ValueError(f"input_gain(x) for x of shape ({n_states},) must have shape "
+                                 f"({n_states}, m), got {got}")
+            n_inputs = int(g0.shape[-1])
+        self.n_inputs = n_inputs
+
+    def drift(self, x):
+        return self._drift(x)
+
+    def input_gain(self, x):
+        return self._input_gain(x)
+
+
+def _model_of_object(obj, kind, options: dict) -> ControlAffine | type:
+    """A model from a :class:`~aci.plugins.PythonObject`'s value: an instance (copied: the run's
+    own), a pair of functions (:class:`FunctionDynamics`), or a class (returned, built by the caller)."""
+    if isinstance(obj, type):
+        return obj
+    if isinstance(obj, ControlAffine):
+        if options:
+            raise DynamicsError("options", f"{kind!r} is an instance, already built; options are the "
+                                           f"keyword arguments of a class, got {options!r}")
+        return copy.deepcopy(obj)
+    if isinstance(obj, (tuple, list)):
+        if len(obj) != 2 or not all(callable(f) for f in obj):
+            raise DynamicsError("kind", f"{kind!r}: a model given as functions is a pair (drift, "
+                                        f"input_gain) of callables, f(x) (..., n) and g(x) (..., n, m)")
+        try:
+            return FunctionDynamics(*obj, **options)
+        except Exception as err:
+            raise DynamicsError("options", f"{kind!r} with options {options!r}: {type(err).__name__}: "
+                                           f"{err} (give options: {{n_states: n}})") from None
+    raise DynamicsError("kind", f"{kind!r} is not a model: give a subclass of "
+                                f"aci.dynamics.ControlAffine, an instance of one, or a pair (drift, "
+                                f"input_gain) of functions (docs/extending.md#python-objects)")
+
+
 DYNAMICS = {
     "paper": PaperAgent,
     "linear": LinearAgent,
@@ -131,13 +190,21 @@ def build_dynamics(cfg, dtype=torch.float64) -> ControlAffine:
     """The model of a :class:`~aci.config.DynamicsConfig` (kind, A, B, options), cast to
     ``dtype``. Raises :class:`DynamicsError` naming the field."""
     kind = cfg.kind
-    if not isinstance(kind, str):
+    if not isinstance(kind, (str, PythonObject)):
         raise DynamicsError("kind", f"expected a model name or 'module:Class', got {kind!r}")
+    if isinstance(kind, str) and kind.startswith(NOT_RELOADABLE):
+        raise DynamicsError("kind", not_reloadable_message(kind))
     options = {} if cfg.options is None else cfg.options
     if not isinstance(options, dict) or not all(isinstance(k, str) for k in options):
         raise DynamicsError("options", f"must be a mapping of keyword arguments for {kind}, got "
                                        f"{options!r}")
-    if kind == "linear":
+    if isinstance(kind, PythonObject):
+        if cfg.A is not None or cfg.B is not None:
+            raise DynamicsError("A", f"A and B are only for kind: linear (this is {kind!r})")
+        cls = _model_of_object(kind.value, kind, options)
+        if isinstance(cls, ControlAffine):
+            return cls.to(dtype)
+    elif kind == "linear":
         if cfg.A is None or cfg.B is None:
             raise DynamicsError("A" if cfg.A is None else "B", "missing (kind linear needs A and B)")
         options = {"A": cfg.A, "B": cfg.B, **options}

@@ -17,10 +17,13 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from .plugins import PythonObject, as_config_value
 from .values import ConfigError, Errors
 
 
 def to_plain(obj):
+    """Plain data of a config; a :class:`~aci.plugins.PythonObject` stays itself (:func:`yaml_data`
+    writes it as its marker)."""
     if dataclasses.is_dataclass(obj):
         return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
     if isinstance(obj, (list, tuple)):
@@ -32,6 +35,80 @@ def to_plain(obj):
     if isinstance(obj, float) and math.isinf(obj):
         return ".inf" if obj > 0 else "-.inf"
     return obj
+
+
+def yaml_data(obj) -> tuple:
+    """``(data, markers)``: plain data with every :class:`~aci.plugins.PythonObject` replaced by its
+    marker (``<not reloadable: ...>``), and those markers."""
+    markers = []
+
+    def plain(value):
+        if isinstance(value, PythonObject):
+            markers.append(value.marker())
+            return value.marker()
+        if isinstance(value, list):
+            return [plain(v) for v in value]
+        if isinstance(value, dict):
+            return {k: plain(v) for k, v in value.items()}
+        return value
+
+    return plain(obj), markers
+
+
+def python_objects(data: dict) -> dict:
+    """Raw config data with the Python objects that a config may hold where YAML has a name or a
+    list made config values: each ``dynamics.kind`` and ``basis.kind`` (network, ``agent_defaults``,
+    each agent) by :func:`aci.plugins.as_config_value`; ``graph.adjacency`` a NumPy array as its
+    nested list, a ``networkx.DiGraph`` as its matrix (:func:`digraph_adjacency`). The rest is
+    untouched (and not copied)."""
+    data = dict(data)
+
+    def kinds(node, *sections):
+        if not isinstance(node, dict):
+            return node
+        node = dict(node)
+        for section in sections:
+            block = node.get(section)
+            if isinstance(block, dict) and "kind" in block:
+                node[section] = {**block, "kind": as_config_value(block["kind"])}
+        return node
+
+    data = kinds(data, "dynamics")
+    if "agent_defaults" in data:
+        data["agent_defaults"] = kinds(data["agent_defaults"], "dynamics", "basis")
+    agents = data.get("agents")
+    if isinstance(agents, dict):
+        data["agents"] = {k: kinds(a, "dynamics", "basis") for k, a in agents.items()}
+    elif isinstance(agents, (list, tuple)):
+        data["agents"] = [kinds(a, "dynamics", "basis") for a in agents]
+    graph = data.get("graph")
+    if isinstance(graph, dict) and "adjacency" in graph:
+        adjacency = graph["adjacency"]
+        if isinstance(adjacency, np.ndarray):
+            data["graph"] = {**graph, "adjacency": adjacency.tolist()}
+        elif type(adjacency).__module__.split(".")[0] == "networkx":
+            data["graph"] = {**graph, "adjacency": digraph_adjacency(adjacency)}
+    return data
+
+
+def digraph_adjacency(graph) -> list:
+    """The adjacency matrix ``a_ij`` (nested list) of a ``networkx.DiGraph``: an edge ``j -> i``
+    means that agent ``i`` hears agent ``j``, with ``a_ij`` its ``weight`` attribute (1 without
+    one). The agents are the nodes in sorted order where they sort (e.g. 1..N), else in the
+    graph's order; the pinning is given beside it, ``graph.pinning``, in the same order."""
+    if not graph.is_directed():
+        raise ConfigError("graph.adjacency: a networkx graph must be a DiGraph (an edge j -> i: agent "
+                          "i hears agent j); an undirected graph has no direction to hear along")
+    nodes = list(graph.nodes)
+    try:
+        nodes = sorted(nodes)
+    except TypeError:  # nodes of mixed types keep the graph's order
+        pass
+    index = {node: k for k, node in enumerate(nodes)}
+    rows = [[0.0] * len(nodes) for _ in nodes]
+    for j, i, weight in graph.edges(data="weight", default=1.0):
+        rows[index[i]][index[j]] = weight
+    return rows
 
 
 def _is_dataclass_type(tp) -> bool:
@@ -108,6 +185,8 @@ def build_dataclass(cls, data, where, errors: Errors | None = None, extra_keys: 
                 kwargs[name] = build_dataclass(tp, value, sub, errors if collect else None)
             elif optional is not None and value is not None:
                 kwargs[name] = build_dataclass(optional, value, sub, errors if collect else None)
+            elif isinstance(value, PythonObject):  # a kind given as a Python object
+                kwargs[name] = value
             elif tp in (bool, int, float, str):
                 kwargs[name] = _coerce(value, tp, sub)
             else:

@@ -126,7 +126,10 @@ def resumable_checkpoint(cfg, out_dir: Path) -> Checkpoint:
     except ConfigError:
         written = None
     longer = written is not None and extends(cfg, written) and checkpoint.status != "diverged"
-    if not (written == cfg or longer):
+    # A config holding Python objects is written with markers that do not load: the same text is
+    # the same run, given its objects again (docs/extending.md#python-objects).
+    same = written == cfg if written is not None else checkpoint.config == cfg.to_yaml()
+    if not (same or longer):
         raise CheckpointError(f"{out_dir / 'config.yaml'} differs from the config the checkpoint "
                               f"was written with; resuming would not continue the same run")
     if checkpoint.status == "diverged":
