@@ -523,8 +523,10 @@ def from_dict(data: dict) -> ExperimentConfig:
     try:
         validate(cfg)
     except ConfigError as err:
+        # a block whose kind did not load was checked as the default kind: its errors would mislead
+        failed = tuple(m.split(".kind:")[0] + "." for m in errors.messages if re.match(r"^[\w.]+\.kind:", m))
         errors.messages += [m for m in _attribute_to_defaults(err.messages, agents, defaults)
-                            if m not in errors.messages]
+                            if m not in errors.messages and not m.startswith(failed)]
     errors.raise_any()
     return cfg
 

@@ -155,3 +155,14 @@ def test_a_bad_basis_object_is_one_error_naming_the_key():
     with pytest.raises(ConfigError, match="not an nn.Module subclass or instance") as err:
         aci.from_dict(data)
     assert len(err.value.messages) == 1
+
+
+@pytest.mark.parametrize("extra, key", [
+    ({"dynamics": {"kind": 5, "options": {"mu": 1.0}}}, "dynamics.kind"),
+    ({"agent_defaults": {"basis": {"kind": 5, "degree": 3}}}, "agent_defaults.basis.kind"),
+])
+def test_a_kind_that_does_not_load_is_not_checked_as_the_default_kind(extra, key):
+    """Its block's other fields belong to the kind meant, not to the default put in its place."""
+    with pytest.raises(ConfigError) as err:
+        aci.from_dict({**config("van_der_pol"), **extra})
+    assert err.value.messages == [f"{key}: expected a string, got 5"]
