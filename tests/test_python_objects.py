@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+import yaml
 
 import aci
 from aci.api import run
@@ -19,6 +20,7 @@ from aci.basis import QuadraticBasis
 from aci.config import ConfigError, load_config
 from aci.gauge import GaugeError, gauge_run
 from aci.models.van_der_pol import VanDerPol
+from aci.sweep_spec import SweepError, load_sweep
 from aci.train import main
 
 ADJACENCY = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.5, 2.0, 0.0]]
@@ -100,6 +102,12 @@ def test_a_run_of_an_unnamed_object_continues_only_given_it_again(tmp_path, caps
     assert resumed.status == "complete" and np.array_equal(resumed.trajectory.x, whole)
     with pytest.raises(GaugeError, match="give the config holding the object again"):
         gauge_run(out)
+    sweep = tmp_path / "sweep.yaml"
+    sweep.write_text(yaml.safe_dump({"name": "s", "base": str(out / "config.yaml"),
+                                     "space": {"agents.2.critic.eta_c": {"uniform": [1.0, 4.0]}},
+                                     "objective": {"metric": "total_cost", "mode": "min"}, "trials": 2}))
+    with pytest.raises(SweepError, match="base: .*give the config holding the object again"):
+        load_sweep(sweep)
 
 
 def test_the_same_text_with_another_object_is_not_taken_for_another_run(tmp_path):
