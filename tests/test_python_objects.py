@@ -27,10 +27,11 @@ ADJACENCY = [[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.5, 2.0, 0.0]]
 
 
 def config(kind, options=None, **extra) -> dict:
-    """Three Van der Pol agents in a chain, 0.05 s at the default step, eager."""
+    """Three Van der Pol agents in a chain, 0.05 s at dt = 1e-3 (no startup layer), eager."""
     return {"graph": {"adjacency": ADJACENCY, "pinning": [1.0, 0.0, 0.0]},
             "dynamics": {"kind": kind, "options": options},
-            "solver": {"duration": 0.05, "chunk": 0.05, "compile": False},
+            "solver": {"duration": 0.05, "chunk": 0.05, "compile": False, "step_size": 1e-3,
+                       "startup_duration": 0.0},
             "log": {"tensorboard": False},
             "agents": {1: {"x0": [0.5, -0.2]}, 2: {"x0": [-0.3, 0.4]}, 3: {"x0": [0.1, 0.2]}}, **extra}
 
