@@ -31,14 +31,30 @@ has ``d sigma / d E (0) = 0``, so the derivative of ``g_i(x)`` does not enter), 
 by autograd for unit weights. ``A_j`` is the model's (the true drift with the ``exact``
 identifier, ``Y theta_hat``'s with the concurrent one) at every evaluation.
 
-Information: the test needs every agent's model linearisation, ``g_j(0)`` and current weights,
-i.e. a central checker (or every agent's messages to all); compute: ``N (K + 1)`` eigenvalue
-problems of size ``N n`` per scenario and evaluation.
+Structure: ``u_i`` reads the states ``D_i`` (``i`` and, for ``k`` in its support ``S_i``, ``k``
+and ``k``'s in-neighbours), so ``J``'s block row ``i`` is zero outside ``D_i``, and ``J`` is block
+lower-triangular in the strongly connected components (SCCs) of "``i`` reads ``j``" in topological
+order: its eigenvalues are those of the SCC diagonal blocks. The policy Jacobian is kept per agent
+on ``D_i`` only, (N, m, D, n, M) with ``D = max |D_i|`` (one backward per input component and
+colour of agents with disjoint ``D_i``), the largest real part is the largest over the SCC blocks,
+and agent ``i``'s line-search step re-solves only ``i``'s SCC. This is the dense computation's
+answer to rounding, and the targets (comparisons with the bound) are the same
+(tests/test_stability_gate_scc.py).
+
+Information: the test needs every agent's model linearisation, ``g_j(0)`` and current weights
+in its SCC, and every SCC's largest real part, i.e. a central checker (or every agent's messages
+to all); compute: per scenario and evaluation one eigenvalue problem per SCC (size ``n |SCC|``),
+and where the full step fails, ``K + 2`` more of size ``n |SCC_i|`` per agent ``i``. Where one
+SCC holds most agents that is still ``N (K + 2)`` problems of nearly the dense size
+(docs/results/random-graphs.md#a-thousand-agents).
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
 
 
 class StabilityGate:
@@ -55,22 +71,96 @@ class StabilityGate:
 
     def __init__(self, margin: float = 0.05, halvings: int = 6):
         self.margin, self.halvings = float(margin), int(halvings)
-        self._policy_jacobian = None  # (N, m, N, n, M): du_i/dx_j (0) per unit weight
+        self._structure = None
 
-    def policy_jacobian(self, loop) -> torch.Tensor:
-        """``d u_{i,a} / d x_{j,c}`` at ``x = 0`` for ``Wa_i = e_k``: (N, m, N, n, M), by autograd."""
-        if self._policy_jacobian is None:
-            N, n, m, M = loop.n_agents, loop.n_states, loop.n_inputs, loop.n_basis
-            dtype, device = loop.state_weights.dtype, loop.state_weights.device
-            unit = torch.eye(M, dtype=dtype, device=device)[:, None, :].expand(M, N, M)
-            unit = unit * loop.critic.mask
-            with torch.enable_grad():
-                x = torch.zeros(M, N, n, dtype=dtype, device=device, requires_grad=True)
-                u = loop.policy_terms(loop.ops.upsilon(x), x, unit)[-1]  # (M, N, m)
-                rows = [torch.autograd.grad(u[:, i, a].sum(), x, retain_graph=True)[0]
-                        for i in range(N) for a in range(m)]  # each (M, N, n)
-            self._policy_jacobian = torch.stack(rows).reshape(N, m, M, N, n).permute(0, 1, 3, 4, 2)
-        return self._policy_jacobian
+    # ------------------------------------------------------------------ structure, once
+    @staticmethod
+    def dependencies(loop) -> list[list[int]]:
+        """``D_i``: the agents whose states ``u_i`` reads, sorted: ``i`` itself and, for ``k`` in
+        the support ``S_i``, ``k`` and its in-neighbours (``e_k`` is ``Upsilon_k``)."""
+        N = loop.n_agents
+        hood = loop.ops.neighbourhood_index.cpu().numpy()
+        heard = loop.ops.in_index.cpu().numpy()
+        deps = []
+        for i in range(N):
+            d = {i}
+            for k in hood[i]:
+                if k < N:  # N pads
+                    d.add(int(k))
+                    d.update(int(j) for j in heard[k] if j < N)
+            deps.append(sorted(d))
+        return deps
+
+    def structure(self, loop) -> dict:
+        """The sparse policy Jacobian and the SCC blocks, computed once per loop.
+
+        ``dep`` (N, D): ``D_i`` padded with ``N``; ``own`` (N,): the slot of ``i`` in ``D_i``;
+        ``policy`` (N, m, D, n, M): ``d u_{i,a} / d x_{dep[i,d],c}`` at ``x = 0`` for ``Wa_i = e_k``
+        (zero on padding); ``blocks``: per SCC size ``s`` the SCCs' members (G, s) and, for members
+        ``p, q``, the slot of ``q`` in ``D_p`` or ``D`` (a zero slot) (G, s, s); ``scc`` (N,) the
+        flat SCC of each agent, ``where`` per agent its (size group, SCC in group, position)."""
+        if self._structure is not None:
+            return self._structure
+        N = loop.n_agents
+        dtype, device = loop.state_weights.dtype, loop.state_weights.device
+        deps = self.dependencies(loop)
+        D = max(len(d) for d in deps)
+        dep = np.full((N, D), N, dtype=np.int64)
+        for i, d in enumerate(deps):
+            dep[i, : len(d)] = d
+        own = np.array([d.index(i) for i, d in enumerate(deps)])
+        policy = self._sparse_policy_jacobian(loop, deps, D, dtype, device)
+        # J_{ij} != 0 only for j in D_i: its SCCs (in any order) give its eigenvalues
+        rows = np.repeat(np.arange(N), [len(d) for d in deps])
+        edges = csr_matrix((np.ones(len(rows)), (rows, np.concatenate(deps))), shape=(N, N))
+        n_scc, label = connected_components(edges, directed=True, connection="strong")
+        members = [np.flatnonzero(label == c) for c in range(n_scc)]
+        blocks, where, flat = [], [None] * N, np.empty(N, dtype=np.int64)
+        offset = 0
+        for s in sorted({len(c) for c in members}):
+            group = [c for c in members if len(c) == s]
+            slots = np.full((len(group), s, s), D, dtype=np.int64)
+            for g, c in enumerate(group):
+                for p, a in enumerate(c):
+                    pos = {j: d for d, j in enumerate(deps[a])}
+                    for q, b in enumerate(c):
+                        slots[g, p, q] = pos.get(int(b), D)
+                    where[a] = (len(blocks), g, p)
+                    flat[a] = offset + g
+            blocks.append((torch.as_tensor(np.stack(group), device=device), torch.as_tensor(slots, device=device)))
+            offset += len(group)
+        self._structure = {"dep": torch.as_tensor(dep, device=device), "own": torch.as_tensor(own, device=device),
+                           "policy": policy, "blocks": blocks, "where": where, "scc": flat, "n_scc": offset}
+        return self._structure
+
+    @staticmethod
+    def _sparse_policy_jacobian(loop, deps, D, dtype, device) -> torch.Tensor:
+        """(N, m, D, n, M) by autograd, one backward per input component and colour: agents with
+        disjoint ``D_i`` share a backward (each ``x_j`` then has one agent's derivative only)."""
+        N, n, m, M = loop.n_agents, loop.n_states, loop.n_inputs, loop.n_basis
+        colours, used = [], []
+        for i, d in enumerate(deps):
+            c = next((c for c, reads in enumerate(used) if not reads[d].any()), None)
+            if c is None:
+                c = len(used)
+                colours.append([])
+                used.append(np.zeros(N, dtype=bool))
+            colours[c].append(i)
+            used[c][d] = True
+        policy = torch.zeros(N, m, D, n, M, dtype=dtype, device=device)
+        unit = torch.eye(M, dtype=dtype, device=device)[:, None, :].expand(M, N, M) * loop.critic.mask
+        with torch.enable_grad():
+            x = torch.zeros(M, N, n, dtype=dtype, device=device, requires_grad=True)
+            u = loop.policy_terms(loop.ops.upsilon(x), x, unit)[-1]  # (M, N, m)
+            for agents, reads in zip(colours, used, strict=True):
+                for a in range(m):
+                    grad = torch.autograd.grad(u[:, agents, a].sum(), x, retain_graph=True)[0]  # (M, N, n)
+                    if bool((grad[:, torch.as_tensor(~reads, device=device)] != 0).any()):
+                        raise RuntimeError("stability gate: a policy reads states outside the agents "
+                                           "StabilityGate.dependencies names; extend it")
+                    for i in agents:
+                        policy[i, a, : len(deps[i])] = grad[:, deps[i]].permute(1, 2, 0)
+        return policy.detach()
 
     @staticmethod
     def drift_jacobian(loop, parts: dict) -> torch.Tensor:
@@ -85,25 +175,69 @@ class StabilityGate:
                     for c in range(n)]  # each (B, N, n): row c of every A_j
         return torch.stack(rows, dim=-2).detach()
 
-    def jacobian(self, loop, actor_weights: torch.Tensor, drift: torch.Tensor) -> torch.Tensor:
-        """The linearised loop ``J`` (B, N n, N n) for ``actor_weights`` (B, N, M) and the drift
-        linearisation ``drift`` (B, N, n, n)."""
-        B, N, M = actor_weights.shape
+    # ------------------------------------------------------------------ the linearisation
+    def rows(self, loop, actor_weights: torch.Tensor, drift: torch.Tensor, agents=None) -> torch.Tensor:
+        """Rows of ``J`` in the sparse layout (B, A, n, D + 1, n): ``J_{i, dep[i, d]}`` at slot ``d``,
+        slot ``D`` zero; ``actor_weights`` (B, A, M) and ``drift`` (B, A, n, n) of ``agents``
+        (default all ``N``)."""
+        st = self.structure(loop)
+        idx = slice(None) if agents is None else agents
+        P, own = st["policy"][idx], st["own"][idx]
+        du = torch.einsum("iajck,bik->biajc", P, actor_weights)  # (B, A, m, D, n)
         n = drift.shape[-1]
-        du = torch.einsum("iajck,bik->biajc", self.policy_jacobian(loop), actor_weights)
-        g0 = loop.dynamics.input_gain(torch.zeros(1, N, n, dtype=drift.dtype, device=drift.device))[0]
-        J = torch.einsum("ida,biajc->bidjc", g0, du)  # (B, N, n, N, n)
-        eye = torch.eye(N, dtype=drift.dtype, device=drift.device)
-        J = J + torch.einsum("ij,bicd->bicjd", eye, drift)
-        return J.reshape(B, N * n, N * n)
+        g0 = loop.dynamics.input_gain(torch.zeros(1, loop.n_agents, n, dtype=drift.dtype,
+                                                  device=drift.device))[0][idx]  # (A, n, m)
+        J = torch.einsum("ida,biajc->bidjc", g0, du)
+        J = torch.cat([J, torch.zeros_like(J[..., :1, :])], dim=-2)
+        A = J.shape[1]
+        own_slot = own[None, :, None, None, None].expand(J.shape[0], A, n, 1, n)
+        return J.scatter_add(-2, own_slot, drift[..., None, :])
+
+    def jacobian(self, loop, actor_weights: torch.Tensor, drift: torch.Tensor) -> torch.Tensor:
+        """The linearised loop ``J`` (B, N n, N n), dense, for ``actor_weights`` (B, N, M) and the
+        drift linearisation ``drift`` (B, N, n, n)."""
+        st = self.structure(loop)
+        R = self.rows(loop, actor_weights, drift)[..., :-1, :]  # (B, N, n, D, n)
+        B, N, n, D, _ = R.shape
+        J = torch.zeros(N, N + 1, B, n, n, dtype=R.dtype, device=R.device)  # column N takes the padding
+        J[torch.arange(N, device=R.device)[:, None], st["dep"]] = R.permute(1, 3, 0, 2, 4)
+        return J[:, :N].permute(2, 0, 3, 1, 4).reshape(B, N * n, N * n)
+
+    @staticmethod
+    def _largest_real_part(blocks: torch.Tensor) -> torch.Tensor:
+        """(..., k, k) -> (...,): NaN where a block is not finite."""
+        finite = torch.isfinite(blocks).all(-1).all(-1)
+        eye = -torch.eye(blocks.shape[-1], dtype=blocks.dtype, device=blocks.device)
+        re = torch.linalg.eigvals(torch.where(finite[..., None, None], blocks, eye)).real.amax(-1)
+        return torch.where(finite, re, torch.full_like(re, float("nan")))
+
+    @staticmethod
+    def _gather(R: torch.Tensor, members: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
+        """SCC blocks (B, G, s n, s n) from rows ``R`` (B, N, n, D + 1, n)."""
+        B, _, n = R.shape[:3]
+        G, s = members.shape
+        blocks = R.permute(1, 3, 0, 2, 4)[members[:, :, None], slots]  # (G, s, s, B, n, n)
+        return blocks.permute(3, 0, 1, 4, 2, 5).reshape(B, G, s * n, s * n)
+
+    def scc_real_parts(self, loop, R: torch.Tensor) -> torch.Tensor:
+        """Each SCC block's largest real part (B, n_scc), flat order of ``structure()['scc']``."""
+        return torch.cat([self._largest_real_part(self._gather(R, mem, sl))
+                          for mem, sl in self.structure(loop)["blocks"]], dim=1)
+
+    @staticmethod
+    def _total(scc_parts: torch.Tensor, row_finite: torch.Tensor) -> torch.Tensor:
+        re = scc_parts.amax(1)  # NaN propagates
+        return torch.where(row_finite.all(1), re, torch.full_like(re, float("nan")))
+
+    @staticmethod
+    def _row_finite(R: torch.Tensor) -> torch.Tensor:
+        return torch.isfinite(R).flatten(2).all(-1)  # (B, A)
 
     def max_real_part(self, loop, actor_weights: torch.Tensor, drift: torch.Tensor) -> torch.Tensor:
-        """The largest real part of ``J``'s eigenvalues (B,); NaN where ``J`` is not finite."""
-        J = self.jacobian(loop, actor_weights, drift)
-        finite = torch.isfinite(J).all(-1).all(-1)
-        safe = torch.where(finite[:, None, None], J, -torch.eye(J.shape[-1], dtype=J.dtype, device=J.device))
-        re = torch.linalg.eigvals(safe).real.amax(-1)
-        return torch.where(finite, re, torch.full_like(re, float("nan")))
+        """The largest real part of ``J``'s eigenvalues (B,), that of its SCC blocks; NaN where
+        ``J`` is not finite."""
+        R = self.rows(loop, actor_weights, drift)
+        return self._total(self.scc_real_parts(loop, R), self._row_finite(R))
 
     def __call__(self, loop, parts: dict, critic_weights: torch.Tensor) -> torch.Tensor:
         """The gated targets (B, N, M) from the evaluated ``critic_weights`` and ``parts``'
@@ -111,21 +245,42 @@ class StabilityGate:
         Wa = parts["actor_weights"]
         B, N, M = Wa.shape
         drift = self.drift_jacobian(loop, parts)
+        st = self.structure(loop)
         steps = 2.0 ** -torch.arange(self.halvings + 1, dtype=Wa.dtype, device=Wa.device)  # (S,)
         S = steps.shape[0]
-        bound = self.max_real_part(loop, Wa, drift).clamp_min(-self.margin)  # (B,)
+        R = self.rows(loop, Wa, drift)
+        parts_re, finite = self.scc_real_parts(loop, R), self._row_finite(R)
+        bound = self._total(parts_re, finite).clamp_min(-self.margin)  # (B,)
         full = self.max_real_part(loop, critic_weights, drift) <= bound  # the common case: all at s = 1
         if bool(full.all()):
             return critic_weights
         target = Wa.clone()
-        drift_s = drift[:, None].expand(B, S, *drift.shape[1:]).reshape(B * S, *drift.shape[1:])
+        tried = torch.cat([steps, steps.new_zeros(1)])  # s = 0 last: the target where no step passes
         for i in range(N):
-            candidates = target[:, None].repeat(1, S, 1, 1)  # (B, S, N, M)
+            g, c, p = st["where"][i]
+            members, slots = st["blocks"][g][0][c], st["blocks"][g][1][c]
+            flat = int(st["scc"][i])
             step = critic_weights[:, i] - Wa[:, i]  # (B, M)
-            candidates[:, :, i] = Wa[:, None, i] + steps[None, :, None] * step[:, None]
-            re = self.max_real_part(loop, candidates.reshape(B * S, N, M), drift_s).reshape(B, S)
-            ok = re <= bound[:, None]  # NaN compares False
-            first = ok.to(Wa.dtype).argmax(1)
-            s = torch.where(ok.any(1), steps[first], torch.zeros_like(steps[first]))
-            target[:, i] = Wa[:, i] + s[:, None] * step
+            candidates = Wa[:, None, i] + tried[None, :, None] * step[:, None]  # (B, S + 1, M)
+            Ri = self.rows(loop, candidates.reshape(B * (S + 1), 1, M),
+                           drift[:, None, i].repeat_interleave(S + 1, 0), agents=[i])  # (B (S+1), 1, ...)
+            Rc = R[:, members].repeat_interleave(S + 1, 0)  # the SCC's rows, agent i's replaced
+            Rc[:, p] = Ri[:, 0]
+            block_re = self._largest_real_part(
+                self._gather(Rc, torch.arange(len(members), device=Wa.device)[None], slots[None]))[:, 0]
+            others = parts_re.clone()
+            others[:, flat] = -torch.inf
+            others_finite = finite.clone()
+            others_finite[:, i] = True
+            re = torch.maximum(others.amax(1)[:, None], block_re.reshape(B, S + 1))  # NaN propagates
+            row_ok = self._row_finite(Ri).reshape(B, S + 1) & others_finite.all(1)[:, None]
+            re = torch.where(row_ok, re, torch.full_like(re, float("nan")))
+            ok = re[:, :S] <= bound[:, None]  # NaN compares False
+            pick = torch.where(ok.any(1), ok.to(Wa.dtype).argmax(1), torch.full_like(ok[:, 0], S, dtype=torch.long))
+            rows = torch.arange(B, device=Wa.device)
+            target[:, i] = candidates[rows, pick]
+            chosen = rows * (S + 1) + pick
+            R[:, i] = Ri[chosen, 0]
+            parts_re[:, flat] = block_re[chosen]
+            finite[:, i] = self._row_finite(Ri)[chosen, 0]
         return torch.where(full[:, None, None], critic_weights, target)
