@@ -53,8 +53,6 @@ from __future__ import annotations
 
 import numpy as np
 import torch
-from scipy.sparse import csr_matrix
-from scipy.sparse.csgraph import connected_components
 
 
 class StabilityGate:
@@ -110,6 +108,10 @@ class StabilityGate:
             dep[i, : len(d)] = d
         own = np.array([d.index(i) for i, d in enumerate(deps)])
         policy = self._sparse_policy_jacobian(loop, deps, D, dtype, device)
+        # scipy only here: a run without the gate (and ``import aci``) needs none (pyproject: the lqr extra)
+        from scipy.sparse import csr_matrix
+        from scipy.sparse.csgraph import connected_components
+
         # J_{ij} != 0 only for j in D_i: its SCCs (in any order) give its eigenvalues
         rows = np.repeat(np.arange(N), [len(d) for d in deps])
         edges = csr_matrix((np.ones(len(rows)), (rows, np.concatenate(deps))), shape=(N, N))

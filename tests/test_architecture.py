@@ -158,3 +158,17 @@ def test_every_module_says_what_it_holds():
 if __name__ == "__main__":
     print(format_graph(import_graph()))
     print("cycles:", cycles(import_graph()))
+
+
+def test_a_run_imports_no_scipy():
+    """scipy is an extra (pyproject: ``lqr``): building and running an experiment, and the
+    command line, must not import it; only the options that need it do (lqr, cooperative and nash
+    starts, the stability gate, the oracle and the gauge), inside the functions that use it."""
+    import subprocess
+    import sys
+
+    code = ("import sys, aci, aci.api, aci.experiment, aci.runner, aci.train, aci.closed_loop; "
+            "print('scipy' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         cwd=PACKAGE.parent)
+    assert out.stdout.strip() == "False", "a module on the run's path imports scipy at import time"
