@@ -84,26 +84,26 @@ def feature_names(cfg, graph) -> list[list[str]]:
     """Per agent, a name for each critic feature: the monomial for ``quadratic`` and
     ``polynomial`` bases (``e_kj`` is component ``j`` of agent ``k``'s error), ``sigma_m`` for
     the others (an ``mlp`` or a user class has no shorter name)."""
-    from .basis import PolynomialBasis, QuadraticBasis
-
     n = len(cfg.agents[0].x0)
     wide = graph.n_agents >= 10 or n >= 10
     names = []
     for i, agent in enumerate(cfg.agents):
-        hood = graph.support(i)
-        b = agent.basis
-        if b.kind == "quadratic":
-            tuples = QuadraticBasis.monomials(len(hood), n, b.cross_terms)
-        elif b.kind == "polynomial":
-            by_degree = PolynomialBasis.monomials(len(hood), n, b.degree, b.cross_terms)
-            tuples = [t for k in sorted(by_degree) for t in by_degree[k]]
-        else:
-            tuples = None
-        if tuples is None:
-            names.append(None)
-        else:
-            names.append([_monomial(t, hood, n, wide) for t in tuples])
+        hood, tuples = graph.support(i), _monomial_tuples(agent.basis, len(graph.support(i)), n)
+        names.append(None if tuples is None else [_monomial(t, hood, n, wide) for t in tuples])
     return names
+
+
+def _monomial_tuples(b, n_blocks: int, n: int) -> list[tuple[int, ...]] | None:
+    """The monomials of a ``quadratic`` or ``polynomial`` basis config, in feature order (index
+    tuples into ``E``); ``None`` for any other kind."""
+    from .basis import PolynomialBasis, QuadraticBasis
+
+    if b.kind == "quadratic":
+        return QuadraticBasis.monomials(n_blocks, n, b.cross_terms)
+    if b.kind == "polynomial":
+        by_degree = PolynomialBasis.monomials(n_blocks, n, b.degree, b.cross_terms)
+        return [t for k in sorted(by_degree) for t in by_degree[k]]
+    return None
 
 
 def feature_blocks(cfg, graph) -> list[list[str] | None]:
@@ -111,22 +111,12 @@ def feature_blocks(cfg, graph) -> list[list[str] | None]:
     multiplies (``"4"``: agent 4's own; ``"3·4"``: a cross term of agents 3 and 4), for
     ``quadratic`` and ``polynomial`` bases; ``None`` for the others. :func:`plot_weights` gives
     a block one colour when an agent has more weights than ``tab10`` has colours."""
-    from .basis import PolynomialBasis, QuadraticBasis
-
     n = len(cfg.agents[0].x0)
     blocks = []
     for i, agent in enumerate(cfg.agents):
-        hood, b = graph.support(i), agent.basis
-        if b.kind == "quadratic":
-            tuples = QuadraticBasis.monomials(len(hood), n, b.cross_terms)
-        elif b.kind == "polynomial":
-            by_degree = PolynomialBasis.monomials(len(hood), n, b.degree, b.cross_terms)
-            tuples = [t for k in sorted(by_degree) for t in by_degree[k]]
-        else:
-            blocks.append(None)
-            continue
-        blocks.append(["·".join(str(a) for a in sorted({int(hood[p // n]) + 1 for p in t}))
-                       for t in tuples])
+        hood, tuples = graph.support(i), _monomial_tuples(agent.basis, len(graph.support(i)), n)
+        blocks.append(None if tuples is None else
+                      ["·".join(str(a) for a in sorted({int(hood[p // n]) + 1 for p in t})) for t in tuples])
     return blocks
 
 

@@ -10,25 +10,14 @@ agree to rounding (1e-12), the Jacobians to rounding, and the line search's targ
 
 from __future__ import annotations
 
-import importlib.util
-import sys
-
 import numpy as np
 import pytest
 import torch
-from conftest import ROOT
+from test_stability_gate import _benchmark
 
 from aci.config import from_dict
 from aci.experiment import build
 from aci.random_graphs import random_graph
-
-
-def _benchmark():
-    spec = importlib.util.spec_from_file_location("random_graphs_bench", ROOT / "experiments" / "random_graphs.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.path.insert(0, str(ROOT / "experiments"))
-    spec.loader.exec_module(module)
-    return module
 
 
 def dense_policy_jacobian(loop) -> torch.Tensor:
