@@ -152,6 +152,10 @@ class ClosedLoop(nn.Module):
         products, which both paths add), and for the wider supports (``extended``, hops),
         where ``K n`` is large. Other bases over the default support keep the full jacobian,
         whose numbers their results are (the two agree to rounding: tests/test_support.py)."""
+        # L_sigma's n directions c_ik e_d (n, N, K, n), built once: they depend on the graph only
+        coeff, eye = self.ops.policy_coefficients, torch.eye(n, dtype=self.ops.policy_coefficients.dtype)
+        self.register_buffer("policy_tangents", coeff[None, :, :, None] * eye[:, None, None, :],
+                             persistent=False)
 
     # ------------------------------------------------------------------ initial state
     def initial_state(self, x0: torch.Tensor, *, critic_weights: torch.Tensor,
@@ -217,10 +221,7 @@ class ClosedLoop(nn.Module):
         """
         E = self.ops.gather_neighbourhood(e)
         if self.directional:
-            n = self.n_states
-            eye = torch.eye(n, dtype=E.dtype, device=E.device)
-            coeff = self.ops.policy_coefficients  # (N, K)
-            tangents = (coeff[None, :, :, None] * eye[:, None, None, :])[:, None].expand(n, *E.shape)
+            tangents = self.policy_tangents[:, None].expand(self.n_states, *E.shape)
             sigma, rows = self.critic.basis.directional(E, tangents)  # rows (n, B, N, M)
             jac, L_sigma = None, rows.permute(1, 2, 0, 3)
         else:
