@@ -23,6 +23,7 @@ from typing import Any
 
 import yaml
 
+from .network_config import NetworkConfig
 from .raw import (
     apply_overrides,
     apply_settings,
@@ -441,6 +442,8 @@ class ExperimentConfig:
     record: RecordConfig = field(default_factory=RecordConfig)
     """What the run directory keeps of each record (summary statistics over agents, selected
     agents in full)."""
+    network: NetworkConfig = field(default_factory=NetworkConfig)
+    """Messages between the agents and the network's faults (ideal channels by default)."""
     agents: tuple = ()
     """One :class:`AgentConfig` per agent, in agent order."""
 

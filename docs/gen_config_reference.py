@@ -53,10 +53,11 @@ def config_module():
 
 
 def dataclasses_of(module) -> list[type]:
-    """The dataclasses defined in ``module``, in source order."""
+    """The dataclasses defined in ``module``, or in a ``*_config`` module it imports a section
+    from (``aci.network_config``), in source order."""
     found = [obj for obj in vars(module).values()
              if inspect.isclass(obj) and dataclasses.is_dataclass(obj)
-             and obj.__module__ == module.__name__]
+             and (obj.__module__ == module.__name__ or obj.__module__.endswith("_config"))]
     return sorted(found, key=lambda c: inspect.getsourcelines(c)[1])
 
 
