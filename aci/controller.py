@@ -23,7 +23,6 @@ path must be importable). ``python -m aci.gauge FILE`` gauges a saved controller
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from os import PathLike
 from pathlib import Path
@@ -33,6 +32,7 @@ import torch
 
 from .config import ExperimentConfig, from_dict
 from .experiment import build
+from .rundir import finished_run_summary
 from .trajectory import Trajectory, atomic_write
 
 FORMAT = 1
@@ -46,19 +46,10 @@ class ControllerError(ValueError):
 def _finished_run(run_dir: Path, scenario: int) -> tuple[dict, Trajectory]:
     """The summary and trajectory of the run in ``run_dir``, checked to hold a learnt
     (not diverged) scenario ``scenario``."""
-    if not run_dir.is_dir():
-        raise ControllerError(f"{run_dir} is not a run directory (python -m aci.train --out DIR "
-                              f"writes one)")
-    missing = [f for f in ("config.yaml", "summary.json", "trajectory.npz")
-               if not (run_dir / f).is_file()]
-    if missing:
-        raise ControllerError(f"{run_dir} holds no finished run (missing {', '.join(missing)}); "
-                              f"finish it first (python -m aci.train --resume {run_dir})")
-    summary = json.loads((run_dir / "summary.json").read_text())
-    if summary.get("status") == "diverged":
-        why = "; ".join(summary.get("divergence") or []) or "see its summary.json"
-        raise ControllerError(f"the run in {run_dir} diverged ({why}); its weights are no learnt "
-                              f"controller")
+    summary = finished_run_summary(
+        run_dir, ControllerError,
+        not_a_directory="is not a run directory (python -m aci.train --out DIR writes one)",
+        diverged="its weights are no learnt controller")
     traj = Trajectory.load(run_dir / "trajectory.npz")
     _check_scenario(summary, traj.x.shape[1], scenario, run_dir)
     return summary, traj

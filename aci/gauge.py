@@ -38,7 +38,6 @@ gradient of the weighted basis (:func:`aci.basis.weighted_gradient`), checked ag
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
@@ -358,6 +357,7 @@ def load_run(run_dir) -> LoadedRun:
     from .config import ConfigError, load_config
     from .controller import Controller, ControllerError
     from .experiment import build
+    from .rundir import finished_run_summary
     from .trajectory import Trajectory
 
     if not isinstance(run_dir, Controller) and Path(run_dir).is_file():
@@ -369,23 +369,12 @@ def load_run(run_dir) -> LoadedRun:
         loop, x0, actor, critic = run_dir.gauge_inputs()
         return LoadedRun(loop, x0, actor, critic, [run_dir.source.scenario], [], {})
     run_dir = Path(run_dir)
-    if not run_dir.is_dir():
-        raise GaugeError(f"{run_dir} is not a directory; give the run directory that "
-                         f"`python -m aci.train --out DIR` wrote")
-    missing = [f for f in ("config.yaml", "summary.json", "trajectory.npz")
-               if not (run_dir / f).is_file()]
-    if missing:
-        raise GaugeError(f"{run_dir} holds no finished run (missing {', '.join(missing)}); "
-                         f"finish it first (python -m aci.train --resume {run_dir})")
-    summary = json.loads((run_dir / "summary.json").read_text())
-    status = summary.get("status")
-    if status == "diverged":
-        why = "; ".join(summary.get("divergence") or []) or "see its summary.json"
-        raise GaugeError(f"the run in {run_dir} diverged ({why}); its learnt policies are not "
-                         f"a result, and the gauge gauges nothing")
-    if status != "complete":
-        raise GaugeError(f"the run in {run_dir} is not finished (status {status!r}); finish it "
-                         f"first (python -m aci.train --resume {run_dir})")
+    summary = finished_run_summary(
+        run_dir, GaugeError,
+        not_a_directory="is not a directory; give the run directory that `python -m aci.train "
+                        "--out DIR` wrote",
+        diverged="its learnt policies are not a result, and the gauge gauges nothing",
+        require_complete=True)
     try:
         cfg = load_config(run_dir / "config.yaml", ["device=cpu"])
     except ConfigError as err:

@@ -57,3 +57,36 @@ def claim_run_dir(run_dir: str | PathLike, *, overwrite: bool = False,
     for path in found:
         if not (keep_config and path.name == "config.yaml"):
             path.unlink()
+
+
+FINISHED_RUN_FILES = ("config.yaml", "summary.json", "trajectory.npz")
+"""What a finished run leaves in its directory for the readers of its results."""
+
+
+def finished_run_summary(run_dir: Path, error: type[Exception], *, not_a_directory: str,
+                         diverged: str, require_complete: bool = False) -> dict:
+    """The ``summary.json`` of the finished run in ``run_dir``, or ``error`` saying why not.
+
+    The one check of a run directory by those that read a learnt controller out of it
+    (:mod:`aci.controller`, :mod:`aci.gauge`): a directory, :data:`FINISHED_RUN_FILES` there,
+    not diverged and, with ``require_complete``, finished (status ``complete``). Each caller words
+    what a missing directory (``not_a_directory``, after ``run_dir``) and a divergence
+    (``diverged``, after the reason) mean to its user.
+    """
+    if not run_dir.is_dir():
+        raise error(f"{run_dir} {not_a_directory}")
+    missing = [f for f in FINISHED_RUN_FILES if not (run_dir / f).is_file()]
+    if missing:
+        raise error(f"{run_dir} holds no finished run (missing {', '.join(missing)}); "
+                    f"finish it first (python -m aci.train --resume {run_dir})")
+    import json
+
+    summary = json.loads((run_dir / "summary.json").read_text())
+    status = summary.get("status")
+    if status == "diverged":
+        why = "; ".join(summary.get("divergence") or []) or "see its summary.json"
+        raise error(f"the run in {run_dir} diverged ({why}); {diverged}")
+    if require_complete and status != "complete":
+        raise error(f"the run in {run_dir} is not finished (status {status!r}); finish it "
+                    f"first (python -m aci.train --resume {run_dir})")
+    return summary
