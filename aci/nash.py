@@ -20,7 +20,15 @@ import scipy.linalg
 
 from .basis import QuadraticBasis
 from .graph import Graph
-from .oracle import LinearNetwork, best_response, detectable, is_hurwitz, learnt_cost_matrices, stabilisable
+from .oracle import (
+    HURWITZ_MARGIN,
+    LinearNetwork,
+    best_response,
+    detectable,
+    is_hurwitz,
+    learnt_cost_matrices,
+    stabilisable,
+)
 
 # ----------------------------------------------------------------------------- the LQ graphical game
 # docs/nash.md derives what follows. The error state is e = M x with M = (L + A0) kron I_n
@@ -379,7 +387,7 @@ def _policy_iteration(net: LinearNetwork, K: np.ndarray, tol: float, max_iter: i
         change = max(np.linalg.norm(K_new[i] - K[i]) for i in range(net.n_agents))
         K = K_new
         history.append(float(np.linalg.eigvals(net.closed_loop(K)).real.max()))
-        if not is_hurwitz(net.closed_loop(K)):
+        if not history[-1] < -HURWITZ_MARGIN:  # is_hurwitz on the eigenvalues just computed
             return K, it, history, (f"policy iteration lost stability at iteration {it} (largest "
                                     f"real part {history[-1]:+.4g})")
         if change <= tol * max(1.0, max(np.linalg.norm(k) for k in K)):
@@ -405,7 +413,7 @@ def _best_responses(net: LinearNetwork, K: np.ndarray, tol: float, max_iter: int
             change = max(change, np.linalg.norm(br.gain - K[i]))
             K[i] = br.gain
         history.append(float(np.linalg.eigvals(net.closed_loop(K)).real.max()))
-        if not is_hurwitz(net.closed_loop(K)):
+        if not history[-1] < -HURWITZ_MARGIN:  # is_hurwitz on the eigenvalues just computed
             return K, sweep, history, (f"best responses lost stability at sweep {sweep} (largest "
                                        f"real part {history[-1]:+.4g})")
         if change <= tol * max(1.0, max(np.linalg.norm(k) for k in K)):

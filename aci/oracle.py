@@ -156,7 +156,11 @@ class LinearNetwork:
 
 
 # ----------------------------------------------------------------------------- checks
-def is_hurwitz(A: np.ndarray, *, margin: float = 1e-9) -> bool:
+HURWITZ_MARGIN = 1e-9
+"""A matrix is Hurwitz when every eigenvalue has real part below ``-HURWITZ_MARGIN``."""
+
+
+def is_hurwitz(A: np.ndarray, *, margin: float = HURWITZ_MARGIN) -> bool:
     """Every eigenvalue has real part below ``-margin``."""
     return bool(np.linalg.eigvals(A).real.max() < -margin) if A.size else True
 
