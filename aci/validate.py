@@ -6,7 +6,7 @@ concept's, next to it: :func:`aci.graph.graph_arrays`, :func:`aci.dynamics.check
 :func:`aci.identifier.check_identifier_config`, :func:`aci.basis.checked_basis`,
 :func:`aci.admissible.check_initial_weights`, :func:`aci.critic.check_gain_config`,
 :func:`aci.extrapolation.check_extrapolation_config`, :func:`aci.solver.check_solver_config`,
-:func:`aci.records.check_record_config`.
+:func:`aci.records.check_record_config`, :func:`aci.channels.check_network_config`.
 Each raises :class:`aci.values.ConfigError` with the key path; this pass collects every
 independent error (:class:`aci.values.Errors`) and raises them as one.
 
@@ -23,6 +23,7 @@ from dataclasses import dataclass
 
 from .admissible import InitialWeights, check_initial_weights
 from .basis import checked_basis
+from .channels import check_network_config
 from .critic import check_gain_config
 from .dynamics import checked_dynamics
 from .extrapolation import check_extrapolation_config
@@ -174,6 +175,7 @@ def validate(cfg) -> Plan:
     errors.raise_any()
     basis_sizes, critic_weights, actor_weights = (tuple(column) for column in zip(*resolved, strict=True))
     check_extrapolation_config(cfg, basis_sizes, n)
+    check_network_config(cfg)
     plan = Plan(graph, n, m, basis_sizes, critic_weights, actor_weights)
     _remember(cfg, plan)
     return plan
