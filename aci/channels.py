@@ -218,6 +218,37 @@ class Channels(nn.Module):
             return X.expand(-1, self.n_agents, -1, -1, -1)
         return X + self.state_views(parts)[:, :, None]
 
+    def point_terms(self, loop, parts: dict) -> tuple:
+        """:meth:`aci.closed_loop.ClosedLoop.point_terms` with messages: agent ``i``'s terms at
+        its own points ``X^{(i),k}`` around its view, every other agent's policy under ``i``'s
+        view of its ``Wa_j`` (:meth:`view_points`): ``N`` networks per point, of each of which
+        one agent's row is kept. ``omega``, ``r``, ``delta``, ``L_sigma``, ``g`` (B, P, N, ...)."""
+        X = self.view_points(loop.extrapolation, parts, parts["extrapolation_offsets"])  # (B, N_i, P, N, n)
+        B, N, P = X.shape[:3]
+        flat = X.reshape(B * N * P, *X.shape[3:])
+
+        def per_point(w):  # (B, N_i, N, ...) -> (B N_i P, N, ...)
+            return w[:, :, None].expand(B, N, P, *w.shape[2:]).reshape(B * N * P, *w.shape[2:])
+        E, _, jac, L_sigma, g, u = loop.policy_terms(loop.ops.upsilon(flat), flat,
+                                                     per_point(self.actor_views(parts)))
+        f_hat = loop.identifier.drift_model(X.reshape(B, N * P, *X.shape[3:]), parts)
+        F_hat = f_hat.reshape(flat.shape) + (g @ u[..., None])[..., 0]
+        critic = parts["critic_weights"][:, None].expand(B, N, *parts["critic_weights"].shape[1:])
+        omega, r, delta = loop.bellman_terms(E, jac, u, F_hat, per_point(critic))
+        rows = torch.arange(N, device=X.device)
+
+        def own(v):  # (B N_i P, N, ...) -> (B, P, N, ...): agent i's row of its own networks
+            return v.reshape(B, N, P, *v.shape[1:])[:, rows, :, rows].movedim(0, 2)
+        return own(omega), own(r), own(delta), own(L_sigma), own(g)
+
+    @staticmethod
+    def estimate(loop, t, parts: dict) -> torch.Tensor:
+        """Every agent's ``Fhat`` (B, N, n) at ``(t, parts)``, its policy from its view: what it
+        sends (:class:`aci.closed_loop.ClosedLoop`'s evaluation, up to the identifier)."""
+        E = loop.channels.neighbourhood_errors(loop.ops, parts)
+        *_, g, u = loop.policy_terms(None, parts["x"], parts["actor_weights"], E)
+        return loop.identifier.derivatives(parts["x"], u, u + loop.probe(t), parts, g=g)[0]
+
     # ------------------------------------------------------------------ the message event
     def _outgoing(self, parts, x, F_hat, actor_weights, t: float) -> torch.Tensor:
         """What every agent ``k`` sends at ``t``: its view, own entry current and stamped ``t``,

@@ -26,6 +26,7 @@ from torch import nn
 
 from .actor import Actor
 from .basis import QuadraticBasis, StackedQuadraticBasis
+from .channels import Channels
 from .compiling import compiled
 from .critic import Critic
 from .dynamics import ControlAffine
@@ -106,14 +107,18 @@ class ClosedLoop(nn.Module):
     gate : StabilityGate, optional
         With the ``evaluation`` update: the actors' targets are gated to keep the linearised
         loop stable (:mod:`aci.stability_gate`).
+    channels : Channels, optional
+        Explicit messages (:mod:`aci.channels`): each agent reads the others through its view;
+        ``None``: ideal channels, the paper's setting.
     """
 
     def __init__(self, graph: Graph, dynamics: ControlAffine, identifier: nn.Module,
                  critic: Critic, actor: Actor, state_weights: torch.Tensor,
                  input_weights: torch.Tensor, probe: Probe,
-                 extrapolation: Extrapolation | None = None, gate: StabilityGate | None = None):
+                 extrapolation: Extrapolation | None = None, gate: StabilityGate | None = None,
+                 channels: Channels | None = None):
         super().__init__()
-        self.extrapolation, self.gate = extrapolation, gate
+        self.extrapolation, self.gate, self.channels = extrapolation, gate, channels
         self._point_evaluation = self.evaluate_at_points
         self.graph = graph
         self.ops = graph.operators(state_weights.dtype)
@@ -131,7 +136,8 @@ class ClosedLoop(nn.Module):
         gain = {"critic_gain": (M, M)} if self.carries_gain else {}
         shapes = {"x": (n,), **identifier.state_shapes, "critic_weights": (M,), **gain,
                   "actor_weights": (M,), "cost": (),
-                  **(extrapolation.state_shapes if extrapolation is not None else {})}
+                  **(extrapolation.state_shapes if extrapolation is not None else {}),
+                  **(channels.state_shapes if channels is not None else {})}
         self.layout = StateLayout(N, shapes)
         # The split integrator keeps the critic (the stiff part, adjacent in the layout) apart
         # from the rest: its Runge-Kutta stages then never copy or combine the critic's gain.
@@ -177,6 +183,10 @@ class ClosedLoop(nn.Module):
         if self.carries_gain:
             parts["critic_gain"] = self.critic.initial_gain_matrix(B)
         parts["cost"] = torch.zeros(B, self.n_agents, dtype=x0.dtype, device=x0.device)
+        if self.channels is not None:  # every view the truth: Fhat(0) is that of ideal channels
+            parts.update(self.channels.initial_state(x0, torch.zeros_like(x0), parts["actor_weights"]))
+            parts.update(self.channels.initial_state(x0, self.channels.estimate(self, 0.0, parts),
+                                                     parts["actor_weights"]))
         ex = self.extrapolation
         if ex is None:
             return self.layout.pack(parts)
@@ -210,8 +220,11 @@ class ClosedLoop(nn.Module):
         return smallest.to(parts["x"].device).expand(parts["x"].shape[0], -1)
 
     # ------------------------------------------------------------------ evaluation
-    def policy_terms(self, e: torch.Tensor, x: torch.Tensor, actor_weights: torch.Tensor):
+    def policy_terms(self, e: torch.Tensor, x: torch.Tensor, actor_weights: torch.Tensor,
+                     E: torch.Tensor | None = None):
         """Agent ``i``'s policy from its own state and the errors ``e_k``, ``k`` in its support ``S_i``.
+
+        ``E`` (B, N, K, n), if given, replaces the gather of ``e`` (each agent's view, :mod:`aci.channels`).
 
         Returns ``E`` (B, N, K, n), ``sigma`` (B, N, M), ``d sigma / d e_k`` (B, N, M, K, n),
         ``L_sigma`` (B, N, n, M), ``g(x)`` (B, N, n, m) and ``u`` (B, N, m). With
@@ -219,7 +232,7 @@ class ClosedLoop(nn.Module):
         the derivative of ``sigma_i`` in the direction ``c_ik e_d`` over the slots ``k`` (``c``
         the policy coefficients), ``n`` directions in one forward-mode pass.
         """
-        E = self.ops.gather_neighbourhood(e)
+        E = self.ops.gather_neighbourhood(e) if E is None else E
         if self.directional:
             tangents = self.policy_tangents[:, None].expand(self.n_states, *E.shape)
             sigma, rows = self.critic.basis.directional(E, tangents)  # rows (n, B, N, M)
@@ -231,22 +244,25 @@ class ClosedLoop(nn.Module):
         u = self.actor.policy(L_sigma, g, self.input_weights_inv, actor_weights)
         return E, sigma, jac, L_sigma, g, u
 
-    def bellman_terms(self, E, jac, u, F_hat, critic_weights):
+    def bellman_terms(self, E, jac, u, F_hat, critic_weights, direction=None):
         """``omega``, ``r`` and ``delta`` from the policy's terms and a derivative estimate.
 
         ``omega_i = sum_k (d sigma_i / d e_k) Upsilon_k(F_hat)``, ``r_i`` (docs/method.md#cost) and
         ``delta_i = r_i + Wc_i' omega_i``: on the trajectory with the identifier's ``Fhat``, at
         the extrapolation points with the model's. Shapes (B, N, M), (B, N), (B, N).
+        ``direction``: see :meth:`regressor`.
         """
-        omega = self.regressor(E, jac, F_hat)
+        omega = self.regressor(E, jac, F_hat, direction)
         r = self.running_cost(E, u)
         return omega, r, self.critic.bellman_error(r, omega, critic_weights)
 
-    def regressor(self, E, jac, F_hat):
+    def regressor(self, E, jac, F_hat, direction=None):
         """``omega_i = sum_k (d sigma_i / d e_k) Upsilon_k(F_hat)`` (B, N, M) from ``E`` (B, N,
         K, n), the jacobian of :meth:`policy_terms` and ``F_hat`` (B, N, n): the jacobian's
-        contraction, or where it is ``None`` (:attr:`directional`) one directional derivative."""
-        direction = self.ops.gather_neighbourhood(self.ops.upsilon(F_hat))
+        contraction, or where it is ``None`` (:attr:`directional`) one directional derivative.
+        ``direction`` (B, N, K, n), if given, replaces ``Upsilon_k(F_hat)`` over ``S_i`` (views)."""
+        if direction is None:
+            direction = self.ops.gather_neighbourhood(self.ops.upsilon(F_hat))
         if jac is None:
             return self.critic.basis.directional(E, direction[None])[1][0]
         return self.critic.regressor(jac, direction)
@@ -272,6 +288,8 @@ class ClosedLoop(nn.Module):
         g_j(X_j) u_j(X)``.
         """
         ex = self.extrapolation
+        if self.channels is not None:  # agent i's terms at its points, around its view
+            return PointTerms(*self.channels.point_terms(self, parts))
         X = ex.points(parts["x"], parts["extrapolation_offsets"])  # (B, P, N, n)
         B, P = X.shape[:2]
         flat = X.reshape(B * P, *X.shape[2:])
@@ -296,8 +314,9 @@ class ClosedLoop(nn.Module):
         (``(n + 1) P N M`` numbers, 47 MB at N = 1000, P = 54) outgrow the cache."""
         ex = self.extrapolation
         offsets = parts["extrapolation_offsets"]
-        block = max(1, POINT_BLOCK // self.n_agents)
-        if self.n_agents * ex.n_points <= POINT_BLOCK:
+        width = self.n_agents * (1 if self.channels is None else self.n_agents)  # networks per point
+        block = max(1, POINT_BLOCK // width)
+        if width * ex.n_points <= POINT_BLOCK:
             terms = self.point_terms(parts)
             return ex.least_squares(terms.regressor, terms.instantaneous_cost, self.critic.mask)
         A = rhs = None
@@ -322,14 +341,16 @@ class ClosedLoop(nn.Module):
             w_dot = gain_dot = None
         return omega, r, delta, w_dot, gain_dot, actor_dot
 
-    def learning_rates(self, E, jac, L_sigma, g, u, F_hat, parts, *, with_critic: bool = True):
+    def learning_rates(self, E, jac, L_sigma, g, u, F_hat, parts, *, with_critic: bool = True,
+                       direction=None):
         """``omega``, ``r``, ``delta`` and the rates of ``Wc``, ``gamma``, ``Wa`` (docs/method.md#critic-and-actor).
 
         Agent ``i`` reads ``E_i``, its own ``u_i``, ``g_i`` and weights, and ``Upsilon_k(Fhat)``
         for ``k in {i} | N_i``, which needs ``Fhat`` of the in-neighbours of ``k``: two hops.
         With ``with_critic=False`` the critic's rates are not computed (returned as ``None``).
+        ``direction``: ``omega``'s, from the views (:meth:`regressor`).
         """
-        omega, r, delta = self.bellman_terms(E, jac, u, F_hat, parts["critic_weights"])
+        omega, r, delta = self.bellman_terms(E, jac, u, F_hat, parts["critic_weights"], direction)
         ex = self.extrapolation
         if ex is not None and ex.flows:
             return self._extrapolated_rates(E, jac, L_sigma, g, u, omega, r, delta, parts,
@@ -364,17 +385,21 @@ class ClosedLoop(nn.Module):
 
         With ``with_critic=False`` the derivatives hold no critic components.
         """
-        x = p["x"]
-        e = self.ops.upsilon(x)
-        E, sigma, jac, L_sigma, g, u = self.policy_terms(e, x, p["actor_weights"])
+        x, ch = p["x"], self.channels
+        e = self.ops.upsilon(x)  # the true errors; with messages each agent reads its view's
+        E = None if ch is None else ch.neighbourhood_errors(self.ops, p)
+        E, sigma, jac, L_sigma, g, u = self.policy_terms(e, x, p["actor_weights"], E)
         u_applied = u + self.probe(t)
         F_hat, ident_dot = self.identifier.derivatives(x, u, u_applied, p, g=g)
+        direction = None if ch is None else ch.neighbourhood_directions(self.ops, p, F_hat)
         omega, r, delta, w_dot, gain_dot, actor_dot = self.learning_rates(
-            E, jac, L_sigma, g, u, F_hat, p, with_critic=with_critic)
+            E, jac, L_sigma, g, u, F_hat, p, with_critic=with_critic, direction=direction)
         d = {"x": self.dynamics.drift(x) + (g @ u_applied[..., None])[..., 0], **ident_dot,
              "actor_weights": actor_dot, "cost": r}
         if self.extrapolation is not None:  # the points' offsets change only at redraws
             d["extrapolation_offsets"] = torch.zeros_like(p["extrapolation_offsets"])
+        if ch is not None:
+            d.update(ch.zero_rates(p))
         if with_critic:
             d["critic_weights"] = w_dot
             if self.carries_gain:
@@ -454,6 +479,10 @@ class ClosedLoop(nn.Module):
         Then the identifier's events (the concurrent identifier's stack update), if it has any.
         """
         events = []
+        if self.channels is not None:  # first: what the others compute at this time reads the views
+            # host-side loss draws keyed by the message index: never compiled
+            events.append(Event("messages", (self.channels.period,) * self.n_agents,
+                                self.send_messages, changes_rates=True))
         if self.critic.has_reset:
             events.append(Event("gain_reset", tuple(float(v) for v in self.critic.reset_every),
                                 self.reset_gains, changes_rates=False))
@@ -465,6 +494,11 @@ class ClosedLoop(nn.Module):
         if hasattr(self.identifier, "events"):
             events += self.identifier.events(self.layout)
         return events
+
+    def send_messages(self, y: torch.Tensor, due: torch.Tensor | None = None, t: float = 0.0):
+        """The message event at ``t = m * period`` (:meth:`aci.channels.Channels.exchange`)."""
+        p = self.layout.unpack(y)
+        return self.layout.pack(self.channels.exchange(p, self.channels.estimate(self, t, p), t)), None
 
     def redraw_points(self, y: torch.Tensor, due: torch.Tensor | None = None, t: float = 0.0):
         """The extrapolation event at time ``t``: new points (``around_state``; keyed by the

@@ -9,6 +9,7 @@ import torch
 
 from .actor import Actor
 from .basis import NetworkBasis, build_basis
+from .channels import Channels
 from .closed_loop import ClosedLoop
 from .config import ExperimentConfig
 from .critic import Critic
@@ -198,8 +199,9 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
                                   ridge=xc.ridge, dtype=dtype) if xc.enabled else None
     gate = (StabilityGate(xc.gate_margin, xc.gate_halvings)
             if xc.enabled and xc.update == "evaluation" and xc.stability_gate else None)
+    channels = Channels.from_config(cfg, graph, n, M, dtype)  # None: ideal channels
     loop = ClosedLoop(graph, dynamics, identifier, critic, actor, state_weights.to(dtype),
-                      input_weights, probe, extrapolation, gate)
+                      input_weights, probe, extrapolation, gate, channels)
 
     def padded(resolved):
         w = torch.zeros(N, M, dtype=dtype)
