@@ -323,6 +323,13 @@ class Channels(nn.Module):
         return torch.where(attempts > 0, parts["channel_delivered"] / attempts.clamp_min(1),
                            torch.full_like(attempts, math.nan))
 
+    def delivered_per_slot(self, ops, parts: dict) -> torch.Tensor:
+        """:meth:`delivered_fraction` at agent ``i``'s in-neighbour slots (B, N, K_in), the
+        senders ``ops.in_index`` (:class:`aci.graph.GraphOperators`); NaN at padded slots."""
+        fraction = self.delivered_fraction(parts)
+        padded = torch.cat([fraction, torch.full_like(fraction[..., :1], math.nan)], dim=-1)
+        return padded.gather(-1, ops.in_index.expand(*padded.shape[:-2], *ops.in_index.shape))
+
     def age(self, t, parts: dict) -> torch.Tensor:
         """The age ``t - stamp`` of the oldest value agent ``i`` holds of an agent upstream of
         it (B, N); 0 for an agent with nothing upstream. ``t`` a float or (B,)."""
@@ -330,3 +337,36 @@ class Channels(nn.Module):
         t = t.reshape(-1, 1, 1) if t.ndim else t
         ages = torch.where(self.upstream, t - parts["view_stamp"], torch.zeros_like(parts["view_stamp"]))
         return ages.amax(-1)
+
+
+def edge_labels(graph) -> list[tuple[int, int, str]]:
+    """``(receiver, slot, "k->i")`` of every edge (1-based names), slots of ``graph.in_index``."""
+    return [(i, slot, f"{int(k) + 1}->{i + 1}") for i in range(graph.n_agents)
+            for slot, k in enumerate(graph.in_index[i]) if graph.in_weight[i, slot] > 0]
+
+
+def message_summary(traj, graph, network_cfg) -> dict:
+    """summary.json's ``network``: the fault model, scenario 0's delivered fraction per edge
+    (over the run) and the age of the oldest value each agent holds (its mean over the records
+    and its largest), and with a batch the same over the scenarios (mean and worst)."""
+    times = np.asarray(traj.times, dtype=float)
+    span = max(times[-1] - times[0], 1e-300)
+    final = traj.last("delivered_fraction")  # (B, N, K_in), every agent
+    ages = np.asarray(traj.message_age)  # (T, B, K): the recorded agents
+    agents = range(ages.shape[2]) if traj.agents is None else traj.agents
+    mean_age = np.trapezoid(ages, times, axis=0) / span if len(times) > 1 else ages[0]  # (B, K)
+    worst_age = ages.max(axis=0)
+    edges = edge_labels(graph)
+    rounded = lambda v: float(np.round(v, 12))  # noqa: E731
+    out = {"period": network_cfg.period, "loss": network_cfg.loss, "delay": network_cfg.delay,
+           "delivered_fraction": {name: rounded(final[0, i, s]) for i, s, name in edges},
+           "mean_age_s": {f"agent_{int(a) + 1}": rounded(mean_age[0, c]) for c, a in enumerate(agents)},
+           "max_age_s": {f"agent_{int(a) + 1}": rounded(worst_age[0, c]) for c, a in enumerate(agents)}}
+    if final.shape[0] > 1:
+        out["batch"] = {
+            "delivered_fraction": {name: {"mean": rounded(final[:, i, s].mean()),
+                                          "min": rounded(final[:, i, s].min())} for i, s, name in edges},
+            "mean_age_s": {f"agent_{int(a) + 1}": {"mean": rounded(mean_age[:, c].mean()),
+                                                   "max": rounded(mean_age[:, c].max())}
+                           for c, a in enumerate(agents)}}
+    return out

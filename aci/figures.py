@@ -465,6 +465,32 @@ def plot_scenario_weights(traj, diverged_at, *, feature_names=None):
     return fig
 
 
+def plot_messages(traj, graph, scenario=0, *, probe_off=None, diverged_at=None):
+    """With messages (:mod:`aci.channels`): the age of the oldest value each agent holds, and
+    the fraction of the messages delivered so far on each edge ``k -> i``."""
+    from .channels import edge_labels
+
+    fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 5.8), sharex=True, dpi=DPI)
+    colors = _agent_colors(traj.message_age.shape[2])
+    for c in range(traj.message_age.shape[2]):
+        top.plot(traj.times, traj.message_age[:, scenario, c], color=colors[c], lw=1.0,
+                 label=f"agent {traj.recorded[c] + 1}")
+    top.set_ylabel("age of the oldest held value (s)", fontsize=9)
+    for i, slot, name in edge_labels(graph):
+        if i in traj.recorded:
+            c = list(traj.recorded).index(i)
+            bottom.plot(traj.times, traj.delivered_fraction[:, scenario, c, slot], lw=1.0, label=name)
+    bottom.set_ylabel("delivered fraction so far", fontsize=9)
+    bottom.set_xlabel("time t (s)")
+    for k, ax in enumerate((top, bottom)):
+        ax.grid(alpha=0.3)
+        _mark_events(ax, traj.times, probe_off, diverged_at, label=k == 0)
+        _legend_outside(ax)
+    top.set_title("Messages" + _title_suffix(traj.x.shape[1], scenario))
+    fig.tight_layout()
+    return fig
+
+
 def make_figures(traj, graph, scenario: int = 0, *, diverged_at=None, tolerance: float = 0.01,
                  probe_off: float | None = None, feature_names=None, feature_blocks=None) -> dict:
     """The run's figures, ``{name: Figure}`` (the caller closes them).
@@ -473,7 +499,8 @@ def make_figures(traj, graph, scenario: int = 0, *, diverged_at=None, tolerance:
     batch which scenarios to leave out of its statistics; ``probe_off`` (s) marks the probe's
     switch-off; ``feature_names`` (per agent, a list or None) names the critic weights
     (:func:`feature_names`) and ``feature_blocks`` groups them (:func:`feature_blocks`);
-    :func:`figure_options` gives all of them from a config. A batch (B > 1) adds
+    :func:`figure_options` gives all of them from a config. Messages add ``messages``
+    (:func:`plot_messages`). A batch (B > 1) adds
     ``scenario_outcomes`` and ``scenario_weights``. One curve per agent: a run directory's
     figures come from :func:`aci.figures_large.run_figures`, which draws those of a large
     network as quantile bands over the agents instead.
@@ -487,6 +514,8 @@ def make_figures(traj, graph, scenario: int = 0, *, diverged_at=None, tolerance:
             "learning_errors": plot_learning_errors(traj, scenario, **marks),
             "value_weights": plot_weights(traj, scenario, feature_names=feature_names,
                                           feature_blocks=feature_blocks, **marks)}
+    if traj.message_age is not None:  # only with messages
+        figs["messages"] = plot_messages(traj, graph, scenario, **marks)
     B = traj.x.shape[1]
     if B > 1:
         diverged_at = np.full(B, np.nan) if diverged_at is None else diverged_at

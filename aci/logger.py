@@ -30,6 +30,9 @@ With extrapolation (docs/method.md#extrapolation): ``extrapolation/rank_conditio
 ``critic/gain_norm/agent_i`` (``||gamma_i||``). With the concurrent identifier:
 ``identifier/stack_min_eigenvalue/agent_i`` (``lambda_min(sum_j Yint_j' Yint_j)``) and
 ``identifier/parameter_error/agent_i`` (``max |theta_hat_i - theta*|``, the model's truth).
+With messages (:mod:`aci.channels`): ``network/age/agent_i`` (the age of the oldest value agent
+``i`` holds of an agent upstream of it) and ``network/delivered/k->i`` (the fraction of the
+messages on edge ``k -> i`` delivered so far).
 
 A batch (``scenarios.count > 1``) adds ``scenarios/within_tolerance_fraction`` (the fraction of
 scenarios whose every ``||x_i||`` is below ``scenarios.consensus_tolerance``; a diverged scenario
@@ -377,6 +380,13 @@ class TensorBoardLogger:
                 spread = traj.critic_weights[:, :, i, :m].std(axis=1).max(axis=1)
                 out.append((f"scenarios/critic_weight_spread/agent_{i + 1}", spread))
         out.extend(self._model_based(states[:, s]))
+        if traj.message_age is not None:  # messages (aci.channels)
+            from .channels import edge_labels
+
+            for i in self.agents:
+                out.append((f"network/age/agent_{i + 1}", traj.message_age[:, s, i]))
+            for i, slot, name in edge_labels(self.loop.graph):
+                out.append((f"network/delivered/{name}", traj.delivered_fraction[:, s, i, slot]))
         out.append(("time/simulated_s", traj.times))
         return out
 

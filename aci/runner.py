@@ -358,6 +358,10 @@ def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = T
             if stopped and status == "complete":
                 summary.update(stopped="callback", stop_reason=stopped["reason"])
             summary["provenance"] = run_provenance
+            if loop.channels is not None:  # messages: delivered fractions, ages (aci.channels)
+                from .channels import message_summary
+
+                summary["network"] = message_summary(traj, experiment.graph, cfg.network)
             if batch:
                 summary["scenarios"] = scenario_statistics(
                     traj, diverged_at.numpy(), tolerance=cfg.scenarios.consensus_tolerance,

@@ -41,7 +41,7 @@ PARTS = "trajectory.parts"
 
 SERIES = ("x", "error", "policy", "applied_input", "critic_weights", "actor_weights",
           "critic_gain_trace", "bellman_error", "identifier_error", "cost", "theta_hat",
-          "parameter_error")
+          "parameter_error", "message_age", "delivered_fraction")
 """The per-agent arrays of a :class:`Trajectory`, each (T, B, K, ...)."""
 
 
@@ -72,6 +72,7 @@ class Trajectory:
     Weights are trimmed to each agent's basis size when read through :meth:`critic_weights_of`.
     ``theta_hat`` and ``parameter_error`` exist (else ``None``) only with the concurrent
     identifier (docs/method.md#extrapolation), ``parameter_error`` only where the dynamics know ``theta*``.
+    ``message_age`` and ``delivered_fraction`` exist only with messages (:mod:`aci.channels`).
     """
 
     times: np.ndarray
@@ -88,6 +89,8 @@ class Trajectory:
     n_basis: list                 # M_i per agent, every agent
     theta_hat: np.ndarray | None = None        # concurrent identifier's estimate (T, B, N, p)
     parameter_error: np.ndarray | None = None  # ||theta_hat - theta*|| (T, B, N), truth known
+    message_age: np.ndarray | None = None      # age of the oldest value agent i holds (T, B, N)
+    delivered_fraction: np.ndarray | None = None  # per in-neighbour slot (T, B, N, K_in), so far
     agents: np.ndarray | None = None           # (K,) the agents of the arrays; None: every agent
     quantiles: np.ndarray | None = None        # (Q,) of statistics
     statistics: dict | None = None             # {name: (T, B, Q)} quantiles over the agents
@@ -290,6 +293,9 @@ def _derived(loop, t: torch.Tensor, y: torch.Tensor) -> dict:
         truth = true_parameters(loop)
         if truth is not None:
             out["parameter_error"] = (p["theta_hat"] - truth.to(p["theta_hat"])).norm(dim=-1)
+    if loop.channels is not None:  # messages (aci.channels)
+        out["message_age"] = loop.channels.age(t, p)
+        out["delivered_fraction"] = loop.channels.delivered_per_slot(loop.ops, p)
     return out
 
 

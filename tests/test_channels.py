@@ -296,3 +296,35 @@ def test_views_of_the_truth_give_the_ideal_terms(path, overrides):
     if ideal.loop.extrapolation is not None:
         for got, want in zip(viewed.loop.point_terms(pv), ideal.loop.point_terms(pi), strict=True):
             assert torch.allclose(got, want, rtol=1e-12, atol=1e-12)
+
+
+# ---------------------------------------------------------------------------- observability
+def test_a_run_with_messages_reports_deliveries_and_ages(tmp_path):
+    """summary.json's ``network`` (scenario 0 and the batch), TensorBoard's ``network/`` tags and
+    the ``messages`` figure exist with messages, and their numbers are the state's: the
+    delivered fraction per edge is the counters' ratio (0.3 loss: about 0.7), agent 2 (which
+    hears no agent) holds nothing old, agent 4 (two hops from agent 3) the oldest values."""
+    import json
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from aci.api import run
+
+    cfg = load_config(FIVE_X, ["solver.duration=0.3", "solver.compile=false", "scenarios.count=2",
+                               "network.period=0.01", "network.loss=0.3", "network.delay=0.02"])
+    summary = run(cfg, tmp_path, quiet=True, figures=True).summary
+    net = summary["network"]
+    assert net["period"] == 0.01 and net["loss"] == 0.3 and net["delay"] == 0.02
+    assert set(net["delivered_fraction"]) == {"3->1", "1->3", "1->4", "2->5"}
+    assert all(0.4 < v < 0.95 for v in net["delivered_fraction"].values())
+    # 29 messages on every edge (sent at 0 .. 0.28 s, delivered at 0.02 .. 0.30 s)
+    assert all(v * 29 == pytest.approx(round(v * 29), abs=1e-9) for v in net["delivered_fraction"].values())
+    ages = net["mean_age_s"]
+    assert ages["agent_2"] == 0 and ages["agent_4"] > max(ages["agent_1"], ages["agent_5"]) >= 0.02
+    assert set(net["batch"]["delivered_fraction"]["3->1"]) == {"mean", "min"}
+    assert json.loads((tmp_path / "summary.json").read_text())["network"] == net
+    assert (tmp_path / "messages.png").is_file()
+    acc = EventAccumulator(str(tmp_path), size_guidance={"scalars": 0})
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"network/age/agent_4", "network/delivered/3->1"} <= tags
