@@ -30,6 +30,9 @@ class Event:
     warm one (tracing again before the cache lookup; docs/results/performance.md#cold-start).
     ``changes_rates``: whether the right-hand side reads what the event changes,
     so that an evaluation made before the event cannot be reused after it.
+    ``at``: one-shot times instead of (or besides) the intervals, each a whole number of steps
+    (a link failure, :mod:`aci.link_failures`); ``due`` is then ``None``. The integrator never
+    applies an event at step 0 (events come after a step): ``t = 0`` belongs to the initial state.
     """
 
     name: str
@@ -37,6 +40,7 @@ class Event:
     apply: Callable
     changes_rates: bool = True
     compile: bool = False
+    at: tuple[float, ...] = ()
 
 
 def steps_per_interval(interval: float, step_size: float) -> int:
@@ -45,6 +49,16 @@ def steps_per_interval(interval: float, step_size: float) -> int:
     steps = round(ratio)
     if steps < 1 or abs(ratio - steps) > 1e-9 * max(1.0, ratio):
         raise ValueError(f"an event interval of {interval:g} s is not a whole number of steps of "
+                         f"{step_size:g} s")
+    return steps
+
+
+def steps_at(time: float, step_size: float) -> int:
+    """``time / step_size`` as a whole number ``>= 0``; ``ValueError`` if it is not one."""
+    ratio = time / step_size
+    steps = round(ratio)
+    if steps < 0 or abs(ratio - steps) > 1e-9 * max(1.0, ratio):
+        raise ValueError(f"an event time of {time:g} s is not a whole number of steps of "
                          f"{step_size:g} s")
     return steps
 
@@ -59,6 +73,7 @@ class Schedule:
     def __init__(self, events: list[Event], step_size: float, device=None):
         self.events = list(events)
         self.periods = [[steps_per_interval(v, step_size) for v in e.interval] for e in self.events]
+        self.one_shot = [sorted({steps_at(v, step_size) for v in e.at}) for e in self.events]
         self.device = device
         self._masks: dict = {}
 
@@ -67,7 +82,12 @@ class Schedule:
 
     def due(self, k: int) -> list:
         out = []
-        for event, periods in zip(self.events, self.periods, strict=True):
+        for event, periods, once in zip(self.events, self.periods, self.one_shot, strict=True):
+            if k in once:
+                out.append((event, None))
+                continue
+            if not periods:
+                continue
             pattern = tuple(k % p == 0 for p in periods)
             if any(pattern):
                 key = (event.name, pattern)
@@ -79,4 +99,5 @@ class Schedule:
     def next_after(self, k: int) -> int | None:
         """The first global step index ``> k`` at which some event is due (``None``: none)."""
         steps = [(k // p + 1) * p for periods in self.periods for p in periods]
+        steps += [next(s for s in once if s > k) for once in self.one_shot if once and once[-1] > k]
         return min(steps) if steps else None

@@ -190,18 +190,7 @@ class Graph:
 
     def unreachable_agents(self) -> list[int]:
         """Agents (numbered from 1) with no directed path from the leader."""
-        n = self.n_agents
-        seen = np.zeros(n, dtype=bool)
-        queue = deque(int(i) for i in np.flatnonzero(self.pinning > 0))
-        for i in queue:
-            seen[i] = True
-        while queue:
-            j = queue.popleft()
-            for i in np.flatnonzero(self.adjacency[:, j] > 0):
-                if not seen[i]:
-                    seen[i] = True
-                    queue.append(int(i))
-        return [int(i) + 1 for i in np.flatnonzero(~seen)]
+        return unreachable_from_leader(self.adjacency, self.pinning)
 
     # ----------------------------------------------------------------- padded tables
     def _build_tables(self) -> None:
@@ -251,6 +240,23 @@ class Graph:
 
     def __repr__(self) -> str:
         return f"Graph(n_agents={self.n_agents}, edges={int((self.adjacency > 0).sum())})"
+
+
+def unreachable_from_leader(adjacency: np.ndarray, pinning: np.ndarray) -> list[int]:
+    """Agents (numbered from 1) with no directed path from the leader in the graph of
+    ``adjacency`` (N, N) and ``pinning`` (N,) (:meth:`Graph.unreachable_agents`)."""
+    n = adjacency.shape[0]
+    seen = np.zeros(n, dtype=bool)
+    queue = deque(int(i) for i in np.flatnonzero(pinning > 0))
+    for i in queue:
+        seen[i] = True
+    while queue:
+        j = queue.popleft()
+        for i in np.flatnonzero(adjacency[:, j] > 0):
+            if not seen[i]:
+                seen[i] = True
+                queue.append(int(i))
+    return [int(i) + 1 for i in np.flatnonzero(~seen)]
 
 
 class GraphOperators(torch.nn.Module):

@@ -28,6 +28,7 @@ from .dynamics import checked_dynamics
 from .extrapolation import check_extrapolation_config
 from .graph import Graph, GraphError, graph_arrays
 from .identifier import check_identifier_config
+from .link_failures import check_link_failures
 from .records import check_record_config
 from .solver import check_solver_config
 from .values import ConfigError, Errors, as_array, finite, is_number, positive, probe_amplitudes, spd_matrix
@@ -122,6 +123,8 @@ def validate(cfg) -> Plan:
             graph = None
         else:
             graph = Graph(adjacency, pinning, supports=[a.basis.support for a in cfg.agents])
+    if graph is not None:
+        check_link_failures(cfg, graph.adjacency, graph.pinning, errors)
     with errors.check():
         if cfg.dtype not in ("float64", "float32"):
             raise ConfigError(f"dtype: must be float64 or float32, got {cfg.dtype!r}")
