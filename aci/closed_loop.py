@@ -156,6 +156,9 @@ class ClosedLoop(nn.Module):
         coeff, eye = self.ops.policy_coefficients, torch.eye(n, dtype=self.ops.policy_coefficients.dtype)
         self.register_buffer("policy_tangents", coeff[None, :, :, None] * eye[:, None, None, :],
                              persistent=False)
+        self.link_failures = None
+        """The :class:`~aci.link_failures.LinkFailures` of ``network.failures``, or None: they
+        rewrite the graph's buffers above in place at each failure."""
 
     # ------------------------------------------------------------------ initial state
     def initial_state(self, x0: torch.Tensor, *, critic_weights: torch.Tensor,
@@ -453,7 +456,8 @@ class ClosedLoop(nn.Module):
         of the algorithm: results depend on it, and on nothing that only records or logs.
         Then the identifier's events (the concurrent identifier's stack update), if it has any.
         """
-        events = []
+        # first: the events after it at the same step (a least-squares evaluation) see the new graph
+        events = [] if self.link_failures is None else [self.link_failures.event(self)]
         if self.critic.has_reset:
             events.append(Event("gain_reset", tuple(float(v) for v in self.critic.reset_every),
                                 self.reset_gains, changes_rates=False))
@@ -465,6 +469,13 @@ class ClosedLoop(nn.Module):
         if hasattr(self.identifier, "events"):
             events += self.identifier.events(self.layout)
         return events
+
+    def at_time(self, t: float) -> None:
+        """Bring what depends on the time alone to ``t`` (the integrator calls it at the start of
+        every interval, so a resumed or repeated interval sees the graph of its time): the link
+        failures' epoch."""
+        if self.link_failures is not None:
+            self.link_failures.set_epoch(self, self.link_failures.epoch_at(t))
 
     def redraw_points(self, y: torch.Tensor, due: torch.Tensor | None = None, t: float = 0.0):
         """The extrapolation event at time ``t``: new points (``around_state``; keyed by the

@@ -16,6 +16,7 @@ from .dynamics import ControlAffine, GroupedDynamics, build_dynamics
 from .extrapolation import Extrapolation
 from .graph import Graph
 from .identifier import build_identifier
+from .link_failures import LinkFailures, failures_of
 from .probe import Probe
 from .solver import SimulationResult, run_simulation
 from .stability_gate import StabilityGate
@@ -200,6 +201,10 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
             if xc.enabled and xc.update == "evaluation" and xc.stability_gate else None)
     loop = ClosedLoop(graph, dynamics, identifier, critic, actor, state_weights.to(dtype),
                       input_weights, probe, extrapolation, gate)
+    if cfg.network.failures:  # the epochs' graphs; the one of t = 0 before the initial state
+        loop.link_failures = LinkFailures(graph, failures_of(cfg.network.failures),
+                                          loop.state_weights, basis, dtype)
+        loop.at_time(0.0)
 
     def padded(resolved):
         w = torch.zeros(N, M, dtype=dtype)

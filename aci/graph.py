@@ -269,14 +269,16 @@ class GraphOperators(torch.nn.Module):
     def __init__(self, graph: Graph, dtype=torch.float64):
         super().__init__()
         self.n_agents = graph.n_agents
-        self.register_buffer("in_index", torch.as_tensor(graph.in_index))
-        self.register_buffer("in_weight", torch.as_tensor(graph.in_weight, dtype=dtype))
+        # Copies, not views of the graph's arrays: link failures rewrite these buffers in place
+        # (aci.link_failures), and the graph is shared (aci.validate.plan_of keeps it).
+        self.register_buffer("in_index", torch.tensor(graph.in_index))
+        self.register_buffer("in_weight", torch.tensor(graph.in_weight, dtype=dtype))
         self.register_buffer(
-            "diagonal", torch.as_tensor(graph.pinning + graph.in_degree, dtype=dtype)
+            "diagonal", torch.tensor(graph.pinning + graph.in_degree, dtype=dtype)
         )
-        self.register_buffer("neighbourhood_index", torch.as_tensor(graph.neighbourhood_index))
+        self.register_buffer("neighbourhood_index", torch.tensor(graph.neighbourhood_index))
         self.register_buffer(
-            "policy_coefficients", torch.as_tensor(graph.policy_coefficients, dtype=dtype)
+            "policy_coefficients", torch.tensor(graph.policy_coefficients, dtype=dtype)
         )
 
     def upsilon(self, y: torch.Tensor) -> torch.Tensor:

@@ -141,6 +141,8 @@ class Integrator:
         fast = self.compile and key in self._warm
         if self.schedule.device != y.device:
             self.schedule = Schedule(self.schedule.events, self.step_size, device=y.device)
+        if hasattr(self.loop, "at_time"):  # the link failures' graph of t0 (aci.link_failures)
+            self.loop.at_time(t0)
         state = self._stepper.split_state(y)
         while k < end:
             event_at = self.schedule.next_after(k)

@@ -277,7 +277,15 @@ def write_consolidated(path: Path, pieces) -> None:
 
 
 def _derived(loop, t: torch.Tensor, y: torch.Tensor) -> dict:
-    """The recorded quantities at rows ``y`` (R, D), times ``t`` (R,)."""
+    """The recorded quantities at rows ``y`` (R, D), times ``t`` (R,); after a link failure
+    each row under the graph of its time (:meth:`aci.link_failures.LinkFailures.by_epoch`)."""
+    failures = getattr(loop, "link_failures", None)
+    if failures is not None and failures.n_epochs > 1:
+        return failures.by_epoch(loop, t, y, _derived_now)
+    return _derived_now(loop, t, y)
+
+
+def _derived_now(loop, t: torch.Tensor, y: torch.Tensor) -> dict:
     ev = loop.evaluate(t, y)
     p = ev.parts
     xt = (p["x"] - p["xhat"]).norm(dim=-1) if "xhat" in p else torch.zeros_like(p["cost"])
