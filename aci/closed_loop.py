@@ -162,6 +162,9 @@ class ClosedLoop(nn.Module):
         coeff, eye = self.ops.policy_coefficients, torch.eye(n, dtype=self.ops.policy_coefficients.dtype)
         self.register_buffer("policy_tangents", coeff[None, :, :, None] * eye[:, None, None, :],
                              persistent=False)
+        self.link_failures = None
+        """The :class:`~aci.link_failures.LinkFailures` of ``network.failures``, or None: they
+        rewrite the graph's buffers above in place at each failure."""
 
     # ------------------------------------------------------------------ initial state
     def initial_state(self, x0: torch.Tensor, *, critic_weights: torch.Tensor,
@@ -478,8 +481,10 @@ class ClosedLoop(nn.Module):
         of the algorithm: results depend on it, and on nothing that only records or logs.
         Then the identifier's events (the concurrent identifier's stack update), if it has any.
         """
-        events = []
-        if self.channels is not None:  # first: what the others compute at this time reads the views
+        # first: the events after it at the same step (messages, a least-squares evaluation) see
+        # the new graph, and no message crosses a failed link
+        events = [] if self.link_failures is None else [self.link_failures.event(self)]
+        if self.channels is not None:  # next: what the others compute at this time reads the views
             # host-side loss draws keyed by the message index: never compiled
             events.append(Event("messages", (self.channels.period,) * self.n_agents,
                                 self.send_messages, changes_rates=True))
@@ -499,6 +504,13 @@ class ClosedLoop(nn.Module):
         """The message event at ``t = m * period`` (:meth:`aci.channels.Channels.exchange`)."""
         p = self.layout.unpack(y)
         return self.layout.pack(self.channels.exchange(p, self.channels.estimate(self, t, p), t)), None
+
+    def at_time(self, t: float) -> None:
+        """Bring what depends on the time alone to ``t`` (the integrator calls it at the start of
+        every interval, so a resumed or repeated interval sees the graph of its time): the link
+        failures' epoch."""
+        if self.link_failures is not None:
+            self.link_failures.set_epoch(self, self.link_failures.epoch_at(t))
 
     def redraw_points(self, y: torch.Tensor, due: torch.Tensor | None = None, t: float = 0.0):
         """The extrapolation event at time ``t``: new points (``around_state``; keyed by the
