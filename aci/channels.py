@@ -133,10 +133,9 @@ class Channels(nn.Module):
         self.register_buffer("edges", torch.as_tensor(graph.adjacency > 0, dtype=dtype),
                              persistent=False)  # (N_i, N_k): 1 where i hears k
         self.register_buffer("own", torch.eye(N, dtype=torch.bool), persistent=False)
-        reads = torch.zeros(N, N, dtype=torch.bool)
-        for i in range(N):
-            reads[i, [j for j in graph.upstream(i) if j != i]] = True
-        self.register_buffer("upstream", reads, persistent=False)  # (N_i, N_l): i can hear of l
+        self.register_buffer("upstream", self._upstream(graph), persistent=False)
+        # the build's slots, so that a failed link's fraction stays that of its life
+        self.register_buffer("slot_senders", torch.as_tensor(graph.in_index), persistent=False)
         self.width = 2 * n + (M if carries_actor else 0) + 1  # x, Fhat, [Wa], stamp
         self.state_shapes = {"view_x": (N, n), "view_fhat": (N, n),
                              **({"view_actor": (N, M)} if carries_actor else {}),
@@ -144,6 +143,19 @@ class Channels(nn.Module):
                              "channel_attempts": (N,), "channel_delivered": (N,)}
         if self.delay_periods:
             self.state_shapes["channel_buffer"] = (self.delay_periods, N, self.width)
+
+    @staticmethod
+    def _upstream(graph) -> torch.Tensor:
+        """(N_i, N_l) bool: whether ``l`` is upstream of ``i`` in ``graph`` (``i`` can hear of ``l``)."""
+        reads = torch.zeros(graph.n_agents, graph.n_agents, dtype=torch.bool)
+        for i in range(graph.n_agents):
+            reads[i, [j for j in graph.upstream(i) if j != i]] = True
+        return reads
+
+    def set_graph(self, graph) -> None:
+        """After a link failure: the agents whose values each agent can still hear of (the age's
+        agents) are those upstream of it in ``graph``, the graph left."""
+        self.upstream.copy_(self._upstream(graph).to(self.upstream.device))
 
     @classmethod
     def from_config(cls, cfg, graph, n_states: int, n_basis: int, dtype=torch.float64):
@@ -325,10 +337,12 @@ class Channels(nn.Module):
 
     def delivered_per_slot(self, ops, parts: dict) -> torch.Tensor:
         """:meth:`delivered_fraction` at agent ``i``'s in-neighbour slots (B, N, K_in), the
-        senders ``ops.in_index`` (:class:`aci.graph.GraphOperators`); NaN at padded slots."""
+        senders of the graph the channels were built on (a failed link keeps the fraction of its
+        life, not the current ``ops.in_index``'s padding); NaN at padded slots."""
         fraction = self.delivered_fraction(parts)
         padded = torch.cat([fraction, torch.full_like(fraction[..., :1], math.nan)], dim=-1)
-        return padded.gather(-1, ops.in_index.expand(*padded.shape[:-2], *ops.in_index.shape))
+        senders = self.slot_senders
+        return padded.gather(-1, senders.expand(*padded.shape[:-2], *senders.shape))
 
     def age(self, t, parts: dict) -> torch.Tensor:
         """The age ``t - stamp`` of the oldest value agent ``i`` holds of an agent upstream of

@@ -306,6 +306,8 @@ class LinkFailures(nn.Module):
         eye = torch.eye(loop.n_states, dtype=coeff.dtype, device=coeff.device)
         loop.policy_tangents.copy_(coeff[None, :, :, None] * eye[:, None, None, :])
         loop.critic.mask.copy_(self.mask[epoch])
+        if getattr(loop, "channels", None) is not None:  # the agents each one still hears of
+            loop.channels.set_graph(self.graphs[epoch])
         if loop.gate is not None:  # its sparse structure and policy jacobian are the graph's
             loop.gate._structure = None
         self.epoch = epoch
