@@ -402,6 +402,7 @@ class TensorBoardLogger:
             if loop.extrapolation is not None:
                 M = max(loop.critic.basis.n_basis_per_agent)
                 per_row = loop.extrapolation.n_points * loop.n_agents * M * M
+                per_row *= loop.n_agents if loop.channels is not None else 1  # a network per view
                 rows = max(1, MAX_DIAGNOSTIC_NUMBERS // per_row)
             pieces = [loop.extrapolation_diagnostics(states[a:a + rows]) for a in range(0, len(states), rows)]
             diag = {k: torch.cat([p[k] for p in pieces]) for k in pieces[0]}

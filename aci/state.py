@@ -11,6 +11,11 @@ where the identifier's components are those of its ``state_shapes`` (for the DNN
 ``xtilde0 (N, n)``). ``critic_gain`` is there only where the critic flows
 (:attr:`aci.closed_loop.ClosedLoop.carries_gain`): extrapolation's ``evaluation`` update sets the
 critic by least squares and never moves ``gamma`` from ``gamma(0)``, so it carries none.
+Extrapolation appends ``extrapolation_offsets`` (N, P, n); messages (:mod:`aci.channels`) append
+each agent's views ``view_x``, ``view_fhat`` (N, N, n), under extrapolation ``view_actor``
+(N, N, M), ``view_stamp``, ``channel_alive``, ``channel_attempts``, ``channel_delivered`` (N, N)
+(receiver, then the agent held or the sender) and with a delay ``channel_buffer``
+(N, d, N, 2 n [+ M] + 1) (sender, slot, agent held).
 :class:`StateLayout` converts between the flat tensor and a dict of views.
 """
 
