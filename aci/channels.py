@@ -357,7 +357,8 @@ def message_summary(traj, graph, network_cfg) -> dict:
     mean_age = np.trapezoid(ages, times, axis=0) / span if len(times) > 1 else ages[0]  # (B, K)
     worst_age = ages.max(axis=0)
     edges = edge_labels(graph)
-    rounded = lambda v: float(np.round(v, 12))  # noqa: E731
+    # None where nothing was sent yet (a delay longer than the run)
+    rounded = lambda v: None if np.isnan(v) else float(np.round(v, 12))  # noqa: E731
     out = {"period": network_cfg.period, "loss": network_cfg.loss, "delay": network_cfg.delay,
            "delivered_fraction": {name: rounded(final[0, i, s]) for i, s, name in edges},
            "mean_age_s": {f"agent_{int(a) + 1}": rounded(mean_age[0, c]) for c, a in enumerate(agents)},

@@ -208,6 +208,11 @@ def report(cfg: ExperimentConfig, out=None, raw: dict | None = None) -> bool:
     models = agent_dynamics(cfg)
     write = lambda text="": print(text, file=out)  # noqa: E731
     write(f"config {cfg.name!r}: {graph.n_agents} agents")
+    net = cfg.network
+    if net.period is not None:  # messages (aci.channels)
+        write(f"network: a message every {net.period:g} s on each edge, loss {net.loss:g}, delay "
+              f"{net.delay:g} s ({round(net.delay / net.period)} periods); each agent reads the "
+              f"others through its view (docs/method.md#messages-and-faults)")
     fit_errors, used_lqr, cooperative, basis_sizes = {}, False, None, []
     nash = None
     given = None if raw is None else given_initial_weights(raw, graph.n_agents)

@@ -328,3 +328,13 @@ def test_a_run_with_messages_reports_deliveries_and_ages(tmp_path):
     acc.Reload()
     tags = set(acc.Tags()["scalars"])
     assert {"network/age/agent_4", "network/delivered/3->1"} <= tags
+
+
+def test_check_names_the_fault_model(capsys):
+    """``aci.check`` says that the agents read each other through messages, and how."""
+    from aci.check import main as check_main
+
+    check_main([FIVE_X, "--set", "network.period=0.01", "--set", "network.delay=0.03"])
+    assert "a message every 0.01 s on each edge, loss 0, delay 0.03 s (3 periods)" in capsys.readouterr().out
+    check_main([FIVE_X])
+    assert "message" not in capsys.readouterr().out
