@@ -254,10 +254,11 @@ def test_each_agent_evaluates_its_points_around_its_own_view():
     assert not torch.allclose(terms.regressor, ideal.point_terms(parts).regressor, atol=1e-6)
 
 
-def test_an_agent_reads_no_other_agents_true_state_or_weights():
-    """Under messages agent i's point terms and trajectory terms do not change, bit for bit, when
-    another agent's true x_j and Wa_j change (it reads them only through its view)."""
-    viewed, _, parts = _perturbed_views()
+@pytest.mark.parametrize("update", ["evaluation", "flow"])
+def test_an_agent_reads_no_other_agents_true_state_or_weights(update):
+    """Under messages agent i's point terms, trajectory terms and rates do not change, bit for
+    bit, when another agent's true x_j and Wa_j change (it reads them only through its view)."""
+    viewed, _, parts = _perturbed_views([f"extrapolation.update={update}"])
     t = torch.tensor(0.0)
     before, ev = viewed.point_terms(parts), viewed.evaluate_parts(t, parts)
     for j in range(viewed.n_agents):
@@ -271,10 +272,13 @@ def test_an_agent_reads_no_other_agents_true_state_or_weights():
         assert torch.equal(ev.policy[:, others], ev_after.policy[:, others])
         assert torch.equal(ev.instantaneous_cost[:, others], ev_after.instantaneous_cost[:, others])
         assert torch.equal(ev.regressor[:, others], ev_after.regressor[:, others])
+        for name in ("actor_weights", "critic_weights"):
+            assert torch.equal(ev.derivatives[name][:, others], ev_after.derivatives[name][:, others])
 
 
 @pytest.mark.parametrize("path, overrides", [
     (FIVE, []), (FIVE_X, []),
+    (FIVE_X, ["extrapolation.update=flow"]),  # the points' terms in the critic's and actor's rates
     # extended supports (agent 6: six blocks), extrapolation: the view gathers over wide supports
     (str(ROOT / "configs" / "six_agents_extended.yaml"),
      ["scenarios.count=2", "extrapolation.stability_gate=false"]),
