@@ -14,7 +14,9 @@ for all scenarios and agents at once, is:
    the default support; a wider one reaches one hop beyond ``S_i``).
 6. ``r_i``, ``delta_i = r_i + Wc_i' omega_i`` and the critic and actor updates.
 
-Nothing here logs or mutates: it is called at Runge-Kutta stage times.
+With messages (:mod:`aci.channels`) steps 1 and 5 and the points read each agent's view of
+the others instead of their current values. Nothing here logs or mutates: it is called at
+Runge-Kutta stage times.
 """
 
 from __future__ import annotations
