@@ -36,6 +36,7 @@ from .trajectory import atomic_write, consensus_mask  # noqa: E402
 LEADER_COLOR = "black"
 PROBE_STYLE = dict(color="0.45", ls=":", lw=1.2)
 DIVERGENCE_STYLE = dict(color="black", ls="-.", lw=1.2)
+FAILURE_STYLE = dict(color="tab:red", ls=":", lw=1.0)
 FLOOR = 1e-16
 """Values below this are drawn at it on log axes (an exact zero would vanish)."""
 DPI = 110
@@ -126,7 +127,18 @@ def figure_options(cfg, graph) -> dict:
     probe_off = cfg.probe.off_after if (amplitude != 0).any() else None
     return {"probe_off": probe_off, "feature_names": feature_names(cfg, graph),
             "feature_blocks": feature_blocks(cfg, graph),
-            "tolerance": cfg.scenarios.consensus_tolerance}
+            "tolerance": cfg.scenarios.consensus_tolerance,
+            "failure_times": sorted({float(f["time"]) for f in cfg.network.failures or []})}
+
+
+def mark_failures(figs: dict, failure_times) -> None:
+    """A vertical line (:data:`FAILURE_STYLE`) at each link failure's time
+    (``network.failures``) on every panel of the state and weight figures of ``figs``."""
+    for name in ("states", "value_weights"):
+        for ax in figs[name].axes if name in figs else []:
+            if ax.get_visible() and ax.lines:
+                for t in failure_times:
+                    ax.axvline(t, **FAILURE_STYLE)
 
 
 # ---------------------------------------------------------------------------- time axes
@@ -466,12 +478,14 @@ def plot_scenario_weights(traj, diverged_at, *, feature_names=None):
 
 
 def make_figures(traj, graph, scenario: int = 0, *, diverged_at=None, tolerance: float = 0.01,
-                 probe_off: float | None = None, feature_names=None, feature_blocks=None) -> dict:
+                 probe_off: float | None = None, feature_names=None, feature_blocks=None,
+                 failure_times=()) -> dict:
     """The run's figures, ``{name: Figure}`` (the caller closes them).
 
     ``diverged_at`` (B,) (NaN: never diverged) marks a divergence of ``scenario`` and tells a
     batch which scenarios to leave out of its statistics; ``probe_off`` (s) marks the probe's
-    switch-off; ``feature_names`` (per agent, a list or None) names the critic weights
+    switch-off, ``failure_times`` (s) the link failures (:func:`mark_failures`);
+    ``feature_names`` (per agent, a list or None) names the critic weights
     (:func:`feature_names`) and ``feature_blocks`` groups them (:func:`feature_blocks`);
     :func:`figure_options` gives all of them from a config. A batch (B > 1) adds
     ``scenario_outcomes`` and ``scenario_weights``. One curve per agent: a run directory's
@@ -487,6 +501,7 @@ def make_figures(traj, graph, scenario: int = 0, *, diverged_at=None, tolerance:
             "learning_errors": plot_learning_errors(traj, scenario, **marks),
             "value_weights": plot_weights(traj, scenario, feature_names=feature_names,
                                           feature_blocks=feature_blocks, **marks)}
+    mark_failures(figs, failure_times)
     B = traj.x.shape[1]
     if B > 1:
         diverged_at = np.full(B, np.nan) if diverged_at is None else diverged_at

@@ -36,6 +36,7 @@ from .figures import (
     _mark_events,
     _title_suffix,
     make_figures,
+    mark_failures,
     plot_controls,
     plot_scenario_weights,
     plot_topology,
@@ -159,7 +160,7 @@ def plot_scenario_spread(traj, diverged_at, tolerance):
 
 
 def make_large_figures(traj, graph, scenario: int = 0, *, diverged_at=None, tolerance: float = 0.01,
-                       probe_off: float | None = None, feature_names=None) -> dict:
+                       probe_off: float | None = None, feature_names=None, failure_times=()) -> dict:
     """:func:`aci.figures.make_figures` for a large network (module docstring)."""
     diverged = _divergence_of(diverged_at, scenario)
     marks = {"probe_off": probe_off, "diverged_at": diverged}
@@ -184,6 +185,7 @@ def make_large_figures(traj, graph, scenario: int = 0, *, diverged_at=None, tole
                                       **marks),
         "value_weights": plot_weights(traj, s, feature_names=feature_names, **marks),
     }
+    mark_failures(figs, failure_times)
     B = traj.x.shape[1]
     if B > 1:
         diverged_at = np.full(B, np.nan) if diverged_at is None else diverged_at

@@ -348,6 +348,16 @@ class LinkFailures(nn.Module):
         inverse[rows] = torch.arange(len(rows), device=rows.device)
         return {k: torch.cat([pc[k] for pc in pieces])[inverse] for k in pieces[0]}
 
-    def summary(self) -> list[dict]:
-        """The failures as plain data: ``[{time, receiver, sender}]`` (agents from 1, 0 the leader)."""
-        return [{"time": f.time, "receiver": f.receiver, "sender": f.sender} for f in self.failures]
+
+
+def failures_summary(raw) -> list[dict]:
+    """The config's ``network.failures`` as plain data sorted by time, ``[{time, receiver,
+    sender}]`` (agents from 1, sender 0 the leader): ``summary.json``'s ``network.failures``."""
+    return [{"time": f.time, "receiver": f.receiver, "sender": f.sender} for f in failures_of(raw)]
+
+
+def failures_table(raw) -> str:
+    """The failures as a markdown table (TensorBoard's ``network/failures`` text)."""
+    rows = [f"| {f.time:g} | {f.receiver} | {f.sender}{' (the leader)' if f.sender == 0 else ''} |"
+            for f in failures_of(raw)]
+    return "\n".join(["| time (s) | receiver | sender |", "|---|---|---|", *rows])

@@ -326,6 +326,10 @@ class TensorBoardLogger:
     def log_hyperparameters(self, cfg) -> None:
         """The config table and the custom-scalars layout (once, at the start of a run)."""
         self.writer.add_text("hyperparameters", hyperparameter_table(cfg))
+        if cfg.network.failures:
+            from .link_failures import failures_table
+
+            self.writer.add_text("network/failures", failures_table(cfg.network.failures))
         self.writer.add_custom_scalars(custom_scalars_layout(self.loop.n_agents, agents=self.agents,
                                                              aggregate=self.aggregate))
 

@@ -62,7 +62,14 @@ class MultiStep:
         compiled_loop = self._compiled.get(key)
         if compiled_loop is None:
             compiled_loop = self._compiled[key] = self._build(spec, len(leaves), present, inputs)
-        fn, constants = compiled_loop
+        fn, constants, originals, versions = compiled_loop
+        # A tensor the step reads that changed in place since it was traced (a link failure
+        # rewrites the graph's buffers, aci.link_failures): its copy is refreshed, so the loop
+        # reads current values. The version counters cost ~0.1 us each per call.
+        for j, original in enumerate(originals):
+            if original._version != versions[j]:
+                constants[j].copy_(original)
+                versions[j] = original._version
         device = inputs[0].device
         k0 = torch.full((), k0, dtype=torch.int64, device=device)
         n_steps = torch.full((), n_steps, dtype=torch.int64, device=device)
@@ -92,7 +99,7 @@ class MultiStep:
             body_graph = make_fx(flat_step)(t_like, h_like, *traced)
         # make_dual's shape checks: results nobody reads
         body_graph.graph.eliminate_dead_code()
-        constants = _lift_constants(body_graph)
+        constants, originals = _lift_constants(body_graph)
         # A fifth of the trace repeats itself (each evaluation recomputes the same products,
         # the tangents the primal's) and a tenth is views that change nothing: inductor drops
         # both only after tracing them again. After the lifting, where a tensor read twice
@@ -111,7 +118,7 @@ class MultiStep:
                    for x in (*counts, h_like, *traced, *constants)]
         quiet_inductor()
         fn = torch._inductor.compile(loop_graph, example, options=dict(COMPILE_OPTIONS))
-        return fn, constants
+        return fn, constants, originals, [x._version for x in originals]
 
 
 def _loop_module(body_graph: torch.fx.GraphModule, n_carry: int, n_constants: int,
@@ -263,15 +270,16 @@ def _constant_key(value):
     return (type(value).__name__, repr(value))
 
 
-def _lift_constants(graph_module: torch.fx.GraphModule) -> list:
+def _lift_constants(graph_module: torch.fx.GraphModule) -> tuple[list, list]:
     """Turn the tensor attributes that ``graph_module`` reads (``get_attr``), in its own graph or
     in the subgraphs of a ``cond`` or ``while_loop`` in it, into trailing inputs, one per tensor;
     returns their values, in input order: copies, so that no two alias (``while_loop`` refuses
-    inputs that share storage)."""
+    inputs that share storage), and the tensors they copy (whose version counters tell an
+    in-place change)."""
     _hoist_subgraph_reads(graph_module)
     tensors = list(_tensor_reads(graph_module).values())
     _reads_to_inputs(graph_module, tensors, "constant")
-    return [value.detach().clone() for value in tensors]
+    return [value.detach().clone() for value in tensors], tensors
 
 
 _SUBGRAPH_OPERANDS = {

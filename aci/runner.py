@@ -27,6 +27,7 @@ from .callbacks import Record
 from .checkpoint import CHECKPOINT, Checkpoint, CheckpointError
 from .config import ConfigError, from_dict
 from .experiment import build, compile_choice, scenario_initial_states
+from .link_failures import failures_summary
 from .provenance import markdown as provenance_markdown
 from .provenance import provenance
 from .records import RecordPolicy, RecordStream
@@ -358,6 +359,8 @@ def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = T
             if stopped and status == "complete":
                 summary.update(stopped="callback", stop_reason=stopped["reason"])
             summary["provenance"] = run_provenance
+            if cfg.network.failures:  # sorted by time, agents from 1, sender 0 the leader
+                summary["network"] = {"failures": failures_summary(cfg.network.failures)}
             if batch:
                 summary["scenarios"] = scenario_statistics(
                     traj, diverged_at.numpy(), tolerance=cfg.scenarios.consensus_tolerance,

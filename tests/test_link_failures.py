@@ -264,3 +264,45 @@ def test_resume_across_a_failure_is_bitwise(tmp_path, interrupt_after):
     assert run(cfg, part, quiet=True, figures=False, stop=stop_after(interrupt_after)).summary["interrupted"]
     assert run(cfg, part, quiet=True, figures=False, resume=True).summary["status"] == "complete"
     assert_same_trajectory(whole, part)
+
+
+def test_summary_tensorboard_and_figures_show_the_failures(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from aci.api import run
+    from aci.figures import FAILURE_STYLE, figure_options, make_figures
+    from aci.trajectory import Trajectory
+
+    cfg = failing("{time: 0.02, receiver: 1, sender: 3}",
+                  extra=["solver.duration=0.05", "solver.compile=false"])
+    summary = run(cfg, tmp_path, quiet=True, figures=False).summary
+    assert summary["network"]["failures"] == [{"time": 0.02, "receiver": 1, "sender": 3}]
+    acc = EventAccumulator(str(tmp_path), size_guidance={"tensors": 0})
+    acc.Reload()
+    assert "network/failures/text_summary" in acc.Tags()["tensors"]
+    def is_failure(line):
+        color = line.get_color()
+        return isinstance(color, str) and color == FAILURE_STYLE["color"]
+
+    options = figure_options(cfg, Graph.from_config(cfg))
+    assert options["failure_times"] == [0.02]
+    options["failure_times"] = [0.02, 0.04]
+    figs = make_figures(Trajectory.load(tmp_path / "trajectory.npz"), Graph.from_config(cfg), **options)
+    for name in ("states", "value_weights"):
+        for ax in (a for a in figs[name].axes if a.get_visible() and a.lines):
+            marks = [line.get_xdata()[0] for line in ax.lines if is_failure(line)]
+            assert marks == [0.02, 0.04], name
+    assert not [line for ax in figs["controls"].axes for line in ax.lines if is_failure(line)]
+
+
+def test_compiled_runs_read_the_graph_after_the_failure():
+    """The compiled multi-step loop copies the tensors it reads at its trace; a failure rewrites
+    the graph's buffers in place, and the loop must refresh its copies (their version counters).
+    Without that the compiled run went on with the old graph (max |x| difference 0.87 at 1 s)."""
+    cfg = failing("{time: 0.1, receiver: 1, sender: 3}", path=EXTRAPOLATION,
+                  extra=["solver.duration=0.2"])
+    from aci.experiment import build
+
+    eager = build(cfg).simulate(duration=0.2, compile=False).states
+    compiled = build(cfg).simulate(duration=0.2, compile=True).states
+    torch.testing.assert_close(compiled, eager, rtol=0, atol=1e-12)  # seen: 0 (rk4_fused)
