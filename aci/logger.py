@@ -380,14 +380,15 @@ class TensorBoardLogger:
                 m = traj.n_basis[i]
                 spread = traj.critic_weights[:, :, i, :m].std(axis=1).max(axis=1)
                 out.append((f"scenarios/critic_weight_spread/agent_{i + 1}", spread))
-        out.extend(self._model_based(states[:, s]))
+        out.extend(self._model_based(states[:, s], traj.times))
         out.append(("time/simulated_s", traj.times))
         return out
 
-    def _model_based(self, states: torch.Tensor) -> list[tuple[str, np.ndarray]]:
+    def _model_based(self, states: torch.Tensor, times=None) -> list[tuple[str, np.ndarray]]:
         """Extrapolation's and the concurrent identifier's curves (none without them): per
         agent the rank condition at the points, the points' RMS Bellman error, ``||gamma_i||``,
-        the stack's ``lambda_min`` and ``max |theta_hat - theta*|`` (the truth is the model's)."""
+        the stack's ``lambda_min`` and ``max |theta_hat - theta*|`` (the truth is the model's).
+        After a link failure each record under the graph of its time ``times`` (T,)."""
         loop, out = self.loop, []
         with torch.no_grad():
             # each (T, N): records as the batch, in slices whose points' regressors and gains
@@ -397,7 +398,15 @@ class TensorBoardLogger:
                 M = max(loop.critic.basis.n_basis_per_agent)
                 per_row = loop.extrapolation.n_points * loop.n_agents * M * M
                 rows = max(1, MAX_DIAGNOSTIC_NUMBERS // per_row)
-            pieces = [loop.extrapolation_diagnostics(states[a:a + rows]) for a in range(0, len(states), rows)]
+            failures = getattr(loop, "link_failures", None)
+            if failures is not None and times is not None and loop.extrapolation is not None:
+                t = torch.as_tensor(np.asarray(times, dtype=float))
+                pieces = [failures.by_epoch(loop, t[a:a + rows], states[a:a + rows],
+                                            lambda lp, _, y: lp.extrapolation_diagnostics(y))
+                          for a in range(0, len(states), rows)]
+            else:
+                pieces = [loop.extrapolation_diagnostics(states[a:a + rows])
+                          for a in range(0, len(states), rows)]
             diag = {k: torch.cat([p[k] for p in pieces]) for k in pieces[0]}
             ident = loop.identifier
             if hasattr(ident, "stack_eigenvalue"):
