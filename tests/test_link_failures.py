@@ -243,8 +243,8 @@ def test_lost_features_are_zero_after_the_failure_and_gamma_stays_block_diagonal
     assert not traj.critic_weights[after][:, 0, 0, lost].any()
     assert not traj.actor_weights[after][:, 0, 0, lost].any()
     gain = ex.loop.layout.unpack(r.states[-1])["critic_gain"][0, 0]
-    assert not gain[lost].any() and not gain[:, lost].any() and gain[:3, :3].abs().min() >= 0
-    assert bool((torch.diagonal(gain)[:3] > 0).all())
+    assert not gain[lost].any() and not gain[:, lost].any()  # block-diagonal, as padding
+    assert bool((torch.diagonal(gain)[:3] > 0).all())  # the live block goes on
     # e_1 = (a_10 + d_1) x_1 - a_13 x_3 before, x_1 after (d_1 = 0, a_10 = 1)
     np.testing.assert_array_equal(traj.error[after][:, 0, 0], traj.x[after][:, 0, 0])
     assert not np.array_equal(traj.error[before][:, 0, 0], traj.x[before][:, 0, 0])
@@ -306,3 +306,19 @@ def test_compiled_runs_read_the_graph_after_the_failure():
     eager = build(cfg).simulate(duration=0.2, compile=False).states
     compiled = build(cfg).simulate(duration=0.2, compile=True).states
     torch.testing.assert_close(compiled, eager, rtol=0, atol=1e-12)  # seen: 0 (rk4_fused)
+
+
+def test_the_stability_gate_uses_the_graph_after_the_failure():
+    """The gate caches its sparse structure (who reads whom) and policy jacobian: a failure
+    drops them, so that the next evaluation's gate reads agent 1's new dependencies."""
+    from aci.experiment import build
+
+    cfg = failing("{time: 0.05, receiver: 1, sender: 3}", path=EXTRAPOLATION,
+                  extra=["solver.duration=0.1", "extrapolation.stability_gate=true"])
+    ex = build(cfg)
+    gate = ex.loop.gate
+    assert gate.dependencies(ex.loop)[0] == [0, 2]
+    before = gate.structure(ex.loop)
+    ex.simulate(duration=0.1, compile=False)
+    assert gate.dependencies(ex.loop)[0] == [0]
+    assert gate._structure is not None and gate._structure is not before
