@@ -203,31 +203,39 @@ def _simulate(cfg, duration):
     return ex, r, Trajectory.from_states(ex.loop, r.times, r.states)
 
 
-def without_13(duration=1.0):
-    """configs/five_agents_extrapolation.yaml with a_13 = 0, agent 1's Q_13 dropped and its
-    initial actor weights over its one block."""
+def without_13(path, duration):
+    """The config of ``path`` with a_13 = 0, agent 1's Q_13 dropped and its initial weights over
+    its one block (those it has are over {1, 3}, own block first, the rest 0)."""
     from aci.config import apply_overrides, from_dict, load_raw
 
-    raw = apply_overrides(load_raw(EXTRAPOLATION), [f"solver.duration={duration}"])
+    raw = apply_overrides(load_raw(path), [f"solver.duration={duration}"])
     raw["graph"]["adjacency"][0][2] = 0
-    raw["agents"][1]["Q_neighbours"] = {}
-    raw["agents"][1]["actor"]["initial_weights"] = [0.5, 1, 0]
+    agent = raw["agents"][1]
+    agent["Q_neighbours"] = {}
+    for part in ("critic", "actor"):
+        weights = agent.get(part, {}).get("initial_weights")
+        if isinstance(weights, list):
+            assert not any(weights[3:])
+            agent[part]["initial_weights"] = weights[:3]
     return from_dict(raw)
 
 
-def test_a_failure_at_t0_equals_the_graph_without_the_link():
-    """1 s of the extrapolation config with agent 1 ceasing to hear agent 3 at t = 0, against the
-    graph with a_13 = 0, agent 1's Q_13 dropped and its basis over S_1 = {1} (3 features, the
-    first 3 of the 6 it has over {1, 3}: its own block comes first). Every product and sum is
-    the same, and the masked features add exact zeros; what may differ is the order of sums in
-    the batched quadratic basis of another block layout, so the tolerance is 1e-12 (on
-    quantities of order 1, after 1000 steps with 10 least-squares evaluations; seen: 0)."""
-    failed = failing("{time: 0.0, receiver: 1, sender: 3}", path=EXTRAPOLATION,
-                     extra=["solver.duration=1.0"])
-    _, _, a = _simulate(failed, 1.0)
-    _, _, b = _simulate(without_13(), 1.0)
+@pytest.mark.parametrize("path, duration", [(EXTRAPOLATION, 1.0), (FIVE, 0.3)])
+def test_a_failure_at_t0_equals_the_graph_without_the_link(path, duration):
+    """Agent 1 ceasing to hear agent 3 at t = 0, against the graph with a_13 = 0, agent 1's Q_13
+    dropped and its basis over S_1 = {1} (3 features, the first 3 of the 6 it has over {1, 3}:
+    its own block comes first): 1 s of the extrapolation config (least squares at the points)
+    and 0.3 s of the seed's (the flowing critic with its gain, resets and the DNN identifier).
+    Every product and sum is the same, and the masked features and lost slots add exact zeros;
+    what may differ is the order of sums in the batched quadratic basis of another block layout,
+    so the tolerance is 1e-12 (on quantities of order 1; seen: 0, over 1 s of either)."""
+    failed = failing("{time: 0.0, receiver: 1, sender: 3}", path=path,
+                     extra=[f"solver.duration={duration}"])
+    _, _, a = _simulate(failed, duration)
+    _, _, b = _simulate(without_13(path, duration), duration)
     assert b.critic_weights.shape == a.critic_weights.shape  # M = 10 (agents 3, 4) in both
-    for name in ("x", "error", "policy", "critic_weights", "actor_weights", "cost", "bellman_error"):
+    for name in ("x", "error", "policy", "critic_weights", "actor_weights", "critic_gain_trace",
+                 "cost", "bellman_error", "identifier_error"):
         np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0, atol=1e-12, err_msg=name)
     assert not a.critic_weights[:, 0, 0, 3:].any() and not a.actor_weights[:, 0, 0, 3:].any()
 
