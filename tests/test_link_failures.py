@@ -241,8 +241,9 @@ def test_a_failure_at_t0_equals_the_graph_without_the_link(path, duration):
 
 
 def test_lost_features_are_zero_after_the_failure_and_gamma_stays_block_diagonal():
+    # agent 1 without its gain reset, which would also clear the lost block (gamma(0) is masked)
     cfg = failing("{time: 0.03, receiver: 1, sender: 3}",
-                  extra=["solver.duration=0.06", "solver.compile=false"])
+                  extra=["solver.duration=0.06", "solver.compile=false", "agents.1.critic.reset_floor=0"])
     ex, r, traj = _simulate(cfg, 0.06)
     t = traj.times
     after, before = t >= 0.03 - 1e-12, t < 0.03 - 1e-12
@@ -330,3 +331,31 @@ def test_the_stability_gate_uses_the_graph_after_the_failure():
     ex.simulate(duration=0.1, compile=False)
     assert gate.dependencies(ex.loop)[0] == [0]
     assert gate._structure is not None and gate._structure is not before
+
+
+@pytest.mark.parametrize("path", [FIVE, EXTRAPOLATION])
+def test_after_a_failure_mid_run_the_loop_is_that_of_the_graph_without_the_link(path):
+    """The state after a failure at 0.03 s, the lost features zeroed, is a state of the graph
+    without the link as it is (same layout: agent 1's 3 features padded to M = 10 there, its lost
+    ones 0 here; gamma's lost rows and columns 0 as padding's): the right-hand side, and under
+    extrapolation the least-squares evaluation, must equal that graph's there (seen: bitwise
+    equal; the tolerance allows another order of sums in another block layout)."""
+    from aci.experiment import build
+
+    cfg = failing("{time: 0.03, receiver: 1, sender: 3}", path=path,
+                  extra=["solver.duration=0.04", "solver.compile=false"])
+    ex = build(cfg)
+    y = ex.simulate(duration=0.04, compile=False).states[-1]
+    t = torch.tensor(0.04)
+    assert ex.loop.link_failures.epoch == 1
+    reduced = build(without_13(path, 0.04)).loop
+    assert reduced.layout.slices == ex.loop.layout.slices
+    parts = ex.loop.layout.unpack(y)
+    mask = reduced.critic.mask.bool()  # a state of the reduced graph: zero off its features
+    assert not parts["critic_weights"][:, ~mask].any() and not parts["actor_weights"][:, ~mask].any()
+    if "critic_gain" in parts:
+        assert not (parts["critic_gain"] * ~(mask[:, :, None] & mask[:, None, :])).any()
+    torch.testing.assert_close(ex.loop(t, y), reduced(t, y), rtol=0, atol=1e-13)
+    if ex.loop.extrapolation is not None:
+        torch.testing.assert_close(ex.loop.evaluate_at_points(parts), reduced.evaluate_at_points(parts),
+                                   rtol=0, atol=1e-13)
