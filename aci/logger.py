@@ -329,6 +329,10 @@ class TensorBoardLogger:
     def log_hyperparameters(self, cfg) -> None:
         """The config table and the custom-scalars layout (once, at the start of a run)."""
         self.writer.add_text("hyperparameters", hyperparameter_table(cfg))
+        if cfg.network.failures:
+            from .link_failures import failures_table
+
+            self.writer.add_text("network/failures", failures_table(cfg.network.failures))
         self.writer.add_custom_scalars(custom_scalars_layout(self.loop.n_agents, agents=self.agents,
                                                              aggregate=self.aggregate))
 
@@ -379,7 +383,7 @@ class TensorBoardLogger:
                 m = traj.n_basis[i]
                 spread = traj.critic_weights[:, :, i, :m].std(axis=1).max(axis=1)
                 out.append((f"scenarios/critic_weight_spread/agent_{i + 1}", spread))
-        out.extend(self._model_based(states[:, s]))
+        out.extend(self._model_based(states[:, s], traj.times))
         if traj.message_age is not None:  # messages (aci.channels)
             from .channels import edge_labels
 
@@ -390,10 +394,11 @@ class TensorBoardLogger:
         out.append(("time/simulated_s", traj.times))
         return out
 
-    def _model_based(self, states: torch.Tensor) -> list[tuple[str, np.ndarray]]:
+    def _model_based(self, states: torch.Tensor, times=None) -> list[tuple[str, np.ndarray]]:
         """Extrapolation's and the concurrent identifier's curves (none without them): per
         agent the rank condition at the points, the points' RMS Bellman error, ``||gamma_i||``,
-        the stack's ``lambda_min`` and ``max |theta_hat - theta*|`` (the truth is the model's)."""
+        the stack's ``lambda_min`` and ``max |theta_hat - theta*|`` (the truth is the model's).
+        After a link failure each record under the graph of its time ``times`` (T,)."""
         loop, out = self.loop, []
         with torch.no_grad():
             # each (T, N): records as the batch, in slices whose points' regressors and gains
@@ -404,7 +409,15 @@ class TensorBoardLogger:
                 per_row = loop.extrapolation.n_points * loop.n_agents * M * M
                 per_row *= loop.n_agents if loop.channels is not None else 1  # a network per view
                 rows = max(1, MAX_DIAGNOSTIC_NUMBERS // per_row)
-            pieces = [loop.extrapolation_diagnostics(states[a:a + rows]) for a in range(0, len(states), rows)]
+            failures = getattr(loop, "link_failures", None)
+            if failures is not None and times is not None and loop.extrapolation is not None:
+                t = torch.as_tensor(np.asarray(times, dtype=float))
+                pieces = [failures.by_epoch(loop, t[a:a + rows], states[a:a + rows],
+                                            lambda lp, _, y: lp.extrapolation_diagnostics(y))
+                          for a in range(0, len(states), rows)]
+            else:
+                pieces = [loop.extrapolation_diagnostics(states[a:a + rows])
+                          for a in range(0, len(states), rows)]
             diag = {k: torch.cat([p[k] for p in pieces]) for k in pieces[0]}
             ident = loop.identifier
             if hasattr(ident, "stack_eigenvalue"):

@@ -203,38 +203,47 @@ def _simulate(cfg, duration):
     return ex, r, Trajectory.from_states(ex.loop, r.times, r.states)
 
 
-def without_13(duration=1.0):
-    """configs/five_agents_extrapolation.yaml with a_13 = 0, agent 1's Q_13 dropped and its
-    initial actor weights over its one block."""
+def without_13(path, duration):
+    """The config of ``path`` with a_13 = 0, agent 1's Q_13 dropped and its initial weights over
+    its one block (those it has are over {1, 3}, own block first, the rest 0)."""
     from aci.config import apply_overrides, from_dict, load_raw
 
-    raw = apply_overrides(load_raw(EXTRAPOLATION), [f"solver.duration={duration}"])
+    raw = apply_overrides(load_raw(path), [f"solver.duration={duration}"])
     raw["graph"]["adjacency"][0][2] = 0
-    raw["agents"][1]["Q_neighbours"] = {}
-    raw["agents"][1]["actor"]["initial_weights"] = [0.5, 1, 0]
+    agent = raw["agents"][1]
+    agent["Q_neighbours"] = {}
+    for part in ("critic", "actor"):
+        weights = agent.get(part, {}).get("initial_weights")
+        if isinstance(weights, list):
+            assert not any(weights[3:])
+            agent[part]["initial_weights"] = weights[:3]
     return from_dict(raw)
 
 
-def test_a_failure_at_t0_equals_the_graph_without_the_link():
-    """1 s of the extrapolation config with agent 1 ceasing to hear agent 3 at t = 0, against the
-    graph with a_13 = 0, agent 1's Q_13 dropped and its basis over S_1 = {1} (3 features, the
-    first 3 of the 6 it has over {1, 3}: its own block comes first). Every product and sum is
-    the same, and the masked features add exact zeros; what may differ is the order of sums in
-    the batched quadratic basis of another block layout, so the tolerance is 1e-12 (on
-    quantities of order 1, after 1000 steps with 10 least-squares evaluations; seen: 0)."""
-    failed = failing("{time: 0.0, receiver: 1, sender: 3}", path=EXTRAPOLATION,
-                     extra=["solver.duration=1.0"])
-    _, _, a = _simulate(failed, 1.0)
-    _, _, b = _simulate(without_13(), 1.0)
+@pytest.mark.parametrize("path, duration", [(EXTRAPOLATION, 1.0), (FIVE, 0.3)])
+def test_a_failure_at_t0_equals_the_graph_without_the_link(path, duration):
+    """Agent 1 ceasing to hear agent 3 at t = 0, against the graph with a_13 = 0, agent 1's Q_13
+    dropped and its basis over S_1 = {1} (3 features, the first 3 of the 6 it has over {1, 3}:
+    its own block comes first): 1 s of the extrapolation config (least squares at the points)
+    and 0.3 s of the seed's (the flowing critic with its gain, resets and the DNN identifier).
+    Every product and sum is the same, and the masked features and lost slots add exact zeros;
+    what may differ is the order of sums in the batched quadratic basis of another block layout,
+    so the tolerance is 1e-12 (on quantities of order 1; seen: 0, over 1 s of either)."""
+    failed = failing("{time: 0.0, receiver: 1, sender: 3}", path=path,
+                     extra=[f"solver.duration={duration}"])
+    _, _, a = _simulate(failed, duration)
+    _, _, b = _simulate(without_13(path, duration), duration)
     assert b.critic_weights.shape == a.critic_weights.shape  # M = 10 (agents 3, 4) in both
-    for name in ("x", "error", "policy", "critic_weights", "actor_weights", "cost", "bellman_error"):
+    for name in ("x", "error", "policy", "critic_weights", "actor_weights", "critic_gain_trace",
+                 "cost", "bellman_error", "identifier_error"):
         np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0, atol=1e-12, err_msg=name)
     assert not a.critic_weights[:, 0, 0, 3:].any() and not a.actor_weights[:, 0, 0, 3:].any()
 
 
 def test_lost_features_are_zero_after_the_failure_and_gamma_stays_block_diagonal():
+    # agent 1 without its gain reset, which would also clear the lost block (gamma(0) is masked)
     cfg = failing("{time: 0.03, receiver: 1, sender: 3}",
-                  extra=["solver.duration=0.06", "solver.compile=false"])
+                  extra=["solver.duration=0.06", "solver.compile=false", "agents.1.critic.reset_floor=0"])
     ex, r, traj = _simulate(cfg, 0.06)
     t = traj.times
     after, before = t >= 0.03 - 1e-12, t < 0.03 - 1e-12
@@ -243,8 +252,8 @@ def test_lost_features_are_zero_after_the_failure_and_gamma_stays_block_diagonal
     assert not traj.critic_weights[after][:, 0, 0, lost].any()
     assert not traj.actor_weights[after][:, 0, 0, lost].any()
     gain = ex.loop.layout.unpack(r.states[-1])["critic_gain"][0, 0]
-    assert not gain[lost].any() and not gain[:, lost].any() and gain[:3, :3].abs().min() >= 0
-    assert bool((torch.diagonal(gain)[:3] > 0).all())
+    assert not gain[lost].any() and not gain[:, lost].any()  # block-diagonal, as padding
+    assert bool((torch.diagonal(gain)[:3] > 0).all())  # the live block goes on
     # e_1 = (a_10 + d_1) x_1 - a_13 x_3 before, x_1 after (d_1 = 0, a_10 = 1)
     np.testing.assert_array_equal(traj.error[after][:, 0, 0], traj.x[after][:, 0, 0])
     assert not np.array_equal(traj.error[before][:, 0, 0], traj.x[before][:, 0, 0])
@@ -264,3 +273,89 @@ def test_resume_across_a_failure_is_bitwise(tmp_path, interrupt_after):
     assert run(cfg, part, quiet=True, figures=False, stop=stop_after(interrupt_after)).summary["interrupted"]
     assert run(cfg, part, quiet=True, figures=False, resume=True).summary["status"] == "complete"
     assert_same_trajectory(whole, part)
+
+
+def test_summary_tensorboard_and_figures_show_the_failures(tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from aci.api import run
+    from aci.figures import FAILURE_STYLE, figure_options, make_figures
+    from aci.trajectory import Trajectory
+
+    cfg = failing("{time: 0.02, receiver: 1, sender: 3}",
+                  extra=["solver.duration=0.05", "solver.compile=false"])
+    summary = run(cfg, tmp_path, quiet=True, figures=False).summary
+    assert summary["network"]["failures"] == [{"time": 0.02, "receiver": 1, "sender": 3}]
+    acc = EventAccumulator(str(tmp_path), size_guidance={"tensors": 0})
+    acc.Reload()
+    assert "network/failures/text_summary" in acc.Tags()["tensors"]
+    def is_failure(line):
+        color = line.get_color()
+        return isinstance(color, str) and color == FAILURE_STYLE["color"]
+
+    options = figure_options(cfg, Graph.from_config(cfg))
+    assert options["failure_times"] == [0.02]
+    options["failure_times"] = [0.02, 0.04]
+    figs = make_figures(Trajectory.load(tmp_path / "trajectory.npz"), Graph.from_config(cfg), **options)
+    for name in ("states", "value_weights"):
+        for ax in (a for a in figs[name].axes if a.get_visible() and a.lines):
+            marks = [line.get_xdata()[0] for line in ax.lines if is_failure(line)]
+            assert marks == [0.02, 0.04], name
+    assert not [line for ax in figs["controls"].axes for line in ax.lines if is_failure(line)]
+
+
+def test_compiled_runs_read_the_graph_after_the_failure():
+    """The compiled multi-step loop copies the tensors it reads at its trace; a failure rewrites
+    the graph's buffers in place, and the loop must refresh its copies (their version counters).
+    Without that the compiled run went on with the old graph (max |x| difference 0.87 at 1 s)."""
+    cfg = failing("{time: 0.1, receiver: 1, sender: 3}", path=EXTRAPOLATION,
+                  extra=["solver.duration=0.2"])
+    from aci.experiment import build
+
+    eager = build(cfg).simulate(duration=0.2, compile=False).states
+    compiled = build(cfg).simulate(duration=0.2, compile=True).states
+    torch.testing.assert_close(compiled, eager, rtol=0, atol=1e-12)  # seen: 0 (rk4_fused)
+
+
+def test_the_stability_gate_uses_the_graph_after_the_failure():
+    """The gate caches its sparse structure (who reads whom) and policy jacobian: a failure
+    drops them, so that the next evaluation's gate reads agent 1's new dependencies."""
+    from aci.experiment import build
+
+    cfg = failing("{time: 0.05, receiver: 1, sender: 3}", path=EXTRAPOLATION,
+                  extra=["solver.duration=0.1", "extrapolation.stability_gate=true"])
+    ex = build(cfg)
+    gate = ex.loop.gate
+    assert gate.dependencies(ex.loop)[0] == [0, 2]
+    before = gate.structure(ex.loop)
+    ex.simulate(duration=0.1, compile=False)
+    assert gate.dependencies(ex.loop)[0] == [0]
+    assert gate._structure is not None and gate._structure is not before
+
+
+@pytest.mark.parametrize("path", [FIVE, EXTRAPOLATION])
+def test_after_a_failure_mid_run_the_loop_is_that_of_the_graph_without_the_link(path):
+    """The state after a failure at 0.03 s, the lost features zeroed, is a state of the graph
+    without the link as it is (same layout: agent 1's 3 features padded to M = 10 there, its lost
+    ones 0 here; gamma's lost rows and columns 0 as padding's): the right-hand side, and under
+    extrapolation the least-squares evaluation, must equal that graph's there (seen: bitwise
+    equal; the tolerance allows another order of sums in another block layout)."""
+    from aci.experiment import build
+
+    cfg = failing("{time: 0.03, receiver: 1, sender: 3}", path=path,
+                  extra=["solver.duration=0.04", "solver.compile=false"])
+    ex = build(cfg)
+    y = ex.simulate(duration=0.04, compile=False).states[-1]
+    t = torch.tensor(0.04)
+    assert ex.loop.link_failures.epoch == 1
+    reduced = build(without_13(path, 0.04)).loop
+    assert reduced.layout.slices == ex.loop.layout.slices
+    parts = ex.loop.layout.unpack(y)
+    mask = reduced.critic.mask.bool()  # a state of the reduced graph: zero off its features
+    assert not parts["critic_weights"][:, ~mask].any() and not parts["actor_weights"][:, ~mask].any()
+    if "critic_gain" in parts:
+        assert not (parts["critic_gain"] * ~(mask[:, :, None] & mask[:, None, :])).any()
+    torch.testing.assert_close(ex.loop(t, y), reduced(t, y), rtol=0, atol=1e-13)
+    if ex.loop.extrapolation is not None:
+        torch.testing.assert_close(ex.loop.evaluate_at_points(parts), reduced.evaluate_at_points(parts),
+                                   rtol=0, atol=1e-13)
