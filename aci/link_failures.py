@@ -112,13 +112,14 @@ def check_link_failures(cfg, adjacency, pinning, errors: Errors) -> None:
             raise ConfigError(f"network.failures: expected a list of {{time, receiver, sender}}, got "
                               f"{raw!r}")
         return
-    mine = Errors()  # this check's own messages: later graphs are checked only while there are none
-    _check_failures(cfg, raw, adjacency, pinning, mine)
     with errors.check():
+        mine = Errors()
+        _check_failures(cfg, raw, adjacency, pinning, mine)
         mine.raise_any()
 
 
 def _check_failures(cfg, raw, adjacency, pinning, errors: Errors) -> None:
+    """:func:`check_link_failures` of the list ``raw``: each entry, then the graph after each time."""
     N = len(pinning)
     s = cfg.solver
     step, duration = s.step_size, s.duration
@@ -155,7 +156,8 @@ def _check_failures(cfg, raw, adjacency, pinning, errors: Errors) -> None:
                 raise ConfigError(*bad)
             good.append((k, Failure(float(t), int(r), int(j))))
     A, a0 = np.array(adjacency, dtype=float), np.array(pinning, dtype=float)
-    failed: dict = {}  # link -> the failure that removed it
+    failed: dict = {}  # link -> the failure that removed it; a bad failure is not applied
+    cut = False
     order = sorted(good, key=lambda kf: kf[1].time)
     for position, (k, f) in enumerate(order):
         where = f"network.failures.{k + 1}"
@@ -181,8 +183,11 @@ def _check_failures(cfg, raw, adjacency, pinning, errors: Errors) -> None:
         later = order[position + 1][1].time if position + 1 < len(order) else None
         if later is not None and later == f.time:
             continue  # failures at one time act together: the graph is checked after the last
+        if cut:
+            continue  # every graph after a cut would only repeat it
         with errors.check():
             unreachable = unreachable_from_leader(A, a0)
+            cut = bool(unreachable)
             if unreachable:
                 together = [g for _, g in order if g.time == f.time]
                 what = " and ".join(str(g) for g in together)
@@ -191,8 +196,6 @@ def _check_failures(cfg, raw, adjacency, pinning, errors: Errors) -> None:
                     f"{unreachable} without a path from the leader (no spanning tree); every agent "
                     f"must stay reachable: remove this failure or add a link into "
                     f"{'them' if len(unreachable) > 1 else 'it'} from a reachable agent")
-        if errors:
-            return  # the graphs after a bad failure would only repeat the error
 
 
 class LinkFailures(nn.Module):

@@ -93,6 +93,14 @@ def test_every_bad_failure_is_reported_in_one_pass():
                     "{time: 1.0, receiver: 9, sender: 3}")
     assert len(msgs) == 3
     assert sorted(m.split(":")[0].split(".")[2] for m in msgs) == ["1", "2", "3"]
+    msgs = messages("{time: 2.0, receiver: 2, sender: 4}", "{time: 1.0, receiver: 4, sender: 3}",
+                    "{time: 3.0, receiver: 5, sender: 2}")
+    # the bad links are not applied; the cut by the good one is still found
+    assert [m.split(":")[0] for m in msgs] == ["network.failures.2", "network.failures.1",
+                                               "network.failures.3"]
+    assert "does not hear" in msgs[0] and "does not hear" in msgs[1] and "agent [5]" in msgs[2]
+    msgs = messages("{time: 1.0, receiver: 5, sender: 2}", "{time: 2.0, receiver: 4, sender: 1}")
+    assert len(msgs) == 1 and "agent [5]" in msgs[0]  # the graphs after a cut are not checked
 
 
 # ---------------------------------------------------------------------------- one-shot events
