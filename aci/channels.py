@@ -77,6 +77,11 @@ def check_network_config(cfg) -> None:
         raise ConfigError(
             f"network.period: must be a positive whole number of solver.step_size ({h:g} s), "
             f"got {net.period!r}; e.g. {h:g} (a message every step) or {10 * h:g}")
+    duration = cfg.solver.duration
+    if period > duration:
+        raise ConfigError(
+            f"network.period: {period:g} s is longer than the run (solver.duration = {duration:g} s): "
+            f"no message would arrive after t = 0; shorten network.period")
     loss = _number(net.loss, "network.loss")
     if not 0 <= loss < 1:
         raise ConfigError(f"network.loss: must be a probability in [0, 1) (the share of messages "
@@ -87,6 +92,10 @@ def check_network_config(cfg) -> None:
         raise ConfigError(
             f"network.delay: must be a non-negative whole number of network.period ({period:g} s), "
             f"got {net.delay!r}; e.g. 0, {period:g} or {5 * period:g}")
+    if delay > duration:
+        raise ConfigError(
+            f"network.delay: {delay:g} s is longer than the run (solver.duration = {duration:g} s): "
+            f"no message would arrive after t = 0; shorten network.delay")
     if net.seed is not None and (isinstance(net.seed, bool) or not isinstance(net.seed, int)
                                  or not 0 <= net.seed < 2**63):
         raise ConfigError(f"network.seed: must be an integer in [0, 2**63) or null (the "

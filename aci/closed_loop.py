@@ -192,6 +192,8 @@ class ClosedLoop(nn.Module):
             parts.update(self.channels.initial_state(x0, torch.zeros_like(x0), parts["actor_weights"]))
             parts.update(self.channels.initial_state(x0, self.channels.estimate(self, 0.0, parts),
                                                      parts["actor_weights"]))
+            if self.link_failures is not None:  # a link failed at t = 0 carries no message either
+                parts = self.link_failures.cut_channels(self, parts)
         ex = self.extrapolation
         if ex is None:
             return self.layout.pack(parts)

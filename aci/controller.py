@@ -90,9 +90,13 @@ class Controller:
 
     def __init__(self, config: ExperimentConfig, actor_weights, critic_weights, x0=None, *,
                  source: _Source | None = None):
+        from .link_failures import refuse_failed_links
+
+        refuse_failed_links(config, ControllerError, "a controller")
         self.config = config
-        if config.device != "cpu":
-            config = from_dict({**config.to_dict(), "device": "cpu"})
+        if config.device != "cpu" or config.network.period is not None:
+            # a policy maps the states it is given to inputs: the run's messages are not its own
+            config = from_dict({**config.to_dict(), "device": "cpu", "network": {}})
         cfg = config
         x_start = np.array([a.x0 for a in cfg.agents], dtype=float) if x0 is None else x0
         experiment = build(cfg, batch_x0=np.asarray(x_start, dtype=float)[None], seeds=[cfg.seed])

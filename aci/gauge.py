@@ -354,9 +354,10 @@ class LoadedRun:
 def load_run(run_dir) -> LoadedRun:
     """Read a finished run, or a :class:`aci.controller.Controller` (the object or its file);
     :class:`GaugeError` for anything the gauge cannot use."""
-    from .config import ConfigError, load_config
+    from .config import ConfigError, from_dict, load_config
     from .controller import Controller, ControllerError
     from .experiment import build
+    from .link_failures import refuse_failed_links
     from .rundir import finished_run_summary
     from .trajectory import Trajectory
 
@@ -381,6 +382,9 @@ def load_run(run_dir) -> LoadedRun:
         raise GaugeError(f"{run_dir / 'config.yaml'}: {err}") from None
     if cfg.dtype != "float64":
         cfg = load_config(run_dir / "config.yaml", ["device=cpu", "dtype=float64"])
+    refuse_failed_links(cfg, GaugeError, "the gauge")
+    if cfg.network.period is not None:  # the game is that of ideal channels (docs/gauge.md)
+        cfg = from_dict({**cfg.to_dict(), "network": {}})
     experiment = build(cfg)
     traj = Trajectory.load(run_dir / "trajectory.npz")
     B = traj.x.shape[1]

@@ -321,15 +321,20 @@ class LinkFailures(nn.Module):
         def apply(y, due=None, t=0.0):
             self.set_epoch(loop, self.epoch_at(t))
             y = self.zero_lost(loop, y)
-            if getattr(loop, "channels", None) is not None:  # no message crosses a failed link again
-                p = loop.layout.unpack(y)
-                for f in self.failures:  # idempotent: a link cut before stays cut
-                    if f.sender > 0 and self.epoch_at(f.time) <= self.epoch:
-                        p = loop.channels.cut(p, f.receiver - 1, f.sender - 1)
-                y = loop.layout.pack(p)
+            if getattr(loop, "channels", None) is not None:
+                y = loop.layout.pack(self.cut_channels(loop, loop.layout.unpack(y)))
             return y, None
 
         return Event("link_failure", (), apply, changes_rates=True, at=tuple(self.times))
+
+    def cut_channels(self, loop, parts: dict) -> dict:
+        """``parts`` with the message channel of every link failed by the current epoch cut
+        (:meth:`aci.channels.Channels.cut`): no message crosses a failed link again. Idempotent,
+        so the event and the initial state (a failure at ``t = 0``, where no event runs) share it."""
+        for f in self.failures:
+            if f.sender > 0 and self.epoch_at(f.time) <= self.epoch:  # the leader's link sends none
+                parts = loop.channels.cut(parts, f.receiver - 1, f.sender - 1)
+        return parts
 
     def zero_lost(self, loop, y: torch.Tensor) -> torch.Tensor:
         """``y`` (B, D) with the masked features' critic and actor weights, and their rows and
@@ -373,3 +378,16 @@ def failures_table(raw) -> str:
     rows = [f"| {f.time:g} | {f.receiver} | {f.sender}{' (the leader)' if f.sender == 0 else ''} |"
             for f in failures_of(raw)]
     return "\n".join(["| time (s) | receiver | sender |", "|---|---|---|", *rows])
+
+
+def refuse_failed_links(cfg, error: type[Exception], who: str) -> None:
+    """``error`` if ``cfg`` has link failures: ``who`` (the gauge, a controller) rebuilds the
+    loop on the graph of ``t = 0``, where the final policies, learnt on the graph the failures
+    left (their lost features masked out), are another controller."""
+    if cfg.network.failures:
+        failed = "; ".join(str(f) for f in failures_of(cfg.network.failures))
+        raise error(f"the run has link failures ({failed}): {who} would act on the graph of t = 0, "
+                    f"not the one its final policies were learnt on; write the config of the graph "
+                    f"left (without those links) and use its weights there "
+                    f"(experiments/faults.py --gauge does so for the five-agent network)")
+

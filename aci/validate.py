@@ -131,8 +131,12 @@ def validate(cfg) -> Plan:
             raise ConfigError(f"dtype: must be float64 or float32, got {cfg.dtype!r}")
     with errors.check():
         _validate_run_fields(cfg)
+    solver_errors = len(errors.messages)
     with errors.check():
         check_solver_config(cfg.solver)
+    if len(errors.messages) == solver_errors:  # the message period is counted in solver steps
+        with errors.check():
+            check_network_config(cfg)
     with errors.check():
         _validate_scenarios(cfg)
     with errors.check():
@@ -178,7 +182,6 @@ def validate(cfg) -> Plan:
     errors.raise_any()
     basis_sizes, critic_weights, actor_weights = (tuple(column) for column in zip(*resolved, strict=True))
     check_extrapolation_config(cfg, basis_sizes, n)
-    check_network_config(cfg)
     plan = Plan(graph, n, m, basis_sizes, critic_weights, actor_weights)
     _remember(cfg, plan)
     return plan

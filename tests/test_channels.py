@@ -27,6 +27,9 @@ FIVE_X = str(ROOT / "configs" / "five_agents_extrapolation.yaml")
     (["network.period=0.01", "identifier.kind=concurrent"], "identifier.kind", "not relayed"),
     (["network.period=0.01", "extrapolation.stability_gate=true"], "extrapolation.stability_gate",
      "network.period: null"),
+    (["network.period=2", "solver.duration=1"], "network.period", "longer than the run"),
+    (["network.period=0.01", "network.delay=2", "solver.duration=1"], "network.delay",
+     "longer than the run"),
 ])
 def test_bad_network_fields_give_one_config_error(overrides, field, hint):
     with pytest.raises(ConfigError) as err:
@@ -34,6 +37,14 @@ def test_bad_network_fields_give_one_config_error(overrides, field, hint):
     assert len(err.value.messages) == 1, err.value.messages
     message = err.value.messages[0]
     assert message.startswith(field) and hint in message, message
+
+
+def test_a_network_error_is_reported_with_the_config_s_other_errors():
+    """One pass: a bad network field does not wait for the others to be fixed first."""
+    with pytest.raises(ConfigError) as err:
+        load_config(FIVE_X, ["network.period=0.01", "network.loss=1.5", "probe.decay=-1"])
+    fields = sorted(m.split(":")[0] for m in err.value.messages)
+    assert fields == ["network.loss", "probe.decay"], err.value.messages
 
 
 @pytest.mark.parametrize("overrides", [

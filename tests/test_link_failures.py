@@ -367,3 +367,55 @@ def test_after_a_failure_mid_run_the_loop_is_that_of_the_graph_without_the_link(
     if ex.loop.extrapolation is not None:
         torch.testing.assert_close(ex.loop.evaluate_at_points(parts), reduced.evaluate_at_points(parts),
                                    rtol=0, atol=1e-13)
+
+
+@pytest.mark.parametrize("time", [0.0, 0.05])
+def test_a_failed_link_carries_no_message_whenever_it_fails(time):
+    """With message channels, a link failed at ``time`` carries no message from then on: none
+    sent on it (attempts stop) and the receiver's view of the sender arrives only relayed. At
+    ``t = 0`` no event runs, so the initial state must cut it (seen failing: 26 attempts on
+    1 -> 3 in 0.3 s and agent 3's stamp of agent 1 at 0.25 s, fresher than any relay)."""
+    from aci.experiment import build
+
+    cfg = load_config(str(ROOT / "configs" / "seven_agents.yaml"),
+                      ["solver.compile=false", "network.period=0.01", "network.delay=0.05",
+                       f"network.failures=[{{time: {time}, receiver: 3, sender: 1}}]",
+                       "solver.duration=0.3"])
+    ex = build(cfg)
+    assert ex.loop.graph.adjacency[2, 0] > 0 and ex.loop.graph.adjacency[2, 1] > 0  # 3 hears 1 and 2
+    final = ex.loop.layout.unpack(ex.simulate(duration=0.3, compile=False).states[-1])
+    sent_before = round(time / 0.01)  # messages at 0, 0.01, ..., before the failure
+    assert final["channel_alive"][0, 2, 0] == 0
+    assert final["channel_attempts"][0, 2, 0] <= sent_before
+    # relayed over 1 -> 2 -> 3: two delays (0.1 s) and a message period at most behind
+    assert final["view_stamp"][0, 2, 0] <= 0.3 - 2 * 0.05 + 1e-12
+
+
+def test_the_gauge_and_a_controller_refuse_a_run_with_link_failures(tmp_path):
+    """They rebuild the loop on the graph of t = 0, where the final policies (learnt on the
+    graph the failure left, agent 1's e_3 block masked out) would be another controller."""
+    from aci.api import run
+    from aci.controller import Controller, ControllerError
+    from aci.gauge import GaugeError, load_run
+
+    run(EXTRAPOLATION, tmp_path / "run", {"solver.duration": 0.02, "solver.compile": False,
+                                          "network.failures": [{"time": 0.01, "receiver": 1, "sender": 3}]},
+        figures=False)
+    with pytest.raises(ControllerError, match="link failures .*agent 1 ceasing to hear agent 3"):
+        Controller.from_run(tmp_path / "run")
+    with pytest.raises(GaugeError, match="link failures"):
+        load_run(tmp_path / "run")
+
+
+def test_a_controller_of_a_run_with_messages_is_the_policy_on_the_states_it_is_given():
+    """The policy maps states to inputs: the run's channels are not part of it."""
+    from aci.controller import Controller
+
+    ideal = load_config(EXTRAPOLATION)
+    messages = load_config(EXTRAPOLATION, ["network.period=0.01", "network.loss=0.5"])
+    rng = np.random.default_rng(0)
+    from aci.experiment import build
+
+    Wa = rng.normal(size=(5, 10)) * build(ideal).loop.critic.mask.numpy()
+    x = rng.uniform(-2, 2, size=(7, 5, 2))
+    np.testing.assert_array_equal(Controller(messages, Wa, Wa).policy(x), Controller(ideal, Wa, Wa).policy(x))
