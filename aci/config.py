@@ -386,6 +386,10 @@ class ExtrapolationConfig:
     gate_halvings: int = 6
     """``stability_gate``: the steps tried are ``1, 1/2, ..., 2^-gate_halvings`` of the way to
     the critic; none passing, the actor stands still."""
+    gate_joint_above: int = 20
+    """``stability_gate``: the agents of an SCC of more agents take one common step (docs/method.md#stability-gate)."""
+    gate_sparse_above: int = 200
+    """``stability_gate``: an SCC of more agents gets its rightmost eigenvalue from a sparse solver (ARPACK)."""
 
 
 @dataclass(frozen=True)

@@ -196,7 +196,7 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
     extrapolation = Extrapolation(N, n, n_points=xc.n_points, box=xc.box, points=xc.points,
                                   update=xc.update, redraw_every=xc.redraw_every, seed=xc.seed,
                                   ridge=xc.ridge, dtype=dtype) if xc.enabled else None
-    gate = (StabilityGate(xc.gate_margin, xc.gate_halvings)
+    gate = (StabilityGate(xc.gate_margin, xc.gate_halvings, xc.gate_joint_above, xc.gate_sparse_above)
             if xc.enabled and xc.update == "evaluation" and xc.stability_gate else None)
     loop = ClosedLoop(graph, dynamics, identifier, critic, actor, state_weights.to(dtype),
                       input_weights, probe, extrapolation, gate)

@@ -211,6 +211,11 @@ def check_extrapolation_config(cfg, basis_sizes: list[int], n_states: int) -> No
     if e.gate_halvings < 0 or e.gate_halvings > 30:
         raise ConfigError(f"extrapolation.gate_halvings: must be an integer in 0..30 (steps 1, 1/2, "
                           f"..., 2^-gate_halvings), got {e.gate_halvings!r}")
+    for name in ("gate_joint_above", "gate_sparse_above"):
+        value = getattr(e, name)
+        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+            raise ConfigError(f"extrapolation.{name}: must be a positive integer (a number of agents in a strongly "
+                              f"connected component), got {value!r}")
     ratio = e.redraw_every / cfg.solver.step_size
     if abs(ratio - round(ratio)) > 1e-9 * max(1.0, ratio) or round(ratio) < 1:
         raise ConfigError(f"extrapolation.redraw_every: must be a whole multiple of "

@@ -47,6 +47,16 @@ to all); compute: per scenario and evaluation one eigenvalue problem per SCC (si
 and where the full step fails, ``K + 2`` more of size ``n |SCC_i|`` per agent ``i``. Where one
 SCC holds most agents that is still ``N (K + 2)`` problems of nearly the dense size
 (docs/results/random-graphs.md#a-thousand-agents).
+
+Large SCCs (``extrapolation.gate_joint_above``, more than 20 agents by default): the agents of such
+an SCC take one common step, ``T_c = Wa_c + s_c (Wc_c - Wa_c)`` for all its members ``c`` at once
+(at the position of its first member in the sweep), ``s_c`` the largest of ``1, ..., 2^-K`` that
+passes, tried in turn: at most ``K + 1`` eigenvalue problems of size ``n |SCC|`` per evaluation,
+not ``|SCC| (K + 2)``. An SCC of more than ``extrapolation.gate_sparse_above`` agents (200) has its
+rightmost eigenvalue from ``scipy.sparse.linalg.eigs(which='LR')`` on the sparse block (ARPACK,
+a fixed start vector, so runs repeat), dense where ARPACK does not converge. Both apply to no SCC
+of the small networks (the paper's five agents, the random graphs of 4-10 agents), whose gate is
+the per-agent search above.
 """
 
 from __future__ import annotations
@@ -65,10 +75,15 @@ class StabilityGate:
         actors' own weights do better).
     halvings : int
         ``K``: the steps tried are ``1, 1/2, ..., 2^-K``.
+    joint_above : int
+        An SCC of more agents takes one common step (module docstring).
+    sparse_above : int
+        An SCC of more agents: its rightmost eigenvalue by the sparse solver.
     """
 
-    def __init__(self, margin: float = 0.05, halvings: int = 6):
+    def __init__(self, margin: float = 0.05, halvings: int = 6, joint_above: int = 20, sparse_above: int = 200):
         self.margin, self.halvings = float(margin), int(halvings)
+        self.joint_above, self.sparse_above = int(joint_above), int(sparse_above)
         self._structure = None
 
     # ------------------------------------------------------------------ structure, once
@@ -214,6 +229,36 @@ class StabilityGate:
         return torch.where(finite, re, torch.full_like(re, float("nan")))
 
     @staticmethod
+    def _sparse_largest_real_part(blocks: torch.Tensor) -> torch.Tensor:
+        """(..., k, k) -> (...,) by ARPACK (``which='LR'``, one eigenvalue, tolerance 1e-12, a fixed
+        start vector), each block in turn; dense where ARPACK does not converge; NaN where a block
+        is not finite."""
+        from scipy.sparse import csr_matrix  # scipy only here, as in structure()
+        from scipy.sparse.linalg import ArpackError, ArpackNoConvergence, eigs
+
+        flat = blocks.reshape(-1, *blocks.shape[-2:])
+        k = flat.shape[-1]
+        start = np.random.default_rng(0).standard_normal(k)
+        out = []
+        for block in flat:
+            if not bool(torch.isfinite(block).all()):
+                out.append(float("nan"))
+                continue
+            try:
+                values = eigs(csr_matrix(block.cpu().numpy()), k=1, which="LR", tol=1e-12, maxiter=20 * k,
+                              v0=start, return_eigenvectors=False)
+                out.append(float(values.real.max()))
+            except (ArpackNoConvergence, ArpackError):
+                out.append(float(torch.linalg.eigvals(block).real.amax()))
+        return torch.tensor(out, dtype=blocks.dtype, device=blocks.device).reshape(blocks.shape[:-2])
+
+    def _block_real_part(self, blocks: torch.Tensor) -> torch.Tensor:
+        """(..., s n, s n) -> (...,): dense, or sparse for an SCC of more than ``sparse_above`` agents."""
+        size = blocks.shape[-1] // self._n_states
+        sparse = size > self.sparse_above and blocks.shape[-1] > 2
+        return self._sparse_largest_real_part(blocks) if sparse else self._largest_real_part(blocks)
+
+    @staticmethod
     def _gather(R: torch.Tensor, members: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
         """SCC blocks (B, G, s n, s n) from rows ``R`` (B, N, n, D + 1, n)."""
         B, _, n = R.shape[:3]
@@ -223,7 +268,8 @@ class StabilityGate:
 
     def scc_real_parts(self, loop, R: torch.Tensor) -> torch.Tensor:
         """Each SCC block's largest real part (B, n_scc), flat order of ``structure()['scc']``."""
-        return torch.cat([self._largest_real_part(self._gather(R, mem, sl))
+        self._n_states = loop.n_states
+        return torch.cat([self._block_real_part(self._gather(R, mem, sl))
                           for mem, sl in self.structure(loop)["blocks"]], dim=1)
 
     @staticmethod
@@ -245,7 +291,10 @@ class StabilityGate:
         """The gated targets (B, N, M) from the evaluated ``critic_weights`` and ``parts``'
         actor weights (module docstring)."""
         Wa = parts["actor_weights"]
+        if torch.equal(critic_weights, Wa):  # every actor stands still (e.g. no model ready): nothing to gate
+            return critic_weights
         B, N, M = Wa.shape
+        self._n_states = loop.n_states
         drift = self.drift_jacobian(loop, parts)
         st = self.structure(loop)
         steps = 2.0 ** -torch.arange(self.halvings + 1, dtype=Wa.dtype, device=Wa.device)  # (S,)
@@ -253,23 +302,35 @@ class StabilityGate:
         R = self.rows(loop, Wa, drift)
         parts_re, finite = self.scc_real_parts(loop, R), self._row_finite(R)
         bound = self._total(parts_re, finite).clamp_min(-self.margin)  # (B,)
-        full = self.max_real_part(loop, critic_weights, drift) <= bound  # the common case: all at s = 1
-        if bool(full.all()):
+        R_full = self.rows(loop, critic_weights, drift)
+        full_re = self.scc_real_parts(loop, R_full)
+        full = self._total(full_re, self._row_finite(R_full)) <= bound
+        if bool(full.all()):  # the common case: all at s = 1
             return critic_weights
         target = Wa.clone()
         tried = torch.cat([steps, steps.new_zeros(1)])  # s = 0 last: the target where no step passes
+        alone = self._single_agent_candidates(loop, Wa, critic_weights, drift, tried)
         for i in range(N):
             g, c, p = st["where"][i]
             members, slots = st["blocks"][g][0][c], st["blocks"][g][1][c]
             flat = int(st["scc"][i])
-            step = critic_weights[:, i] - Wa[:, i]  # (B, M)
-            candidates = Wa[:, None, i] + tried[None, :, None] * step[:, None]  # (B, S + 1, M)
-            Ri = self.rows(loop, candidates.reshape(B * (S + 1), 1, M),
-                           drift[:, None, i].repeat_interleave(S + 1, 0), agents=[i])  # (B (S+1), 1, ...)
-            Rc = R[:, members].repeat_interleave(S + 1, 0)  # the SCC's rows, agent i's replaced
-            Rc[:, p] = Ri[:, 0]
-            block_re = self._largest_real_part(
-                self._gather(Rc, torch.arange(len(members), device=Wa.device)[None], slots[None]))[:, 0]
+            if len(members) > self.joint_above:
+                if p == 0:  # the SCC's first member: one step for all of them
+                    self._joint_step(loop, Wa, critic_weights, drift, steps, bound, members, slots, flat,
+                                     full_re[:, flat], R, parts_re, finite, target)
+                continue
+            if len(members) == 1:  # its block is its own row: computed for all such agents at once
+                candidates, Ri, block_re = (v[alone["slot"][i]] for v in (alone["candidates"], alone["rows"],
+                                                                          alone["block_re"]))
+            else:
+                step = critic_weights[:, i] - Wa[:, i]  # (B, M)
+                candidates = Wa[:, None, i] + tried[None, :, None] * step[:, None]  # (B, S + 1, M)
+                Ri = self.rows(loop, candidates.reshape(B * (S + 1), 1, M),
+                               drift[:, None, i].repeat_interleave(S + 1, 0), agents=[i])  # (B (S+1), 1, ...)
+                Rc = R[:, members].repeat_interleave(S + 1, 0)  # the SCC's rows, agent i's replaced
+                Rc[:, p] = Ri[:, 0]
+                block_re = self._largest_real_part(
+                    self._gather(Rc, torch.arange(len(members), device=Wa.device)[None], slots[None]))[:, 0]
             others = parts_re.clone()
             others[:, flat] = -torch.inf
             others_finite = finite.clone()
@@ -286,3 +347,64 @@ class StabilityGate:
             parts_re[:, flat] = block_re[chosen]
             finite[:, i] = self._row_finite(Ri)[chosen, 0]
         return torch.where(full[:, None, None], critic_weights, target)
+
+    def _single_agent_candidates(self, loop, Wa, critic_weights, drift, tried) -> dict:
+        """For every agent that is an SCC by itself, its line search's candidates (B, S + 1, M),
+        rows (B (S + 1), 1, n, D + 1, n) and block real parts (B (S + 1),), as the per-agent search
+        computes them, in one batch (its own block depends on nothing the sweep changes);
+        ``slot[i]`` indexes them."""
+        st = self.structure(loop)
+        agents = [int(m[0]) for mem, _ in st["blocks"] if mem.shape[1] == 1 for m in mem]
+        out = {"slot": {a: k for k, a in enumerate(agents)}, "candidates": [], "rows": [], "block_re": []}
+        if not agents:
+            return out
+        B, _, M = Wa.shape
+        S1 = tried.shape[0]
+        index = torch.as_tensor(agents, device=Wa.device)
+        step = critic_weights[:, index] - Wa[:, index]  # (B, A, M)
+        candidates = Wa[:, index, None] + tried[None, None, :, None] * step[:, :, None]  # (B, A, S + 1, M)
+        cand = candidates.permute(1, 0, 2, 3).reshape(len(agents), B * S1, M)  # (A, B (S+1), M)
+        drift_a = drift[:, index].permute(1, 0, 2, 3).repeat_interleave(S1, 1)  # (A, B (S+1), n, n)
+        rows = torch.stack([self.rows(loop, cand[k][:, None], drift_a[k][:, None], agents=[a])
+                            for k, a in enumerate(agents)])  # (A, B (S+1), 1, n, D + 1, n)
+        own = st["own"][index]  # its own slot
+        blocks = rows[:, :, 0].gather(-2, own[:, None, None, None, None].expand(
+            len(agents), B * S1, rows.shape[3], 1, rows.shape[5]))[..., 0, :]  # (A, B (S+1), n, n)
+        block_re = self._largest_real_part(blocks)  # (A, B (S+1))
+        out.update(candidates=candidates.permute(1, 0, 2, 3), rows=rows, block_re=block_re)
+        return out
+
+    def _joint_step(self, loop, Wa, critic_weights, drift, steps, bound, members, slots, flat, full_block_re,
+                    R, parts_re, finite, target) -> None:
+        """One common step ``s`` for the members of a large SCC (module docstring): ``1, 1/2, ...``
+        in turn until every scenario has one that passes; ``s = 0`` (the actors stand still) where
+        none does. Updates ``R``, ``parts_re``, ``finite`` and ``target`` in place."""
+        B = Wa.shape[0]
+        own = torch.arange(len(members), device=Wa.device)[None]
+        step = critic_weights[:, members] - Wa[:, members]  # (B, s, M)
+        others = parts_re.clone()
+        others[:, flat] = -torch.inf
+        others_finite = finite.clone()
+        others_finite[:, members] = True
+        others_max, others_ok = others.amax(1), others_finite.all(1)  # (B,)
+        done = torch.zeros(B, dtype=torch.bool, device=Wa.device)
+        for s in steps:
+            candidates = Wa[:, members] + s * step  # (B, s, M)
+            Rm = self.rows(loop, candidates, drift[:, members], agents=members)  # (B, s, n, D + 1, n)
+            if torch.equal(candidates, critic_weights[:, members]):  # the full step's block, computed already
+                block_re = full_block_re
+            else:
+                block_re = self._block_real_part(self._gather(Rm, own, slots[None]))[:, 0]  # (B,)
+            rows_ok = self._row_finite(Rm).all(1)
+            re = torch.where(rows_ok & others_ok, torch.maximum(others_max, block_re),
+                             torch.full_like(block_re, float("nan")))
+            ok = (re <= bound) & ~done  # NaN compares False
+            if bool(ok.any()):
+                sel = ok.nonzero()[:, 0]
+                target[sel[:, None], members[None]] = candidates[sel]
+                R[sel[:, None], members[None]] = Rm[sel]
+                parts_re[sel, flat] = block_re[sel]
+                finite[sel[:, None], members[None]] = self._row_finite(Rm)[sel]
+            done |= ok
+            if bool(done.all()):
+                break
