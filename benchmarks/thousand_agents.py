@@ -7,8 +7,12 @@ Usage (from the repository root)::
     OMP_NUM_THREADS=1 /usr/bin/time -v python -m aci.train --config runs/thousand_agents.yaml \\
         --out runs/thousand_agents --no-figures
 
-Records every 0.2 s (151 records of 30 s: the run keeps every record's state in memory until
-the records stream to disk), no TensorBoard.
+Records every 0.2 s (151 records of 30 s), no TensorBoard. The stability gate is on
+(``extrapolation.stability_gate: true``, ``--no-gate`` for the run without it): the graph's
+529-agent strongly connected component takes the gate's joint step with ARPACK's rightmost
+eigenvalue (``gate_joint_above``, ``gate_sparse_above``; docs/method.md#stability-gate).
+Without the gate the run does not reach consensus (max ``||x_i(30)||`` = 1.56;
+docs/results/random-graphs.md#a-thousand-agents).
 """
 
 from __future__ import annotations
@@ -33,14 +37,16 @@ def main(argv=None) -> int:
     p.add_argument("--support", default="neighbourhood")
     p.add_argument("--record-every", type=float, default=0.2)
     p.add_argument("--duration", type=float, default=30.0)
+    p.add_argument("--no-gate", action="store_true", help="without the stability gate")
     args = p.parse_args(argv)
     support = int(args.support) if args.support.isdigit() else args.support
     cfg = config_dict(args.agents, support=support, duration=args.duration, record_every=args.record_every,
                       chunk=max(1.0, args.record_every))
+    cfg["extrapolation"]["stability_gate"] = not args.no_gate
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(yaml.safe_dump(cfg, sort_keys=False, default_flow_style=None))
     print(f"wrote {args.out}: {args.agents} agents, support {support}, "
-          f"{cfg['extrapolation']['n_points']} points")
+          f"{cfg['extrapolation']['n_points']} points, stability gate {'off' if args.no_gate else 'on'}")
     return 0
 
 
