@@ -159,7 +159,7 @@ def plot_scenario_spread(traj, diverged_at, tolerance):
 
 
 def make_large_figures(traj, graph, scenario: int = 0, *, diverged_at=None, tolerance: float = 0.01,
-                       probe_off: float | None = None, feature_names=None) -> dict:
+                       probe_off: float | None = None, feature_names=None, feature_blocks=None) -> dict:
     """:func:`aci.figures.make_figures` for a large network (module docstring)."""
     diverged = _divergence_of(diverged_at, scenario)
     marks = {"probe_off": probe_off, "diverged_at": diverged}
@@ -182,7 +182,8 @@ def make_large_figures(traj, graph, scenario: int = 0, *, diverged_at=None, tole
         "controls": plot_controls(traj, s, **marks),
         "learning_errors": plot_bands(traj, learning, s, title="What the critics and identifiers get wrong",
                                       **marks),
-        "value_weights": plot_weights(traj, s, feature_names=feature_names, **marks),
+        "value_weights": plot_weights(traj, s, feature_names=feature_names, feature_blocks=feature_blocks,
+                                      **marks),
     }
     B = traj.x.shape[1]
     if B > 1:

@@ -239,7 +239,8 @@ def test_band_figures_and_the_graph_summary_of_many_agents():
     policy = RecordPolicy(N, tuple(sample_agents(N, 6)), True, (0.0, 0.25, 0.5, 0.75, 1.0))
     traj = reduce(full, policy)
     traj.ends = Trajectory.concatenate([full.rows(0, 1), full.rows(T - 1, T)])
-    figs = run_figures(traj, graph)
+    # with the options aci.plot and aci.train pass (aci.figures.figure_options): the basis blocks too
+    figs = run_figures(traj, graph, feature_blocks=[["1"] * 3 + ["1·2"] * 3] * N)
     try:
         assert set(figs) == {"topology", "states", "consensus", "controls", "learning_errors", "value_weights"}
         ax = figs["states"].axes[0]
