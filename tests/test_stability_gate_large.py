@@ -137,3 +137,22 @@ def test_bad_large_scc_thresholds_are_one_config_error(name, value):
     with pytest.raises(ConfigError, match=f"extrapolation.{name}: ") as err:
         from_dict(d)
     assert repr(value) in str(err.value)
+
+
+def test_the_sparse_rightmost_eigenvalue_on_a_300_state_cooperative_loop():
+    # ARPACK's 40 vectors are fewer than the 300 states here (the 30-agent graph's 40-state block
+    # above is a full Krylov space): J = I (x) A - c (L + G) (x) B K, the paper agent's
+    # linearisation A = [[-1, 1], [-0.5, 4]], B = [0, 3]', K = [0, 3] at gains c that make the
+    # loop stable, marginal and unstable
+    from aci.graph import Graph
+    from aci.random_graphs import random_graph
+
+    A_graph, pin = random_graph(150, seed=7, pinned=5, max_in_degree=3, cycles=True)
+    LG = Graph(A_graph, pin).pinned_laplacian
+    A = np.array([[-1.0, 1.0], [-0.5, 4.0]])
+    BK = np.array([[0.0, 0.0], [0.0, 9.0]])
+    for c in (0.05, 0.5, 5.0):
+        J = torch.as_tensor(np.kron(np.eye(150), A) - c * np.kron(LG, BK))[None]
+        dense = StabilityGate._largest_real_part(J)
+        sparse = StabilityGate._sparse_largest_real_part(J)
+        np.testing.assert_allclose(sparse.numpy(), dense.numpy(), rtol=0, atol=1e-10)
