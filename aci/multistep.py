@@ -18,6 +18,17 @@ from torch.utils import _pytree as pytree
 from .compiling import COMPILE_OPTIONS
 from .console import quiet_inductor
 
+POINTWISE_CAT_MAX = 2048
+"""Carries of at most this many numbers compile ``cat`` and ``stack`` as masked reads
+(inductor's ``force_pointwise_cat``) instead of inductor's CPU default, a buffer that each input
+is written into through a view. A view is a tensor made and freed in every iteration, and a
+small problem's step is mostly making and freeing tensors
+(docs/results/performance.md#where-a-steps-time-goes): a five-agent step makes 0-4 views
+instead of 62-106 and 22 or 16 fewer buffers, and runs 1.8x faster (carries of 615 and 1,015
+numbers, ``benchmarks/pointwise_cat.py``). A large problem's step is its arithmetic, which the
+masked reads slow: 2.4x at 1000 agents (carry 5e5). Values are selected, not computed
+differently: the same numbers either way, bit for bit."""
+
 
 class MultiStep:
     """``n`` steps of a step function as one compiled call: a ``while_loop`` around the step.
@@ -110,7 +121,10 @@ class MultiStep:
         example = [fake_mode.from_tensor(x, static_shapes=True)
                    for x in (*counts, h_like, *traced, *constants)]
         quiet_inductor()
-        fn = torch._inductor.compile(loop_graph, example, options=dict(COMPILE_OPTIONS))
+        options = dict(COMPILE_OPTIONS)
+        if sum(x.numel() for x in traced) <= POINTWISE_CAT_MAX:
+            options["force_pointwise_cat"] = True
+        fn = torch._inductor.compile(loop_graph, example, options=options)
         return fn, constants
 
 

@@ -306,3 +306,30 @@ def test_the_inputs_of_a_loop_inside_the_step_stay_apart():
             a, b = a + y, b - 0.5 * y
         y = y + H * (a * b)
     assert torch.equal(got, y)
+
+
+@pytest.mark.parametrize("limit, masked", [(None, True), (0, False)])
+def test_small_carries_compile_cat_as_masked_reads(monkeypatch, limit, masked):
+    """A carry of at most ``POINTWISE_CAT_MAX`` numbers is compiled with inductor's
+    ``force_pointwise_cat`` (masked reads, no view per input of a ``cat``); a larger one with
+    inductor's defaults. The options are caught at the compile, which is not run."""
+    import aci.multistep as multistep
+
+    if limit is not None:
+        monkeypatch.setattr(multistep, "POINTWISE_CAT_MAX", limit)
+    seen = {}
+
+    class Caught(Exception):
+        pass
+
+    def catch(graph, example, options):
+        seen.update(options)
+        raise Caught
+
+    monkeypatch.setattr(torch._inductor, "compile", catch)
+    carry = (torch.tensor([[0.1, -0.2, 0.3]], dtype=torch.float64),
+             (torch.zeros(1, 3, dtype=torch.float64), None))
+    with torch.no_grad(), pytest.raises(Caught):
+        MultiStep(_toy_step)(0, 3, H, carry)
+    assert seen.get("force_pointwise_cat", False) is masked
+    assert seen["cpp_wrapper"] is True  # aci's other options kept
