@@ -469,7 +469,7 @@ class ExperimentConfig:
         """The config as YAML; a Python object without a ``module:Class`` name is written as
         ``<not reloadable: ...>``, with a comment saying so (docs/extending.md#python-objects)."""
         data, markers = yaml_data(self.to_dict())
-        text = yaml.safe_dump(data, sort_keys=False)
+        text = yaml.dump(data, Dumper=getattr(yaml, "CSafeDumper", yaml.SafeDumper), sort_keys=False)
         if markers:
             text = ("# Not reloadable: this config held Python objects that YAML cannot record\n"
                     f"# ({', '.join(sorted(set(markers)))}); to continue or gauge the run, pass the config\n"
