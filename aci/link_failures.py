@@ -201,6 +201,10 @@ def _check_failures(cfg, raw, adjacency, pinning, errors: Errors) -> None:
 class LinkFailures(nn.Module):
     """Every epoch's graph tables on epoch 0's slot layout, and the failure event.
 
+    Buffers, stacked over the epochs ``E = 1 + number of distinct failure times``: ``in_index``,
+    ``in_weight`` (E, N, K_in), ``diagonal`` (E, N), ``neighbourhood_index``,
+    ``policy_coefficients`` (E, N, K), ``state_weights`` (E, N, K, n, n), ``mask`` (E, N, M).
+
     Parameters
     ----------
     graph : Graph
@@ -211,10 +215,6 @@ class LinkFailures(nn.Module):
         Epoch 0's cost weights (``ClosedLoop.state_weights``).
     basis : NetworkBasis
         The agents' bases (for the features that vanish) and their mask.
-
-    Buffers, stacked over the epochs ``E = 1 + number of distinct failure times``: ``in_index``,
-    ``in_weight`` (E, N, K_in), ``diagonal`` (E, N), ``neighbourhood_index``,
-    ``policy_coefficients`` (E, N, K), ``state_weights`` (E, N, K, n, n), ``mask`` (E, N, M).
     """
 
     def __init__(self, graph: Graph, failures: list[Failure], state_weights: torch.Tensor,
