@@ -43,24 +43,25 @@ class Event:
     at: tuple[float, ...] = ()
 
 
-def steps_per_interval(interval: float, step_size: float) -> int:
-    """``interval / step_size`` as a whole number; ``ValueError`` if it is not one."""
-    ratio = interval / step_size
+def _whole_steps(seconds: float, step_size: float, *, smallest: int, what: str) -> int:
+    """``seconds / step_size`` as a whole number ``>= smallest``; ``ValueError`` naming ``what``
+    (an event interval, an event time) if it is not one."""
+    ratio = seconds / step_size
     steps = round(ratio)
-    if steps < 1 or abs(ratio - steps) > 1e-9 * max(1.0, ratio):
-        raise ValueError(f"an event interval of {interval:g} s is not a whole number of steps of "
+    if steps < smallest or abs(ratio - steps) > 1e-9 * max(1.0, ratio):
+        raise ValueError(f"an event {what} of {seconds:g} s is not a whole number of steps of "
                          f"{step_size:g} s")
     return steps
+
+
+def steps_per_interval(interval: float, step_size: float) -> int:
+    """``interval / step_size`` as a whole number; ``ValueError`` if it is not one."""
+    return _whole_steps(interval, step_size, smallest=1, what="interval")
 
 
 def steps_at(time: float, step_size: float) -> int:
     """``time / step_size`` as a whole number ``>= 0``; ``ValueError`` if it is not one."""
-    ratio = time / step_size
-    steps = round(ratio)
-    if steps < 0 or abs(ratio - steps) > 1e-9 * max(1.0, ratio):
-        raise ValueError(f"an event time of {time:g} s is not a whole number of steps of "
-                         f"{step_size:g} s")
-    return steps
+    return _whole_steps(time, step_size, smallest=0, what="time")
 
 
 class Schedule:
