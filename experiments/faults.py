@@ -198,9 +198,12 @@ def write_tables(out: Path) -> str:
     graphs = out / "graphs" / "results.json"
     if graphs.exists():
         text += "\n" + graphs_table(json.loads(graphs.read_text()))
+    gauges = [json.loads(p.read_text()) for p in sorted((out / "gauge").glob("*.json"))]
+    gauges.sort(key=lambda g: list(FAULTS).index(g["fault"]))
+    text += "\n" + gauge_table(gauges)
     (out / "table.md").write_text(text)
     results = {"rows": rows, "bisections": [json.loads(p.read_text()) for p in sorted(out.glob("bisect_*.json"))],
-               "graphs": json.loads(graphs.read_text()) if graphs.exists() else None}
+               "graphs": json.loads(graphs.read_text()) if graphs.exists() else None, "gauge": gauges}
     (out / "results.json").write_text(json.dumps(results, indent=1))
     return text
 
@@ -377,6 +380,84 @@ def graphs_table(results: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+# ---------------------------------------------------------------- the gauge
+
+# the five-agent graph without the link 3 -> 1 (agent 1's Q_13 goes with it): the game after the failure
+AFTER_FAILURE = ["graph.adjacency=[[0,0,0,0,0],[0,0,0,0,0],[1,0,0,0,0],[1,0,0,0,0],[0,1,0,0,0]]",
+                 "agents.1.Q_neighbours={}", "agents.1.actor.initial_weights=[0.5, 1, 0]"]
+
+
+def gauge_rows(args) -> list[dict]:
+    """eps-Nash of scenario 0's final policies of every extrapolation fault row whose trajectory
+    was kept, gauged as the game of ideal channels on the graph in force at the end (the failed
+    link removed where it failed): the faults shape the policies, the game they are judged in is
+    the paper's."""
+    import torch
+
+    from aci.experiment import build
+    from aci.gauge import GaugeSettings, gauge
+    from aci.shooting import ShootingGrid
+
+    settings = GaugeSettings(grid=ShootingGrid(horizon=args.gauge_horizon, step=args.gauge_step,
+                                               control_horizon=args.gauge_horizon / 2,
+                                               control_step=2 * args.gauge_step),
+                             max_iterations=args.gauge_iterations)
+    out = []
+    for fault in args.faults:
+        row_path = args.out / "rows" / f"extrapolation__{fault}.json"
+        gauge_path = args.out / "gauge" / f"extrapolation__{fault}.json"
+        if gauge_path.exists() and not args.redo:
+            out.append(json.loads(gauge_path.read_text()))
+            continue
+        if not row_path.exists():
+            continue
+        row = json.loads(row_path.read_text())
+        npz = Path(row["run_dir"]) / "trajectory.npz"
+        if not npz.exists() or row["per_start"][0]["diverged"]:
+            continue
+        traj = Trajectory.load(npz)
+        failed = fault in ("failure", "combined")
+        cfg = load_config(ROOT / METHODS["extrapolation"], ["device=cpu", *(AFTER_FAILURE if failed else [])])
+        loop = build(cfg).loop
+        as_tensor = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float64)  # noqa: E731
+        actor, critic = traj.last("actor_weights")[[0]].copy(), traj.last("critic_weights")[[0]].copy()
+        if failed:  # agent 1's basis loses its e_3 block (slots 3..5, masked to zero by the failure)
+            assert np.abs(actor[0, 0, 3:]).max() == 0, actor[0, 0]
+            actor[0, 0, 3:] = 0.0
+            critic[0, 0, 3:] = 0.0
+        t0 = time.perf_counter()
+        report = gauge(loop, as_tensor(traj.first("x")[[0]]), as_tensor(actor), as_tensor(critic), settings)
+        report.pop("_arrays", None)
+        sc = report["scenarios"][0]
+        result = {"fault": fault, "scenario": 0, "wall_s": time.perf_counter() - t0,
+                  "settings": report["settings"], "eps_nash": sc["eps_nash"],
+                  "step_check": sc["step_check"], "max_tail_fraction": sc["max_tail_fraction"],
+                  "agents": [{k: a[k] for k in ("agent", "J", "J_BR", "gap", "relative_gap")}
+                             for a in sc["agents"]]}
+        gauge_path.parent.mkdir(parents=True, exist_ok=True)
+        gauge_path.write_text(json.dumps(result, indent=1, default=float))
+        print(f"gauge {fault}: eps-Nash {result['eps_nash']:.3g} ({result['wall_s']:.0f} s)", flush=True)
+        out.append(result)
+    return out
+
+
+def gauge_table(results: list[dict]) -> str:
+    if not results:
+        return ""
+    st = results[0]["settings"]
+    lines = [f"## The gauge: extrapolation, scenario 0 (T = {st['horizon']:g} s, RK4 {st['step']:g} s, "
+             f"T_v = {st['control_horizon']:g} s, pieces {st['control_step']:g} s, "
+             f"{st['max_iterations']} L-BFGS iterations)", "",
+             "| fault | eps-Nash | J (1..5) | relative gap (1..5) | step check | wall (s) |",
+             "|---|---|---|---|---|---|"]
+    for r in results:
+        costs = ", ".join(f"{a['J']:.3f}" for a in r["agents"])
+        gaps = ", ".join(f"{a['relative_gap']:.1e}" for a in r["agents"])
+        lines.append(f"| {FAULT_NAMES[r['fault']]} | {r['eps_nash']:.3g} | {costs} | {gaps} "
+                     f"| {r['step_check']['max_relative_change_of_J_at_half_step']:.1e} | {r['wall_s']:.0f} |")
+    return "\n".join(lines) + "\n"
+
+
 # ---------------------------------------------------------------- command line
 
 def main(argv=None) -> int:
@@ -393,6 +474,10 @@ def main(argv=None) -> int:
     p.add_argument("--starts", type=int, default=1, help="random graphs: starts per graph")
     p.add_argument("--graph-duration", type=float, default=30.0)
     p.add_argument("--graph-window", type=float, default=20.0)
+    p.add_argument("--gauge", action="store_true", help="gauge scenario 0 of the extrapolation rows")
+    p.add_argument("--gauge-horizon", type=float, default=20.0)
+    p.add_argument("--gauge-step", type=float, default=0.0025)
+    p.add_argument("--gauge-iterations", type=int, default=100)
     p.add_argument("--report", action="store_true", help="only tabulate what OUT holds")
     p.add_argument("--redo", action="store_true", help="rerun rows whose file exists")
     p.add_argument("--keep-trajectories", action="store_true", help="keep each row's trajectory.npz (the gauge)")
@@ -401,6 +486,8 @@ def main(argv=None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     if args.report:
         pass
+    elif args.gauge:
+        gauge_rows(args)
     elif args.graphs or args.only:
         run_graphs(args)
     elif args.bisect:
