@@ -76,5 +76,6 @@ nav:
       - The JAX baseline: jax_baseline.md
       - Learning without a probe: results/extrapolation.md
       - Random graphs: results/random-graphs.md
+      - Communication faults: results/faults.md
   - API reference: api.md
   - Changelog: changelog.md

@@ -45,8 +45,9 @@ is a full 21-start row, logged with its value and counts to ``OUT/bisect_<fault>
 
 Random graphs (``--graphs G``): the ``G`` cheapest of experiments/random_graphs.py's graphs 0-49
 by ``P N M^1.5`` (its ordering; ``M`` the largest basis, ``P`` the points), with its recommended
-settings (extended support, ``P = max(150, ceil(1.5 M))`` points, the stability gate, RK4 at
-0.01 s) and a 10 ms period, 20% loss and a 50 ms delay; ``--starts`` starts per graph,
+settings (extended support, ``P = max(150, ceil(1.5 M))`` points, RK4 at 0.01 s) except the
+stability gate, which a message period refuses (it linearises the whole network from weights no
+agent holds), and a 10 ms period, 20% loss and a 50 ms delay; ``--starts`` starts per graph,
 ``--graph-duration`` s, lasting consensus over ``[--graph-window, T]``.
 """
 
@@ -213,8 +214,12 @@ def write_tables(out: Path) -> str:
 def fault_overrides(kind: str, value: float) -> tuple[str, list[str]]:
     """The label and overrides of a loss probability or a delay in seconds (10 ms period)."""
     if kind == "loss":
+        if abs(value - 0.2) < 1e-12:  # the table's row
+            return "loss", FAULTS["loss"]
         return f"loss={value:.4f}", [f"network.period={PERIOD}", f"network.loss={value:.4f}"]
     periods = round(value / PERIOD)
+    if periods == 5:
+        return "delay", FAULTS["delay"]
     return f"delay={periods:03d}periods", [f"network.period={PERIOD}", f"network.delay={periods * PERIOD:.2f}"]
 
 
@@ -322,7 +327,10 @@ def run_graphs(args) -> list[dict]:
             results.append(json.loads(path.read_text()))
             continue
         g = graph_of(k)
-        sets = [f"network.period={PERIOD}", "network.loss=0.2", "network.delay=0.05", *args.set]
+        # the stability gate linearises the whole network from every agent's current weights, which
+        # no agent holds under a message period: aci.channels refuses it, so the ungated method runs
+        sets = [f"network.period={PERIOD}", "network.loss=0.2", "network.delay=0.05",
+                "extrapolation.stability_gate=false", *args.set]
         d = config_dict(g, "extrapolation", starts=args.starts, duration=args.graph_duration, step=0.01,
                         record_every=0.1, overrides=sets)
         run_dir = folder / "runs" / f"graph_{k:02d}"
@@ -496,8 +504,9 @@ def main(argv=None) -> int:
     else:
         for method in args.methods:
             for fault in args.faults:
-                row = evaluate(method, fault, FAULTS[fault], args)
-                print(table([row]).splitlines()[-1], flush=True)
+                evaluate(method, fault, FAULTS[fault], args)
+                done = [r for r in rows_in(args.out) if r["method"] == method and r["fault"] in ("none", fault)]
+                print(table(done).splitlines()[-1], flush=True)
     print(write_tables(args.out))
     return 0
 

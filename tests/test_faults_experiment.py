@@ -46,7 +46,10 @@ def test_bisection_brackets_the_threshold(faults, monkeypatch, tmp_path, kind, t
     def fake_evaluate(m, label, overrides, args):
         if label == "none":
             return _row(m, label, 21 if m == "extrapolation" else 14)
-        value = float(label.split("=")[1]) if kind == "loss" else int(label[6:9]) * faults.PERIOD
+        if label in ("loss", "delay"):  # the table's rows: 20% loss, 5 periods of delay
+            value = 0.2 if label == "loss" else 5 * faults.PERIOD
+        else:
+            value = float(label.split("=")[1]) if kind == "loss" else int(label[6:9]) * faults.PERIOD
         ok = value <= threshold + 1e-12
         full = 21 if m == "extrapolation" else 14
         return _row(m, label, full if ok else full - 3)
