@@ -133,10 +133,9 @@ class Channels(nn.Module):
         self.register_buffer("edges", torch.as_tensor(graph.adjacency > 0, dtype=dtype),
                              persistent=False)  # (N_i, N_k): 1 where i hears k
         self.register_buffer("own", torch.eye(N, dtype=torch.bool), persistent=False)
-        reads = torch.zeros(N, N, dtype=torch.bool)
-        for i in range(N):
-            reads[i, [j for j in graph.upstream(i) if j != i]] = True
-        self.register_buffer("upstream", reads, persistent=False)  # (N_i, N_l): i can hear of l
+        self.register_buffer("upstream", self._upstream(graph), persistent=False)
+        # the build's slots, so that a failed link's fraction stays that of its life
+        self.register_buffer("slot_senders", torch.as_tensor(graph.in_index), persistent=False)
         self.width = 2 * n + (M if carries_actor else 0) + 1  # x, Fhat, [Wa], stamp
         self.state_shapes = {"view_x": (N, n), "view_fhat": (N, n),
                              **({"view_actor": (N, M)} if carries_actor else {}),
@@ -144,6 +143,19 @@ class Channels(nn.Module):
                              "channel_attempts": (N,), "channel_delivered": (N,)}
         if self.delay_periods:
             self.state_shapes["channel_buffer"] = (self.delay_periods, N, self.width)
+
+    @staticmethod
+    def _upstream(graph) -> torch.Tensor:
+        """(N_i, N_l) bool: whether ``l`` is upstream of ``i`` in ``graph`` (``i`` can hear of ``l``)."""
+        reads = torch.zeros(graph.n_agents, graph.n_agents, dtype=torch.bool)
+        for i in range(graph.n_agents):
+            reads[i, [j for j in graph.upstream(i) if j != i]] = True
+        return reads
+
+    def set_graph(self, graph) -> None:
+        """After a link failure: the agents whose values each agent can still hear of (the age's
+        agents) are those upstream of it in ``graph``, the graph left."""
+        self.upstream.copy_(self._upstream(graph).to(self.upstream.device))
 
     @classmethod
     def from_config(cls, cfg, graph, n_states: int, n_basis: int, dtype=torch.float64):
@@ -323,6 +335,15 @@ class Channels(nn.Module):
         return torch.where(attempts > 0, parts["channel_delivered"] / attempts.clamp_min(1),
                            torch.full_like(attempts, math.nan))
 
+    def delivered_per_slot(self, ops, parts: dict) -> torch.Tensor:
+        """:meth:`delivered_fraction` at agent ``i``'s in-neighbour slots (B, N, K_in), the
+        senders of the graph the channels were built on (a failed link keeps the fraction of its
+        life, not the current ``ops.in_index``'s padding); NaN at padded slots."""
+        fraction = self.delivered_fraction(parts)
+        padded = torch.cat([fraction, torch.full_like(fraction[..., :1], math.nan)], dim=-1)
+        senders = self.slot_senders
+        return padded.gather(-1, senders.expand(*padded.shape[:-2], *senders.shape))
+
     def age(self, t, parts: dict) -> torch.Tensor:
         """The age ``t - stamp`` of the oldest value agent ``i`` holds of an agent upstream of
         it (B, N); 0 for an agent with nothing upstream. ``t`` a float or (B,)."""
@@ -330,3 +351,36 @@ class Channels(nn.Module):
         t = t.reshape(-1, 1, 1) if t.ndim else t
         ages = torch.where(self.upstream, t - parts["view_stamp"], torch.zeros_like(parts["view_stamp"]))
         return ages.amax(-1)
+
+
+def edge_labels(graph) -> list[tuple[int, int, str]]:
+    """``(receiver, slot, "k->i")`` of every edge (1-based names), slots of ``graph.in_index``."""
+    return [(i, slot, f"{int(k) + 1}->{i + 1}") for i in range(graph.n_agents)
+            for slot, k in enumerate(graph.in_index[i]) if graph.in_weight[i, slot] > 0]
+
+
+def message_summary(traj, graph, network_cfg) -> dict:
+    """summary.json's ``network``: the fault model, scenario 0's delivered fraction per edge
+    (over the run) and the age of the oldest value each agent holds (its mean over the records
+    and its largest), and with a batch the same over the scenarios (mean and worst)."""
+    times = np.asarray(traj.times, dtype=float)
+    span = max(times[-1] - times[0], 1e-300)
+    final = traj.last("delivered_fraction")  # (B, N, K_in), every agent
+    ages = np.asarray(traj.message_age)  # (T, B, K): the recorded agents
+    agents = range(ages.shape[2]) if traj.agents is None else traj.agents
+    mean_age = np.trapezoid(ages, times, axis=0) / span if len(times) > 1 else ages[0]  # (B, K)
+    worst_age = ages.max(axis=0)
+    edges = edge_labels(graph)
+    rounded = lambda v: float(np.round(v, 12))  # noqa: E731
+    out = {"period": network_cfg.period, "loss": network_cfg.loss, "delay": network_cfg.delay,
+           "delivered_fraction": {name: rounded(final[0, i, s]) for i, s, name in edges},
+           "mean_age_s": {f"agent_{int(a) + 1}": rounded(mean_age[0, c]) for c, a in enumerate(agents)},
+           "max_age_s": {f"agent_{int(a) + 1}": rounded(worst_age[0, c]) for c, a in enumerate(agents)}}
+    if final.shape[0] > 1:
+        out["batch"] = {
+            "delivered_fraction": {name: {"mean": rounded(final[:, i, s].mean()),
+                                          "min": rounded(final[:, i, s].min())} for i, s, name in edges},
+            "mean_age_s": {f"agent_{int(a) + 1}": {"mean": rounded(mean_age[:, c].mean()),
+                                                   "max": rounded(mean_age[:, c].max())}
+                           for c, a in enumerate(agents)}}
+    return out

@@ -17,6 +17,7 @@ from .dynamics import ControlAffine, GroupedDynamics, build_dynamics
 from .extrapolation import Extrapolation
 from .graph import Graph
 from .identifier import build_identifier
+from .link_failures import LinkFailures, failures_of
 from .probe import Probe
 from .solver import SimulationResult, run_simulation
 from .stability_gate import StabilityGate
@@ -202,6 +203,10 @@ def build(cfg: ExperimentConfig, *, batch_x0: np.ndarray | None = None,
     channels = Channels.from_config(cfg, graph, n, M, dtype)  # None: ideal channels
     loop = ClosedLoop(graph, dynamics, identifier, critic, actor, state_weights.to(dtype),
                       input_weights, probe, extrapolation, gate, channels)
+    if cfg.network.failures:  # the epochs' graphs; the one of t = 0 before the initial state
+        loop.link_failures = LinkFailures(graph, failures_of(cfg.network.failures),
+                                          loop.state_weights, basis, dtype)
+        loop.at_time(0.0)
 
     def padded(resolved):
         w = torch.zeros(N, M, dtype=dtype)

@@ -190,18 +190,7 @@ class Graph:
 
     def unreachable_agents(self) -> list[int]:
         """Agents (numbered from 1) with no directed path from the leader."""
-        n = self.n_agents
-        seen = np.zeros(n, dtype=bool)
-        queue = deque(int(i) for i in np.flatnonzero(self.pinning > 0))
-        for i in queue:
-            seen[i] = True
-        while queue:
-            j = queue.popleft()
-            for i in np.flatnonzero(self.adjacency[:, j] > 0):
-                if not seen[i]:
-                    seen[i] = True
-                    queue.append(int(i))
-        return [int(i) + 1 for i in np.flatnonzero(~seen)]
+        return unreachable_from_leader(self.adjacency, self.pinning)
 
     # ----------------------------------------------------------------- padded tables
     def _build_tables(self) -> None:
@@ -253,6 +242,23 @@ class Graph:
         return f"Graph(n_agents={self.n_agents}, edges={int((self.adjacency > 0).sum())})"
 
 
+def unreachable_from_leader(adjacency: np.ndarray, pinning: np.ndarray) -> list[int]:
+    """Agents (numbered from 1) with no directed path from the leader in the graph of
+    ``adjacency`` (N, N) and ``pinning`` (N,) (:meth:`Graph.unreachable_agents`)."""
+    n = adjacency.shape[0]
+    seen = np.zeros(n, dtype=bool)
+    queue = deque(int(i) for i in np.flatnonzero(pinning > 0))
+    for i in queue:
+        seen[i] = True
+    while queue:
+        j = queue.popleft()
+        for i in np.flatnonzero(adjacency[:, j] > 0):
+            if not seen[i]:
+                seen[i] = True
+                queue.append(int(i))
+    return [int(i) + 1 for i in np.flatnonzero(~seen)]
+
+
 class GraphOperators(torch.nn.Module):
     """The gathers of a :class:`Graph` on tensors; the hot path of the closed loop uses these.
 
@@ -263,14 +269,16 @@ class GraphOperators(torch.nn.Module):
     def __init__(self, graph: Graph, dtype=torch.float64):
         super().__init__()
         self.n_agents = graph.n_agents
-        self.register_buffer("in_index", torch.as_tensor(graph.in_index))
-        self.register_buffer("in_weight", torch.as_tensor(graph.in_weight, dtype=dtype))
+        # Copies, not views of the graph's arrays: link failures rewrite these buffers in place
+        # (aci.link_failures), and the graph is shared (aci.validate.plan_of keeps it).
+        self.register_buffer("in_index", torch.tensor(graph.in_index))
+        self.register_buffer("in_weight", torch.tensor(graph.in_weight, dtype=dtype))
         self.register_buffer(
-            "diagonal", torch.as_tensor(graph.pinning + graph.in_degree, dtype=dtype)
+            "diagonal", torch.tensor(graph.pinning + graph.in_degree, dtype=dtype)
         )
-        self.register_buffer("neighbourhood_index", torch.as_tensor(graph.neighbourhood_index))
+        self.register_buffer("neighbourhood_index", torch.tensor(graph.neighbourhood_index))
         self.register_buffer(
-            "policy_coefficients", torch.as_tensor(graph.policy_coefficients, dtype=dtype)
+            "policy_coefficients", torch.tensor(graph.policy_coefficients, dtype=dtype)
         )
 
     def upsilon(self, y: torch.Tensor) -> torch.Tensor:
