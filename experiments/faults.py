@@ -161,6 +161,16 @@ def _f(value, fmt: str) -> str:
     return "-" if value is None else format(value, fmt)
 
 
+def delivered(row: dict) -> str:
+    """The delivered fraction of the messages, the batch's mean over edges and its worst edge
+    (summary.json's ``network``), "-" without messages."""
+    batch = ((row.get("network") or {}).get("batch") or {}).get("delivered_fraction")
+    if not batch:
+        return "-"
+    means = [e["mean"] for e in batch.values()]
+    return f"{np.mean(means):.3f}, {min(e['min'] for e in batch.values()):.3f}"
+
+
 def table(rows: list[dict]) -> str:
     """The fault rows of every method, in FAULTS order, then the bisection probes."""
     base = {r["method"]: r for r in rows if r["fault"] == "none"}
@@ -169,7 +179,7 @@ def table(rows: list[dict]) -> str:
                    key=lambda r: (list(METHODS).index(r["method"]), order[r["fault"]]))
     lines = ["| method | fault | consensus | lasting (20-30 s) | diverged | survives | vs fault-free "
              "| median t_c (s) | mean cost per agent (1..5) | agent 2 max abs(Wc - W*) (median) "
-             "| wall (s) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| delivered (mean, min over edges) | wall (s) |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in named:
         b = base.get(r["method"])
         n = r["count"]
@@ -187,7 +197,8 @@ def table(rows: list[dict]) -> str:
             f"| {r['method']} | {FAULT_NAMES[r['fault']]} | {r['consensus']}/{n} | {r['lasting']}/{n} "
             f"| {r['diverged']}/{n} | {'yes' if survives(r, b) else 'no'} | {delta} "
             f"| {_f(r['median_time_to_consensus'], '.1f')} | {cost} "
-            f"| {_f(r['agent2_max_error'], '.2e')} ({_f(r['agent2_median_error'], '.1e')}) | {r['wall_s']:.0f} |")
+            f"| {_f(r['agent2_max_error'], '.2e')} ({_f(r['agent2_median_error'], '.1e')}) | {delivered(r)} "
+            f"| {r['wall_s']:.0f} |")
     return "\n".join(lines) + "\n"
 
 
