@@ -77,13 +77,17 @@ from aci.trajectory import Trajectory  # noqa: E402
 
 METHODS = {"extrapolation": "configs/five_agents_extrapolation.yaml", "seed": "configs/five_agents.yaml"}
 PERIOD = 0.01
-FAILURE = "network.failures=[{time: 10.0, receiver: 1, sender: 3}]"
+# eager: on main fe4e0ab the compiled integration does not apply a failure's new graph tables to
+# the plant (the recorded quantities do): the five-agent extrapolation config with this failure
+# compiled reaches consensus from 0 of 21 starts, the plant's x_1' at 20 s fits epoch 0's error
+# 2 x_1 - x_3, not the recorded input; eager, scenario 0 converges (docs/results/faults.md)
+FAILURE = ["network.failures=[{time: 10.0, receiver: 1, sender: 3}]", "solver.compile=false"]
 FAULTS = {
     "none": [],
     "loss": [f"network.period={PERIOD}", "network.loss=0.2"],
     "delay": [f"network.period={PERIOD}", "network.delay=0.05"],
-    "failure": [FAILURE],
-    "combined": [f"network.period={PERIOD}", "network.loss=0.2", "network.delay=0.05", FAILURE],
+    "failure": FAILURE,
+    "combined": [f"network.period={PERIOD}", "network.loss=0.2", "network.delay=0.05", *FAILURE],
 }
 FAULT_NAMES = {"none": "none (ideal channels)", "loss": "20% loss, 10 ms period",
                "delay": "50 ms delay, 10 ms period", "failure": "agent 1 stops hearing agent 3 at 10 s",
@@ -351,7 +355,7 @@ def run_graphs(args) -> list[dict]:
         summary = run(cfg, run_dir, quiet=True, figures=False, overwrite=True).summary
         wall = time.perf_counter() - t0
         traj = Trajectory.load(run_dir / "trajectory.npz")
-        per = summary["scenarios"]["per_scenario"]
+        per = summary["scenarios"]["per_scenario"] if "scenarios" in summary else None  # one start: none
         norms = np.linalg.norm(traj.x, axis=-1).max(axis=-1)  # (T, B)
         window = traj.times >= args.graph_window - 1e-9
         ttc = time_to_consensus(traj)
@@ -359,7 +363,7 @@ def run_graphs(args) -> list[dict]:
         ideal.pop("network", None)  # the final policies' linearisation under ideal channels
         starts = []
         for b in range(args.starts):
-            diverged = bool(per[b]["diverged"])
+            diverged = bool(per[b]["diverged"]) if per else bool(summary["diverged"])
             late = float(norms[window, b].max())
             starts.append({"start": b, "diverged": diverged, "max_norm_window": late,
                            "lasting_consensus": (not diverged) and late < CONSENSUS_TOL,
