@@ -142,6 +142,8 @@ class Channels(nn.Module):
         self.register_buffer("edges", torch.as_tensor(graph.adjacency > 0, dtype=dtype),
                              persistent=False)  # (N_i, N_k): 1 where i hears k
         self.register_buffer("own", torch.eye(N, dtype=torch.bool), persistent=False)
+        # agent indices, made once: the gathers of a view run at every Runge-Kutta stage
+        self.register_buffer("agents", torch.arange(N), persistent=False)
         self.register_buffer("upstream", self._upstream(graph), persistent=False)
         # the build's slots, so that a failed link's fraction stays that of its life
         self.register_buffer("slot_senders", torch.as_tensor(graph.in_index), persistent=False)
@@ -212,14 +214,12 @@ class Channels(nn.Module):
         """Every agent's view of the actor weights (B, N_i, N, M), its own entry current."""
         return self._current(parts["view_actor"], parts["actor_weights"])
 
-    @staticmethod
-    def gather_own_support(ops, per_view: torch.Tensor) -> torch.Tensor:
+    def gather_own_support(self, ops, per_view: torch.Tensor) -> torch.Tensor:
         """``[v^{(i)}_k]_{k in S_i}`` (..., N_i, K, n) from a quantity of every agent ``k`` in
         every agent ``i``'s view, (..., N_i, N_k, n); zero-padded as
         :meth:`aci.graph.GraphOperators.gather_neighbourhood`."""
         ext = torch.cat([per_view, torch.zeros_like(per_view[..., :1, :])], dim=-2)
-        rows = torch.arange(per_view.shape[-3], device=per_view.device)[:, None]
-        return ext[..., rows, ops.neighbourhood_index, :]
+        return ext[..., self.agents[:, None], ops.neighbourhood_index, :]
 
     def neighbourhood_errors(self, ops, parts: dict) -> torch.Tensor:
         """``E_i = [Upsilon_k(view_i x)]_{k in S_i}`` (B, N, K, n)."""
@@ -256,7 +256,7 @@ class Channels(nn.Module):
         F_hat = f_hat.reshape(flat.shape) + (g @ u[..., None])[..., 0]
         critic = parts["critic_weights"][:, None].expand(B, N, *parts["critic_weights"].shape[1:])
         omega, r, delta = loop.bellman_terms(E, jac, u, F_hat, per_point(critic))
-        rows = torch.arange(N, device=X.device)
+        rows = self.agents
 
         def own(v):  # (B N_i P, N, ...) -> (B, P, N, ...): agent i's row of its own networks
             return v.reshape(B, N, P, *v.shape[1:])[:, rows, :, rows].movedim(0, 2)

@@ -160,13 +160,19 @@ class ClosedLoop(nn.Module):
         products, which both paths add), and for the wider supports (``extended``, hops),
         where ``K n`` is large. Other bases over the default support keep the full jacobian,
         whose numbers their results are (the two agree to rounding: tests/test_support.py)."""
-        # L_sigma's n directions c_ik e_d (n, N, K, n), built once: they depend on the graph only
-        coeff, eye = self.ops.policy_coefficients, torch.eye(n, dtype=self.ops.policy_coefficients.dtype)
-        self.register_buffer("policy_tangents", coeff[None, :, :, None] * eye[:, None, None, :],
+        # built once: they depend on the graph only (a link failure rebuilds them in place)
+        self.register_buffer("policy_tangents", self.tangents_of(self.ops.policy_coefficients, n),
                              persistent=False)
         self.link_failures = None
         """The :class:`~aci.link_failures.LinkFailures` of ``network.failures``, or None: they
         rewrite the graph's buffers above in place at each failure."""
+
+    @staticmethod
+    def tangents_of(coefficients: torch.Tensor, n: int) -> torch.Tensor:
+        """``L_sigma``'s ``n`` directions ``c_ik e_d`` (n, N, K, n) from the policy coefficients
+        ``c`` (N, K) (:attr:`policy_tangents`)."""
+        eye = torch.eye(n, dtype=coefficients.dtype, device=coefficients.device)
+        return coefficients[None, :, :, None] * eye[:, None, None, :]
 
     # ------------------------------------------------------------------ initial state
     def initial_state(self, x0: torch.Tensor, *, critic_weights: torch.Tensor,

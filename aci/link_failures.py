@@ -305,9 +305,7 @@ class LinkFailures(nn.Module):
                      "policy_coefficients"):
             getattr(ops, name).copy_(getattr(self, name)[epoch])
         loop.state_weights.copy_(self.state_weights[epoch])
-        coeff = ops.policy_coefficients
-        eye = torch.eye(loop.n_states, dtype=coeff.dtype, device=coeff.device)
-        loop.policy_tangents.copy_(coeff[None, :, :, None] * eye[:, None, None, :])
+        loop.policy_tangents.copy_(loop.tangents_of(ops.policy_coefficients, loop.n_states))
         loop.critic.mask.copy_(self.mask[epoch])
         if getattr(loop, "channels", None) is not None:  # the agents each one still hears of
             loop.channels.set_graph(self.graphs[epoch])
