@@ -99,8 +99,9 @@ def linearised_jacobian(cfg: ExperimentConfig) -> np.ndarray:
 
 
 def warnings_of(cfg: ExperimentConfig, graph: Graph, fit_errors: dict,
-                basis_sizes: list[int] | None = None) -> list[str]:
-    """Things that are valid but probably not what the user wants; ``basis_sizes``: ``M_i``."""
+                basis_sizes: list[int] | None = None, start_eigenvalues=None) -> list[str]:
+    """Things that are valid but probably not what the user wants; ``basis_sizes``: ``M_i``;
+    ``start_eigenvalues``: the linearised loop's at the start (:func:`linearised_eigenvalues`)."""
     out = []
     s, p = cfg.solver, cfg.probe
     amplitudes = probe_amplitudes(p.amplitude, graph.n_agents)
@@ -130,6 +131,8 @@ def warnings_of(cfg: ExperimentConfig, graph: Graph, fit_errors: dict,
             out.append(f"agent {i + 1}: the {part}'s basis fits the LQR value with a relative RMS "
                        f"error of {err:.2g} (> {FIT_WARNING}); the start may not be the LQR policy")
     out += stiffness_warnings(cfg)
+    if start_eigenvalues is not None:
+        out += start_step_warnings(cfg, start_eigenvalues)
     from .experiment import compile_choice
 
     chosen, reason = compile_choice(cfg)
@@ -174,6 +177,66 @@ def stiffness_warnings(cfg: ExperimentConfig) -> list[str]:
                        f"interval ({bound:g}): the run may diverge. Use solver.step_size <= "
                        f"{bound / rate:.3g}" + ("" if flow else " or solver.method = split_rk4"))
     return out
+
+
+def amplification(stages: int, z) -> np.ndarray:
+    """``|R(z)|``, ``R(z) = sum_{k <= stages} z^k / k!``: the factor by which an explicit
+    ``stages``-stage method of order ``stages`` (``stages <= 4``) multiplies a linear mode of
+    eigenvalue ``lambda`` at each step, ``z = h lambda`` (:attr:`aci.solvers.Method.state_stages`)."""
+    z = np.asarray(z, dtype=complex)
+    term, total = np.ones_like(z), np.ones_like(z)
+    for k in range(1, stages + 1):
+        term = term * z / k
+        total = total + term
+    return np.abs(total)
+
+
+def largest_stable_step(stages: int, eigenvalues) -> float:
+    """The largest step ``h`` with ``|R(h lambda)| <= 1`` (:func:`amplification`) for every
+    ``lambda`` of ``eigenvalues`` with a negative real part (``inf`` when there is none).
+
+    Per eigenvalue, the first ``h`` along the ray ``h lambda`` where the amplification exceeds 1,
+    found on a grid of 1/1000 of ``3 / |lambda|`` (the stability regions of these methods lie in
+    ``|z| < 3``) and refined by bisection to 1e-12 relative."""
+    best = math.inf
+    for lam in np.asarray(eigenvalues, dtype=complex):
+        if not lam.real < 0:
+            continue
+        grid = np.linspace(0.0, 3.0 / abs(lam), 1001)[1:]
+        bad = np.flatnonzero(amplification(stages, grid * lam) > 1.0)
+        if bad.size == 0:
+            continue
+        lo = grid[bad[0] - 1] if bad[0] > 0 else 0.0
+        hi = grid[bad[0]]
+        while hi - lo > 1e-12 * hi:
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if amplification(stages, mid * lam) <= 1.0 else (lo, mid)
+        best = min(best, lo)
+    return best
+
+
+def start_step_warnings(cfg: ExperimentConfig, eigenvalues) -> list[str]:
+    """A warning where ``solver.step_size`` puts a mode of the start's linearised loop
+    (``eigenvalues``, :func:`linearised_eigenvalues`) outside the method's stability region: the
+    states then grow from the first steps, however admissible the start. A large coupling gain
+    (the cooperative start on a graph with a small ``min Re lambda(L + G)``) makes such modes."""
+    s = cfg.solver
+    stages = method_class(s.method).state_stages
+    eig = np.asarray(eigenvalues, dtype=complex)
+    if stages is None or eig.size == 0:
+        return []
+    amp = amplification(stages, s.step_size * eig)
+    worst = int(np.argmax(amp))
+    if not amp[worst] > 1.0 or not eig[worst].real < 0:
+        return []
+    h_max = largest_stable_step(stages, eig)
+    lam = eig[worst]
+    return [f"the start's linearised loop has a mode lambda = {lam.real:.4g}{lam.imag:+.4g}j "
+            f"(|lambda| = {abs(lam):.4g} /s): at solver.step_size = {s.step_size:g} s, {s.method} "
+            f"multiplies it by |R(h lambda)| = {amp[worst]:.3g} > 1 at every step, and the run "
+            f"diverges however admissible the start. Every mode of the start is stable for steps "
+            f"up to {h_max:.4g} s: use solver.step_size <= {h_max:.3g}, with a margin (the learnt "
+            f"policies' modes can be faster; docs/method.md#numerics)"]
 
 
 def given_initial_weights(raw: dict, n_agents: int) -> set[tuple[int, str]]:
@@ -304,7 +367,7 @@ def report(cfg: ExperimentConfig, out=None, raw: dict | None = None) -> bool:
              if admissible else "NOT admissible: the initial policies do not stabilise the "
              "linearised network (policy iteration assumes they do); change the initial weights "
              "(cooperative, lqr, {own: [...]}), the pinning or the graph"))
-    warnings = warnings_of(cfg, graph, fit_errors, basis_sizes)
+    warnings = warnings_of(cfg, graph, fit_errors, basis_sizes, start_eigenvalues=eig)
     for w in warnings:
         write(f"warning: {w}")
     if not warnings:

@@ -60,11 +60,12 @@ sys.path.insert(0, str(ROOT))
 from _common import time_to_consensus  # noqa: E402
 
 from aci.api import run  # noqa: E402
-from aci.check import linearised_eigenvalues  # noqa: E402
+from aci.check import largest_stable_step, linearised_eigenvalues  # noqa: E402
 from aci.config import from_dict  # noqa: E402
 from aci.graph import Graph  # noqa: E402
 from aci.random_graphs import has_cycle, network_dict, random_graph  # noqa: E402
 from aci.raw import apply_overrides  # noqa: E402
+from aci.solver import method_class  # noqa: E402
 from aci.trajectory import Trajectory  # noqa: E402
 
 TOLERANCE = 0.01
@@ -130,17 +131,41 @@ def final_max_real_part(cfg_dict: dict, traj: Trajectory, scenario: int) -> floa
     for i, m in enumerate(traj.n_basis):
         w = traj.actor_weights[-1, scenario, i, :m].tolist()
         agent = d["agents"][i + 1]
-        agent["actor"] = {"initial_weights": w}
+        # the projection keeps ||Wa|| at the bound to within a step's rate, which the load would
+        # refuse as a start; the bound does not enter the linearisation
+        agent["actor"] = {"initial_weights": w, "bound": 2.0 * float(np.linalg.norm(w)) + 1.0}
         agent["critic"] = {"initial_weights": w}
     return float(linearised_eigenvalues(from_dict(d)).real.max())
 
 
+AUTO_STEP_CAP = 0.01
+"""``--step auto``'s largest step (s): the step the benchmark's first 28 graphs ran at."""
+
+
+def auto_step(cfg, start_eigenvalues, *, cap: float) -> float:
+    """The largest ``cap / 2^k`` at most half the largest step that keeps every mode of the
+    start's linearised loop stable (:func:`aci.check.largest_stable_step`; the half is a margin
+    for the faster modes of the learnt policies), and a whole fraction of the record interval."""
+    h_max = largest_stable_step(method_class(cfg.solver.method).state_stages, start_eigenvalues)
+    step = cap
+    while step > 0.5 * h_max:
+        step /= 2
+    return step
+
+
 def run_graph(k: int, args) -> dict:
     g = graph_of(k)
-    cfg_dict = config_dict(g, args.method, starts=args.starts, duration=args.duration, step=args.step,
+    cfg_dict = config_dict(g, args.method, starts=args.starts, duration=args.duration,
+                           step=None if args.step == "auto" else args.step,
                            record_every=args.record_every, overrides=args.set)
     cfg = from_dict(cfg_dict)
-    start_real = float(linearised_eigenvalues(cfg).real.max())
+    start_eig = linearised_eigenvalues(cfg)
+    start_real = float(start_eig.real.max())
+    if args.step == "auto":
+        step = auto_step(cfg, start_eig, cap=AUTO_STEP_CAP)
+        cfg_dict = config_dict(g, args.method, starts=args.starts, duration=args.duration, step=step,
+                               record_every=args.record_every, overrides=args.set)
+        cfg = from_dict(cfg_dict)
     out = args.out / "runs" / f"graph_{k:02d}"
     t0 = time.perf_counter()
     summary = run(cfg, out, quiet=True, figures=False, overwrite=True).summary  # a rerun redoes the graph
@@ -214,6 +239,10 @@ def table(results: list[dict], method: str, window: float) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _step(text: str):
+    return text if text == "auto" else float(text)
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--out", type=Path, required=True)
@@ -224,7 +253,9 @@ def parse_args(argv=None):
     p.add_argument("--duration", type=float, default=60.0)
     p.add_argument("--window", type=float, default=30.0, help="lasting consensus over [window, T]")
     p.add_argument("--method", choices=sorted(METHODS), default="extrapolation")
-    p.add_argument("--step", type=float, default=None, help="RK4 step (default: the method's config)")
+    p.add_argument("--step", type=_step, default=None,
+                   help="RK4 step (default: the method's config); 'auto': per graph, the largest "
+                        f"{AUTO_STEP_CAP:g} / 2^k within half the start's stable step (auto_step)")
     p.add_argument("--record-every", type=float, default=0.1)
     p.add_argument("--report", action="store_true", help="only tabulate the graphs' files in OUT")
     p.add_argument("--keep-trajectories", type=int, default=10)

@@ -25,6 +25,12 @@ class Method:
     """The length of the method's stability interval on the negative real axis (a linear mode of
     rate ``lambda`` stays stable only if ``h lambda`` is at most this), for ``aci.check``'s
     stiffness warning; ``None``: no warning (a method that integrates the stiff critic exactly)."""
+    state_stages: int | None = None
+    """``s`` where the agents' states ``x`` are integrated by an explicit ``s``-stage method of
+    order ``s <= 4``: a linear mode of the closed loop with eigenvalue ``lambda`` is multiplied
+    at each step by ``R(h lambda) = sum_{k <= s} (h lambda)^k / k!``, and grows where
+    ``|R| > 1`` (``aci.check``'s warning on the start's linearised loop,
+    :func:`aci.check.largest_stable_step`); ``None``: no such warning."""
     many_steps: bool = False
     """Whether the compiled integrator may run the steps between two events as one compiled call
     (:class:`aci.multistep.MultiStep` around :meth:`one_step`)."""

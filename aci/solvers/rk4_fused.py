@@ -23,6 +23,7 @@ class FusedRK4(Method):
 
     order = 4
     stability_interval = 2.7853
+    state_stages = 4
     many_steps = True
 
     def __init__(self, rhs, *, compile: bool = False):

@@ -17,6 +17,7 @@ class SplitRK4Method(SplitRK4, Method):
     """
 
     many_steps = True
+    state_stages = 4  # every component but the critic, the states among them, by classic RK4
 
     def split_state(self, y):
         return self._split_state(y)

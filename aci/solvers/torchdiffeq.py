@@ -46,20 +46,20 @@ class TorchdiffeqMethod(Method):
 
 
 class RK4(TorchdiffeqMethod):
-    name, order, stability_interval = "rk4", 4, 2.7853
+    name, order, stability_interval, state_stages = "rk4", 4, 2.7853, 4
 
 
 class Euler(TorchdiffeqMethod):
-    name, order, stability_interval = "euler", 1, 2.0
+    name, order, stability_interval, state_stages = "euler", 1, 2.0, 1
 
 
 class Midpoint(TorchdiffeqMethod):
-    name, order, stability_interval = "midpoint", 2, 2.0
+    name, order, stability_interval, state_stages = "midpoint", 2, 2.0, 2
 
 
 class Heun2(TorchdiffeqMethod):
-    name, order, stability_interval = "heun2", 2, 2.0
+    name, order, stability_interval, state_stages = "heun2", 2, 2.0, 2
 
 
 class Heun3(TorchdiffeqMethod):
-    name, order, stability_interval = "heun3", 3, 2.5127
+    name, order, stability_interval, state_stages = "heun3", 3, 2.5127, 3
