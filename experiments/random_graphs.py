@@ -222,16 +222,17 @@ def table(results: list[dict], method: str, window: float) -> str:
              f"max {max(ttc, default=math.nan):.2f} over the {len(ttc)} that reached it",
              f"- wall time: {sum(r['wall_time_s'] for r in results):.0f} s in all",
              "",
-             "| graph | N | pinned | cycle | max M | P | start Re | lasting | diverged | median t_c (s) | "
+             "| graph | N | pinned | cycle | max M | P | step (s) | start Re | lasting | diverged | median t_c (s) | "
              "max ||x|| in window | final Re (max) | mean cost | wall (s) |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         s = r["starts"]
         t = [x["time_to_consensus"] for x in s if math.isfinite(x["time_to_consensus"])]
         costs = [x["total_cost"] for x in s if not x["diverged"]]
         lines.append(
             f"| {r['graph']} | {r['n_agents']} | {r['pinned']} | {'yes' if r['unpinned_cycle'] else 'no'} | "
-            f"{r.get('max_features', '')} | {r['n_points'] or ''} | {r['start_max_real_part']:.3f} | "
+            f"{r.get('max_features', '')} | {r['n_points'] or ''} | {r['step_size']:g} | "
+            f"{r['start_max_real_part']:.3f} | "
             f"{sum(x['lasting_consensus'] for x in s)}/{len(s)} | {sum(x['diverged'] for x in s)}/{len(s)} | "
             f"{np.median(t) if t else math.inf:.2f} | {max(x['max_norm_window'] for x in s):.1e} | "
             f"{np.nanmax([x['final_max_real_part'] for x in s]) if costs else math.nan:.3f} | "

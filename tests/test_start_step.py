@@ -84,3 +84,29 @@ def test_check_names_the_step_in_its_report(capsys):
     assert "warning: the start's linearised loop has a mode" in out and "no warnings" not in out
     assert check_main([str(EXTRAPOLATION), "--set", "solver.step_size=0.05", *grid]) == 0
     assert "start's linearised loop has a mode" not in capsys.readouterr().out
+
+
+def test_the_random_graph_benchmark_picks_a_step_the_start_can_take():
+    """experiments/random_graphs.py --step auto: the largest 0.01 / 2^k within half the start's
+    stable step. On graph 6 (the fastest start, |lambda| = 700 /s) RK4's stable step is
+    2.785 / 700 ~ 4e-3: 0.01 and 0.005 exceed half of it, 2.5e-3 does too, 1.25e-3 does not."""
+    import importlib.util
+    import sys
+
+    sys.path.insert(0, str(ROOT / "experiments"))
+    spec = importlib.util.spec_from_file_location("random_graphs_experiment",
+                                                  ROOT / "experiments" / "random_graphs.py")
+    rg = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(rg)
+    from aci.config import from_dict
+
+    for k, expected in ((6, 1.25e-3), (14, 0.01)):
+        cfg = from_dict(rg.config_dict(rg.graph_of(k), "extrapolation", starts=1, duration=1.0, step=None,
+                                       record_every=0.1))
+        eig = linearised_eigenvalues(cfg)
+        step = rg.auto_step(cfg, eig, cap=rg.AUTO_STEP_CAP)
+        assert step == expected
+        assert step <= 0.5 * largest_stable_step(4, eig) < 2 * step or step == rg.AUTO_STEP_CAP
+        assert start_step_warnings(_with_step(cfg, step), eig) == []
+        # the benchmark's first tables ran every graph at 0.01 s: graph 6 cannot take it
+        assert (start_step_warnings(_with_step(cfg, 0.01), eig) != []) == (k == 6)
