@@ -161,14 +161,15 @@ def _oracle(loop, actor_weights: torch.Tensor, x0: torch.Tensor):
 
 
 def gauge(loop, x0: torch.Tensor, actor_weights: torch.Tensor, critic_weights: torch.Tensor,
-          settings: GaugeSettings = GaugeSettings(), *, scenarios=None) -> dict:
+          settings: GaugeSettings = GaugeSettings(), *, scenarios=None, progress=None) -> dict:
     """The gauge of frozen policies from the initial states ``x0`` (S, N, n).
 
     ``actor_weights``/``critic_weights`` (S, N, M): per scenario the final learnt weights;
-    ``scenarios``: the run's scenario numbers of the S rows (default 0..S-1). Returns the report
-    (the content of ``gauge.json``; module docstring), with the arrays for the figure under
-    ``"_arrays"``.
+    ``scenarios``: the run's scenario numbers of the S rows (default 0..S-1); ``progress``: called
+    with a line of text at each phase and each evaluation of the best responses. Returns the
+    report (the content of ``gauge.json``; module docstring), with the figure's arrays under ``"_arrays"``.
     """
+    say = progress or (lambda message: None)
     clock = time.perf_counter()
     timing = {}
     S, N, n = x0.shape
@@ -183,6 +184,7 @@ def gauge(loop, x0: torch.Tensor, actor_weights: torch.Tensor, critic_weights: t
     # agent) J_i, the tail and stability on agent i's closure alone (FrozenNetwork's ``active``),
     # so that an agent whose cost is finite is reported as such beside agents that diverge
     t = time.perf_counter()
+    say(f"the learnt policies' costs: {S} scenario(s) x {N} agents, {grid.n_steps} RK4 steps")
     learnt = FrozenNetwork(loop, actor_weights, list(range(S)), [-1] * S)
     with torch.no_grad():
         _, _, traj = Shooter(learnt, grid).rollout(x0, record=True)
@@ -223,7 +225,9 @@ def gauge(loop, x0: torch.Tensor, actor_weights: torch.Tensor, critic_weights: t
         x0_pairs = x0[sc] * active[ag][..., None]
         frozen = FrozenNetwork(loop, actor_weights, sc, ag, active=active[ag])
         shooter = Shooter(frozen, grid, compile=settings.compile)
-        shoot = best_responses(shooter, x0_pairs, ag, max_iterations=settings.max_iterations)
+        say(f"best responses: L-BFGS on {len(pairs)} (scenario, agent) pairs, {settings.max_iterations} "
+            f"iterations at most")
+        shoot = best_responses(shooter, x0_pairs, ag, max_iterations=settings.max_iterations, progress=say)
         v_pieces = np.full((S, N, grid.n_pieces, loop.n_inputs), math.nan)
         for b, (s, i) in enumerate(pairs):
             # Both the learnt policy (v = 0) and the correction found are feasible policies: the
@@ -400,19 +404,19 @@ def load_run(run_dir) -> LoadedRun:
 
 
 def gauge_run(run_dir, settings: GaugeSettings = GaugeSettings(), *, figure: bool = True,
-              tensorboard: bool = True) -> dict:
+              tensorboard: bool = True, progress=None) -> dict:
     """Gauge the run in ``run_dir``; writes ``gauge.json``, ``gauge.png`` and TensorBoard
     scalars under ``gauge/`` there, and returns the report.
 
     ``run_dir`` may also be a :class:`aci.controller.Controller`, gauged from its ``x(0)`` and
     written nowhere, or its file (``Controller.save``), whose report goes to ``FILE.gauge.json``
-    and ``FILE.gauge.png`` beside it (no TensorBoard)."""
+    and ``FILE.gauge.png`` beside it (no TensorBoard). ``progress``: as :func:`gauge`'s."""
     from .trajectory import atomic_write, write_json
 
     clock = time.perf_counter()
     run = load_run(run_dir)
     report = gauge(run.loop, run.x0, run.actor_weights, run.critic_weights, settings,
-                   scenarios=run.scenarios)
+                   scenarios=run.scenarios, progress=progress)
     arrays = report.pop("_arrays")
     if isinstance(run_dir, (str, PathLike)) and not Path(run_dir).is_file():  # a run directory
         run_dir = Path(run_dir)
@@ -576,7 +580,8 @@ def main(argv=None) -> int:
             ShootingGrid(args.horizon, args.step, args.control_horizon, args.control_step),
             max_iterations=args.max_iterations, cloud_scale=args.cloud_scale,
             cloud_points=args.cloud_points, compile=not args.no_compile)
-        report = gauge_run(args.run_dir, settings, figure=not args.no_figure)
+        report = gauge_run(args.run_dir, settings, figure=not args.no_figure,  # progress on stderr
+                           progress=lambda line: print(f"aci.gauge: {line}", file=sys.stderr, flush=True))
     except GaugeError as err:
         print(f"aci.gauge: {err}", file=sys.stderr)
         return 2

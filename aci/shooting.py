@@ -403,8 +403,9 @@ class ShootingResult:
 
 
 def best_responses(shooter: Shooter, x0: torch.Tensor, agent: torch.Tensor, *,
-                   max_iterations: int) -> ShootingResult:
-    """L-BFGS on the corrections of the batch, from ``v = 0`` (docs/method.md#gauge).
+                   max_iterations: int, progress=None) -> ShootingResult:
+    """L-BFGS on the corrections of the batch, from ``v = 0`` (docs/method.md#gauge);
+    ``progress``, if given, is called with a line of text after each evaluation.
 
     The decision variable is ``w = sqrt(dt_v) v``, so that ``sum_k w_k' R w_k`` is the control
     cost of the pieces: the Hessian is near ``2 R`` whatever the piece width.
@@ -425,6 +426,9 @@ def best_responses(shooter: Shooter, x0: torch.Tensor, agent: torch.Tensor, *,
         loss = objective().sum()
         loss.backward()
         count["evaluations"] += 1
+        if progress is not None:
+            progress(f"best responses: evaluation {count['evaluations']}, sum of the costs "
+                     f"{float(loss):.8g}, {time.perf_counter() - start:.0f} s")
         return loss
 
     start = time.perf_counter()

@@ -270,7 +270,15 @@ def test_cli_gauges_a_run(tmp_path, capsys):
     assert report["scenarios"][0]["step_check"]["ok"]  # RK4 at 0.1 s on a loop at rate ~1
     assert (out / "gauge.png").is_file()
     assert list(out.glob("events.out.tfevents.*.gauge"))
-    assert "eps-Nash" in capsys.readouterr().out
+    captured = capsys.readouterr()
+    assert "eps-Nash" in captured.out
+    # progress on stderr: the phases, then one line per evaluation of the best responses, whose
+    # count the report keeps
+    lines = captured.err.splitlines()
+    assert lines[0].startswith("aci.gauge: the learnt policies' costs: 1 scenario(s) x 1 agents, 80 RK4 steps")
+    assert lines[1].startswith("aci.gauge: best responses: L-BFGS on 1 (scenario, agent) pairs")
+    evaluations = [line for line in lines if line.startswith("aci.gauge: best responses: evaluation")]
+    assert len(evaluations) == report["optimiser"]["evaluations"] > 0
 
 
 def _cli_error(args, capsys):
