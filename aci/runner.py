@@ -32,7 +32,16 @@ from .provenance import markdown as provenance_markdown
 from .provenance import provenance
 from .records import RecordPolicy, RecordStream
 from .solver import export_solver_state, import_solver_state, run_simulation, steps_taken
-from .trajectory import PARTS, Trajectory, atomic_write, block_start, scenario_statistics, summarize, write_json
+from .trajectory import (
+    PARTS,
+    Trajectory,
+    actors_at_bound,
+    atomic_write,
+    block_start,
+    scenario_statistics,
+    summarize,
+    write_json,
+)
 from .warm_start import is_warm_start
 
 
@@ -356,6 +365,9 @@ def run_experiment(cfg, out_dir: Path, *, quiet: bool = False, figures: bool = T
                                 divergence=[divergence[b] for b in sorted(divergence)],
                                 interrupted=status == "interrupted", signal=request.name)
             summary["compile"] = {"compiled": compiling, "reason": compile_reason}
+            at_bound = actors_at_bound(traj, [a.actor.bound for a in cfg.agents])
+            if at_bound:
+                summary["actors_at_bound"] = at_bound
             if stopped and status == "complete":
                 summary.update(stopped="callback", stop_reason=stopped["reason"])
             summary["provenance"] = run_provenance

@@ -215,6 +215,10 @@ def _main(args, where: dict) -> int:
               f"{summary['step_size']:g} s ({summary['method']}); run directory: {out}")
         print(verdict(summary, cfg.scenarios.consensus_tolerance)
               + (" [scenario 0]" if "scenarios" in summary else ""))
+        if summary.get("actors_at_bound"):
+            print(f"warning: the actors of agents {summary['actors_at_bound']} end at their projection "
+                  f"bound (actor.bound): the projection, not the critic, shapes their policies; "
+                  f"raise actor.bound (docs/guide.md#run-directory)")
     return 0
 
 

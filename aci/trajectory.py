@@ -16,6 +16,7 @@ holds the whole trajectory in memory.
 from __future__ import annotations
 
 import json
+import math
 import os
 import tempfile
 import zipfile
@@ -345,6 +346,15 @@ def failed_agents(final_x: np.ndarray, tolerance: float) -> list[int]:
     ``final_x`` (N, n)."""
     norms = np.linalg.norm(final_x, axis=-1)
     return [i + 1 for i in range(len(norms)) if not norms[i] < tolerance]
+
+
+def actors_at_bound(traj: Trajectory, bounds, *, fraction: float = 0.999) -> list[int]:
+    """The agents (1-based) whose final ``||Wa_i||`` is at least ``fraction`` of their projection
+    bound (``bounds[i]``, ``actor.bound``) in some scenario: the projection, not the critic, then
+    shapes their policy (``Wa`` can sit at the bound while ``||Wc||`` is far beyond it)."""
+    norms = np.linalg.norm(traj.last("actor_weights"), axis=-1)  # (B, N); padded weights are 0
+    return [i + 1 for i, bound in enumerate(bounds)
+            if math.isfinite(bound) and bool((norms[:, i] >= fraction * bound).any())]
 
 
 def summarize(traj: Trajectory, *, wall_time_s: float, n_steps: int, step_size: float,

@@ -109,6 +109,11 @@ def config_dict(g: dict, method: str, *, starts: int, duration: float, step: flo
         m_max = max(features(len(graph.support(i))) for i in range(g["n_agents"]))
         cfg["extrapolation"]["n_points"] = max(150, math.ceil(1.5 * m_max))
         cfg["extrapolation"]["stability_gate"] = True  # aci/stability_gate.py: graphs 23 and 44 failed without it
+        # no projection ball for the actor: the evaluated critics of graphs 6 and 20 reach
+        # ||Wc|| ~ 1e3, and an actor held at configs/five_agents_extrapolation.yaml's bound of 100
+        # follows the projection, not the critic (an unstable loop stuck at ||x|| ~ 1.5); the
+        # gate, not the ball, keeps the policies stabilising
+        d["actor"]["bound"] = math.inf
         g["max_features"] = m_max
         if step is not None:
             cfg["solver"]["step_size"] = step

@@ -159,3 +159,23 @@ def test_summary_says_consensus_and_names_the_agents_that_fail(tmp_path, capsys,
     assert summary["consensus"] is (not expected[0])
     for b, s in enumerate(summary["scenarios"]["per_scenario"]):
         assert s["failed_agents"] == expected[b] and s["consensus"] is (not expected[b])
+
+
+def test_actors_held_at_their_projection_bound_are_named(tmp_path, capsys):
+    # agent 1 of the five-agent network starts at ||Wa|| = 1.118 ([0.5, 1, 0, 0, 0, 0]): a bound
+    # of 1.118034 (sqrt(1.25) rounded up) holds it there from the start, as the critic pulls it
+    # outwards; a bound of 100 holds nobody
+    run_dir = {}
+    for bound in (1.118034, 100.0):
+        out = tmp_path / f"run_{bound:g}"
+        code = main(["--config", FIVE, "--set", "solver.duration=0.05", "--set", "solver.compile=false",
+                     "--set", f"agents.1.actor.bound={bound}", "--out", str(out), "--no-figures"])
+        assert code == 0
+        run_dir[bound] = json.loads((out / "summary.json").read_text()), capsys.readouterr().out
+    summary, printed = run_dir[1.118034]
+    traj_norm = np.linalg.norm(summary["agents"][0]["actor_weights"])
+    assert traj_norm >= 0.999 * 1.118034
+    assert summary["actors_at_bound"] == [1]
+    assert "warning: the actors of agents [1] end at their projection bound" in printed
+    summary, printed = run_dir[100.0]
+    assert "actors_at_bound" not in summary and "projection bound" not in printed
