@@ -63,6 +63,10 @@ from jax import lax  # noqa: E402
 NEWTON_ITERATIONS = 8
 IDENTIFIER_NAMES = ("xhat", "W", "V", "v", "xtilde0")
 CRITIC_NAMES = ("Wc", "gamma")
+COMPOSED_PAIRS_UP_TO = 64
+"""Agents up to which :class:`JaxACI` reads the basis's factors through the composed lists
+(one kernel; at N = 5 the number of kernels is the cost), beyond which in two steps (less
+arithmetic: at N = 1000 the arithmetic is the cost)."""
 DEFAULT_RESET_EVERY = 0.01
 """Seconds between gain resets when the config names none (aci's record interval)."""
 
@@ -457,6 +461,25 @@ class JaxACI(EinsumJaxACI):
         one_pq = np.concatenate([one_p, one_q], 1).reshape(N, 2 * M, K * n)
         self.pq_index = jnp.asarray(one_pq.argmax(-1))  # p_m then q_m, into the flat (K n) values
         self.pq_mask = jnp.asarray(one_pq.max(-1))  # 0 for the padded features
+        # Upsilon, the neighbourhood gather and the pick of E[p_m], E[q_m] are linear in the
+        # agents' values: composed once into one padded list per feature, so that
+        # (E[p_m], E[q_m]) = sum_k pq_weight[i, m, k] v_flat[pq_source[i, m, k]] is one gather
+        # and one sum from v (x, or Fhat for omega) instead of three dependent kernels
+        pq = np.asarray(self.pq_index)  # (N, 2M): slot * n + component
+        slot, comp = pq // n, pq % n
+        h = hood[np.arange(N)[:, None], slot]  # the agent whose Upsilon feature m reads
+        Lh = np.asarray(self.hood_weights)
+        self.pq_source = jnp.asarray(hood[h] * n + comp[..., None])  # (N, 2M, K) into v.ravel()
+        pick = mask[np.arange(N)[:, None], slot] * np.asarray(self.pq_mask)  # 0: a padded slot or feature
+        self.pq_weight = jnp.asarray(Lh[h] * pick[..., None])
+        self.pq_agent, self.pq_pick = jnp.asarray(h * n + comp), jnp.asarray(pick)  # the same from Upsilon(v)
+        self.compose_pairs = N <= COMPOSED_PAIRS_UP_TO
+        self.C_p1, self.C_q1 = self.C_p[..., 1], self.C_q[..., 1]  # g = [0, c]': only row 1 of L_sigma is read
+        # sum_k E_k' Qw_k E_k in the basis's coordinates: sum_m r_basis[m] E[p_m] E[q_m], with
+        # Q_dd on a square and Q_de + Q_ed on a product (every slot's own monomials are in the basis)
+        Qw = np.asarray(self.Qw)[np.arange(N)[:, None], slot[:, :M], comp[:, :M], comp[:, M:]]
+        own_block = (slot[:, :M] == slot[:, M:]) & (np.asarray(self.pq_mask)[:, :M] > 0)
+        self.r_basis = jnp.asarray(np.where(own_block, Qw * (1 + (comp[:, :M] != comp[:, M:])), 0.0))
         self.r_scalar = jnp.asarray(np.asarray(self.R)[:, 0, 0])
         self.r_inv_scalar = jnp.asarray(np.asarray(self.R_inv)[:, 0, 0])
         self.probe_on = bool(np.any(np.asarray(self.probe_amplitude) != 0))
@@ -469,25 +492,36 @@ class JaxACI(EinsumJaxACI):
         return ("x", *(IDENTIFIER_NAMES if self.dnn else ()), *critic, "Wa", "cost")
 
     # ------------------------------------------------------------------ right-hand side
-    def _hoods(self, v):
-        """``Upsilon(v)_k`` at every agent's slots ``k``, (N, K, n), zero in the padded ones."""
-        e = jnp.sum(self.hood_weights[..., None] * v[self.hood_index], 1)  # Upsilon(v) (N, n)
-        return e[self.hood_index] * self.slot_mask[..., None]
-
-    def _pairs(self, hood_values):
-        """``(V[p_m], V[q_m])`` of the flat neighbourhood values (N, K, n): two (N, M)."""
-        vpq = jnp.take_along_axis(hood_values.reshape(self.N, -1), self.pq_index, 1) * self.pq_mask
+    def _pairs(self, v):
+        """``(Upsilon(v)[p_m], Upsilon(v)[q_m])`` of every agent's neighbourhood, from the agents'
+        values ``v`` (N, n), two (N, M). Few agents: one gather and one sum through the composed
+        lists (``pq_source``, ``pq_weight``: 2 M K reads an agent, one kernel); many: ``Upsilon(v)``
+        first (K reads an agent and component), then the pick (2 M reads), which is less
+        arithmetic (1000 agents: 1.3x faster)."""
+        if self.compose_pairs:
+            vpq = jnp.sum(v.reshape(-1)[self.pq_source] * self.pq_weight, -1)
+        else:
+            vpq = self._upsilon(v).reshape(-1)[self.pq_agent] * self.pq_pick
         return vpq[:, :self.M], vpq[:, self.M:]
 
+    def _upsilon(self, v):
+        """``Upsilon(v) = (L + A0) v`` (N, n) through the padded neighbour list."""
+        return jnp.sum(self.hood_weights[..., None] * v[self.hood_index], 1)
+
     def _terms(self, t, s):
-        x, Wa = s["x"], s["Wa"]
+        x, Wa, Wc = s["x"], s["Wa"], s["Wc"]
         x1, x2 = x[:, 0], x[:, 1]
         c = jnp.cos(2 * x1) + 2  # g(x) = [0, c]'
-        E = self._hoods(x)  # (N, K, n)
-        ep, eq = self._pairs(E)
-        L_sigma = eq[..., None] * self.C_p + ep[..., None] * self.C_q  # (N, M, n)
-        gL = c[:, None] * L_sigma[..., 1]  # g' L_sigma (N, M)
-        u = -0.5 * self.r_inv_scalar * jnp.sum(gL * Wa, -1)  # (N,)
+        ep, eq = self._pairs(x)  # E[p_m], E[q_m] (N, M)
+        gL_c = eq * self.C_p1 + ep * self.C_q1  # g' L_sigma / c (N, M)
+        actor = -self.eta_a[:, None] * (Wa - Wc)  # the actor's rate before proj
+        # the sums over the basis in one reduction (one kernel, not four): gL_c . Wa (u),
+        # E' Qw E in the basis's coordinates (r), and ||Wa||^2, Wa . rate for proj
+        terms = [gL_c * Wa, self.r_basis * ep * eq, Wa * Wa]
+        if not self.has_extra_actor_term:
+            terms.append(Wa * actor)
+        sums = jnp.sum(jnp.stack(terms, 1), -1)
+        u = -0.5 * self.r_inv_scalar * c * sums[:, 0]  # (N,)
         u_applied = u
         if self.probe_on:
             t = jnp.asarray(t, dtype=x.dtype)
@@ -501,11 +535,17 @@ class JaxACI(EinsumJaxACI):
             rates.update(ident)
         else:
             F_hat = jnp.stack([f0, f1 + c * u], -1)
-        r = jnp.sum(E[..., :, None] * self.Qw * E[..., None, :], (1, 2, 3)) + self.r_scalar * u * u
+        r = sums[:, 1] + self.r_scalar * u * u
         rates["cost"] = r
-        aux = dict(r=r, gL=gL)
+        aux = dict(r=r, gL=c[:, None] * gL_c, Wc=Wc, actor=actor, Wa_norm2=sums[:, 2])
+        if not self.has_extra_actor_term:
+            aux["Wa_outward"] = sums[:, 3]
         if self.needs_omega:
-            up, uq = self._pairs(self._hoods(F_hat))
+            # Upsilon(Fhat) first, then the pairs from it: XLA fuses Fhat into the gather that
+            # reads it, and from Fhat itself each of the 2 M K values read would recompute its
+            # cosine (200 an evaluation for five agents, 1.5x slower than these 20)
+            upq = self._upsilon(F_hat).reshape(-1)[self.pq_agent] * self.pq_pick
+            up, uq = upq[:, :self.M], upq[:, self.M:]
             aux["omega"] = eq * up + ep * uq  # (N, M)
         return rates, aux
 
@@ -533,6 +573,12 @@ class JaxACI(EinsumJaxACI):
                        "xtilde0": jnp.zeros_like(xtilde)}
 
     def _actor_rate(self, Wa, Wc, aux):
+        """``Wc = None``: the critic of the evaluation's state, whose sums for proj came with
+        the evaluation (``aux``); else the rate for another ``Wc`` (the split step's, after its
+        first half flow)."""
+        if Wc is None and "Wa_outward" in aux:
+            return _project_vector(Wa, aux["actor"], self.bound, aux["Wa_norm2"], aux["Wa_outward"])
+        Wc = aux["Wc"] if Wc is None else Wc
         diff = Wa - Wc
         rate = -self.eta_a[:, None] * diff
         if self.has_extra_actor_term:
@@ -543,20 +589,26 @@ class JaxACI(EinsumJaxACI):
             rate = rate - (scale * jnp.sum(gL * diff, -1))[:, None] * gL
         return _project_vector(Wa, rate, self.bound)
 
+    def _nonstiff(self, t, s):
+        rates, aux = self._terms(t, s)
+        rates["Wa"] = self._actor_rate(s["Wa"], None, aux)
+        return rates, aux
+
     def rhs(self, t, s):
         """``y' = F(t, y)`` of one scenario, as a dict like the state (with the ``evaluation``
         update, without ``Wc``: it does not flow)."""
         rates, aux = self._terms(t, s)
         Wc = s["Wc"]
-        rates["Wa"] = self._actor_rate(s["Wa"], Wc, aux)
+        rates["Wa"] = self._actor_rate(s["Wa"], None, aux)
         if self.evaluation:
             return {k: rates[k] for k in self.names if k != "Wc"}
         omega, gamma = aux["omega"], s["gamma"]
-        delta = aux["r"] + jnp.sum(Wc * omega, -1)
-        g_omega = jnp.sum(gamma * omega[:, None, :], -1)
-        norm = 1.0 + self.nu * jnp.sum(omega * g_omega, -1)
-        rates["Wc"] = -(self.eta_c * delta / norm)[:, None] * g_omega
-        gamma_dot = -(self.eta_c / norm)[:, None, None] * g_omega[:, :, None] * g_omega[:, None, :]
+        # gamma omega and Wc . omega in one reduction: Wc as an extra row of gamma
+        g_ext = jnp.sum(jnp.concatenate([gamma, Wc[:, None, :]], 1) * omega[:, None, :], -1)
+        g_omega, delta = g_ext[:, :-1], aux["r"] + g_ext[:, -1]
+        gain = self.eta_c / (1.0 + self.nu * jnp.sum(omega * g_omega, -1))  # eta_c / norm: one divide
+        rates["Wc"] = -(delta * gain)[:, None] * g_omega
+        gamma_dot = -gain[:, None, None] * g_omega[:, :, None] * g_omega[:, None, :]
         if self.has_forgetting:
             gamma_dot = gamma_dot + (self.eta_c * self.forgetting)[:, None, None] * gamma
         rates["gamma"] = gamma_dot
@@ -729,10 +781,11 @@ def _project(weights, rate, bound):
     return rate - radial[:, None, None] * weights
 
 
-def _project_vector(weights, rate, bound):
-    """``proj`` of docs/method.md#critic-and-actor for ``Wa`` (N, M): keeps ``||Wa_i|| <= bound_i``."""
-    norm2 = jnp.sum(weights * weights, -1)
-    outward = jnp.sum(weights * rate, -1)
+def _project_vector(weights, rate, bound, norm2=None, outward=None):
+    """``proj`` of docs/method.md#critic-and-actor for ``Wa`` (N, M): keeps ``||Wa_i|| <= bound_i``.
+    ``norm2 = ||weights||^2`` and ``outward = weights . rate`` per agent, if the caller has them."""
+    norm2 = jnp.sum(weights * weights, -1) if norm2 is None else norm2
+    outward = jnp.sum(weights * rate, -1) if outward is None else outward
     active = (norm2 >= bound**2) & (outward > 0)
     radial = jnp.where(active, outward / jnp.maximum(norm2, 1e-300), 0.0)
     return rate - radial[:, None] * weights
