@@ -6,7 +6,9 @@ Usage (from the repository root)::
 
 Times a ``lax.scan`` of 1,000 RK4 steps (dt = 5e-5) and of 1,000 split steps (dt = 5e-4) of
 each version, in turn, ``--runs`` times, and prints the median CPU time per step
-(``time.process_time``: on a shared machine the other jobs inflate it less than wall time).
+(``time.process_time``: on a shared machine the other jobs inflate it less than wall time; with
+XLA on one thread it counts one thread) and the best wall time. Pin it to one core
+(``taskset -c 0``) on a shared machine.
 docs/jax_baseline.md#what-made-the-baseline-fast quotes it.
 """
 
@@ -22,7 +24,10 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
     __package__ = "benchmarks"
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1")
+# one thread: Eigen's off, and PJRT_NPROC=1 sizes the CPU client's pool, on which XLA otherwise
+# runs independent kernels side by side (benchmarks/run.py's ONE_THREAD_XLA)
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+os.environ.setdefault("PJRT_NPROC", "1")
 
 import jax  # noqa: E402
 import numpy as np  # noqa: E402
@@ -47,22 +52,26 @@ def main(argv=None):
     models = {"EinsumJaxACI": jax_baseline.EinsumJaxACI.from_config(cfg),
               "JaxACI": jax_baseline.JaxACI.from_config(cfg)}
     n = args.steps
-    print(f"load average {os.getloadavg()[0]:.2f}; CPU us per step, median of {args.runs}")
+    print(f"load average {os.getloadavg()[0]:.2f}; us per step: CPU the median, wall the best of {args.runs}")
     for method, h in (("rk4", 5e-5), ("split_rk4", 5e-4)):
         fns = {k: (lambda m=m, h=h, method=method: jax.block_until_ready(
                    m.simulate(m.from_framework(parts), 0.37, h, method, 1, n)))
                for k, m in models.items()}
         for f in fns.values():
             f()  # compile
-        samples = {k: [] for k in fns}
+        samples, wall = {k: [] for k in fns}, {k: [] for k in fns}
         for _ in range(args.runs):
             for k, f in fns.items():
-                start = time.process_time()
+                start, start_wall = time.process_time(), time.perf_counter()
                 f()
                 samples[k].append(time.process_time() - start)
+                wall[k].append(time.perf_counter() - start_wall)
         med = {k: float(np.median(v)) * 1e6 / n for k, v in samples.items()}
-        print(f"{method}: " + ", ".join(f"{k} {v:.1f}" for k, v in med.items())
-              + f"; first / now {med['EinsumJaxACI'] / med['JaxACI']:.2f}x")
+        best = {k: min(v) * 1e6 / n for k, v in wall.items()}
+        print(f"{method}: CPU " + ", ".join(f"{k} {v:.1f}" for k, v in med.items())
+              + f"; first / now {med['EinsumJaxACI'] / med['JaxACI']:.2f}x | best wall "
+              + ", ".join(f"{k} {v:.1f}" for k, v in best.items())
+              + f"; first / now {best['EinsumJaxACI'] / best['JaxACI']:.2f}x")
 
 
 if __name__ == "__main__":

@@ -424,13 +424,17 @@ def section_batch(rep: Report, args):
                 rep.target(f"B = 256 costs <= 8x B = 1 per step ({mode})", f"{r:.1f}x", r <= 8)
 
 
-ONE_THREAD_XLA = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-"""XLA on one thread, as torch (``OMP_NUM_THREADS=1``) and NumPy run here."""
+ONE_THREAD_XLA = {"XLA_FLAGS": "--xla_cpu_multi_thread_eigen=false", "PJRT_NPROC": "1"}
+"""XLA on one thread, as torch (``OMP_NUM_THREADS=1``) and NumPy run here: Eigen's own threads
+off, and ``PJRT_NPROC=1`` sizes the CPU client's thread pool, on which XLA's runtime otherwise
+runs independent kernels of one program side by side (the first JAX version used a second
+thread for ~45% of its work, unless the process was pinned to one core)."""
 
 
 def _import_jax():
     """The JAX baseline, or None where JAX is not installed (the ``bench`` extra)."""
-    os.environ.setdefault("XLA_FLAGS", ONE_THREAD_XLA)  # read when JAX starts its backend
+    for name, value in ONE_THREAD_XLA.items():  # read when JAX starts its backend
+        os.environ.setdefault(name, value)
     try:
         import jax
 
@@ -502,8 +506,9 @@ def section_jax(rep: Report, args):
         return
     rep.add("The same equations written the way a user who cares about speed would: vectorised "
             "over agents (padded bases), `jax.jit`, `lax.scan` over the steps, `jax.vmap` over "
-            f"scenarios; JAX {jax.__version__}, float64, `XLA_FLAGS={os.environ['XLA_FLAGS']}` "
-            f"(one thread, as torch's {torch.get_num_threads()} and NumPy's). It imports nothing "
+            f"scenarios; JAX {jax.__version__}, float64, `XLA_FLAGS={os.environ['XLA_FLAGS']}`, "
+            f"`PJRT_NPROC={os.environ.get('PJRT_NPROC')}` (one thread, as torch's "
+            f"{torch.get_num_threads()} and NumPy's). It imports nothing "
             "from aci. aci's numbers are its compiled steps (`torch.compile`, the calls in "
             "steady state as `Integrator` makes them), timed in turn with JAX's in this run.", "")
     cfg = five_agents(args)
