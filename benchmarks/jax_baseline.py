@@ -436,7 +436,21 @@ class JaxACI(EinsumJaxACI):
       extrapolation's ``evaluation`` update (the critic is set at events and does not flow),
       neither ``omega`` nor the critic's rates, and ``gamma`` is not in the state;
     - the split step carries its end evaluation into the next step's first stage (as aci's
-      does): four evaluations a step instead of five.
+      does): four evaluations a step instead of five;
+    - for five agents the number of XLA kernels, ~0.13 us each, not the arithmetic, is the
+      cost, so: the sums over the basis are one reduction (``g' L_sigma . Wa`` for ``u``,
+      ``E' Qw E`` written in the basis's coordinates as ``sum_m r_basis[m] E[p_m] E[q_m]``,
+      and proj's ``||Wa||^2`` and ``Wa . rate``); ``gamma omega`` and ``Wc . omega`` are one
+      (``Wc`` as an extra row of ``gamma``); the critic's gain ``eta_c / norm`` is its one
+      divide; up to :data:`COMPOSED_PAIRS_UP_TO` agents ``E[p_m]``, ``E[q_m]`` are read from
+      ``x`` with one gather through the composed linear maps (Upsilon, the neighbourhood, the
+      pick), beyond it in two steps, which is less arithmetic;
+    - not done, because slower: one concatenate for fewer than 9 components (XLA's CPU
+      compiler fuses a concatenate of at most 8 operands with their producers and the fused
+      loop evaluates every operand's expression at every element: RK4 with ``x``, ``xhat``,
+      ``v`` stacked had 55 kernels, not 85, and was 1.1x slower); ``omega``'s factors read
+      from ``Fhat`` through the composed lists (XLA fuses ``Fhat`` into the gather and
+      recomputes its cosine for each of the 2 M K reads).
     """
 
     @classmethod

@@ -208,3 +208,22 @@ def test_gain_reset_acts_on_the_real_block_only():
     np.testing.assert_array_equal(out[0, :Mi, :Mi], 20 * np.eye(Mi))
     np.testing.assert_array_equal(out[0, Mi:, :], 0.0)
     np.testing.assert_array_equal(out[1:], gamma[1:])
+
+
+def test_composed_and_two_step_reads_of_the_basis_factors_agree():
+    """JaxACI reads E[p_m], E[q_m] through composed (index, weight) lists up to
+    COMPOSED_PAIRS_UP_TO agents and as Upsilon, then the pick, beyond: the same right-hand side
+    to rounding at five agents (the 200-agent test covers the two-step path against aci)."""
+    cfg = _config("dnn")
+    ex = build(cfg)
+    model = JaxACI.from_config(cfg)
+    assert model.compose_pairs
+    state = {k: v[0] for k, v in model.from_framework(_parts(ex.loop, perturbed_state(ex, seed=2))).items()}
+    composed = jax.jit(model.rhs)(0.37, state)
+    model.compose_pairs = False
+    two_step = jax.jit(model.rhs)(0.37, state)
+    assert quantity_difference(composed, two_step) < 1e-13
+    # the check can fail: a feature's weights off shifts the rates
+    model.compose_pairs = True
+    model.pq_weight = model.pq_weight.at[0, 0].multiply(1.01)
+    assert quantity_difference(jax.jit(model.rhs)(0.37, state), two_step) > 1e-6
