@@ -9,7 +9,7 @@ aci (to 1e-9 over 1 s with the exact drift, over 0.25 s with the DNN identifier)
 ``benchmarks/run.py`` times it against aci in the same run.
 
 Two versions of the same equations: :class:`JaxACI`, the baseline (contractions as broadcast
-multiplies and sums, neighbour lists, a flat state for Runge-Kutta; its docstring lists what
+multiplies and sums, neighbour lists, a flat state for Runge-Kutta where it pays; its docstring lists what
 makes it fast), and :class:`EinsumJaxACI`, the first version (index gathers and ``einsum``, a
 dense ``N x N`` Laplacian), kept so that the benchmark times the two in the same run.
 
@@ -430,8 +430,9 @@ class JaxACI(EinsumJaxACI):
     - ``Upsilon`` is a weighted sum over the padded neighbour list, not a dense (N, N) product,
       so that N = 1000 costs ~ N, not N^2 (for five agents the dense broadcast product was no
       faster);
-    - the state that Runge-Kutta moves is one flat vector, so that a stage's ``y + c h k`` is one
-      fused loop, not one per component;
+    - the state that Runge-Kutta moves is one flat vector where XLA fuses its concatenate (up
+      to 8 components: the split step, extrapolation's step), so that a stage's ``y + c h k`` is
+      one fused loop, not one per component; beyond (RK4 with the DNN identifier, 9) a dict;
     - what a config does not use is not computed: the probe when every amplitude is zero; with
       extrapolation's ``evaluation`` update (the critic is set at events and does not flow),
       neither ``omega`` nor the critic's rates, and ``gamma`` is not in the state;
@@ -649,9 +650,10 @@ class JaxACI(EinsumJaxACI):
             gamma = gamma * half
         return dict(s, Wc=Wc, gamma=gamma)
 
-    # The integrators work on one flat vector of the components that Runge-Kutta moves (the
-    # ``moving`` ones, in the order of :attr:`names`): a stage's ``y + c h k`` is then one
-    # fused loop, not one per component (ten with the DNN identifier). The others (``held``:
+    # The integrators work on the components that Runge-Kutta moves (the ``moving`` ones, in
+    # the order of :attr:`names`) as one flat vector where XLA fuses its concatenate (up to 8
+    # components: a stage's ``y + c h k`` is then one fused loop), else as a dict
+    # (:meth:`_is_flat`). The others (``held``:
     # ``xtilde0``; the critic in a split step, which its exact flow moves; with the evaluation
     # update ``Wc``) stay a dict.
     def _shapes(self):
@@ -663,10 +665,22 @@ class JaxACI(EinsumJaxACI):
         held = {"xtilde0", "Wc", "gamma"} if split or self.evaluation else {"xtilde0"}
         return tuple(k for k in self.names if k not in held)
 
+    def _is_flat(self, names):
+        """Flat up to 8 components, a dict beyond: XLA's CPU compiler fuses a concatenate of at
+        most 8 operands into one loop with the rates' expressions (the split step's 7: 1.04x
+        faster than a dict), and a larger one is a copy of its own after one kernel a component
+        (RK4 with the DNN identifier's 9: a dict, whose stages XLA fuses into their readers,
+        is 1.1x faster)."""
+        return len(names) <= 8
+
     def _flat(self, parts, names):
+        if not self._is_flat(names):
+            return {k: parts[k] for k in names}
         return jnp.concatenate([parts[k].reshape(-1) for k in names])
 
     def _parts(self, y, names):
+        if not self._is_flat(names):
+            return dict(y)
         shapes, out, start = self._shapes(), {}, 0
         for k in names:
             size = math.prod(shapes[k])
@@ -679,7 +693,7 @@ class JaxACI(EinsumJaxACI):
         return self._terms(t, {**held, **self._parts(y, self._moving(True))})
 
     def split_carried(self, t, y, held, h, carried):
-        """The split step (:meth:`EinsumJaxACI.split_step`) of the flat state ``(y, held)``
+        """The split step (:meth:`EinsumJaxACI.split_step`) of the state ``(y, held)``
         with its first evaluation given (``carried``: the end evaluation of the step before, or
         :meth:`split_start`); returns the state and the end evaluation. The actor's rate is
         recomputed after the first half flow; the gain reset between two steps changes only
@@ -694,25 +708,26 @@ class JaxACI(EinsumJaxACI):
             return self._flat(rates, names)
 
         k1 = self._flat(dict(rates, Wa=self._actor_rate(Wa, held["Wc"], aux)), names)
-        k2 = f(t + 0.5 * h, y + 0.5 * h * k1)
-        k3 = f(t + 0.5 * h, y + 0.5 * h * k2)
-        k4 = f(t + h, y + h * k3)
-        y = y + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        k2 = f(t + 0.5 * h, _tree(lambda y, k1: y + 0.5 * h * k1, y, k1))
+        k3 = f(t + 0.5 * h, _tree(lambda y, k2: y + 0.5 * h * k2, y, k2))
+        k4 = f(t + h, _tree(lambda y, k3: y + h * k3, y, k3))
+        y = _tree(lambda y, k1, k2, k3, k4: y + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4), y, k1, k2, k3, k4)
         end = self._terms(t + h, {**held, **self._parts(y, names)})
         return y, self._critic_flow(held, end[1], 0.5 * h), end
 
     def rk4_carried(self, t, y, held, h, carried=None):
-        """Kutta's 3/8 rule (:meth:`EinsumJaxACI.rk4_step`) on the flat state ``(y, held)``."""
+        """Kutta's 3/8 rule (:meth:`EinsumJaxACI.rk4_step`) on the state ``(y, held)``."""
         names = self._moving(False)
 
         def f(t, y):
             return self._flat(self.rhs(t, {**held, **self._parts(y, names)}), names)
 
         k1 = f(t, y)
-        k2 = f(t + h / 3, y + h / 3 * k1)
-        k3 = f(t + 2 * h / 3, y + h * (k2 + -1 / 3 * k1))
-        k4 = f(t + h, y + h * (k1 - k2 + k3))
-        return y + h * 0.125 * (k1 + 3 * (k2 + k3) + k4), held, None
+        k2 = f(t + h / 3, _tree(lambda y, k1: y + h / 3 * k1, y, k1))
+        k3 = f(t + 2 * h / 3, _tree(lambda y, k1, k2: y + h * (k2 + -1 / 3 * k1), y, k1, k2))
+        k4 = f(t + h, _tree(lambda y, k1, k2, k3: y + h * (k1 - k2 + k3), y, k1, k2, k3))
+        return _tree(lambda y, k1, k2, k3, k4: y + h * 0.125 * (k1 + 3 * (k2 + k3) + k4),
+                     y, k1, k2, k3, k4), held, None
 
     def split_step(self, t, s, h):
         names = self._moving(True)
@@ -729,7 +744,7 @@ class JaxACI(EinsumJaxACI):
     @partial(jax.jit, static_argnums=(0, 4, 5, 6, 7))
     def simulate(self, s, t0, h, method="split_rk4", n_intervals=1, steps_per_interval=1,
                  batched=False):
-        """As :meth:`EinsumJaxACI.simulate`, on the flat state; the split steps carry their end
+        """As :meth:`EinsumJaxACI.simulate`, on the moving state (:meth:`_is_flat`); the split steps carry their end
         evaluation into the next step."""
         split = method == "split_rk4"
         names = self._moving(split)
@@ -754,7 +769,7 @@ class JaxACI(EinsumJaxACI):
                                                 jnp.arange(steps_per_interval))
             if "gamma" in held:
                 held = reset(held)
-            elif self.has_reset:  # RK4 moves gamma: reset it inside the flat vector
+            elif self.has_reset:  # RK4 moves gamma: reset it inside the moving state
                 y = flat(reset(parts(y)))
             return (y, held, carried), {**held, **parts(y)}
 
@@ -770,6 +785,11 @@ def _axpy(s, h, rate):
     """``s + h * rate`` for the components ``rate`` has (the others, the critic in a split
     stage, are left as they are)."""
     return {k: (v + h * rate[k]) if k in rate else v for k, v in s.items()}
+
+
+def _tree(f, *trees):
+    """``f`` component by component (``jax.tree.map``; an array is a tree of one)."""
+    return jax.tree.map(f, *trees)
 
 
 def _lin(a, c, b):
