@@ -432,7 +432,8 @@ class JaxACI(EinsumJaxACI):
       faster);
     - the state that Runge-Kutta moves is one flat vector where XLA fuses its concatenate (up
       to 8 components: the split step, extrapolation's step), so that a stage's ``y + c h k`` is
-      one fused loop, not one per component; beyond (RK4 with the DNN identifier, 9) a dict;
+      one fused loop, not one per component; beyond (RK4 with the DNN identifier, 9) a dict of
+      the components stacked by shape (:meth:`_is_flat`);
     - what a config does not use is not computed: the probe when every amplitude is zero; with
       extrapolation's ``evaluation`` update (the critic is set at events and does not flow),
       neither ``omega`` nor the critic's rates, and ``gamma`` is not in the state;
@@ -670,17 +671,26 @@ class JaxACI(EinsumJaxACI):
         most 8 operands into one loop with the rates' expressions (the split step's 7: 1.04x
         faster than a dict), and a larger one is a copy of its own after one kernel a component
         (RK4 with the DNN identifier's 9: a dict, whose stages XLA fuses into their readers,
-        is 1.1x faster)."""
+        is 1.1x faster). The dict holds the components of one shape stacked (``x``, ``xhat``,
+        ``v``; ``Wc``, ``Wa``): one kernel for their rates and one for their final update, not
+        one each (RK4: 62 kernels a step, not 71; 1.04x faster)."""
         return len(names) <= 8
+
+    def _blocks(self, names):
+        """``names`` grouped by shape, in order of first appearance."""
+        shapes, blocks = self._shapes(), {}
+        for k in names:
+            blocks.setdefault(shapes[k], []).append(k)
+        return list(blocks.values())
 
     def _flat(self, parts, names):
         if not self._is_flat(names):
-            return {k: parts[k] for k in names}
+            return {"+".join(b): jnp.stack([parts[k] for k in b]) for b in self._blocks(names)}
         return jnp.concatenate([parts[k].reshape(-1) for k in names])
 
     def _parts(self, y, names):
         if not self._is_flat(names):
-            return dict(y)
+            return {k: y["+".join(b)][j] for b in self._blocks(names) for j, k in enumerate(b)}
         shapes, out, start = self._shapes(), {}, 0
         for k in names:
             size = math.prod(shapes[k])
