@@ -573,9 +573,8 @@ class JaxACI(EinsumJaxACI):
         fhat = jnp.sum(W[:, :-1] * act[..., None], 1) + W[:, -1]  # W' [act; 1]
         mu = self.k_f * (xtilde - s["xtilde0"]) + v
         base = fhat + mu
-        zero = jnp.zeros_like(c)
-        xhat_dot = base + jnp.stack([zero, c * u_applied], -1)
-        F_hat = base + jnp.stack([zero, c * u], -1)
+        xhat_dot = jnp.stack([base[:, 0], base[:, 1] + c * u_applied], -1)
+        F_hat = jnp.stack([base[:, 0], base[:, 1] + c * u], -1)
         v_dot = (self.k_f * self.alpha_f + self.gamma_f) * xtilde + self.beta_1f * jnp.sign(xtilde)
         a = slope * jnp.sum(V * xhat_dot[:, :, None], 1)  # s' V' xhat', without the bias row
         a = jnp.concatenate([a, jnp.zeros_like(a[:, :1])], axis=1)
