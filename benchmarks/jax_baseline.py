@@ -9,7 +9,7 @@ aci (to 1e-9 over 1 s with the exact drift, over 0.25 s with the DNN identifier)
 ``benchmarks/run.py`` times it against aci in the same run.
 
 Two versions of the same equations: :class:`JaxACI`, the baseline (contractions as broadcast
-multiplies and sums, neighbour lists, a flat state for Runge-Kutta; its docstring lists what
+multiplies and sums, neighbour lists, a flat state for Runge-Kutta where it pays; its docstring lists what
 makes it fast), and :class:`EinsumJaxACI`, the first version (index gathers and ``einsum``, a
 dense ``N x N`` Laplacian), kept so that the benchmark times the two in the same run.
 
@@ -63,6 +63,10 @@ from jax import lax  # noqa: E402
 NEWTON_ITERATIONS = 8
 IDENTIFIER_NAMES = ("xhat", "W", "V", "v", "xtilde0")
 CRITIC_NAMES = ("Wc", "gamma")
+COMPOSED_PAIRS_UP_TO = 64
+"""Agents up to which :class:`JaxACI` reads the basis's factors through the composed lists
+(one kernel; at N = 5 the number of kernels is the cost), beyond which in two steps (less
+arithmetic: at N = 1000 the arithmetic is the cost)."""
 DEFAULT_RESET_EVERY = 0.01
 """Seconds between gain resets when the config names none (aci's record interval)."""
 
@@ -426,13 +430,29 @@ class JaxACI(EinsumJaxACI):
     - ``Upsilon`` is a weighted sum over the padded neighbour list, not a dense (N, N) product,
       so that N = 1000 costs ~ N, not N^2 (for five agents the dense broadcast product was no
       faster);
-    - the state that Runge-Kutta moves is one flat vector, so that a stage's ``y + c h k`` is one
-      fused loop, not one per component;
+    - the state that Runge-Kutta moves is one flat vector where XLA fuses its concatenate (up
+      to 8 components: the split step, extrapolation's step), so that a stage's ``y + c h k`` is
+      one fused loop, not one per component; beyond (RK4 with the DNN identifier, 9) a dict of
+      the components stacked by shape (:meth:`_is_flat`);
     - what a config does not use is not computed: the probe when every amplitude is zero; with
       extrapolation's ``evaluation`` update (the critic is set at events and does not flow),
       neither ``omega`` nor the critic's rates, and ``gamma`` is not in the state;
     - the split step carries its end evaluation into the next step's first stage (as aci's
-      does): four evaluations a step instead of five.
+      does): four evaluations a step instead of five;
+    - for five agents the number of XLA kernels, ~0.13 us each, not the arithmetic, is the
+      cost, so: the sums over the basis are one reduction (``g' L_sigma . Wa`` for ``u``,
+      ``E' Qw E`` written in the basis's coordinates as ``sum_m r_basis[m] E[p_m] E[q_m]``,
+      and proj's ``||Wa||^2`` and ``Wa . rate``); ``gamma omega`` and ``Wc . omega`` are one
+      (``Wc`` as an extra row of ``gamma``); the critic's gain ``eta_c / norm`` is its one
+      divide; up to :data:`COMPOSED_PAIRS_UP_TO` agents ``E[p_m]``, ``E[q_m]`` are read from
+      ``x`` with one gather through the composed linear maps (Upsilon, the neighbourhood, the
+      pick), beyond it in two steps, which is less arithmetic;
+    - not done, because slower: one concatenate for fewer than 9 components (XLA's CPU
+      compiler fuses a concatenate of at most 8 operands with their producers and the fused
+      loop evaluates every operand's expression at every element: RK4 with ``x``, ``xhat``,
+      ``v`` stacked had 55 kernels, not 85, and was 1.1x slower); ``omega``'s factors read
+      from ``Fhat`` through the composed lists (XLA fuses ``Fhat`` into the gather and
+      recomputes its cosine for each of the 2 M K reads).
     """
 
     @classmethod
@@ -457,6 +477,25 @@ class JaxACI(EinsumJaxACI):
         one_pq = np.concatenate([one_p, one_q], 1).reshape(N, 2 * M, K * n)
         self.pq_index = jnp.asarray(one_pq.argmax(-1))  # p_m then q_m, into the flat (K n) values
         self.pq_mask = jnp.asarray(one_pq.max(-1))  # 0 for the padded features
+        # Upsilon, the neighbourhood gather and the pick of E[p_m], E[q_m] are linear in the
+        # agents' values: composed once into one padded list per feature, so that
+        # (E[p_m], E[q_m]) = sum_k pq_weight[i, m, k] v_flat[pq_source[i, m, k]] is one gather
+        # and one sum from v (x, or Fhat for omega) instead of three dependent kernels
+        pq = np.asarray(self.pq_index)  # (N, 2M): slot * n + component
+        slot, comp = pq // n, pq % n
+        h = hood[np.arange(N)[:, None], slot]  # the agent whose Upsilon feature m reads
+        Lh = np.asarray(self.hood_weights)
+        self.pq_source = jnp.asarray(hood[h] * n + comp[..., None])  # (N, 2M, K) into v.ravel()
+        pick = mask[np.arange(N)[:, None], slot] * np.asarray(self.pq_mask)  # 0: a padded slot or feature
+        self.pq_weight = jnp.asarray(Lh[h] * pick[..., None])
+        self.pq_agent, self.pq_pick = jnp.asarray(h * n + comp), jnp.asarray(pick)  # the same from Upsilon(v)
+        self.compose_pairs = N <= COMPOSED_PAIRS_UP_TO
+        self.C_p1, self.C_q1 = self.C_p[..., 1], self.C_q[..., 1]  # g = [0, c]': only row 1 of L_sigma is read
+        # sum_k E_k' Qw_k E_k in the basis's coordinates: sum_m r_basis[m] E[p_m] E[q_m], with
+        # Q_dd on a square and Q_de + Q_ed on a product (every slot's own monomials are in the basis)
+        Qw = np.asarray(self.Qw)[np.arange(N)[:, None], slot[:, :M], comp[:, :M], comp[:, M:]]
+        own_block = (slot[:, :M] == slot[:, M:]) & (np.asarray(self.pq_mask)[:, :M] > 0)
+        self.r_basis = jnp.asarray(np.where(own_block, Qw * (1 + (comp[:, :M] != comp[:, M:])), 0.0))
         self.r_scalar = jnp.asarray(np.asarray(self.R)[:, 0, 0])
         self.r_inv_scalar = jnp.asarray(np.asarray(self.R_inv)[:, 0, 0])
         self.probe_on = bool(np.any(np.asarray(self.probe_amplitude) != 0))
@@ -469,25 +508,36 @@ class JaxACI(EinsumJaxACI):
         return ("x", *(IDENTIFIER_NAMES if self.dnn else ()), *critic, "Wa", "cost")
 
     # ------------------------------------------------------------------ right-hand side
-    def _hoods(self, v):
-        """``Upsilon(v)_k`` at every agent's slots ``k``, (N, K, n), zero in the padded ones."""
-        e = jnp.sum(self.hood_weights[..., None] * v[self.hood_index], 1)  # Upsilon(v) (N, n)
-        return e[self.hood_index] * self.slot_mask[..., None]
-
-    def _pairs(self, hood_values):
-        """``(V[p_m], V[q_m])`` of the flat neighbourhood values (N, K, n): two (N, M)."""
-        vpq = jnp.take_along_axis(hood_values.reshape(self.N, -1), self.pq_index, 1) * self.pq_mask
+    def _pairs(self, v):
+        """``(Upsilon(v)[p_m], Upsilon(v)[q_m])`` of every agent's neighbourhood, from the agents'
+        values ``v`` (N, n), two (N, M). Few agents: one gather and one sum through the composed
+        lists (``pq_source``, ``pq_weight``: 2 M K reads an agent, one kernel); many: ``Upsilon(v)``
+        first (K reads an agent and component), then the pick (2 M reads), which is less
+        arithmetic (1000 agents: 1.3x faster)."""
+        if self.compose_pairs:
+            vpq = jnp.sum(v.reshape(-1)[self.pq_source] * self.pq_weight, -1)
+        else:
+            vpq = self._upsilon(v).reshape(-1)[self.pq_agent] * self.pq_pick
         return vpq[:, :self.M], vpq[:, self.M:]
 
+    def _upsilon(self, v):
+        """``Upsilon(v) = (L + A0) v`` (N, n) through the padded neighbour list."""
+        return jnp.sum(self.hood_weights[..., None] * v[self.hood_index], 1)
+
     def _terms(self, t, s):
-        x, Wa = s["x"], s["Wa"]
+        x, Wa, Wc = s["x"], s["Wa"], s["Wc"]
         x1, x2 = x[:, 0], x[:, 1]
         c = jnp.cos(2 * x1) + 2  # g(x) = [0, c]'
-        E = self._hoods(x)  # (N, K, n)
-        ep, eq = self._pairs(E)
-        L_sigma = eq[..., None] * self.C_p + ep[..., None] * self.C_q  # (N, M, n)
-        gL = c[:, None] * L_sigma[..., 1]  # g' L_sigma (N, M)
-        u = -0.5 * self.r_inv_scalar * jnp.sum(gL * Wa, -1)  # (N,)
+        ep, eq = self._pairs(x)  # E[p_m], E[q_m] (N, M)
+        gL_c = eq * self.C_p1 + ep * self.C_q1  # g' L_sigma / c (N, M)
+        actor = -self.eta_a[:, None] * (Wa - Wc)  # the actor's rate before proj
+        # the sums over the basis in one reduction (one kernel, not four): gL_c . Wa (u),
+        # E' Qw E in the basis's coordinates (r), and ||Wa||^2, Wa . rate for proj
+        terms = [gL_c * Wa, self.r_basis * ep * eq, Wa * Wa]
+        if not self.has_extra_actor_term:
+            terms.append(Wa * actor)
+        sums = jnp.sum(jnp.stack(terms, 1), -1)
+        u = -0.5 * self.r_inv_scalar * c * sums[:, 0]  # (N,)
         u_applied = u
         if self.probe_on:
             t = jnp.asarray(t, dtype=x.dtype)
@@ -501,11 +551,17 @@ class JaxACI(EinsumJaxACI):
             rates.update(ident)
         else:
             F_hat = jnp.stack([f0, f1 + c * u], -1)
-        r = jnp.sum(E[..., :, None] * self.Qw * E[..., None, :], (1, 2, 3)) + self.r_scalar * u * u
+        r = sums[:, 1] + self.r_scalar * u * u
         rates["cost"] = r
-        aux = dict(r=r, gL=gL)
+        aux = dict(r=r, gL=c[:, None] * gL_c, Wc=Wc, actor=actor, Wa_norm2=sums[:, 2])
+        if not self.has_extra_actor_term:
+            aux["Wa_outward"] = sums[:, 3]
         if self.needs_omega:
-            up, uq = self._pairs(self._hoods(F_hat))
+            # Upsilon(Fhat) first, then the pairs from it: XLA fuses Fhat into the gather that
+            # reads it, and from Fhat itself each of the 2 M K values read would recompute its
+            # cosine (200 an evaluation for five agents, 1.5x slower than these 20)
+            upq = self._upsilon(F_hat).reshape(-1)[self.pq_agent] * self.pq_pick
+            up, uq = upq[:, :self.M], upq[:, self.M:]
             aux["omega"] = eq * up + ep * uq  # (N, M)
         return rates, aux
 
@@ -517,9 +573,8 @@ class JaxACI(EinsumJaxACI):
         fhat = jnp.sum(W[:, :-1] * act[..., None], 1) + W[:, -1]  # W' [act; 1]
         mu = self.k_f * (xtilde - s["xtilde0"]) + v
         base = fhat + mu
-        zero = jnp.zeros_like(c)
-        xhat_dot = base + jnp.stack([zero, c * u_applied], -1)
-        F_hat = base + jnp.stack([zero, c * u], -1)
+        xhat_dot = jnp.stack([base[:, 0], base[:, 1] + c * u_applied], -1)
+        F_hat = jnp.stack([base[:, 0], base[:, 1] + c * u], -1)
         v_dot = (self.k_f * self.alpha_f + self.gamma_f) * xtilde + self.beta_1f * jnp.sign(xtilde)
         a = slope * jnp.sum(V * xhat_dot[:, :, None], 1)  # s' V' xhat', without the bias row
         a = jnp.concatenate([a, jnp.zeros_like(a[:, :1])], axis=1)
@@ -533,6 +588,12 @@ class JaxACI(EinsumJaxACI):
                        "xtilde0": jnp.zeros_like(xtilde)}
 
     def _actor_rate(self, Wa, Wc, aux):
+        """``Wc = None``: the critic of the evaluation's state, whose sums for proj came with
+        the evaluation (``aux``); else the rate for another ``Wc`` (the split step's, after its
+        first half flow)."""
+        if Wc is None and "Wa_outward" in aux:
+            return _project_vector(Wa, aux["actor"], self.bound, aux["Wa_norm2"], aux["Wa_outward"])
+        Wc = aux["Wc"] if Wc is None else Wc
         diff = Wa - Wc
         rate = -self.eta_a[:, None] * diff
         if self.has_extra_actor_term:
@@ -543,20 +604,26 @@ class JaxACI(EinsumJaxACI):
             rate = rate - (scale * jnp.sum(gL * diff, -1))[:, None] * gL
         return _project_vector(Wa, rate, self.bound)
 
+    def _nonstiff(self, t, s):
+        rates, aux = self._terms(t, s)
+        rates["Wa"] = self._actor_rate(s["Wa"], None, aux)
+        return rates, aux
+
     def rhs(self, t, s):
         """``y' = F(t, y)`` of one scenario, as a dict like the state (with the ``evaluation``
         update, without ``Wc``: it does not flow)."""
         rates, aux = self._terms(t, s)
         Wc = s["Wc"]
-        rates["Wa"] = self._actor_rate(s["Wa"], Wc, aux)
+        rates["Wa"] = self._actor_rate(s["Wa"], None, aux)
         if self.evaluation:
             return {k: rates[k] for k in self.names if k != "Wc"}
         omega, gamma = aux["omega"], s["gamma"]
-        delta = aux["r"] + jnp.sum(Wc * omega, -1)
-        g_omega = jnp.sum(gamma * omega[:, None, :], -1)
-        norm = 1.0 + self.nu * jnp.sum(omega * g_omega, -1)
-        rates["Wc"] = -(self.eta_c * delta / norm)[:, None] * g_omega
-        gamma_dot = -(self.eta_c / norm)[:, None, None] * g_omega[:, :, None] * g_omega[:, None, :]
+        # gamma omega and Wc . omega in one reduction: Wc as an extra row of gamma
+        g_ext = jnp.sum(jnp.concatenate([gamma, Wc[:, None, :]], 1) * omega[:, None, :], -1)
+        g_omega, delta = g_ext[:, :-1], aux["r"] + g_ext[:, -1]
+        gain = self.eta_c / (1.0 + self.nu * jnp.sum(omega * g_omega, -1))  # eta_c / norm: one divide
+        rates["Wc"] = -(delta * gain)[:, None] * g_omega
+        gamma_dot = -gain[:, None, None] * g_omega[:, :, None] * g_omega[:, None, :]
         if self.has_forgetting:
             gamma_dot = gamma_dot + (self.eta_c * self.forgetting)[:, None, None] * gamma
         rates["gamma"] = gamma_dot
@@ -583,9 +650,10 @@ class JaxACI(EinsumJaxACI):
             gamma = gamma * half
         return dict(s, Wc=Wc, gamma=gamma)
 
-    # The integrators work on one flat vector of the components that Runge-Kutta moves (the
-    # ``moving`` ones, in the order of :attr:`names`): a stage's ``y + c h k`` is then one
-    # fused loop, not one per component (ten with the DNN identifier). The others (``held``:
+    # The integrators work on the components that Runge-Kutta moves (the ``moving`` ones, in
+    # the order of :attr:`names`) as one flat vector where XLA fuses its concatenate (up to 8
+    # components: a stage's ``y + c h k`` is then one fused loop), else as a dict
+    # (:meth:`_is_flat`). The others (``held``:
     # ``xtilde0``; the critic in a split step, which its exact flow moves; with the evaluation
     # update ``Wc``) stay a dict.
     def _shapes(self):
@@ -597,10 +665,31 @@ class JaxACI(EinsumJaxACI):
         held = {"xtilde0", "Wc", "gamma"} if split or self.evaluation else {"xtilde0"}
         return tuple(k for k in self.names if k not in held)
 
+    def _is_flat(self, names):
+        """Flat up to 8 components, a dict beyond: XLA's CPU compiler fuses a concatenate of at
+        most 8 operands into one loop with the rates' expressions (the split step's 7: 1.04x
+        faster than a dict), and a larger one is a copy of its own after one kernel a component
+        (RK4 with the DNN identifier's 9: a dict, whose stages XLA fuses into their readers,
+        is 1.1x faster). The dict holds the components of one shape stacked (``x``, ``xhat``,
+        ``v``; ``Wc``, ``Wa``): one kernel for their rates and one for their final update, not
+        one each (RK4: 62 kernels a step, not 71; 1.04x faster)."""
+        return len(names) <= 8
+
+    def _blocks(self, names):
+        """``names`` grouped by shape, in order of first appearance."""
+        shapes, blocks = self._shapes(), {}
+        for k in names:
+            blocks.setdefault(shapes[k], []).append(k)
+        return list(blocks.values())
+
     def _flat(self, parts, names):
+        if not self._is_flat(names):
+            return {"+".join(b): jnp.stack([parts[k] for k in b]) for b in self._blocks(names)}
         return jnp.concatenate([parts[k].reshape(-1) for k in names])
 
     def _parts(self, y, names):
+        if not self._is_flat(names):
+            return {k: y["+".join(b)][j] for b in self._blocks(names) for j, k in enumerate(b)}
         shapes, out, start = self._shapes(), {}, 0
         for k in names:
             size = math.prod(shapes[k])
@@ -613,7 +702,7 @@ class JaxACI(EinsumJaxACI):
         return self._terms(t, {**held, **self._parts(y, self._moving(True))})
 
     def split_carried(self, t, y, held, h, carried):
-        """The split step (:meth:`EinsumJaxACI.split_step`) of the flat state ``(y, held)``
+        """The split step (:meth:`EinsumJaxACI.split_step`) of the state ``(y, held)``
         with its first evaluation given (``carried``: the end evaluation of the step before, or
         :meth:`split_start`); returns the state and the end evaluation. The actor's rate is
         recomputed after the first half flow; the gain reset between two steps changes only
@@ -628,25 +717,26 @@ class JaxACI(EinsumJaxACI):
             return self._flat(rates, names)
 
         k1 = self._flat(dict(rates, Wa=self._actor_rate(Wa, held["Wc"], aux)), names)
-        k2 = f(t + 0.5 * h, y + 0.5 * h * k1)
-        k3 = f(t + 0.5 * h, y + 0.5 * h * k2)
-        k4 = f(t + h, y + h * k3)
-        y = y + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        k2 = f(t + 0.5 * h, _tree(lambda y, k1: y + 0.5 * h * k1, y, k1))
+        k3 = f(t + 0.5 * h, _tree(lambda y, k2: y + 0.5 * h * k2, y, k2))
+        k4 = f(t + h, _tree(lambda y, k3: y + h * k3, y, k3))
+        y = _tree(lambda y, k1, k2, k3, k4: y + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4), y, k1, k2, k3, k4)
         end = self._terms(t + h, {**held, **self._parts(y, names)})
         return y, self._critic_flow(held, end[1], 0.5 * h), end
 
     def rk4_carried(self, t, y, held, h, carried=None):
-        """Kutta's 3/8 rule (:meth:`EinsumJaxACI.rk4_step`) on the flat state ``(y, held)``."""
+        """Kutta's 3/8 rule (:meth:`EinsumJaxACI.rk4_step`) on the state ``(y, held)``."""
         names = self._moving(False)
 
         def f(t, y):
             return self._flat(self.rhs(t, {**held, **self._parts(y, names)}), names)
 
         k1 = f(t, y)
-        k2 = f(t + h / 3, y + h / 3 * k1)
-        k3 = f(t + 2 * h / 3, y + h * (k2 + -1 / 3 * k1))
-        k4 = f(t + h, y + h * (k1 - k2 + k3))
-        return y + h * 0.125 * (k1 + 3 * (k2 + k3) + k4), held, None
+        k2 = f(t + h / 3, _tree(lambda y, k1: y + h / 3 * k1, y, k1))
+        k3 = f(t + 2 * h / 3, _tree(lambda y, k1, k2: y + h * (k2 + -1 / 3 * k1), y, k1, k2))
+        k4 = f(t + h, _tree(lambda y, k1, k2, k3: y + h * (k1 - k2 + k3), y, k1, k2, k3))
+        return _tree(lambda y, k1, k2, k3, k4: y + h * 0.125 * (k1 + 3 * (k2 + k3) + k4),
+                     y, k1, k2, k3, k4), held, None
 
     def split_step(self, t, s, h):
         names = self._moving(True)
@@ -663,7 +753,7 @@ class JaxACI(EinsumJaxACI):
     @partial(jax.jit, static_argnums=(0, 4, 5, 6, 7))
     def simulate(self, s, t0, h, method="split_rk4", n_intervals=1, steps_per_interval=1,
                  batched=False):
-        """As :meth:`EinsumJaxACI.simulate`, on the flat state; the split steps carry their end
+        """As :meth:`EinsumJaxACI.simulate`, on the moving state (:meth:`_is_flat`); the split steps carry their end
         evaluation into the next step."""
         split = method == "split_rk4"
         names = self._moving(split)
@@ -688,7 +778,7 @@ class JaxACI(EinsumJaxACI):
                                                 jnp.arange(steps_per_interval))
             if "gamma" in held:
                 held = reset(held)
-            elif self.has_reset:  # RK4 moves gamma: reset it inside the flat vector
+            elif self.has_reset:  # RK4 moves gamma: reset it inside the moving state
                 y = flat(reset(parts(y)))
             return (y, held, carried), {**held, **parts(y)}
 
@@ -704,6 +794,11 @@ def _axpy(s, h, rate):
     """``s + h * rate`` for the components ``rate`` has (the others, the critic in a split
     stage, are left as they are)."""
     return {k: (v + h * rate[k]) if k in rate else v for k, v in s.items()}
+
+
+def _tree(f, *trees):
+    """``f`` component by component (``jax.tree.map``; an array is a tree of one)."""
+    return jax.tree.map(f, *trees)
 
 
 def _lin(a, c, b):
@@ -729,10 +824,11 @@ def _project(weights, rate, bound):
     return rate - radial[:, None, None] * weights
 
 
-def _project_vector(weights, rate, bound):
-    """``proj`` of docs/method.md#critic-and-actor for ``Wa`` (N, M): keeps ``||Wa_i|| <= bound_i``."""
-    norm2 = jnp.sum(weights * weights, -1)
-    outward = jnp.sum(weights * rate, -1)
+def _project_vector(weights, rate, bound, norm2=None, outward=None):
+    """``proj`` of docs/method.md#critic-and-actor for ``Wa`` (N, M): keeps ``||Wa_i|| <= bound_i``.
+    ``norm2 = ||weights||^2`` and ``outward = weights . rate`` per agent, if the caller has them."""
+    norm2 = jnp.sum(weights * weights, -1) if norm2 is None else norm2
+    outward = jnp.sum(weights * rate, -1) if outward is None else outward
     active = (norm2 >= bound**2) & (outward > 0)
     radial = jnp.where(active, outward / jnp.maximum(norm2, 1e-300), 0.0)
     return rate - radial[:, None] * weights
