@@ -63,7 +63,8 @@ agent_defaults:
     initial_weights: 1.0        # overwritten by the first evaluation at t = 0
   actor:
     eta_a: 0.2
-    bound: 100.0
+    bound: .inf                 # no projection ball: the stability gate keeps the policies stabilising, and a
+                                # ball smaller than the evaluated critics' weights holds the actor off them
     initial_weights: {own: [0.687234, 1.374468, 0]}   # c P / (d_i + a_i0), d_i + a_i0 = 1
 agents:
   1:
