@@ -428,7 +428,7 @@ def best_responses(shooter: Shooter, x0: torch.Tensor, agent: torch.Tensor, *,
         count["evaluations"] += 1
         if progress is not None:
             progress(f"best responses: evaluation {count['evaluations']}, sum of the costs "
-                     f"{float(loss):.8g}, {time.perf_counter() - start:.0f} s")
+                     f"{float(loss.detach()):.8g}, {time.perf_counter() - start:.0f} s")
         return loss
 
     start = time.perf_counter()
