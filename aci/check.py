@@ -101,7 +101,8 @@ def linearised_jacobian(cfg: ExperimentConfig) -> np.ndarray:
 def warnings_of(cfg: ExperimentConfig, graph: Graph, fit_errors: dict,
                 basis_sizes: list[int] | None = None, start_eigenvalues=None) -> list[str]:
     """Things that are valid but probably not what the user wants; ``basis_sizes``: ``M_i``;
-    ``start_eigenvalues``: the linearised loop's at the start (:func:`linearised_eigenvalues`)."""
+    ``start_eigenvalues``: complex (N n,), the linearised loop's at the start
+    (:func:`linearised_eigenvalues`)."""
     out = []
     s, p = cfg.solver, cfg.probe
     amplitudes = probe_amplitudes(p.amplitude, graph.n_agents)
@@ -183,6 +184,9 @@ def amplification(stages: int, z) -> np.ndarray:
     """``|R(z)|``, ``R(z) = sum_{k <= stages} z^k / k!``: the factor by which an explicit
     ``stages``-stage method of order ``stages`` (``stages <= 4``) multiplies a linear mode of
     eigenvalue ``lambda`` at each step, ``z = h lambda`` (:attr:`aci.solvers.Method.state_stages`)."""
+    if stages not in (1, 2, 3, 4):
+        raise ValueError(f"the stability polynomial sum z^k / k! is that of s-stage methods of order s "
+                         f"for s = 1..4 only, got stages = {stages!r}")
     z = np.asarray(z, dtype=complex)
     term, total = np.ones_like(z), np.ones_like(z)
     for k in range(1, stages + 1):
@@ -198,6 +202,7 @@ def largest_stable_step(stages: int, eigenvalues) -> float:
     Per eigenvalue, the first ``h`` along the ray ``h lambda`` where the amplification exceeds 1,
     found on a grid of 1/1000 of ``3 / |lambda|`` (the stability regions of these methods lie in
     ``|z| < 3``) and refined by bisection to 1e-12 relative."""
+    amplification(stages, 0.0)  # refuses a polynomial it does not know
     best = math.inf
     for lam in np.asarray(eigenvalues, dtype=complex):
         if not lam.real < 0:
@@ -223,20 +228,34 @@ def start_step_warnings(cfg: ExperimentConfig, eigenvalues) -> list[str]:
     s = cfg.solver
     stages = method_class(s.method).state_stages
     eig = np.asarray(eigenvalues, dtype=complex)
+    # the stable modes only: a growing mode is the admissibility test's to report, and it must
+    # not hide a stable mode the step destabilises (nor must a NaN)
+    eig = eig[np.isfinite(eig) & (eig.real < 0)]
     if stages is None or eig.size == 0:
         return []
     amp = amplification(stages, s.step_size * eig)
     worst = int(np.argmax(amp))
-    if not amp[worst] > 1.0 or not eig[worst].real < 0:
+    if not amp[worst] > 1.0 + 1e-9:  # rounding, not growth, within 1e-9 of a unit factor
         return []
-    h_max = largest_stable_step(stages, eig)
+    h_max = _round_down(largest_stable_step(stages, eig))
     lam = eig[worst]
+    n_steps = max(1, round(s.duration / s.step_size))
+    growth = n_steps * math.log10(amp[worst])
     return [f"the start's linearised loop has a mode lambda = {lam.real:.4g}{lam.imag:+.4g}j "
             f"(|lambda| = {abs(lam):.4g} /s): at solver.step_size = {s.step_size:g} s, {s.method} "
-            f"multiplies it by |R(h lambda)| = {amp[worst]:.3g} > 1 at every step, and the run "
-            f"diverges however admissible the start. Every mode of the start is stable for steps "
-            f"up to {h_max:.4g} s: use solver.step_size <= {h_max:.3g}, with a margin (the learnt "
-            f"policies' modes can be faster; docs/method.md#numerics)"]
+            f"multiplies it by |R(h lambda)| = {amp[worst]:.6g} at every step, a factor of "
+            f"10^{growth:.3g} over the run's {n_steps} steps, however admissible the start. Every "
+            f"mode of the start is stable for steps up to {h_max:.3g} s: use solver.step_size <= "
+            f"{h_max:.3g}, with a margin (the learnt policies' modes can be faster; "
+            f"docs/method.md#numerics)"]
+
+
+def _round_down(x: float, digits: int = 3) -> float:
+    """``x`` rounded down to ``digits`` significant digits, so that a step printed from it holds."""
+    if not math.isfinite(x) or x <= 0:
+        return x
+    unit = 10.0 ** (math.floor(math.log10(x)) - digits + 1)
+    return math.floor(x / unit) * unit
 
 
 def given_initial_weights(raw: dict, n_agents: int) -> set[tuple[int, str]]:

@@ -166,7 +166,7 @@ def gauge(loop, x0: torch.Tensor, actor_weights: torch.Tensor, critic_weights: t
 
     ``actor_weights``/``critic_weights`` (S, N, M): per scenario the final learnt weights;
     ``scenarios``: the run's scenario numbers of the S rows (default 0..S-1); ``progress``: called
-    with a line of text at each phase and each evaluation of the best responses. Returns the
+    with a line of text at each of the three phases and each evaluation of the best responses. Returns the
     report (the content of ``gauge.json``; module docstring), with the figure's arrays under ``"_arrays"``.
     """
     say = progress or (lambda message: None)
@@ -239,6 +239,7 @@ def gauge(loop, x0: torch.Tensor, actor_weights: torch.Tensor, critic_weights: t
 
     # 3. HJB residual on the cloud
     t = time.perf_counter()
+    say(f"the HJB residual on {2 * settings.cloud_points} cloud points a scenario")
     hjb = []
     for s in range(S):
         finite = torch.isfinite(traj[:, s]).all(-1).all(-1)

@@ -216,9 +216,10 @@ def _main(args, where: dict) -> int:
         print(verdict(summary, cfg.scenarios.consensus_tolerance)
               + (" [scenario 0]" if "scenarios" in summary else ""))
         if summary.get("actors_at_bound"):
-            print(f"warning: the actors of agents {summary['actors_at_bound']} end at their projection "
-                  f"bound (actor.bound): the projection, not the critic, shapes their policies; "
-                  f"raise actor.bound (docs/guide.md#run-directory)")
+            held = ", ".join(map(str, summary["actors_at_bound"]))
+            print(f"warning: the actors of agents {held} end at their projection bound (actor.bound): "
+                  f"the projection, not the critic, shapes their policies; raise the bound or drop it "
+                  f"(actor.bound: .inf; docs/guide.md#run-directory)")
     return 0
 
 

@@ -348,10 +348,12 @@ def failed_agents(final_x: np.ndarray, tolerance: float) -> list[int]:
     return [i + 1 for i in range(len(norms)) if not norms[i] < tolerance]
 
 
-def actors_at_bound(traj: Trajectory, bounds, *, fraction: float = 0.999) -> list[int]:
+def actors_at_bound(traj: Trajectory, bounds, *, fraction: float = 1 - 1e-6) -> list[int]:
     """The agents (1-based) whose final ``||Wa_i||`` is at least ``fraction`` of their projection
     bound (``bounds[i]``, ``actor.bound``) in some scenario: the projection, not the critic, then
-    shapes their policy (``Wa`` can sit at the bound while ``||Wc||`` is far beyond it)."""
+    shapes their policy (``Wa`` can sit at the bound while ``||Wc||`` is far beyond it). A held
+    actor sits on the bound or, by a step's rate, just outside it; one that reaches 1 - 1e-6 of it
+    from inside without being held is a coincidence this test accepts."""
     norms = np.linalg.norm(traj.last("actor_weights"), axis=-1)  # (B, N); padded weights are 0
     return [i + 1 for i, bound in enumerate(bounds)
             if math.isfinite(bound) and bool((norms[:, i] >= fraction * bound).any())]

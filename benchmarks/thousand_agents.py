@@ -43,9 +43,11 @@ def main(argv=None) -> int:
     cfg = config_dict(args.agents, support=support, duration=args.duration, record_every=args.record_every,
                       chunk=max(1.0, args.record_every))
     cfg["extrapolation"]["stability_gate"] = not args.no_gate
-    # the settings for a new graph (docs/extending.md, section 8): no
-    # projection ball for the actor; on this graph the ball of 100 never acts (final ||Wa_i|| <= 10.7)
-    cfg["agent_defaults"]["actor"]["bound"] = float("inf")
+    if not args.no_gate:
+        # the settings for a new graph (docs/extending.md, section 8): the gate, not a projection
+        # ball, keeps the policies stabilising; on this graph the ball of 100 never acts (final
+        # ||Wa_i|| <= 10.7). --no-gate keeps the ball, as the run without the gate was measured
+        cfg["agent_defaults"]["actor"]["bound"] = float("inf")
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(yaml.safe_dump(cfg, sort_keys=False, default_flow_style=None))
     print(f"wrote {args.out}: {args.agents} agents, support {support}, "

@@ -150,8 +150,12 @@ AUTO_STEP_CAP = 0.01
 def auto_step(cfg, start_eigenvalues, *, cap: float) -> float:
     """The largest ``cap / 2^k`` at most half the largest step that keeps every mode of the
     start's linearised loop stable (:func:`aci.check.largest_stable_step`; the half is a margin
-    for the faster modes of the learnt policies), and a whole fraction of the record interval."""
+    for the faster modes of the learnt policies). With the cap at 0.01 s every such step divides
+    the benchmark's record interval (0.1 s) and its evaluations' (0.1 s); the config's load
+    refuses one that would not."""
     h_max = largest_stable_step(method_class(cfg.solver.method).state_stages, start_eigenvalues)
+    if not h_max > 0:
+        raise ValueError(f"the start has a mode that no step keeps stable (largest stable step {h_max})")
     step = cap
     while step > 0.5 * h_max:
         step /= 2
@@ -236,7 +240,7 @@ def table(results: list[dict], method: str, window: float) -> str:
         costs = [x["total_cost"] for x in s if not x["diverged"]]
         lines.append(
             f"| {r['graph']} | {r['n_agents']} | {r['pinned']} | {'yes' if r['unpinned_cycle'] else 'no'} | "
-            f"{r.get('max_features', '')} | {r['n_points'] or ''} | {r['step_size']:g} | "
+            f"{r.get('max_features', '')} | {r['n_points'] or ''} | {r.get('step_size', math.nan):g} | "
             f"{r['start_max_real_part']:.3f} | "
             f"{sum(x['lasting_consensus'] for x in s)}/{len(s)} | {sum(x['diverged'] for x in s)}/{len(s)} | "
             f"{np.median(t) if t else math.inf:.2f} | {max(x['max_norm_window'] for x in s):.1e} | "

@@ -162,20 +162,35 @@ def test_summary_says_consensus_and_names_the_agents_that_fail(tmp_path, capsys,
 
 
 def test_actors_held_at_their_projection_bound_are_named(tmp_path, capsys):
-    # agent 1 of the five-agent network starts at ||Wa|| = 1.118 ([0.5, 1, 0, 0, 0, 0]): a bound
-    # of 1.118034 (sqrt(1.25) rounded up) holds it there from the start, as the critic pulls it
-    # outwards; a bound of 100 holds nobody
-    run_dir = {}
-    for bound in (1.118034, 100.0):
-        out = tmp_path / f"run_{bound:g}"
+    # 0.05 s of the five-agent network, agents 1 and 3 starting at ||Wa|| = 1.1180340 (their
+    # [0.5, 1, 0, ...]): without a bound agent 3's critic pulls it outwards (to 1.1203) and agent
+    # 1's inwards (to 1.1174). A bound of 1.118034 (sqrt(1.25) rounded up) on both holds agent 3
+    # on it and never acts on agent 1, which must not be named; without bounds nobody is
+    summaries, norms = {}, {}
+    for tag, sets in (("free", []), ("bound", ["agents.1.actor.bound=1.118034", "agents.3.actor.bound=1.118034"])):
+        out = tmp_path / tag
         code = main(["--config", FIVE, "--set", "solver.duration=0.05", "--set", "solver.compile=false",
-                     "--set", f"agents.1.actor.bound={bound}", "--out", str(out), "--no-figures"])
+                     *sum((["--set", x] for x in sets), []), "--out", str(out), "--no-figures"])
         assert code == 0
-        run_dir[bound] = json.loads((out / "summary.json").read_text()), capsys.readouterr().out
-    summary, printed = run_dir[1.118034]
-    traj_norm = np.linalg.norm(summary["agents"][0]["actor_weights"])
-    assert traj_norm >= 0.999 * 1.118034
-    assert summary["actors_at_bound"] == [1]
-    assert "warning: the actors of agents [1] end at their projection bound" in printed
-    summary, printed = run_dir[100.0]
+        summaries[tag] = json.loads((out / "summary.json").read_text()), capsys.readouterr().out
+        norms[tag] = np.linalg.norm(Trajectory.load(out / "trajectory.npz").actor_weights[-1, 0], axis=-1)
+    assert norms["free"][2] > 1.119 and norms["free"][0] < 1.118  # the premise: out for 3, in for 1
+    assert abs(norms["bound"][2] - 1.118034) < 1e-6 * 1.118034 and norms["bound"][0] < 1.118
+    summary, printed = summaries["bound"]
+    assert summary["actors_at_bound"] == [3]
+    assert "warning: the actors of agents 3 end at their projection bound" in printed
+    summary, printed = summaries["free"]
     assert "actors_at_bound" not in summary and "projection bound" not in printed
+
+
+def test_actors_at_bound_reads_every_scenario_and_skips_infinite_bounds():
+    from types import SimpleNamespace
+
+    from aci.trajectory import actors_at_bound
+
+    weights = np.zeros((2, 3, 4))  # (B, N, M), the last record's actor weights
+    weights[1, 0, :2] = [3.0, 4.0]  # agent 1 at ||Wa|| = 5 in scenario 1 only
+    weights[0, 1, 0] = 5.0 * (1 - 1e-5)  # agent 2 just inside: not held
+    weights[:, 2, 0] = 7.0  # agent 3 far beyond a bound it does not have
+    traj = SimpleNamespace(last=lambda name: weights)
+    assert actors_at_bound(traj, [5.0, 5.0, float("inf")]) == [1]

@@ -50,6 +50,22 @@ def test_known_boundaries_off_the_real_axis():
     assert largest_stable_step(4, [0.5, 2j]) == math.inf
 
 
+def test_a_growing_mode_or_a_nan_does_not_hide_a_stable_mode_the_step_destabilises():
+    cfg = load_config(EXTRAPOLATION)
+    # RK4 at 0.01 s: |R(0.5)| = 1.65 for the growing mode, |R(-3)| = 1.375 for the stable one
+    for eig in ([50.0, -300.0], [complex("nan"), -300.0]):
+        (text,) = start_step_warnings(_with_step(cfg, 0.01), np.array(eig, dtype=complex))
+        assert "lambda = -300+0j" in text and "|R(h lambda)| = 1.375" in text
+    assert start_step_warnings(_with_step(cfg, 0.01), np.array([50.0, -100.0])) == []
+
+
+def test_the_polynomial_is_refused_beyond_four_stages():
+    with pytest.raises(ValueError, match="stages = 5"):
+        amplification(5, -1.0)
+    with pytest.raises(ValueError, match="stages = 0"):
+        largest_stable_step(0, [-1.0])
+
+
 def test_every_registered_method_names_its_stages_and_they_match_its_interval():
     for name in METHODS:
         cls = method_class(name)
@@ -71,7 +87,10 @@ def test_the_warning_fires_just_above_the_largest_stable_step_and_not_below():
     assert start_step_warnings(_with_step(cfg, 0.99 * h), eig) == []
     (text,) = start_step_warnings(_with_step(cfg, 1.01 * h), eig)
     fastest = eig[np.argmax(amplification(4, 1.01 * h * eig))]
-    assert f"|lambda| = {abs(fastest):.4g} /s" in text and f"solver.step_size <= {h:.3g}" in text
+    assert f"|lambda| = {abs(fastest):.4g} /s" in text
+    printed = float(text.split("use solver.step_size <= ")[1].split(",")[0])
+    assert printed <= h < printed * 1.01  # rounded down to 3 digits: the step it names holds
+    assert start_step_warnings(_with_step(cfg, printed), eig) == []
     assert abs(fastest) == pytest.approx(np.abs(eig).max())  # here the fastest mode is the first to go
 
 
