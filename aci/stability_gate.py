@@ -253,9 +253,9 @@ class StabilityGate:
                 out.append(float(torch.linalg.eigvals(block).real.amax()))
         return torch.tensor(out, dtype=blocks.dtype, device=blocks.device).reshape(blocks.shape[:-2])
 
-    def _block_real_part(self, blocks: torch.Tensor) -> torch.Tensor:
+    def _block_real_part(self, blocks: torch.Tensor, n_states: int) -> torch.Tensor:
         """(..., s n, s n) -> (...,): dense, or sparse for an SCC of more than ``sparse_above`` agents."""
-        size = blocks.shape[-1] // self._n_states
+        size = blocks.shape[-1] // n_states
         sparse = size > self.sparse_above and blocks.shape[-1] > 2
         return self._sparse_largest_real_part(blocks) if sparse else self._largest_real_part(blocks)
 
@@ -269,8 +269,7 @@ class StabilityGate:
 
     def scc_real_parts(self, loop, R: torch.Tensor) -> torch.Tensor:
         """Each SCC block's largest real part (B, n_scc), flat order of ``structure()['scc']``."""
-        self._n_states = loop.n_states
-        return torch.cat([self._block_real_part(self._gather(R, mem, sl))
+        return torch.cat([self._block_real_part(self._gather(R, mem, sl), loop.n_states)
                           for mem, sl in self.structure(loop)["blocks"]], dim=1)
 
     @staticmethod
@@ -295,7 +294,6 @@ class StabilityGate:
         if torch.equal(critic_weights, Wa):  # every actor stands still (e.g. no model ready): nothing to gate
             return critic_weights
         B, N, M = Wa.shape
-        self._n_states = loop.n_states
         drift = self.drift_jacobian(loop, parts)
         st = self.structure(loop)
         steps = 2.0 ** -torch.arange(self.halvings + 1, dtype=Wa.dtype, device=Wa.device)  # (S,)
@@ -395,7 +393,7 @@ class StabilityGate:
             if torch.equal(candidates, critic_weights[:, members]):  # the full step's block, computed already
                 block_re = full_block_re
             else:
-                block_re = self._block_real_part(self._gather(Rm, own, slots[None]))[:, 0]  # (B,)
+                block_re = self._block_real_part(self._gather(Rm, own, slots[None]), loop.n_states)[:, 0]  # (B,)
             rows_ok = self._row_finite(Rm).all(1)
             re = torch.where(rows_ok & others_ok, torch.maximum(others_max, block_re),
                              torch.full_like(block_re, float("nan")))

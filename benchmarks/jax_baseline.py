@@ -717,10 +717,10 @@ class JaxACI(EinsumJaxACI):
             return self._flat(rates, names)
 
         k1 = self._flat(dict(rates, Wa=self._actor_rate(Wa, held["Wc"], aux)), names)
-        k2 = f(t + 0.5 * h, _tree(lambda y, k1: y + 0.5 * h * k1, y, k1))
-        k3 = f(t + 0.5 * h, _tree(lambda y, k2: y + 0.5 * h * k2, y, k2))
-        k4 = f(t + h, _tree(lambda y, k3: y + h * k3, y, k3))
-        y = _tree(lambda y, k1, k2, k3, k4: y + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4), y, k1, k2, k3, k4)
+        k2 = f(t + 0.5 * h, jax.tree.map(lambda y, k1: y + 0.5 * h * k1, y, k1))
+        k3 = f(t + 0.5 * h, jax.tree.map(lambda y, k2: y + 0.5 * h * k2, y, k2))
+        k4 = f(t + h, jax.tree.map(lambda y, k3: y + h * k3, y, k3))
+        y = jax.tree.map(lambda y, k1, k2, k3, k4: y + h / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4), y, k1, k2, k3, k4)
         end = self._terms(t + h, {**held, **self._parts(y, names)})
         return y, self._critic_flow(held, end[1], 0.5 * h), end
 
@@ -732,10 +732,10 @@ class JaxACI(EinsumJaxACI):
             return self._flat(self.rhs(t, {**held, **self._parts(y, names)}), names)
 
         k1 = f(t, y)
-        k2 = f(t + h / 3, _tree(lambda y, k1: y + h / 3 * k1, y, k1))
-        k3 = f(t + 2 * h / 3, _tree(lambda y, k1, k2: y + h * (k2 + -1 / 3 * k1), y, k1, k2))
-        k4 = f(t + h, _tree(lambda y, k1, k2, k3: y + h * (k1 - k2 + k3), y, k1, k2, k3))
-        return _tree(lambda y, k1, k2, k3, k4: y + h * 0.125 * (k1 + 3 * (k2 + k3) + k4),
+        k2 = f(t + h / 3, jax.tree.map(lambda y, k1: y + h / 3 * k1, y, k1))
+        k3 = f(t + 2 * h / 3, jax.tree.map(lambda y, k1, k2: y + h * (k2 + -1 / 3 * k1), y, k1, k2))
+        k4 = f(t + h, jax.tree.map(lambda y, k1, k2, k3: y + h * (k1 - k2 + k3), y, k1, k2, k3))
+        return jax.tree.map(lambda y, k1, k2, k3, k4: y + h * 0.125 * (k1 + 3 * (k2 + k3) + k4),
                      y, k1, k2, k3, k4), held, None
 
     def split_step(self, t, s, h):
@@ -794,11 +794,6 @@ def _axpy(s, h, rate):
     """``s + h * rate`` for the components ``rate`` has (the others, the critic in a split
     stage, are left as they are)."""
     return {k: (v + h * rate[k]) if k in rate else v for k, v in s.items()}
-
-
-def _tree(f, *trees):
-    """``f`` component by component (``jax.tree.map``; an array is a tree of one)."""
-    return jax.tree.map(f, *trees)
 
 
 def _lin(a, c, b):

@@ -170,10 +170,8 @@ def run_graph(k: int, args) -> dict:
     cfg = from_dict(cfg_dict)
     start_eig = linearised_eigenvalues(cfg)
     start_real = float(start_eig.real.max())
-    if args.step == "auto":
-        step = auto_step(cfg, start_eig, cap=AUTO_STEP_CAP)
-        cfg_dict = config_dict(g, args.method, starts=args.starts, duration=args.duration, step=step,
-                               record_every=args.record_every, overrides=args.set)
+    if args.step == "auto":  # the step is all that changes
+        cfg_dict["solver"]["step_size"] = auto_step(cfg, start_eig, cap=AUTO_STEP_CAP)
         cfg = from_dict(cfg_dict)
     out = args.out / "runs" / f"graph_{k:02d}"
     t0 = time.perf_counter()
