@@ -29,10 +29,10 @@ not at the origin, does not stabilise: ``J = inf``.
 
 Policies whose ``L_sigma Wa`` is linear in ``x`` (every quadratic basis) are evaluated through the
 matrix ``G`` with ``L_sigma(Upsilon x) Wa = G x``, built from ``ClosedLoop.policy_terms`` at unit
-vectors and checked against it at random points, agent by agent. Where only some agents' policies
-are not linear, those agents alone evaluate their basis at every stage, by the closed-form
-gradient of the weighted basis (:func:`aci.basis.weighted_gradient`), checked against
-``policy_terms`` at random points; where none is linear, every stage calls ``policy_terms``.
+vectors and checked against it at random points, agent by agent. The agents whose policies are
+not linear (some or all) evaluate their basis at every stage, by the closed-form gradient of the
+weighted basis (:func:`aci.basis.weighted_gradient`), checked against ``policy_terms`` at random
+points.
 """
 
 from __future__ import annotations
@@ -81,8 +81,7 @@ class GaugeSettings:
     ``cloud_scale`` s: cloud points are ``x(t_k) + s xi`` around the frozen trajectory and
     ``s xi`` around the origin, ``xi`` uniform in [-1, 1] per component; ``cloud_points`` of each
     kind; ``max_iterations``: L-BFGS iterations; ``compile``: torch.compile the shooting's
-    control pieces (the ``G x`` and mixed paths, not the all-``policy_terms`` one; docs/gauge.md
-    has the measurements).
+    control pieces (docs/gauge.md has the measurements).
     """
 
     grid: ShootingGrid = ShootingGrid()
@@ -312,7 +311,8 @@ def gauge(loop, x0: torch.Tensor, actor_weights: torch.Tensor, critic_weights: t
                                "seed": settings.seed},
                      "tail_tolerance": TAIL_TOLERANCE,
                      "policy_evaluation": "linear (G x)" if learnt.linear else (
-                         f"G x, and the basis of agents {[j + 1 for j in learnt.nonlinear_agents]}"
+                         f"the basis of agents {[j + 1 for j in learnt.nonlinear_agents]}"
+                         + (", G x for the others" if len(learnt.nonlinear_agents) < learnt.n_agents else "")
                          if learnt.mixed else "policy_terms")},
         "costs": "integral of r_i (docs/method.md#cost)",
         # the max over every scenario, as each scenario's is over every agent

@@ -121,9 +121,11 @@ class FrozenNetwork(nn.Module):
         self.register_buffer("gradient_matrix", G)  # (B, N, n, N n); rows of the other agents 0
         self.linear = all(linear_agents)
         # Agents whose L_sigma Wa is not linear in x: their own basis at every stage, the rest
-        # through G (a mixed network: only these agents pay for a nonlinear basis).
+        # through G (only these agents pay for a nonlinear basis). With every agent nonlinear
+        # too: policy_terms' forward-mode jacobians (B, N, M, D) at every stage held 11 GB of
+        # autograd graph on a six-agent quartic network (docs/gauge.md#mixed).
         self.nonlinear_agents = [j for j in range(N) if not linear_agents[j]]
-        self.mixed = 0 < len(self.nonlinear_agents) < N
+        self.mixed = bool(self.nonlinear_agents)
         # (K_j, M_j) as Python ints: under torch.compile a size read from a tensor breaks the graph
         self.nonlinear_sizes = [(int(loop.graph.neighbourhood_sizes[j]), int(loop.critic.basis.n_basis_per_agent[j]))
                                 for j in self.nonlinear_agents]

@@ -9,8 +9,8 @@ pairs over ``--horizon`` seconds at the default RK4 step and piece width, and th
 
 - ``terms``: every agent through ``ClosedLoop.policy_terms`` at every stage, eager (the gauge's
   path for such networks before the mixed one);
-- ``mixed``: ``G x`` for the linear agents, the closed-form weighted-basis gradient for the others,
-  eager;
+- ``mixed``: ``G x`` for the linear agents (if any), the closed-form weighted-basis gradient for
+  the others, eager;
 - ``mixed_compiled``: the same, each piece ``torch.compile``d (the gauge's default), timed on its
   second call (the first compiles).
 
@@ -61,9 +61,9 @@ def main(argv=None):
         if path not in PATHS:
             p.error(f"unknown path {path!r}; valid: {', '.join(PATHS)}")
         frozen = FrozenNetwork(loop, run.actor_weights, [0] * N, agents, active=active)
-        if not frozen.mixed:
-            p.error(f"{args.run_dir}: every agent's policy is {'linear' if frozen.linear else 'nonlinear'}; "
-                    f"this benchmark needs a network with both")
+        if frozen.linear:
+            p.error(f"{args.run_dir}: every agent's policy is linear in x; this benchmark needs a "
+                    f"network with at least one nonlinear agent")
         frozen.mixed = path != "terms"
         shooter = Shooter(frozen, grid)
         if path == "mixed_compiled":

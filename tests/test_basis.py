@@ -403,3 +403,30 @@ def test_weighted_gradient_is_the_jacobian_contracted_with_the_weights(spec):
     got = weighted_gradient(basis, E, w)
     # Two evaluations of the same derivative: rounding of sums of O(|E|^3 |w|) terms.
     torch.testing.assert_close(got, expected, rtol=1e-12, atol=1e-12 * float(expected.abs().max()))
+
+
+def test_the_block_quartic_experiment_basis():
+    """experiments/block_quartic.py: the quadratic's monomials first, then per block the degree-4
+    monomials of its own errors only; zero with a zero jacobian at E = 0, and its closed-form
+    weighted gradient equals the forward-mode jacobian contracted with the weights."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "experiments"))
+    from block_quartic import BlockQuartic
+
+    basis = BlockQuartic(3, 2)
+    assert basis.n_basis == 21 + 3 * 5
+    E = torch.randn(4, 6, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    sigma = basis(E)
+    torch.testing.assert_close(sigma[:, :21], QuadraticBasis(3, 2)(E), rtol=0, atol=0)
+    # agent-block b's quartic e_{b,1}^a e_{b,2}^(4-a), a = 4 .. 0
+    for b in range(3):
+        x, y = E[:, 2 * b], E[:, 2 * b + 1]
+        expected = torch.stack([x**4, x**3 * y, x**2 * y**2, x * y**3, y**4], -1)
+        torch.testing.assert_close(sigma[:, 21 + 5 * b:26 + 5 * b], expected, rtol=1e-14, atol=0)
+    value, jac = value_and_jacobian(basis, torch.zeros(6, dtype=torch.float64))
+    assert not value.any() and not jac.any()
+    w = torch.randn(4, basis.n_basis, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    _, jac = value_and_jacobian(basis, E)
+    torch.testing.assert_close(basis.weighted_gradient(E, w), (w[..., None] * jac).sum(-2), rtol=1e-12, atol=1e-12)

@@ -173,7 +173,11 @@ NONLINEAR_AGENT_4 = {
     "mlp-extended": ["agents.4.basis.kind=mlp", "agents.4.basis.hidden=[8]", "agents.4.basis.support=extended",
                      "agents.4.actor.initial_weights=0.5"],
     "polynomial": ["agents.4.basis.kind=polynomial", "agents.4.basis.degree=4", "agents.4.actor.initial_weights=lqr"],
+    # every agent nonlinear: the closed-form path for all of them, no agent through G x
+    "polynomial-everywhere": [f"agents.{k}.{field}" for k in range(1, 6) for field in (
+        "basis.kind=polynomial", "basis.degree=4", "actor.initial_weights=lqr")],
 }
+NONLINEAR_AGENTS = {"mlp-extended": [3], "polynomial": [3], "polynomial-everywhere": [0, 1, 2, 3, 4]}
 
 
 def _mixed_network(overrides):
@@ -186,12 +190,13 @@ def _mixed_network(overrides):
 
 @pytest.mark.parametrize("name", NONLINEAR_AGENT_4)
 def test_mixed_policy_path_equals_policy_terms(name):
-    """One nonlinear agent: G x for the others, its own basis's closed-form gradient for it, equal
-    to ClosedLoop.policy_terms of the whole network; and so are the costs J of a short rollout."""
+    """Nonlinear agents (agent 4, or all five): G x for the others, each nonlinear agent's own
+    basis's closed-form gradient, equal to ClosedLoop.policy_terms of the whole network; and so
+    are the costs J of a short rollout."""
     from aci.shooting import Shooter
 
     ex, W, frozen = _mixed_network(NONLINEAR_AGENT_4[name])
-    assert not frozen.linear and frozen.mixed and frozen.nonlinear_agents == [3]
+    assert not frozen.linear and frozen.mixed and frozen.nonlinear_agents == NONLINEAR_AGENTS[name]
     x = 2 * torch.randn(2, 5, 2, generator=torch.Generator().manual_seed(1))
     direct = frozen.gradient_term(x)
     # The same derivative by two routes (forward-mode jacobian, closed form): rounding only.
