@@ -190,10 +190,12 @@ class FrozenNetwork(nn.Module):
 
     def _mixed_gradient(self, x: torch.Tensor) -> torch.Tensor:
         """``L_sigma_j Wa_j`` (B, N, n): ``G_j x`` for the linear agents, the basis for the others."""
-        grad = torch.einsum("bjdk,bk->bjd", self.gradient_matrix, x.flatten(1))
         E = self.loop.ops.gather_neighbourhood(self.loop.ops.upsilon(x))
         own = torch.stack([self._agent_gradient(j, k, m, E)
                            for j, (k, m) in zip(self.nonlinear_agents, self.nonlinear_sizes, strict=True)], dim=1)
+        if len(self.nonlinear_agents) == self.n_agents:  # every row its basis's: G is all zeros
+            return own
+        grad = torch.einsum("bjdk,bk->bjd", self.gradient_matrix, x.flatten(1))
         return grad.index_copy(1, self.nonlinear_index, own)
 
     def policy_gradient(self, x: torch.Tensor) -> torch.Tensor:
@@ -202,7 +204,7 @@ class FrozenNetwork(nn.Module):
             return torch.einsum("bjdk,bk->bjd", self.gradient_matrix, x.flatten(1))
         if self.mixed:
             return self._mixed_gradient(x)
-        return self.gradient_term(x)
+        return self.gradient_term(x)  # the reference path: tests and benchmarks set mixed = False
 
     def _gradient_at(self, x: torch.Tensor, b: int) -> torch.Tensor:
         w = self.weights[b:b + 1].expand(x.shape[0], -1, -1)
@@ -271,6 +273,7 @@ class Shooter:
                 x, cost = rk4_step(frozen, x, cost, v, h)
             return x, cost
 
+        # not the reference path (mixed = False by hand): forward-mode AD fails under dynamo
         if compile and (frozen.linear or frozen.mixed):
             from .compiling import compiled
 

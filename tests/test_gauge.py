@@ -169,7 +169,7 @@ def test_linear_policy_path_equals_policy_terms():
     torch.testing.assert_close(linear, direct, rtol=0, atol=1e-12)
 
 
-NONLINEAR_AGENT_4 = {
+NONLINEAR_BASES = {
     "mlp-extended": ["agents.4.basis.kind=mlp", "agents.4.basis.hidden=[8]", "agents.4.basis.support=extended",
                      "agents.4.actor.initial_weights=0.5"],
     "polynomial": ["agents.4.basis.kind=polynomial", "agents.4.basis.degree=4", "agents.4.actor.initial_weights=lqr"],
@@ -181,21 +181,22 @@ NONLINEAR_AGENTS = {"mlp-extended": [3], "polynomial": [3], "polynomial-everywhe
 
 
 def _mixed_network(overrides):
-    """The extrapolation network with agent 4's basis nonlinear, at perturbed initial weights."""
+    """The extrapolation network with the nonlinear bases of ``overrides`` (agent 4's, or every
+    agent's), at perturbed initial weights."""
     ex = build(load_config(ROOT / "configs" / "five_agents_extrapolation.yaml", ["solver.compile=false", *overrides]))
     W = ex.loop.layout.unpack(ex.initial_state)["actor_weights"]
     W = (W + 0.3 * torch.randn(W.shape, generator=torch.Generator().manual_seed(0))) * ex.loop.critic.mask
     return ex, W, FrozenNetwork(ex.loop, W, [0, 0], [-1, 3])
 
 
-@pytest.mark.parametrize("name", NONLINEAR_AGENT_4)
+@pytest.mark.parametrize("name", NONLINEAR_BASES)
 def test_mixed_policy_path_equals_policy_terms(name):
     """Nonlinear agents (agent 4, or all five): G x for the others, each nonlinear agent's own
     basis's closed-form gradient, equal to ClosedLoop.policy_terms of the whole network; and so
-    are the costs J of a short rollout."""
-    from aci.shooting import Shooter
+    are the costs J of a short rollout, and the linearisation at the origin that gives the tail."""
+    from aci.shooting import Shooter, linearised_tail
 
-    ex, W, frozen = _mixed_network(NONLINEAR_AGENT_4[name])
+    ex, W, frozen = _mixed_network(NONLINEAR_BASES[name])
     assert not frozen.linear and frozen.mixed and frozen.nonlinear_agents == NONLINEAR_AGENTS[name]
     x = 2 * torch.randn(2, 5, 2, generator=torch.Generator().manual_seed(1))
     direct = frozen.gradient_term(x)
@@ -205,22 +206,28 @@ def test_mixed_policy_path_equals_policy_terms(name):
     # a third of the config's x(0): the perturbed quartic policy is steep at |e| ~ 4
     x0 = ex.loop.layout.unpack(ex.initial_state)["x"].expand(2, -1, -1) / 3
     J_mixed, x_mixed, _ = Shooter(frozen, grid).rollout(x0)
+    A_mixed = linearised_tail(frozen, 1)[0]
     frozen.mixed = False  # every agent through policy_terms
     J_terms, x_terms, _ = Shooter(frozen, grid).rollout(x0)
+    A_terms = linearised_tail(frozen, 1)[0]
     assert torch.isfinite(J_terms).all() and J_terms.min() > 0
     torch.testing.assert_close(J_mixed, J_terms, rtol=1e-12, atol=0)
     torch.testing.assert_close(x_mixed, x_terms, rtol=1e-12, atol=1e-14)
+    assert abs(A_terms).max() > 0.1
+    np.testing.assert_allclose(A_mixed, A_terms, rtol=0, atol=1e-12 * abs(A_terms).max())
 
 
 @pytest.mark.slow
-def test_compiled_mixed_path_equals_eager_policy_terms():
+@pytest.mark.parametrize("name, scale", [("mlp-extended", 1.0), ("polynomial-everywhere", 1 / 3)])
+def test_compiled_mixed_path_equals_eager_policy_terms(name, scale):
     """The compiled mixed piece (forward and backward) against eager policy_terms: J and its
-    gradient with respect to the correction, to rounding (~1 min of CPU, mostly the compile)."""
+    gradient with respect to the correction, to rounding (~1 min of CPU for agent 4's MLP, ~4
+    for five quartic bases, mostly the compile)."""
     from aci.shooting import Shooter
 
-    ex, W, frozen = _mixed_network(NONLINEAR_AGENT_4["mlp-extended"])
+    ex, W, frozen = _mixed_network(NONLINEAR_BASES[name])
     grid = ShootingGrid(0.05, 0.0025, 0.025, 0.005)
-    x0 = ex.loop.layout.unpack(ex.initial_state)["x"].expand(2, -1, -1)
+    x0 = ex.loop.layout.unpack(ex.initial_state)["x"].expand(2, -1, -1) * scale
     out = []
     for compiled in (True, False):
         frozen.mixed = compiled
