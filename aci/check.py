@@ -180,13 +180,18 @@ def stiffness_warnings(cfg: ExperimentConfig) -> list[str]:
     return out
 
 
+def _known_polynomial(stages) -> None:
+    """Refuses a stage count whose stability polynomial is not ``sum_{k <= s} z^k / k!``."""
+    if stages not in (1, 2, 3, 4):
+        raise ValueError(f"the stability polynomial sum z^k / k! is that of s-stage methods of order s "
+                         f"for s = 1..4 only, got stages = {stages!r}")
+
+
 def amplification(stages: int, z) -> np.ndarray:
     """``|R(z)|``, ``R(z) = sum_{k <= stages} z^k / k!``: the factor by which an explicit
     ``stages``-stage method of order ``stages`` (``stages <= 4``) multiplies a linear mode of
     eigenvalue ``lambda`` at each step, ``z = h lambda`` (:attr:`aci.solvers.Method.state_stages`)."""
-    if stages not in (1, 2, 3, 4):
-        raise ValueError(f"the stability polynomial sum z^k / k! is that of s-stage methods of order s "
-                         f"for s = 1..4 only, got stages = {stages!r}")
+    _known_polynomial(stages)
     z = np.asarray(z, dtype=complex)
     term, total = np.ones_like(z), np.ones_like(z)
     for k in range(1, stages + 1):
@@ -202,7 +207,7 @@ def largest_stable_step(stages: int, eigenvalues) -> float:
     Per eigenvalue, the first ``h`` along the ray ``h lambda`` where the amplification exceeds 1,
     found on a grid of 1/1000 of ``3 / |lambda|`` (the stability regions of these methods lie in
     ``|z| < 3``) and refined by bisection to 1e-12 relative."""
-    amplification(stages, 0.0)  # refuses a polynomial it does not know
+    _known_polynomial(stages)
     best = math.inf
     for lam in np.asarray(eigenvalues, dtype=complex):
         if not lam.real < 0:

@@ -312,8 +312,7 @@ def gauge(loop, x0: torch.Tensor, actor_weights: torch.Tensor, critic_weights: t
                      "tail_tolerance": TAIL_TOLERANCE,
                      "policy_evaluation": "linear (G x)" if learnt.linear else (
                          f"the basis of agents {[j + 1 for j in learnt.nonlinear_agents]}"
-                         + (", G x for the others" if len(learnt.nonlinear_agents) < learnt.n_agents else "")
-                         if learnt.mixed else "policy_terms")},
+                         + (", G x for the others" if len(learnt.nonlinear_agents) < learnt.n_agents else ""))},
         "costs": "integral of r_i (docs/method.md#cost)",
         # the max over every scenario, as each scenario's is over every agent
         "eps_nash": max(r["eps_nash"] for r in report_scenarios),
